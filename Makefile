@@ -1,0 +1,29 @@
+# The two commands of the README's Quickstart: `make run` and `make test`.
+VENV := .venv/bin
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: setup run demo test lint typecheck pytest bench
+
+setup:
+	@bash scripts/setup.sh
+
+run: setup
+	@bash scripts/run.sh
+
+demo: setup
+	$(VENV)/python -m prefrl_nb.demo
+
+lint: setup
+	$(VENV)/ruff check prefrl_nb tests bench
+
+typecheck: setup
+	$(VENV)/mypy
+
+pytest: setup
+	$(VENV)/python -m pytest tests $(PYTEST_ARGS)
+
+test: lint typecheck pytest
+
+bench: setup
+	$(VENV)/python -m bench.run_all

@@ -1,0 +1,27 @@
+"""prefrl-nb: a Jupyter workbench for deep reinforcement learning from human preferences."""
+
+from __future__ import annotations
+
+from typing import Any
+
+__version__ = "0.1.0"
+
+# Imported lazily so that `import prefrl_nb.database` does not pull in torch and SB3.
+_LAZY = {
+    "Config": "prefrl_nb.config",
+    "Workbench": "prefrl_nb.workbench",
+    "PreferenceDB": "prefrl_nb.database",
+    "RewardEnsemble": "prefrl_nb.reward_model",
+    "Segment": "prefrl_nb.segments",
+    "Comparison": "prefrl_nb.segments",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'prefrl_nb' has no attribute {name!r}")

@@ -1,0 +1,193 @@
+"""``prefrl-nb run``: a headless session with a synthetic teacher, and its report.
+
+Example::
+
+    prefrl-nb run CartPole-v1 --teacher perfect --labels 100 --timesteps 50000 \\
+        --seed 0 --out runs/cartpole --baseline
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="prefrl-nb", description="Deep RL from human preferences, in a notebook or headless."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a headless session with a synthetic teacher")
+    run.add_argument("env_id", help="gymnasium env id, e.g. CartPole-v1 or Hopper-v5")
+    run.add_argument("--teacher", default="perfect",
+                     help="synthetic teacher kind: perfect, boltzmann, stochastic, myopic, "
+                          "mistake, skip, equal (default: perfect)")
+    run.add_argument("--teacher-param", action="append", default=[], metavar="NAME=VALUE",
+                     help="teacher parameter, e.g. --teacher-param eps=0.1 (repeatable)")
+    run.add_argument("--labels", type=int, default=100, help="label budget (default 100)")
+    run.add_argument("--timesteps", type=int, default=50_000, help="RL timesteps (default 50k)")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--algorithm", default="ppo", choices=["ppo", "a2c", "trpo"])
+    run.add_argument("--segment-length", type=int, default=None)
+    run.add_argument("--selection", default="disagreement", choices=["disagreement", "random"])
+    run.add_argument("--termination", default="absorb", choices=["absorb", "env"])
+    run.add_argument("--out", type=Path, required=True, help="output folder")
+    run.add_argument("--baseline", action="store_true",
+                     help="also train on the true reward with the same settings and report the ratio")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser.parse_args(argv)
+
+
+def _teacher_params(items: Sequence[str]) -> dict[str, float]:
+    params: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--teacher-param {item!r} must look like NAME=VALUE, e.g. eps=0.1")
+        try:
+            params[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--teacher-param {item!r}: {value!r} is not a number") from None
+    return params
+
+
+def run_session(
+    config: Any, teacher: Any, out: Path, *, baseline: bool = False, progress: bool = True,
+    eval_episodes: int = 5,
+) -> dict[str, Any]:
+    """Run a whole session with ``teacher`` answering, then write the report to ``out``.
+
+    Returns:
+        The metrics written to ``out/metrics.json``.
+    """
+    from tqdm import tqdm
+
+    from prefrl_nb.evaluation import evaluate_saved_policy, train_on_true_reward
+    from prefrl_nb.workbench import Workbench
+
+    out.mkdir(parents=True, exist_ok=True)
+    db_path = out / "session.sqlite"
+    if db_path.exists():
+        raise FileExistsError(f"{db_path} exists: choose a new --out folder or delete it")
+    t0 = time.monotonic()
+    bar = tqdm(total=config.total_timesteps, unit="step", disable=not progress,
+               desc=f"{config.env_id} on r̂", dynamic_ncols=True)
+    with Workbench(config, db_path) as wb:
+        wb.start()
+        wb.teach(teacher)
+        while not wb.wait(finished=True, timeout=0.5):
+            s = wb.status()
+            if s.phase in ("stopped", "error"):
+                break
+            bar.n = s.timesteps
+            bar.set_postfix(labels=f"{s.labels}/{s.label_budget}", fps=f"{s.fps:.0f}",
+                            ret=f"{s.last_true_return or 0:.0f}", refresh=False)
+            bar.refresh()
+        bar.n = wb.status().timesteps
+        bar.close()
+        wb.stop()
+        seconds = time.monotonic() - t0
+        history = wb.history()
+        status = wb.status()
+        final = evaluate_saved_policy(wb, episodes=eval_episodes)
+    metrics: dict[str, Any] = {
+        "env_id": config.env_id, "algorithm": config.algorithm, "seed": config.seed,
+        "timesteps": status.timesteps, "labels": status.labels, "label_budget": config.label_budget,
+        "teacher": teacher.labeller, "seconds": seconds,
+        "final_eval_return": final,
+        "returns": [list(x) for x in history.returns],
+        "eval_returns": [list(x) for x in history.eval_returns],
+        "labels_over_time": [list(x) for x in history.labels],
+        "fits": [{"labels": n, **_report_dict(r)} for n, r in history.fits],
+        "true_pred_correlation": status.true_pred_correlation,
+    }
+    if baseline:
+        t1 = time.monotonic()
+        base_returns, base_final = train_on_true_reward(
+            config, eval_episodes=eval_episodes, progress=progress
+        )
+        metrics["baseline"] = {
+            "returns": [list(x) for x in base_returns], "final_eval_return": base_final,
+            "seconds": time.monotonic() - t1,
+        }
+        metrics["return_ratio"] = _ratio(final, base_final)
+    _write_report(out, metrics)
+    return metrics
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    if a is None or b is None or b == 0:
+        return None
+    return a / b
+
+
+def _report_dict(report: Any) -> dict[str, Any]:
+    return {
+        "train_loss": report.train_loss, "val_loss": report.val_loss,
+        "val_accuracy": report.val_accuracy, "l2": list(report.l2),
+        "return_correlation": report.return_correlation,
+    }
+
+
+def _write_report(out: Path, metrics: dict[str, Any]) -> None:
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    with open(out / "returns.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["source", "timestep", "true_return"])
+        for t, r in metrics["returns"]:
+            w.writerow(["preferences", t, r])
+        for t, r in metrics.get("baseline", {}).get("returns", []):
+            w.writerow(["baseline", t, r])
+    with open(out / "labels.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["timestep", "labels"])
+        w.writerows(metrics["labels_over_time"])
+    with open(out / "fits.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["labels", "train_loss", "val_loss", "val_accuracy", "return_correlation"])
+        for fit in metrics["fits"]:
+            w.writerow([fit["labels"], fit["train_loss"], fit["val_loss"], fit["val_accuracy"],
+                        fit["return_correlation"]])
+    from prefrl_nb.plots import report_figure
+
+    fig = report_figure(metrics)
+    fig.savefig(out / "curves.png", dpi=100)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    from prefrl_nb.config import Config
+    from prefrl_nb.envs import UnsupportedEnvError
+    from prefrl_nb.teachers import make_teacher
+
+    try:
+        config = Config(
+            env_id=args.env_id, total_timesteps=args.timesteps, label_budget=args.labels,
+            seed=args.seed, algorithm=args.algorithm, segment_length=args.segment_length,
+            query_selection=args.selection, termination=args.termination, render_clips=False,
+        )
+        teacher = make_teacher(args.teacher, seed=args.seed, **_teacher_params(args.teacher_param))
+        metrics = run_session(config, teacher, args.out, baseline=args.baseline,
+                              progress=not args.no_progress)
+    except (ValueError, UnsupportedEnvError, FileExistsError) as err:
+        print(f"prefrl-nb: error: {err}", file=sys.stderr)
+        return 2
+    print(f"final true return (deterministic eval): {metrics['final_eval_return']:.1f}")
+    if "baseline" in metrics:
+        print(f"baseline on the true reward: {metrics['baseline']['final_eval_return']:.1f}; "
+              f"ratio {metrics['return_ratio']}")
+    print(f"report: {args.out / 'metrics.json'}, {args.out / 'curves.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""One dataclass that configures a whole session."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import gymnasium as gym
+
+Algorithm = Literal["ppo", "a2c", "trpo"]
+Termination = Literal["absorb", "env"]
+QuerySelection = Literal["disagreement", "random"]
+
+ALGORITHMS: tuple[str, ...] = ("ppo", "a2c", "trpo")
+
+
+@dataclass
+class Config:
+    """Everything that defines a session; saved in its database so it can be resumed."""
+
+    env_id: str = "CartPole-v1"
+    """Gymnasium id of the task (e.g. ``"Hopper-v5"``, ``"CartPole-v1"``)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments for ``gymnasium.make``."""
+    env_factory: Callable[[], gym.Env] | None = None
+    """Builds the env instead of ``gymnasium.make(env_id)``; not saved (pass it again on open)."""
+    algorithm: Algorithm = "ppo"
+    """RL algorithm trained on the learned reward: ``ppo``, ``a2c`` or ``trpo`` (sb3-contrib)."""
+    algorithm_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the algorithm's usual hyperparameters (SB3 constructor arguments)."""
+    total_timesteps: int = 50_000
+    """Environment steps the agent trains for."""
+    label_budget: int = 100
+    """Number of comparisons to ask for over the whole session."""
+    initial_label_fraction: float = 0.25
+    """Share of the budget asked on clips of the untrained policy before RL starts."""
+    wait_for_initial_labels: bool = True
+    """Hold RL until the initial labels are answered and r̂ is pre-fitted."""
+    labels_done_at: float = 0.9
+    """Fraction of ``total_timesteps`` by which the rest of the budget has been asked;
+    queries come at a decreasing rate (∝ 1/√t) until then."""
+    max_labels_behind: int | None = None
+    """Pause RL while more than this many asked queries wait for an answer (None: never)."""
+    segment_length: int | None = None
+    """Steps per segment; None: about 1.5 s of the env's own time, within [20, 60]."""
+    clip_fps: float | None = None
+    """Playback rate of clips; None: the segment plays in about 1.5 s."""
+    clip_size: tuple[int, int] = (160, 160)
+    """Clip width and height in pixels."""
+    render_clips: bool | None = None
+    """Render clips for queries; None: when the env can render (a person needs them)."""
+    prefetch: int = 2
+    """Pairs kept ready ahead of the labeller."""
+    n_members: int = 3
+    """Reward-model ensemble size."""
+    reward_hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden layers of each reward-model member (MLP on vector observations)."""
+    reward_lr: float = 3e-4
+    """Reward-model learning rate."""
+    reward_dropout: float = 0.0
+    """Dropout inside each reward-model member."""
+    query_selection: QuerySelection = "disagreement"
+    """``disagreement``: ask about pairs whose P̂ varies most across members; or ``random``."""
+    oversampling: int = 10
+    """Candidate pairs considered per query asked."""
+    termination: Termination = "absorb"
+    """``absorb``: the agent never sees an episode end early; after a failure the env is held
+    in its final state (true reward 0) for ``absorb_steps`` and then reset, so clips show the
+    failure and dying never shortens the agent's time. ``env``: the env's own termination."""
+    absorb_steps: int | None = None
+    """Steps held after a failure; None: one segment length."""
+    buffer_steps: int = 20_000
+    """Recent steps kept for cutting candidate segments (bounds memory)."""
+    eval_every: int | None = None
+    """Timesteps between deterministic evaluations on the true reward; None: 10 per run."""
+    eval_episodes: int = 3
+    """Episodes per evaluation."""
+    checkpoint_every: float = 120.0
+    """Seconds between checkpoints (and one on stop)."""
+    seed: int = 0
+    """Seed of the env, the agent, the reward model and query selection."""
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(
+                f"unknown algorithm {self.algorithm!r}: use one of {', '.join(ALGORITHMS)}"
+            )
+        if self.label_budget < 1:
+            raise ValueError(
+                f"label_budget must be at least 1 (got {self.label_budget}): "
+                "learning from preferences needs some labels"
+            )
+        if self.total_timesteps < 1:
+            raise ValueError(f"total_timesteps must be positive, got {self.total_timesteps}")
+        if not 0.0 <= self.initial_label_fraction <= 1.0:
+            raise ValueError(
+                f"initial_label_fraction must be in [0, 1], got {self.initial_label_fraction}"
+            )
+        if not 0.0 < self.labels_done_at <= 1.0:
+            raise ValueError(f"labels_done_at must be in (0, 1], got {self.labels_done_at}")
+        if self.segment_length is not None and self.segment_length < 2:
+            raise ValueError(f"segment_length must be at least 2, got {self.segment_length}")
+        if self.termination not in ("absorb", "env"):
+            raise ValueError(f"termination must be 'absorb' or 'env', got {self.termination!r}")
+        if self.query_selection not in ("disagreement", "random"):
+            raise ValueError(
+                f"query_selection must be 'disagreement' or 'random', got {self.query_selection!r}"
+            )
+        if self.n_members < 1:
+            raise ValueError(f"n_members must be at least 1, got {self.n_members}")
+        if self.prefetch < 1:
+            raise ValueError(f"prefetch must be at least 1, got {self.prefetch}")
+        self.clip_size = (int(self.clip_size[0]), int(self.clip_size[1]))
+        self.reward_hidden_sizes = tuple(int(h) for h in self.reward_hidden_sizes)
+
+    @property
+    def initial_labels(self) -> int:
+        """Labels asked before RL starts."""
+        return min(self.label_budget, round(self.label_budget * self.initial_label_fraction))
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict of every field but ``env_factory``."""
+        out = {
+            f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "env_factory"
+        }
+        out["clip_size"] = list(self.clip_size)
+        out["reward_hidden_sizes"] = list(self.reward_hidden_sizes)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], **overrides: Any) -> Config:
+        """Rebuild a config saved by :meth:`to_dict` (unknown keys are refused)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"unknown config fields {sorted(unknown)}: saved by a newer version?")
+        merged = {**data, **overrides}
+        merged["clip_size"] = tuple(merged.get("clip_size", (160, 160)))
+        merged["reward_hidden_sizes"] = tuple(merged.get("reward_hidden_sizes", (64, 64)))
+        return cls(**merged)

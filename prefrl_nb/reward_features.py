@@ -1,0 +1,67 @@
+"""What the reward model reads: the observation, plus a failure flag on absorbing steps.
+
+With ``termination="absorb"`` the env is held in its final state after a failure. The
+frozen final observation is often barely different from the last healthy one (CartPole
+ends when the pole passes 12°; the step before it was at 11.9°), so a reward model on
+the observation alone must learn a sharp threshold from a few labels. As in
+Discriminator-Actor-Critic (Kostrikov et al., 2019), the reward model gets one more input
+that says "this step is in the absorbing state": the env declares that a failure happened,
+and the labels alone decide whether it is bad. The agent's own observations are untouched.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from prefrl_nb.segments import Segment, Step
+
+
+def uses_failure_flag(termination: str, observation_space: gym.Space) -> bool:
+    """Whether the reward model gets the flag: absorbing episodes with vector observations."""
+    return (
+        termination == "absorb"
+        and isinstance(observation_space, gym.spaces.Box)
+        and len(observation_space.shape) == 1
+    )
+
+
+def reward_observation_space(observation_space: gym.Space, flag: bool) -> gym.Space:
+    """The reward model's observation space: one more dimension when ``flag``."""
+    if not flag:
+        return observation_space
+    assert isinstance(observation_space, gym.spaces.Box)
+    low = np.append(observation_space.low, 0.0).astype(np.float32)
+    high = np.append(observation_space.high, 1.0).astype(np.float32)
+    return gym.spaces.Box(low, high, dtype=np.float32)
+
+
+def with_flag(obs: np.ndarray, failed: np.ndarray) -> np.ndarray:
+    """``obs`` (N, d) with ``failed`` (N,) appended as a last column, (N, d + 1)."""
+    flag = np.asarray(failed, dtype=obs.dtype if obs.dtype.kind == "f" else np.float32)
+    return np.concatenate([obs, flag.reshape(-1, 1)], axis=1)
+
+
+def segment_features(segments: Sequence[Segment], flag: bool) -> list[Segment]:
+    """The segments as the reward model reads them."""
+    if not flag:
+        return list(segments)
+    out = []
+    for seg in segments:
+        failed = seg.failed if seg.failed is not None else np.zeros(len(seg), dtype=bool)
+        out.append(dataclasses.replace(
+            seg, obs=with_flag(seg.obs, failed), next_obs=with_flag(seg.next_obs, failed)
+        ))
+    return out
+
+
+def step_features(steps: Sequence[Step], flag: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Observations and actions of ``steps`` as the reward model reads them, (N, ...)."""
+    obs = np.stack([s.obs for s in steps])
+    act = np.stack([s.action for s in steps])
+    if flag:
+        obs = with_flag(obs, np.array([s.failed for s in steps]))
+    return obs, act

@@ -1,0 +1,215 @@
+"""The workbench: RL on r̂, label schedule, worker threads, resume, bad input."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from prefrl_nb import Config, Workbench
+from prefrl_nb.database import PreferenceDB
+from prefrl_nb.envs import SessionEnv, UnsupportedEnvError
+from prefrl_nb.reward_wrapper import LearnedRewardVecEnv
+from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.teachers import PerfectTeacher
+from tests.envs_for_tests import LineEnv, make_line_env
+
+SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 4}
+
+
+def line_config(**kw: object) -> Config:
+    base: dict[str, object] = dict(
+        env_id="Line", env_factory=make_line_env, total_timesteps=6_000, label_budget=30,
+        segment_length=10, algorithm_kwargs=SMALL_PPO, seed=0, eval_episodes=2,
+    )
+    base.update(kw)
+    return Config(**base)  # type: ignore[arg-type]
+
+
+def prefrl_threads() -> list[str]:
+    return [t.name for t in threading.enumerate() if t.name.startswith("prefrl-")]
+
+
+def final_positions(model: PPO, episodes: int = 3) -> float:
+    env = make_line_env()
+    xs = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=100 + ep)
+        for _ in range(50):
+            action, _ = model.predict(obs, deterministic=True)
+            obs, *_ = env.step(action)
+        xs.append(float(obs[0]))
+    return float(np.mean(xs))
+
+
+def test_the_policy_trains_on_learned_reward_not_the_env_reward() -> None:
+    # The env pays +x; the "learned" reward pays -x. The agent must go left.
+    venv = DummyVecEnv([lambda: SessionEnv(make_line_env(), absorb_steps=10)])
+    buffer = RolloutBuffer(1, max_steps=1000, env_id="Line")
+    wrapper = LearnedRewardVecEnv(venv, buffer)
+    wrapper.set_predictor(lambda obs, act: -obs[:, 0])
+    model = PPO("MlpPolicy", wrapper, seed=0, **SMALL_PPO)
+    model.learn(8_000)
+    # What SB3 stored as rewards is r̂ of the stored observations, never the env reward.
+    # (SB3 flattens the observations after a rollout; rewards keep their (steps, envs) shape.)
+    stored_obs = model.rollout_buffer.observations.reshape(-1)
+    stored_rewards = model.rollout_buffer.rewards[:, 0]
+    not_bootstrapped = ~model.rollout_buffer.episode_starts[1:, 0].astype(bool)
+    np.testing.assert_allclose(
+        stored_rewards[:-1][not_bootstrapped], -stored_obs[:-1][not_bootstrapped], atol=1e-5
+
+    )
+    assert final_positions(model) < -3.0
+
+
+def test_a_reward_fn_teacher_teaches_what_the_env_reward_does_not_ask_for(tmp_path: Path) -> None:
+    # The env rewards going right; the teacher prefers segments that end further left.
+    teacher = PerfectTeacher(reward_fn=lambda obs, act, nxt, info: -info["position"])
+    cfg = line_config(total_timesteps=8_000, label_budget=40)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        wb.teach(teacher)
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        status = wb.status()
+        assert status.labels == 40
+        assert status.clips_unavailable is not None and "cannot render" in status.clips_unavailable
+        comps = wb.db.comparisons()
+        assert {c.labeller for c in comps} == {teacher.labeller}
+        from prefrl_nb.rl import load_agent
+
+        ref = wb.db.latest_checkpoint("policy")
+        assert ref is not None
+        model = load_agent(cfg, wb._resolve(ref["path"]), DummyVecEnv([make_line_env]))
+    assert final_positions(model) < -3.0
+
+
+def test_untrained_policies_with_short_episodes_never_crash_the_session(tmp_path: Path) -> None:
+    for env_id, termination in (("CartPole-v1", "env"), ("CartPole-v1", "absorb"),
+                                ("Hopper-v5", "env"), ("Hopper-v5", "absorb")):
+        cfg = Config(env_id=env_id, termination=termination, total_timesteps=3_000,
+                     label_budget=8, render_clips=False, algorithm_kwargs=SMALL_PPO)
+        with Workbench(cfg, tmp_path / f"{env_id}-{termination}.sqlite") as wb:
+            wb.start()
+            wb.teach(PerfectTeacher())
+            assert wb.wait(labels=4, timeout=60), wb.status()
+            assert wb.status().error is None
+            left, right, _ = wb.db.training_set()
+            assert all(len(s) == wb.segment_length for s in left + right)
+
+
+def test_start_stop_twenty_times_leaks_no_threads(tmp_path: Path) -> None:
+    wb = Workbench(line_config(), tmp_path / "s.sqlite")
+    for _ in range(20):
+        wb.start()
+        time.sleep(0.05)
+        wb.stop(timeout=5)
+        assert prefrl_threads() == []
+    wb.close()
+    with PreferenceDB(tmp_path / "s.sqlite") as db:
+        assert db.get_config() is not None
+
+
+@pytest.mark.parametrize("worker", ["fit", "queries", "rl", "teacher"])
+def test_an_error_in_any_worker_surfaces_and_stops_the_session(
+    worker: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import prefrl_nb.query_selection
+    import prefrl_nb.reward_model
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise RuntimeError(f"injected failure in {worker}")
+
+    cfg = line_config()
+    teacher = PerfectTeacher()
+    if worker == "fit":
+        monkeypatch.setattr(prefrl_nb.reward_model.RewardEnsemble, "fit", boom)
+    elif worker == "queries":
+        monkeypatch.setattr(prefrl_nb.query_selection, "select_pairs", boom)
+    elif worker == "rl":
+        cfg = line_config(env_factory=lambda: LineEnv(fail="step"))
+    else:
+        monkeypatch.setattr(teacher, "judge", boom)
+    wb = Workbench(cfg, tmp_path / "s.sqlite")
+    wb.start()
+    wb.teach(teacher)
+    deadline = time.monotonic() + 30
+    while wb.status().error is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    status = wb.status()
+    assert status.error is not None and "injected failure" in status.error
+    assert "Traceback" in status.error or worker == "teacher"
+    assert status.phase == "error"
+    wb.stop(timeout=5)
+    assert prefrl_threads() == []
+    with pytest.raises(Exception, match="injected failure"):
+        wb.wait(labels=1000, timeout=1)
+    labels = wb.num_labels()
+    wb.db.close()
+    with PreferenceDB(tmp_path / "s.sqlite") as db:  # still a sound database
+        assert db.num_comparisons() == labels
+
+
+KILLED_SESSION = textwrap.dedent("""
+    import sys
+    from prefrl_nb import Config, Workbench
+    from prefrl_nb.teachers import PerfectTeacher
+    cfg = Config(env_id="CartPole-v1", total_timesteps=1_000_000, label_budget=200,
+                 render_clips=False, algorithm_kwargs={"n_steps": 256, "batch_size": 64})
+    wb = Workbench(cfg, sys.argv[1]).start()
+    teacher = PerfectTeacher()
+    while True:
+        q = wb.next_query(timeout=1)
+        if q is not None:
+            c = wb.answer(q.id, teacher.judge(q.left, q.right), labeller=teacher.labeller)
+            print(c.id, wb.status().timesteps, flush=True)
+""")
+
+
+def test_a_killed_session_resumes_with_every_acknowledged_label(tmp_path: Path) -> None:
+    db_path = tmp_path / "killed.sqlite"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLED_SESSION, str(db_path)], stdout=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])},
+    )
+    acked: list[int] = []
+    assert proc.stdout is not None
+    deadline = time.monotonic() + 90
+    for line in proc.stdout:
+        comparison_id, timesteps = map(int, line.split())
+        acked.append(comparison_id)
+        if (len(acked) >= 60 and timesteps > 0) or time.monotonic() > deadline:
+            break
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert len(acked) >= 60
+    wb = Workbench.open(db_path, total_timesteps=1_000)
+    stored = {c.id for c in wb.db.comparisons()}
+    assert set(acked) <= stored
+    wb.start()
+    wb.teach(PerfectTeacher())
+    assert wb.wait(labels=len(stored) + 5, timeout=60), wb.status()
+    wb.close()
+
+
+def test_bad_input_gives_clear_errors(tmp_path: Path) -> None:
+    with pytest.raises(UnsupportedEnvError, match="NoSuch"):
+        Workbench(Config(env_id="NoSuchEnv-v9"), tmp_path / "a.sqlite")
+    with pytest.raises(ValueError, match="label_budget"):
+        Config(label_budget=0)
+    with pytest.raises(ValueError, match="episode limit of 500"):
+        Workbench(Config(env_id="CartPole-v1", segment_length=600), tmp_path / "b.sqlite")
+    Workbench(line_config(), tmp_path / "c.sqlite").close()
+    with pytest.raises(ValueError, match="already holds a session"):
+        Workbench(line_config(), tmp_path / "c.sqlite")
+    with pytest.raises(FileNotFoundError):
+        Workbench.open(tmp_path / "missing.sqlite")

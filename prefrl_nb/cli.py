@@ -42,7 +42,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     run.add_argument("--termination", default="absorb", choices=["absorb", "env"])
     run.add_argument("--out", type=Path, required=True, help="output folder")
     run.add_argument("--baseline", action="store_true",
-                     help="also train on the true reward with the same settings and report the ratio")
+                     help="also train on the true reward with the same settings and report "
+                          "the ratio")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser.parse_args(argv)
 

@@ -123,7 +123,9 @@ class Config:
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict of every field but ``env_factory``."""
         out = {
-            f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "env_factory"
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name != "env_factory"
         }
         out["clip_size"] = list(self.clip_size)
         out["reward_hidden_sizes"] = list(self.reward_hidden_sizes)

@@ -20,8 +20,9 @@ def report_figure(metrics: dict[str, Any]) -> Figure:
     fig = Figure(figsize=(11, 7), layout="constrained")
     axes = fig.subplots(2, 2)
     ax = axes[0, 0]
+    baseline = metrics.get("baseline", {}).get("returns", [])
     for name, returns in (("learned reward", metrics["returns"]),
-                          ("true reward (baseline)", metrics.get("baseline", {}).get("returns", []))):
+                          ("true reward (baseline)", baseline)):
         if returns:
             t, r = np.array(returns, dtype=float).T
             ax.plot(t, r, alpha=0.25)

@@ -6,6 +6,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.buffers import RolloutBuffer as SB3RolloutBuffer
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
@@ -21,28 +22,59 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     """Replaces the reward with r̂(o, a) and records every step for segment sampling.
 
     The env's own reward never reaches the agent: it is kept in ``info["true_reward"]``
-    (for plots and evaluation) by :class:`prefrl_nb.envs.SessionEnv`. The predictor is
-    swapped with :meth:`set_predictor`, which the RL loop calls between rollouts, so one
-    rollout is always scored by one reward model. Before any model exists the reward is 0.
-    With ``failure_flag`` the predictor reads each observation with the step's failure
-    flag appended (see :mod:`prefrl_nb.reward_features`).
+    (for plots and evaluation) by :class:`prefrl_nb.envs.SessionEnv`. One rollout is
+    always scored by one reward model: the predictor set with :meth:`set_predictor` is
+    taken at :meth:`begin_rollout`. Before any model exists the reward is 0.
+
+    With ``deferred`` the steps return reward 0 and the rollout is scored in one batched
+    call by :meth:`score_rollout` (from :class:`LearnedRewardBuffer`, before advantages
+    are computed): one forward pass per rollout instead of one per step, which would
+    cost about as much as stepping Hopper itself. With ``failure_flag`` the predictor
+    reads each observation with the step's failure flag appended (see
+    :mod:`prefrl_nb.reward_features`).
     """
 
     def __init__(
         self, venv: VecEnv, buffer: RolloutBuffer,
         on_episode: Callable[[float], None] | None = None, *, failure_flag: bool = False,
+        deferred: bool = False,
     ) -> None:
         super().__init__(venv)
         self.buffer = buffer
         self.on_episode = on_episode
         self.failure_flag = failure_flag
+        self.deferred = deferred
         self._predictor: Predictor | None = None
+        self._rollout_predictor: Predictor | None = None
         self._obs: np.ndarray | None = None
         self._actions: np.ndarray | None = None
+        self._inputs: list[tuple[np.ndarray, np.ndarray]] = []
 
     def set_predictor(self, predictor: Predictor | None) -> None:
-        """Use ``predictor`` for the agent's reward from now on."""
+        """Score rollouts with ``predictor`` from the next :meth:`begin_rollout` on."""
         self._predictor = predictor
+        if not self.deferred:
+            self._rollout_predictor = predictor
+
+    def begin_rollout(self) -> None:
+        """Take the newest predictor for the rollout that starts now."""
+        self._rollout_predictor = self._predictor
+        self._inputs.clear()
+
+    def score_rollout(self, n_steps: int) -> np.ndarray:
+        """r̂ of the last ``n_steps`` recorded steps, shape (n_steps, n_envs)."""
+        if len(self._inputs) < n_steps:
+            raise RuntimeError(
+                f"asked to score {n_steps} steps but only {len(self._inputs)} were recorded"
+            )
+        inputs = self._inputs[-n_steps:]
+        self._inputs.clear()
+        if self._rollout_predictor is None:
+            return np.zeros((n_steps, self.num_envs), dtype=np.float32)
+        obs = np.concatenate([o for o, _ in inputs])
+        act = np.concatenate([a for _, a in inputs])
+        rewards = np.asarray(self._rollout_predictor(obs, act), dtype=np.float32)
+        return rewards.reshape(n_steps, self.num_envs)
 
     def reset(self) -> Any:
         obs = self.venv.reset()
@@ -57,13 +89,15 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         obs, _true_reward, dones, infos = self.venv.step_wait()
         assert self._obs is not None and self._actions is not None, "step before reset"
         prev_obs, actions = self._obs, self._actions
-        predictor = self._predictor
-        if predictor is None:
+        inputs = prev_obs
+        if self.failure_flag:
+            inputs = with_flag(prev_obs, np.array([i.get(INFO_FAILED, False) for i in infos]))
+        predictor = self._rollout_predictor
+        if self.deferred or predictor is None:
             rewards = np.zeros(len(dones), dtype=np.float32)
+            if self.deferred:
+                self._inputs.append((inputs, actions))
         else:
-            inputs = prev_obs
-            if self.failure_flag:
-                inputs = with_flag(prev_obs, np.array([i.get(INFO_FAILED, False) for i in infos]))
             rewards = np.asarray(predictor(inputs, actions), dtype=np.float32)
             if rewards.shape != (len(dones),):
                 raise ValueError(
@@ -76,3 +110,19 @@ class LearnedRewardVecEnv(VecEnvWrapper):
                     self.on_episode(float(info[INFO_EPISODE_RETURN]))
         self._obs = np.asarray(obs)
         return obs, rewards, dones, infos
+
+
+class LearnedRewardBuffer(SB3RolloutBuffer):
+    """SB3's rollout buffer, with the rollout's r̂ added in one batch before advantages.
+
+    The env returned reward 0 for every step (see ``LearnedRewardVecEnv(deferred=True)``);
+    SB3 has already added its time-limit bootstrap to those zeros, so r̂ is added on top.
+    """
+
+    scorer: Callable[[int], np.ndarray] | None = None
+
+    def compute_returns_and_advantage(self, last_values: Any, dones: np.ndarray) -> None:
+        if self.scorer is None:
+            raise RuntimeError("LearnedRewardBuffer has no scorer: attach the reward wrapper")
+        self.rewards += self.scorer(self.buffer_size)
+        super().compute_returns_and_advantage(last_values, dones)

@@ -18,7 +18,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb.config import Config
 from prefrl_nb.envs import make_env, make_session_env
-from prefrl_nb.reward_wrapper import LearnedRewardVecEnv
+from prefrl_nb.reward_wrapper import LearnedRewardBuffer, LearnedRewardVecEnv
 from prefrl_nb.rollouts import RolloutBuffer
 
 if TYPE_CHECKING:
@@ -34,7 +34,7 @@ def algorithm_class(name: str) -> type[BaseAlgorithm]:
     if name == "trpo":
         from sb3_contrib import TRPO
 
-        return TRPO  # type: ignore[no-any-return]
+        return TRPO
     raise ValueError(f"unknown algorithm {name!r}: use 'ppo', 'a2c' or 'trpo'")
 
 
@@ -46,22 +46,39 @@ def build_vec_env(
     venv = DummyVecEnv([lambda: make_session_env(config, segment_length)])
     venv.seed(config.seed)
     buffer = RolloutBuffer(venv.num_envs, max_steps=config.buffer_steps, env_id=config.env_id)
-    wrapper = LearnedRewardVecEnv(venv, buffer, on_episode, failure_flag=failure_flag)
+    wrapper = LearnedRewardVecEnv(
+        venv, buffer, on_episode, failure_flag=failure_flag, deferred=True
+    )
     return venv, buffer, wrapper
 
 
 def build_agent(config: Config, env: Any) -> BaseAlgorithm:
-    """A fresh agent with the algorithm's usual hyperparameters (SB3's defaults)."""
+    """A fresh agent with the algorithm's usual hyperparameters (SB3's defaults).
+
+    On a :class:`LearnedRewardVecEnv` with deferred scoring, the agent's rollout buffer
+    adds the rollout's r̂ in one batch.
+    """
     cls = algorithm_class(config.algorithm)
     kwargs: dict[str, Any] = {"seed": config.seed, "verbose": 0, "device": "cpu"}
+    if isinstance(env, LearnedRewardVecEnv) and env.deferred:
+        kwargs["rollout_buffer_class"] = LearnedRewardBuffer
     kwargs.update(config.algorithm_kwargs)
-    return cls("MlpPolicy", env, **kwargs)
+    return _attach(cls("MlpPolicy", env, **kwargs), env)
 
 
 def load_agent(config: Config, path: Path, env: Any) -> BaseAlgorithm:
     """An agent saved by a session, attached to ``env``."""
     cls = algorithm_class(config.algorithm)
-    return cls.load(path, env=env, device="cpu")
+    return _attach(cls.load(path, env=env, device="cpu"), env)
+
+
+def _attach(model: BaseAlgorithm, env: Any) -> BaseAlgorithm:
+    # Loaded only to act (evaluation), an agent needs no scorer; training it without one
+    # raises a clear error in LearnedRewardBuffer.
+    buffer = getattr(model, "rollout_buffer", None)
+    if isinstance(buffer, LearnedRewardBuffer) and isinstance(env, LearnedRewardVecEnv):
+        buffer.scorer = env.score_rollout
+    return model
 
 
 class SessionCallback(BaseCallback):
@@ -89,6 +106,7 @@ class SessionCallback(BaseCallback):
         # Between rollouts: the newest reward model scores the whole next rollout.
         published = self.wb._published
         self.wrapper.set_predictor(published.predict if published is not None else None)
+        self.wrapper.begin_rollout()
 
     def _on_step(self) -> bool:
         wb = self.wb

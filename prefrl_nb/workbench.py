@@ -175,7 +175,14 @@ class Workbench:
                 f"Workbench.open({str(self.db_path)!r}) or choose a new db_path"
             )
         self.ckpt_dir = self.db_path.with_suffix(".ckpt")
-        self._rng = np.random.default_rng(config.seed)
+        # One generator per thread: numpy generators are not thread-safe.
+        query_seed, fit_seed = np.random.SeedSequence(config.seed).spawn(2)
+        self._rng = np.random.default_rng(query_seed)
+        self._fit_rng = np.random.default_rng(fit_seed)
+        for rng, key in ((self._rng, "rng_state"), (self._fit_rng, "fit_rng_state")):
+            state = self.db.get_meta(key)
+            if state is not None:
+                rng.bit_generator.state = state
         self._lock = threading.Lock()
         self._ready: queue.Queue[ReadyQuery] = queue.Queue()
         self._requeue_ids: deque[int] = deque()  # asked but not shown: render again first
@@ -445,8 +452,9 @@ class Workbench:
 
     def _stop_teacher(self) -> None:
         self._teacher_stop.set()
-        if self._teacher_thread is not None and self._teacher_thread is not threading.current_thread():
-            self._teacher_thread.join(5.0)
+        thread = self._teacher_thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(5.0)
         self._teacher_thread = None
 
     def _allowed_queries(self) -> int:
@@ -475,6 +483,7 @@ class Workbench:
         self.db.set_meta("eval_returns", self._eval_returns)
         self.db.set_meta("label_history", self._label_history[-5000:])
         self.db.set_meta("rng_state", self._rng.bit_generator.state)
+        self.db.set_meta("fit_rng_state", self._fit_rng.bit_generator.state)
 
     # ---- the reward model
     def _new_ensemble(self) -> RewardEnsemble:
@@ -531,7 +540,7 @@ class Workbench:
                 left, right, mu = self.db.training_set()
                 report = ensemble.fit(
                     segment_features(left, self._flag), segment_features(right, self._flag), mu,
-                    epochs=fit_epochs(n), rng=self._rng,
+                    epochs=fit_epochs(n), rng=self._fit_rng,
                 )
                 self._update_normalization(ensemble)
                 self._fitted_labels = n
@@ -594,8 +603,8 @@ class Workbench:
                 ens = self._published
                 self._record_segment_returns(pool, ens)
                 choices = select_pairs(
-                    segment_features(pool, self._flag), want, ensemble=ens, method=cfg.query_selection,
-                    oversampling=cfg.oversampling, rng=self._rng,
+                    segment_features(pool, self._flag), want, ensemble=ens,
+                    method=cfg.query_selection, oversampling=cfg.oversampling, rng=self._rng,
                 )
                 for choice in choices:
                     left, right = pool[choice.left], pool[choice.right]
@@ -700,7 +709,8 @@ class Workbench:
 
     def _collect_initial(self, model: Any, wrapper: Any, stop: threading.Event) -> None:
         """Run the untrained policy so the first labels have clips to be asked on."""
-        steps = min(self.config.buffer_steps, max(2048, self.config.initial_labels * self.segment_length))
+        cfg = self.config
+        steps = min(cfg.buffer_steps, max(2048, cfg.initial_labels * self.segment_length))
         obs = wrapper.reset()
         for _ in range(steps):
             if stop.is_set():

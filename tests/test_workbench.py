@@ -14,12 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb import Config, Workbench
 from prefrl_nb.database import PreferenceDB
 from prefrl_nb.envs import SessionEnv, UnsupportedEnvError
 from prefrl_nb.reward_wrapper import LearnedRewardVecEnv
+from prefrl_nb.rl import build_agent
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.teachers import PerfectTeacher
 from tests.envs_for_tests import LineEnv, make_line_env
@@ -56,10 +58,18 @@ def test_the_policy_trains_on_learned_reward_not_the_env_reward() -> None:
     # The env pays +x; the "learned" reward pays -x. The agent must go left.
     venv = DummyVecEnv([lambda: SessionEnv(make_line_env(), absorb_steps=10)])
     buffer = RolloutBuffer(1, max_steps=1000, env_id="Line")
-    wrapper = LearnedRewardVecEnv(venv, buffer)
+    wrapper = LearnedRewardVecEnv(venv, buffer, deferred=True)
     wrapper.set_predictor(lambda obs, act: -obs[:, 0])
-    model = PPO("MlpPolicy", wrapper, seed=0, **SMALL_PPO)
-    model.learn(8_000)
+    model = build_agent(line_config(), wrapper)
+
+    class NewRolloutNewModel(BaseCallback):
+        def _on_rollout_start(self) -> None:
+            wrapper.begin_rollout()
+
+        def _on_step(self) -> bool:
+            return True
+
+    model.learn(8_000, callback=NewRolloutNewModel())
     # What SB3 stored as rewards is r̂ of the stored observations, never the env reward.
     # (SB3 flattens the observations after a rollout; rewards keep their (steps, envs) shape.)
     stored_obs = model.rollout_buffer.observations.reshape(-1)

@@ -1,0 +1,532 @@
+"""Tests of the reward ensemble: loss, splits, L2 control, normalization, learning, I/O."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from prefrl_nb.reward_model import (
+    FitReport,
+    RewardEnsemble,
+    adapt_l2,
+    member_splits,
+    pair_keys,
+    preference_loss,
+    preference_probability,
+    stack_segments,
+    validation_size,
+)
+from prefrl_nb.segments import Segment
+
+VEC = gym.spaces.Box(-np.inf, np.inf, (4,), np.float64)
+ACT = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+def make_segments(
+    n: int, k: int, rng: np.random.Generator, *, obs_dim: int = 4, act_dim: int = 2,
+    reward: np.ndarray | None = None,
+) -> list[Segment]:
+    """Random segments; with ``reward`` (a weight vector), true reward = [o, a] · reward."""
+    out = []
+    for _ in range(n):
+        obs = rng.normal(size=(k, obs_dim))
+        act = rng.uniform(-1, 1, size=(k, act_dim)).astype(np.float32)
+        true = None if reward is None else np.concatenate([obs, act], axis=1) @ reward
+        out.append(Segment(obs=obs, actions=act, next_obs=obs, true_rewards=true))
+    return out
+
+
+def true_labels(left: list[Segment], right: list[Segment]) -> np.ndarray:
+    """μ = 1 where the left segment's true return is higher, else 0; shape ``(P,)``."""
+    true_l = np.array([s.true_return for s in left], dtype=float)
+    true_r = np.array([s.true_return for s in right], dtype=float)
+    return (true_l > true_r).astype(float)
+
+
+def bt_loss(
+    ens: RewardEnsemble, left: list[Segment], right: list[Segment], mu: np.ndarray,
+) -> float:
+    """The mean noisy Bradley–Terry loss of the published model over all pairs and members."""
+    lo, la = stack_segments(left)
+    ro, ra = stack_segments(right)
+    d = torch.as_tensor(ens.segment_returns(lo, la) - ens.segment_returns(ro, ra))
+    return float(preference_loss(d, torch.zeros_like(d), torch.as_tensor(mu)))
+
+
+# ---------------------------------------------------------------------------------------
+# The loss, by hand
+# ---------------------------------------------------------------------------------------
+
+
+def test_loss_at_equal_returns_is_log_2() -> None:
+    # d = 0: P̂ = sigmoid(0) = 0.5, P = 0.9·0.5 + 0.05 = 0.5, loss = −ln 0.5 = ln 2 for any μ.
+    zero = torch.zeros(3, dtype=torch.float64)
+    mu = torch.tensor([1.0, 0.0, 0.5], dtype=torch.float64)
+    losses = preference_loss(zero, zero, mu, reduction="none")
+    assert torch.allclose(losses, torch.full((3,), math.log(2), dtype=torch.float64))
+
+
+def test_loss_with_the_ten_percent_random_answers() -> None:
+    # d = ln 3: P̂ = 3/(3+1) = 0.75, P = 0.9·0.75 + 0.05 = 0.725, 1 − P = 0.275.
+    # μ = 1:   −ln 0.725 = 0.3215836
+    # μ = 0:   −ln 0.275 = 1.2909842
+    # μ = 0.5: −(ln 0.725 + ln 0.275)/2 = 0.8062839 (a tie)
+    left = torch.full((3,), math.log(3), dtype=torch.float64)
+    right = torch.zeros(3, dtype=torch.float64)
+    mu = torch.tensor([1.0, 0.0, 0.5], dtype=torch.float64)
+    losses = preference_loss(left, right, mu, reduction="none")
+    expected = torch.tensor([0.3215836, 1.2909842, 0.8062839], dtype=torch.float64)
+    assert torch.allclose(losses, expected, atol=1e-6)
+    # The mean over pairs, and over an (M, P) block with μ broadcast over members.
+    assert float(preference_loss(left, right, mu)) == pytest.approx(expected.mean().item())
+    block = preference_loss(left.expand(2, 3), right.expand(2, 3), mu, reduction="none")
+    assert block.shape == (2, 3) and torch.allclose(block[1], expected, atol=1e-6)
+    # Without the noise term: −ln 0.75 = 0.2876821.
+    assert float(preference_loss(left[:1], right[:1], mu[:1], noise=0.0)) == pytest.approx(
+        0.2876821, abs=1e-6
+    )
+
+
+def test_tie_is_minimised_at_equal_returns() -> None:
+    d = torch.linspace(-3, 3, 61, dtype=torch.float64)
+    losses = preference_loss(d, torch.zeros_like(d), torch.full_like(d, 0.5), reduction="none")
+    assert int(torch.argmin(losses)) == 30  # d = 0
+    assert torch.allclose(losses, losses.flip(0))  # symmetric in d
+
+
+def test_loss_stays_bounded_for_extreme_reward_differences() -> None:
+    # d = ±10⁴: P̂ rounds to 1 or 0 but P = 0.95 or 0.05, so a wrong answer costs
+    # −ln 0.05 = 2.9957323 and a right one −ln 0.95 = 0.0512933; the gradient stays finite.
+    d = torch.tensor([1e4, 1e4, -1e4, -1e4], dtype=torch.float32, requires_grad=True)
+    mu = torch.tensor([0.0, 1.0, 1.0, 0.0])
+    losses = preference_loss(d, torch.zeros(4), mu, reduction="none")
+    assert torch.allclose(losses, torch.tensor([2.9957323, 0.0512933, 2.9957323, 0.0512933]))
+    losses.sum().backward()
+    assert d.grad is not None and torch.isfinite(d.grad).all()
+    # Without the random-answer term the same wrong answer would cost about 10⁴.
+    plain = preference_loss(d.detach()[:1], torch.zeros(1), mu[:1], noise=0.0)
+    assert float(plain) == pytest.approx(1e4)
+    with pytest.raises(ValueError, match="noise"):
+        preference_loss(d, d, mu, noise=1.0)
+
+
+def test_preference_probability_is_a_stable_sigmoid() -> None:
+    # sigmoid(ln 3) = 3/4, sigmoid(0) = 1/2, and ±10⁴ saturate without overflow warnings.
+    with np.errstate(all="raise"):
+        p = preference_probability(np.array([math.log(3), 0.0, 1e4, -1e4]))
+    assert np.allclose(p, [0.75, 0.5, 1.0, 0.0])
+
+
+# ---------------------------------------------------------------------------------------
+# Splits, bootstrap, L2 controller
+# ---------------------------------------------------------------------------------------
+
+
+def test_validation_size_is_one_over_e() -> None:
+    # round(n / e): 2/e = 0.74 → 1, 3/e = 1.10 → 1, 10/e = 3.68 → 4, 1000/e = 367.9 → 368.
+    assert [validation_size(n) for n in (1, 2, 3, 10, 1000)] == [0, 1, 1, 4, 368]
+
+
+def test_member_splits_hold_out_and_bootstrap() -> None:
+    rng = np.random.default_rng(0)
+    keys = rng.integers(0, 2**63, size=1000, dtype=np.uint64)
+    train, val = member_splits(keys, 3, salt=0, rng=np.random.default_rng(1))
+    assert train.shape == (3, 632) and val.shape == (3, 368)
+    for m in range(3):
+        assert len(np.unique(val[m])) == 368
+        assert not set(train[m]) & set(val[m])  # never trained on its held-out pairs
+        # |train| draws with replacement: about (1 − 1/e)·632 ≈ 400 distinct pairs.
+        assert 350 < len(np.unique(train[m])) < 450
+    assert not np.array_equal(np.sort(val[0]), np.sort(val[1]))  # each member its own split
+    # The hold-out depends on the pairs, not the rng: the same in the next fit.
+    train2, val2 = member_splits(keys, 3, salt=0, rng=np.random.default_rng(2))
+    assert np.array_equal(val, val2) and not np.array_equal(train, train2)
+
+
+def test_pair_keys_follow_content() -> None:
+    rng = np.random.default_rng(0)
+    segs = make_segments(6, 5, rng)
+    lo, la = stack_segments(segs[:3])
+    ro, ra = stack_segments(segs[3:])
+    keys = pair_keys(lo, la, ro, ra)
+    assert keys.dtype == np.uint64 and len(set(keys.tolist())) == 3
+    assert np.array_equal(keys, pair_keys(lo.copy(), la.copy(), ro.copy(), ra.copy()))
+    assert not np.array_equal(keys, pair_keys(ro, ra, lo, la))  # order matters
+
+
+def test_adapt_l2_rule() -> None:
+    l2 = np.array([1e-3, 1e-3, 1e-3, 1e-3])
+    train = np.array([1.0, 1.0, 1.0, 1.0])
+    val = np.array([2.0, 1.3, 1.0, 1.6])  # ratios 2.0 (over 1.5), 1.3 (in band), 1.0 (under 1.1)
+    assert np.allclose(adapt_l2(l2, train, val, factor=2.0), [2e-3, 1e-3, 5e-4, 2e-3])
+    assert np.allclose(adapt_l2(np.array([1.0, 1e-6]), np.ones(2), np.array([9.0, 0.1])),
+                       [1.0, 1e-6])  # clamped to the bounds
+
+
+def test_l2_goes_up_when_a_member_overfits_and_down_when_it_cannot() -> None:
+    rng = np.random.default_rng(0)
+    left, right = make_segments(40, 10, rng), make_segments(40, 10, rng)
+    kwargs = dict(hidden_sizes=(128, 128), lr=3e-3, l2_init=1e-4, batch_size=16)
+    # Random labels on 40 pairs: a big net memorizes them, val loss ≫ train loss.
+    ens = RewardEnsemble(VEC, ACT, **kwargs)  # type: ignore[arg-type]
+    report = ens.fit(left, right, rng.integers(0, 2, 40).astype(float), epochs=25)
+    assert all(v / t > 1.5 for v, t in zip(report.val_losses, report.train_losses, strict=True))
+    assert min(report.l2) > 10 * 1e-4
+    assert ens.l2 == report.l2  # λ persists for the next fit
+    # All ties: train and val loss both sit at ln 2, nothing to overfit, λ goes down.
+    ens = RewardEnsemble(VEC, ACT, **kwargs)  # type: ignore[arg-type]
+    report = ens.fit(left, right, np.full(40, 0.5), epochs=25)
+    assert max(report.l2) < 1e-4 / 10
+
+
+def test_fit_report_sizes() -> None:
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=6)
+    left, right = make_segments(100, 5, rng, reward=w), make_segments(100, 5, rng, reward=w)
+    mu = true_labels(left, right)
+    report = RewardEnsemble(VEC, ACT).fit(left, right, mu, epochs=2)
+    assert isinstance(report, FitReport)
+    assert (report.n_val, report.n_train, report.epochs) == (37, 63, 2)  # 100/e = 36.8
+    assert len(report.l2) == len(report.train_losses) == len(report.val_accuracies) == 3
+    assert 0.0 <= report.val_accuracy <= 1.0 and report.seconds > 0
+    assert report.return_correlation is not None and report.version == 1
+    # One comparison: nothing can be held out, so there is no validation and λ stays put.
+    single = RewardEnsemble(VEC, ACT).fit(left[:1], right[:1], mu[:1], epochs=2)
+    assert (single.n_train, single.n_val) == (1, 0)
+    assert math.isnan(single.val_loss) and math.isnan(single.val_accuracy)
+    assert single.l2 == (1e-4,) * 3
+
+
+def test_dropout_fits_are_reproducible_and_predict_is_deterministic() -> None:
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=6)
+    left, right = make_segments(50, 5, rng, reward=w), make_segments(50, 5, rng, reward=w)
+    mu = true_labels(left, right)
+    obs, act = rng.normal(size=(16, 4)), np.zeros((16, 2))
+    out = []
+    for _ in range(2):
+        ens = RewardEnsemble(VEC, ACT, dropout=0.5, seed=4)
+        ens.fit(left, right, mu, epochs=2, rng=np.random.default_rng(9))
+        assert np.array_equal(ens.predict(obs, act), ens.predict(obs, act))  # no dropout here
+        out.append(ens.predict(obs, act))
+    assert np.array_equal(out[0], out[1])
+    plain = RewardEnsemble(VEC, ACT, seed=4)
+    plain.fit(left, right, mu, epochs=2, rng=np.random.default_rng(9))
+    assert not np.array_equal(plain.predict(obs, act), out[0])  # dropout did act in training
+
+
+# ---------------------------------------------------------------------------------------
+# Normalization and vectorization
+# ---------------------------------------------------------------------------------------
+
+
+def test_members_are_normalized_on_the_statistics_data() -> None:
+    rng = np.random.default_rng(0)
+    ens = RewardEnsemble(VEC, ACT, norm_window=500)
+    obs, act = rng.normal(size=(500, 4)), rng.uniform(-1, 1, size=(500, 2))
+    ens.update_normalization(obs, act)
+    z = ens.member_predict(obs, act)
+    assert z.shape == (3, 500)
+    assert np.allclose(z.mean(axis=1), 0, atol=1e-4) and np.allclose(z.std(axis=1), 1, atol=1e-4)
+    raw = ens.raw_rewards(torch.as_tensor(obs), torch.as_tensor(act)).numpy()
+    expected = (raw - raw.mean(1, keepdims=True)) / raw.std(1, keepdims=True)
+    assert np.allclose(z, expected, atol=1e-4)
+    assert np.allclose(ens.predict(obs, act), expected.mean(axis=0), atol=1e-5)
+    # The window keeps only the latest steps: after 500 new ones the old are forgotten.
+    obs2 = rng.normal(loc=3.0, size=(500, 4))
+    ens.update_normalization(obs2, act)
+    z2 = ens.member_predict(obs2, act)
+    assert np.allclose(z2.mean(axis=1), 0, atol=1e-4) and np.allclose(z2.std(1), 1, atol=1e-4)
+
+
+def test_fit_renormalizes_with_the_new_weights() -> None:
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=6)
+    left, right = make_segments(60, 5, rng, reward=w), make_segments(60, 5, rng, reward=w)
+    mu = true_labels(left, right)
+    ens = RewardEnsemble(VEC, ACT, lr=1e-2)
+    obs, act = rng.normal(size=(300, 4)), rng.uniform(-1, 1, size=(300, 2))
+    ens.update_normalization(obs, act)
+    ens.fit(left, right, mu, epochs=3)
+    z = ens.member_predict(obs, act)
+    assert np.allclose(z.mean(1), 0, atol=1e-4) and np.allclose(z.std(1), 1, atol=1e-4)
+    # A fit with an empty window normalizes on the fitted segments' steps instead.
+    fresh = RewardEnsemble(VEC, ACT)
+    fresh.fit(left, right, mu, epochs=1)
+    seg_obs = np.concatenate([s.obs for s in left + right])
+    seg_act = np.concatenate([s.actions for s in left + right])
+    z = fresh.member_predict(seg_obs, seg_act)
+    assert np.allclose(z.mean(1), 0, atol=1e-4) and np.allclose(z.std(1), 1, atol=1e-4)
+
+
+def test_batched_mlp_equals_each_member_run_alone() -> None:
+    ens = RewardEnsemble(VEC, ACT, n_members=4, hidden_sizes=(8, 5), seed=3)
+    params = ens.state_dict()["params"]
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(size=(6, 7, 4)), rng.uniform(-1, 1, size=(6, 7, 2))
+    x = torch.cat([torch.as_tensor(obs), torch.as_tensor(act)], -1).float()  # (P, k, 6)
+    raw = ens.raw_rewards(obs, act)
+    assert raw.shape == (4, 6, 7)
+    for m in range(4):
+        h = x
+        for layer in ("fcs.0", "fcs.1"):
+            h = F.leaky_relu(h @ params[f"{layer}.weight"][m] + params[f"{layer}.bias"][m], 0.01)
+        ref = (h @ params["out.weight"][m] + params["out.bias"][m]).squeeze(-1)
+        assert torch.allclose(raw[m], ref, atol=1e-6)
+    # The training path (each member its own steps) agrees with the shared-input path.
+    net = ens._snapshot.net
+    enc_o, enc_a, _ = ens._layout.encode(obs, act)
+    own = net(enc_o.expand(4, -1, -1), enc_a.expand(4, -1, -1), shared=False)
+    assert torch.allclose(own, raw.reshape(4, -1), atol=1e-6)
+
+
+IMG = gym.spaces.Box(0, 255, (16, 16, 2), np.uint8)
+
+
+def image_segments(n: int, k: int, rng: np.random.Generator) -> list[Segment]:
+    out = []
+    for _ in range(n):
+        obs = rng.integers(0, 256, size=(k, 16, 16, 2), dtype=np.uint8)
+        act = rng.integers(0, 3, size=k)
+        # True reward: brightness of the top-left quadrant of channel 0.
+        true = obs[:, :8, :8, 0].mean(axis=(1, 2)) / 255.0
+        out.append(Segment(obs=obs, actions=act, next_obs=obs, true_rewards=true))
+    return out
+
+
+def test_cnn_shapes_and_reference_equivalence() -> None:
+    ens = RewardEnsemble(IMG, gym.spaces.Discrete(3), hidden_sizes=(8,), seed=0)
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 256, size=(2, 3, 16, 16, 2), dtype=np.uint8)
+    act = rng.integers(0, 3, size=(2, 3))
+    raw = ens.raw_rewards(obs, act)
+    assert raw.shape == (3, 2, 3)
+    assert ens.predict(obs[0], act[0]).shape == (3,)
+    # Member m alone: plain convs with its 16 filters, on channels-first frames.
+    p = ens.state_dict()["params"]
+    x = torch.as_tensor(obs.reshape(6, 16, 16, 2)).permute(0, 3, 1, 2).float() / 255
+    a = F.one_hot(torch.as_tensor(act.reshape(6)), 3).float()
+    for m in range(3):
+        h = x
+        for i, (_, stride) in enumerate(((7, 3), (5, 2), (3, 1), (3, 1))):
+            w, b = p[f"convs.{i}.weight"], p[f"convs.{i}.bias"]
+            sl = slice(16 * m, 16 * (m + 1))
+            h = F.leaky_relu(F.conv2d(h, w[sl], b[sl], stride, w.shape[-1] // 2), 0.01)
+        h = torch.cat([h.flatten(1), a], 1)
+        h = F.leaky_relu(h @ p["fcs.0.weight"][m] + p["fcs.0.bias"][m], 0.01)
+        ref = (h @ p["out.weight"][m] + p["out.bias"][m]).squeeze(-1)
+        assert torch.allclose(raw[m].reshape(6), ref, atol=1e-5)
+    # Channels-first frames and Atari-sized frames (unpadded, as in the paper) work too.
+    chw = RewardEnsemble(gym.spaces.Box(0, 255, (2, 16, 16), np.uint8), gym.spaces.Discrete(3))
+    assert chw.raw_rewards(obs[0].transpose(0, 3, 1, 2), act[0]).shape == (3, 3)
+    atari = RewardEnsemble(gym.spaces.Box(0, 255, (84, 84, 4), np.uint8), gym.spaces.Discrete(6))
+    assert atari._snapshot.net.convs[0].padding == 0
+    frames = np.zeros((2, 84, 84, 4), dtype=np.uint8)
+    assert atari.predict(frames, np.array([0, 5])).shape == (2,)
+
+
+def test_discrete_observations_and_actions_are_one_hot() -> None:
+    ens = RewardEnsemble(gym.spaces.Discrete(5), gym.spaces.Discrete(2, start=1), seed=0)
+    obs, act = np.array([[0, 4, 2]]), np.array([[1, 2, 2]])
+    raw = ens.raw_rewards(obs, act)
+    assert raw.shape == (3, 1, 3)
+    # One-hot inputs: o = 4 and o = 2 with the same action differ; the same step repeats.
+    again = ens.raw_rewards(np.array([[0, 4, 2, 0]]), np.array([[1, 2, 2, 1]]))
+    assert torch.equal(again[:, 0, :3], raw[:, 0]) and torch.equal(again[..., 3], raw[..., 0])
+    assert not torch.equal(raw[:, 0, 1], raw[:, 0, 2])
+    with pytest.raises(ValueError, match=r"must lie in \[1, 3\)"):
+        ens.predict(np.array([0]), np.array([0]))
+
+
+def test_cnn_fit_reduces_loss() -> None:
+    rng = np.random.default_rng(0)
+    left, right = image_segments(40, 4, rng), image_segments(40, 4, rng)
+    mu = true_labels(left, right)
+    ens = RewardEnsemble(IMG, gym.spaces.Discrete(3), hidden_sizes=(16,), lr=3e-3, batch_size=8)
+    before = bt_loss(ens, left, right, mu)
+    report = ens.fit(left, right, mu, epochs=3)
+    after = bt_loss(ens, left, right, mu)
+    assert after < before - 0.02, (before, after)
+    assert math.isfinite(report.train_loss)
+
+
+# ---------------------------------------------------------------------------------------
+# Learning, honestly
+# ---------------------------------------------------------------------------------------
+
+
+def pendulum_segments(n: int, k: int, seed: int) -> list[Segment]:
+    """Segments of Pendulum-v1 under random actions, with the env's own reward."""
+    env = gym.make("Pendulum-v1")
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        obs, _ = env.reset(seed=int(rng.integers(2**31)))
+        o, a, r = [], [], []
+        for _ in range(k):
+            act = rng.uniform(-2, 2, size=(1,)).astype(np.float32)
+            nxt, reward, *_ = env.step(act)
+            o.append(obs)
+            a.append(act)
+            r.append(reward)
+            obs = nxt
+        o_arr = np.array(o)
+        out.append(Segment(obs=o_arr, actions=np.array(a), next_obs=o_arr,
+                           true_rewards=np.array(r)))
+    env.close()
+    return out
+
+
+@pytest.fixture(scope="module")
+def pendulum_pairs() -> tuple[list[Segment], list[Segment], np.ndarray]:
+    segs = pendulum_segments(600, 20, seed=0)
+    left, right = segs[:300], segs[300:]
+    mu = true_labels(left, right)
+    return left, right, mu
+
+
+def learns(report: FitReport) -> bool:
+    """The bar for "it learned the reward": well above chance on held-out pairs."""
+    corr = report.return_correlation
+    return report.val_accuracy >= 0.85 and corr is not None and corr >= 0.8
+
+
+def test_learns_pendulum_reward_from_preferences(
+    pendulum_pairs: tuple[list[Segment], list[Segment], np.ndarray],
+) -> None:
+    left, right, mu = pendulum_pairs
+    env = gym.make("Pendulum-v1")
+    ens = RewardEnsemble(env.observation_space, env.action_space, lr=1e-3, seed=0)
+    report = ens.fit(left, right, mu, epochs=30, rng=np.random.default_rng(0))
+    assert learns(report), report
+
+
+def test_shuffled_labels_do_not_pass_the_learning_bar(
+    pendulum_pairs: tuple[list[Segment], list[Segment], np.ndarray],
+) -> None:
+    left, right, mu = pendulum_pairs
+    env = gym.make("Pendulum-v1")
+    ens = RewardEnsemble(env.observation_space, env.action_space, lr=1e-3, seed=0)
+    shuffled = np.random.default_rng(1).permutation(mu)
+    report = ens.fit(left, right, shuffled, epochs=30, rng=np.random.default_rng(0))
+    assert not learns(report), report
+    assert report.val_accuracy < 0.65
+
+
+# ---------------------------------------------------------------------------------------
+# Bad input, saving, threads
+# ---------------------------------------------------------------------------------------
+
+
+def test_bad_inputs_get_clear_errors() -> None:
+    rng = np.random.default_rng(0)
+    ens = RewardEnsemble(VEC, ACT)
+    good = make_segments(3, 5, rng)
+    with pytest.raises(ValueError, match="observation space has shape"):
+        ens.predict(np.zeros((5, 3)), np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="actions have shape"):
+        ens.predict(np.zeros((5, 4)), np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="observation space has shape"):
+        wrong = make_segments(3, 5, rng, obs_dim=3)
+        ens.fit(wrong, wrong, np.ones(3))
+    with pytest.raises(ValueError, match="no comparisons"):
+        ens.fit([], [], np.zeros(0))
+    with pytest.raises(ValueError, match="NaN"):
+        ens.predict(np.full((2, 4), np.nan), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        ens.update_normalization(np.zeros((2, 4)), np.array([[0.0, np.inf]] * 2))
+    with pytest.raises(ValueError, match="NaN or inf"):  # a Segment refuses NaN itself
+        Segment(obs=np.full((2, 4), np.nan), actions=np.zeros((2, 2)), next_obs=np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="float32"):  # finite in float64, inf in float32
+        ens.predict(np.full((1, 4), 1e39), np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="μ must lie in"):
+        ens.fit(good, good, np.array([1.0, np.nan, 0.0]))
+    with pytest.raises(ValueError, match="one μ per comparison"):
+        ens.fit(good, good, np.ones(2))
+    with pytest.raises(ValueError, match="same length"):
+        ens.fit(good[:2] + make_segments(1, 6, rng), good, np.ones(3))
+    with pytest.raises(ValueError, match="Discrete|discrete"):
+        disc = RewardEnsemble(VEC, gym.spaces.Discrete(3))
+        disc.predict(np.zeros((2, 4)), np.array([0, 3]))
+    with pytest.raises(ValueError, match="not supported"):
+        RewardEnsemble(gym.spaces.Dict({"a": VEC}), ACT)
+
+
+def test_non_finite_loss_raises_and_keeps_the_model() -> None:
+    rng = np.random.default_rng(0)
+    left, right = make_segments(20, 5, rng), make_segments(20, 5, rng)
+    ens = RewardEnsemble(VEC, ACT, lr=1e30)
+    probe_o, probe_a = rng.normal(size=(8, 4)), np.zeros((8, 2))
+    before = ens.predict(probe_o, probe_a)
+    with pytest.raises(FloatingPointError, match="learning rate"):
+        ens.fit(left, right, rng.integers(0, 2, 20).astype(float), epochs=5)
+    assert np.array_equal(ens.predict(probe_o, probe_a), before) and ens.version == 0
+
+
+def test_state_dict_round_trip(tmp_path: object) -> None:
+    from pathlib import Path
+
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=6)
+    left, right = make_segments(30, 5, rng, reward=w), make_segments(30, 5, rng, reward=w)
+    mu = true_labels(left, right)
+    ens = RewardEnsemble(VEC, ACT, seed=1, lr=1e-2, norm_window=32)
+    ens.update_normalization(rng.normal(size=(20, 4)), np.zeros((20, 2)))
+    ens.update_normalization(rng.normal(size=(30, 4)), np.zeros((30, 2)))  # wraps around
+    ens.fit(left, right, mu, epochs=2)
+    path = Path(str(tmp_path)) / "reward.pt"
+    torch.save(ens.state_dict(), path)
+    other = RewardEnsemble(VEC, ACT, seed=2, norm_window=32)
+    other.load_state_dict(torch.load(path, weights_only=True))
+    obs, act = rng.normal(size=(64, 4)), rng.uniform(-1, 1, size=(64, 2))
+    assert np.array_equal(other.predict(obs, act), ens.predict(obs, act))
+    assert other.l2 == ens.l2 and other.version == ens.version
+    # The normalization window came along: the next update gives identical statistics.
+    ens.update_normalization(obs[:10], act[:10])
+    other.update_normalization(obs[:10], act[:10])
+    assert np.array_equal(other.member_predict(obs, act), ens.member_predict(obs, act))
+    with pytest.raises(ValueError, match="does not fit"):
+        RewardEnsemble(VEC, ACT, hidden_sizes=(32,)).load_state_dict(ens.state_dict())
+
+
+def test_predict_during_fit_sees_old_or_new_model_only() -> None:
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=6)
+    left, right = make_segments(200, 10, rng, reward=w), make_segments(200, 10, rng, reward=w)
+    mu = true_labels(left, right)
+    ens = RewardEnsemble(VEC, ACT, lr=1e-2)
+    obs, act = rng.normal(size=(32, 4)), rng.uniform(-1, 1, size=(32, 2))
+    old = ens.predict(obs, act)
+    seen: list[np.ndarray] = []
+    done = threading.Event()
+
+    def reader() -> None:
+        while not done.is_set():
+            seen.append(ens.predict(obs, act))
+
+    thread = threading.Thread(target=reader)
+    thread.start()
+    try:
+        ens.fit(left, right, mu, epochs=4)
+    finally:
+        done.set()
+        thread.join()
+    new = ens.predict(obs, act)
+    assert not np.array_equal(old, new) and len(seen) > 1
+    assert all(np.array_equal(s, old) or np.array_equal(s, new) for s in seen)
+
+
+def test_stack_segments_checks_shapes() -> None:
+    rng = np.random.default_rng(0)
+    obs, act = stack_segments(make_segments(3, 5, rng))
+    assert obs.shape == (3, 5, 4) and act.shape == (3, 5, 2)
+    with pytest.raises(ValueError, match="#1"):
+        stack_segments(make_segments(1, 5, rng) + make_segments(1, 4, rng))
+    with pytest.raises(ValueError, match="no segments"):
+        stack_segments([])

@@ -70,7 +70,9 @@ class Config:
     in its final state (true reward 0) for ``absorb_steps`` and then reset, so clips show the
     failure and dying never shortens the agent's time. ``env``: the env's own termination."""
     absorb_steps: int | None = None
-    """Steps held after a failure; None: one segment length."""
+    """Steps held after a failure; None: a quarter segment (at least 5). Short, because the
+    agent learns nothing while held; segments that run past the hold are padded with the
+    same frozen state."""
     buffer_steps: int = 20_000
     """Recent steps kept for cutting candidate segments (bounds memory)."""
     eval_every: int | None = None

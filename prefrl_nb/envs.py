@@ -154,5 +154,7 @@ def make_session_env(config: Config, segment_length: int) -> gym.Env:
     env = make_env(config)
     absorb: int | None = None
     if config.termination == "absorb":
-        absorb = config.absorb_steps if config.absorb_steps is not None else segment_length
+        absorb = config.absorb_steps
+        if absorb is None:
+            absorb = max(5, segment_length // 4)
     return SessionEnv(env, absorb_steps=absorb)

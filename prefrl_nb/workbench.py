@@ -207,6 +207,7 @@ class Workbench:
         self._published: RewardEnsemble | None = None  # read by the RL and query threads
         self._fitted_labels = -1
         self._rl_started = threading.Event()
+        self._collected = threading.Event()  # the untrained policy's clips exist
         self._load_reward_checkpoint()
 
     # ------------------------------------------------------------------ public API
@@ -249,7 +250,7 @@ class Workbench:
     def next_query(self, timeout: float | None = 0.0) -> ReadyQuery | None:
         """The next pair to judge, waiting up to ``timeout`` seconds; ``None`` if none."""
         try:
-            q = self._ready.get(timeout=timeout) if timeout else self._ready.get_nowait()
+            q = self._ready.get_nowait() if timeout == 0 else self._ready.get(timeout=timeout)
         except queue.Empty:
             return None
         with self._lock:
@@ -462,7 +463,7 @@ class Workbench:
         cfg = self.config
         initial = cfg.initial_labels
         if not self._rl_started.is_set():
-            return max(initial, 1) if cfg.wait_for_initial_labels else max(initial, 1)
+            return initial if self._collected.is_set() else 0
         horizon = cfg.labels_done_at * cfg.total_timesteps
         # Decreasing rate: the number asked grows like √t until the budget is spent.
         frac = min(1.0, math.sqrt(max(self._timesteps, 0) / horizon))
@@ -680,6 +681,7 @@ class Workbench:
         try:
             if self.num_labels() < cfg.initial_labels or ref is None:
                 self._collect_initial(model, wrapper, stop)
+            self._collected.set()
             if cfg.wait_for_initial_labels:
                 self._set_phase("waiting_for_labels")
                 needed = min(cfg.initial_labels, self.config.label_budget)

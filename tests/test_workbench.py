@@ -223,3 +223,18 @@ def test_bad_input_gives_clear_errors(tmp_path: Path) -> None:
         Workbench(line_config(), tmp_path / "c.sqlite")
     with pytest.raises(FileNotFoundError):
         Workbench.open(tmp_path / "missing.sqlite")
+
+
+def test_cartpole_learns_from_a_perfect_teacher(tmp_path: Path) -> None:
+    from prefrl_nb.evaluation import evaluate_saved_policy
+
+    cfg = Config(env_id="CartPole-v1", total_timesteps=30_000, label_budget=60, seed=0,
+                 render_clips=False)
+    with Workbench(cfg, tmp_path / "cartpole.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=150), wb.status()
+        assert wb.num_labels() == 60
+        final = evaluate_saved_policy(wb, episodes=5)
+    # A random policy scores ~20; RL on the true reward reaches 500 by ~25k steps.
+    assert final is not None and final >= 300, final

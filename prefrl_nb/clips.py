@@ -1,0 +1,483 @@
+"""Video clips of segments: re-render the chosen segments and encode them as MP4.
+
+Segments hold no frames, only the simulator state of every step (MuJoCo ``qpos``/``qvel``,
+or classic control's ``state``). Rendering is the expensive part, so only segments chosen
+for a query are rendered, later, by a :class:`ClipRenderer` that lives in one worker
+thread: OpenGL contexts belong to the thread that made them, and an environment created
+in one thread and rendered from another gives black frames with no error. The renderer
+therefore checks the calling thread on every call.
+
+Typical use, inside the clip worker thread::
+
+    with ClipRenderer("Hopper-v5") as renderer:
+        left_mp4, right_mp4 = render_pair(renderer, left, right, fps=30)
+
+Steps where the episode had failed (``seg.failed``) get a red border and tint, so a
+labeller sees the fall even when the environment keeps running (fixed-length episodes).
+"""
+
+from __future__ import annotations
+
+import os
+
+# Headless MuJoCo needs EGL (or OSMesa); this must be set before mujoco builds a context.
+os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's software renderer (llvmpipe, what EGL gives on a machine without a GPU) splits
+# each frame over all cores; for clip-sized frames the syncing costs more than it gains
+# (measured: Hopper 160×160, 176 → 267 frames/s with one thread), and it leaves the other
+# cores to RL and to ffmpeg. Read when the GL driver loads; no effect on a real GPU.
+os.environ.setdefault("LP_NUM_THREADS", "1")
+# Classic control draws with pygame, whose init also opens audio and a video driver: on a
+# server without a sound card or display that prints ALSA and XDG_RUNTIME_DIR errors into
+# the notebook. Clips are silent and drawn off screen.
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # no display: no window to lose
+
+import tempfile
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium.envs.registration import load_env_creator
+
+from prefrl_nb.segments import Segment
+
+FAILED_COLOR = np.array([230, 20, 20], dtype=np.uint8)
+"""RGB of the border and tint that mark frames of failed steps."""
+
+
+class ClipsUnavailable(RuntimeError):
+    """No clips can be shown for this environment or segment.
+
+    The message is written for the person at the workbench, who then goes on with a
+    synthetic teacher; :attr:`reason` holds the same text.
+    """
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+class RendererThreadError(RuntimeError):
+    """A :class:`ClipRenderer` was used from a thread other than the one that created it."""
+
+
+class ClipRenderer:
+    """Renders segments of one environment to frames, in the thread that created it.
+
+    MuJoCo environments are restored step by step with ``set_state(qpos, qvel)`` and
+    rendered with the environment's own default camera, but with fast settings: no
+    shadows, reflections or multisampling, coarser tessellation, one llvmpipe thread
+    (Hopper at 160×160 in software: ~230–260 frames/s; with shadows and reflections
+    ~70). For locomotion envs the camera follows the robot horizontally, keeping the
+    env's framing, so a walker that runs off stays in the picture (unless ``env_kwargs``
+    chooses a camera). Classic-control environments are restored through ``env.unwrapped.state``,
+    rendered by their own pygame code and fitted into the clip size without distortion.
+
+    Args:
+        env_id: Gymnasium id of the environment the segments come from.
+        width: clip width in pixels.
+        height: clip height in pixels.
+        env_kwargs: extra keyword arguments for ``gymnasium.make``.
+
+    Raises:
+        ClipsUnavailable: the environment cannot render ``rgb_array`` frames, or
+            rendering fails here (no OpenGL for MuJoCo).
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        *,
+        width: int = 160,
+        height: int = 160,
+        env_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        if width < 2 or height < 2:
+            raise ValueError(f"clip size must be at least 2×2 pixels, got {width}×{height}")
+        self.env_id = env_id
+        self.width = int(width)
+        self.height = int(height)
+        self._thread = threading.current_thread()
+        self._closed = False
+        self._viewer: Any = None  # MuJoCo's offscreen viewer, made on the first render
+        kwargs = dict(env_kwargs or {})
+        # A camera the caller chose is used as is; otherwise the view follows the robot.
+        camera_keys = {"camera_id", "camera_name", "default_camera_config"}
+        self._user_camera = bool(camera_keys & set(kwargs))
+        self._follow: int | None = None  # MuJoCo body the camera follows, if any
+        self._lookat0 = np.zeros(2)  # camera look-at (x, y) and the body's COM (x, y) ...
+        self._com0 = np.zeros(2)  # ... at reset: the follow offset keeps the env's framing
+
+        creator = _env_creator(env_id)
+        modes = _render_modes(creator)
+        if modes is not None and "rgb_array" not in modes:
+            raise ClipsUnavailable(_no_rgb_reason(env_id, modes))
+        self.is_mujoco = _is_mujoco(creator)
+        if self.is_mujoco:
+            kwargs.setdefault("width", self.width)
+            kwargs.setdefault("height", self.height)
+        self.env = gymnasium.make(env_id, render_mode="rgb_array", **kwargs)
+        try:
+            self.env.reset(seed=0)
+            if modes is None and "rgb_array" not in self.env.metadata.get("render_modes", []):
+                raise ClipsUnavailable(
+                    _no_rgb_reason(env_id, self.env.metadata.get("render_modes", []))
+                )
+            try:
+                if self.is_mujoco:
+                    self._setup_fast_mujoco()
+                frame = self.env.unwrapped.render()
+            except Exception as err:
+                # Typically no OpenGL for headless MuJoCo; the workbench goes on without clips.
+                raise ClipsUnavailable(
+                    f"{env_id} could not render a frame ({type(err).__name__}: {err}), so no "
+                    "clips can be shown. Without a display, MuJoCo needs MUJOCO_GL=egl or "
+                    f"osmesa (now {os.environ.get('MUJOCO_GL')!r}) set before it is first "
+                    "imported; meanwhile answer with a synthetic teacher"
+                ) from err
+            if not isinstance(frame, np.ndarray) or frame.ndim != 3:
+                raise ClipsUnavailable(
+                    f"{env_id} returned no image from render() (got {type(frame).__name__}), "
+                    "so no clips can be shown; answer with a synthetic teacher instead"
+                )
+        except BaseException:
+            self.env.close()
+            raise
+
+    def _setup_fast_mujoco(self) -> None:
+        import mujoco
+
+        u: Any = self.env.unwrapped
+        model = u.model
+        # Read when the GL context is made (first render), so set them before it.
+        quality = model.vis.quality
+        quality.offsamples = 0  # no multisampling
+        quality.shadowsize = 1024  # shadows are off; keep the unused shadow map small
+        # Coarser capsules and spheres: invisible at clip size, ~10 % faster on llvmpipe.
+        quality.numslices = min(quality.numslices, 12)
+        quality.numstacks = min(quality.numstacks, 6)
+        u.render()  # creates the offscreen viewer with the env's camera
+        self._viewer = u.mujoco_renderer.viewer
+        flags = self._viewer.scn.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        if not self._user_camera:
+            self._follow = _follow_body(model, u.mujoco_renderer.default_cam_config)
+        if self._follow is not None:
+            self._lookat0 = np.array(self._viewer.cam.lookat[:2])
+            self._com0 = u.data.subtree_com[self._follow, :2].copy()
+
+    def _check(self, what: str) -> None:
+        if threading.current_thread() is not self._thread:
+            raise RendererThreadError(
+                f"ClipRenderer({self.env_id!r}).{what}() was called from thread "
+                f"{threading.current_thread().name!r} but the renderer was created in "
+                f"{self._thread.name!r}. OpenGL contexts belong to one thread (rendering "
+                "from another gives black frames with no error): create the renderer in "
+                "the thread that renders and call it only there"
+            )
+        if self._closed and what != "close":
+            raise RuntimeError(f"ClipRenderer({self.env_id!r}) is closed; create a new one")
+
+    def render(self, seg: Segment) -> np.ndarray:
+        """Re-render every step of a segment.
+
+        Args:
+            seg: a segment from this renderer's environment, with ``qpos``/``qvel``
+                (MuJoCo) or ``state`` (classic control) recorded per step.
+
+        Returns:
+            Frames, shape ``(k, height, width, 3)``, dtype uint8; frames of failed steps
+            carry a red border and tint.
+
+        Raises:
+            RendererThreadError: called from another thread than the one that created it.
+            ClipsUnavailable: the segment holds no state this environment can restore.
+            ValueError: the segment comes from another environment.
+        """
+        self._check("render")
+        if seg.env_id and seg.env_id != self.env_id:
+            raise ValueError(
+                f"segment comes from {seg.env_id!r} but this renderer renders "
+                f"{self.env_id!r}; use a ClipRenderer for {seg.env_id!r}"
+            )
+        if self.is_mujoco:
+            frames = self._render_mujoco(seg)
+        else:
+            frames = self._render_state(seg)
+        if seg.failed is not None:
+            frames = mark_failed(frames, np.asarray(seg.failed, dtype=bool))
+        return frames
+
+    def _render_mujoco(self, seg: Segment) -> np.ndarray:
+        if seg.qpos is None or seg.qvel is None:
+            raise ClipsUnavailable(
+                f"this {self.env_id} segment has no recorded MuJoCo state (qpos/qvel), so "
+                "it cannot be re-rendered and no clip can be shown; record segments with "
+                "qpos/qvel (env.unwrapped.data.qpos.copy()) or answer with a synthetic teacher"
+            )
+        u: Any = self.env.unwrapped  # MujocoEnv: model, set_state
+        nq, nv = u.model.nq, u.model.nv
+        if seg.qpos.shape[1:] != (nq,) or seg.qvel.shape[1:] != (nv,):
+            raise ValueError(
+                f"segment qpos/qvel have shapes {seg.qpos.shape}/{seg.qvel.shape} but "
+                f"{self.env_id} has nq={nq}, nv={nv}: the segment is from another environment"
+            )
+        # Another renderer closed in this thread can leave no context current.
+        self._viewer.make_context_current()
+        frames = np.empty((len(seg), self.height, self.width, 3), dtype=np.uint8)
+        cam = self._viewer.cam
+        for t in range(len(seg)):
+            u.set_state(seg.qpos[t], seg.qvel[t])  # runs mj_forward: subtree_com is current
+            if self._follow is not None:
+                cam.lookat[:2] = self._lookat0 + u.data.subtree_com[self._follow, :2] - self._com0
+            frames[t] = u.render()
+        return frames
+
+    def _render_state(self, seg: Segment) -> np.ndarray:
+        u: Any = self.env.unwrapped
+        if seg.state is None:
+            raise ClipsUnavailable(
+                f"this {self.env_id} segment has no recorded simulator state, so it cannot "
+                "be re-rendered and no clip can be shown; record env.unwrapped.state with "
+                "each step or answer with a synthetic teacher"
+            )
+        if not hasattr(u, "state"):
+            raise ClipsUnavailable(
+                f"{self.env_id} has no restorable 'state' attribute, so recorded segments "
+                "cannot be re-rendered and no clips can be shown; answer with a synthetic "
+                "teacher instead"
+            )
+        frames = np.empty((len(seg), self.height, self.width, 3), dtype=np.uint8)
+        for t in range(len(seg)):
+            u.state = np.array(seg.state[t])
+            frames[t] = fit_frame(np.asarray(u.render()), self.height, self.width)
+        return frames
+
+    def close(self) -> None:
+        """Close the environment and its GL context (in the renderer's own thread).
+
+        Always close a renderer rather than dropping it: see the comment inside.
+        """
+        self._check("close")
+        if self._closed:
+            return
+        self._closed = True
+        if self._viewer is not None:
+            # Free MuJoCo's GL objects now, in our own context. Left to the garbage
+            # collector they are freed in whatever context is current then, and GL object
+            # ids repeat across contexts: another renderer in this thread would lose its
+            # framebuffer and render black frames with no error.
+            self._viewer.make_context_current()
+            self._viewer.con.free()
+            self._viewer = None
+        self.env.close()
+
+    def __enter__(self) -> ClipRenderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _env_creator(env_id: str) -> Any:
+    entry = gymnasium.spec(env_id).entry_point
+    return load_env_creator(entry) if isinstance(entry, str) else entry
+
+
+def _render_modes(creator: Any) -> list[str] | None:
+    metadata = getattr(creator, "metadata", None)
+    if isinstance(metadata, dict):
+        return list(metadata.get("render_modes", []))
+    return None  # unknown until the env exists
+
+
+def _is_mujoco(creator: Any) -> bool:
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+    return isinstance(creator, type) and issubclass(creator, MujocoEnv)
+
+
+def _follow_body(model: Any, cam_config: dict[str, Any] | None) -> int | None:
+    """The body a locomotion env's camera should follow, or ``None`` for a static view.
+
+    Gymnasium ≥ 1.4 renders MuJoCo envs from a free camera that ignores ``trackbodyid``,
+    so a hopper that hops 2 m leaves the picture. The models say what they mean to track:
+    a camera named ``track`` (mode ``trackcom``, on the torso of Hopper, Walker2d,
+    HalfCheetah, Ant, Humanoid, Swimmer) or ``trackbodyid`` > 0 in the env's camera
+    config. InvertedPendulum, Reacher and Pusher have neither and keep their static view.
+    """
+    import mujoco
+
+    cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "track")
+    if cam_id >= 0:
+        return int(model.cam_bodyid[cam_id])
+    body = int((cam_config or {}).get("trackbodyid", -1))
+    return body if 0 < body < model.nbody else None
+
+
+def _no_rgb_reason(env_id: str, modes: list[str]) -> str:
+    return (
+        f"{env_id} cannot render images (its render modes are {modes or 'none'}, "
+        "'rgb_array' is needed), so no clips can be shown; answer with a synthetic teacher "
+        "or use an environment that renders"
+    )
+
+
+def fit_frame(frame: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Scale a frame to fit ``(height, width)`` without distortion, padding the rest.
+
+    The padding takes the colour of the frame's top-left pixel (the background).
+
+    Args:
+        frame: image, shape ``(h, w, 3)``, dtype uint8.
+
+    Returns:
+        Image, shape ``(height, width, 3)``, dtype uint8.
+    """
+    h, w = frame.shape[:2]
+    if (h, w) == (height, width):
+        return frame
+    from PIL import Image
+
+    scale = min(height / h, width / w)
+    new_h, new_w = max(1, round(h * scale)), max(1, round(w * scale))
+    small = np.asarray(
+        Image.fromarray(frame).resize((new_w, new_h), Image.Resampling.BILINEAR)
+    )
+    out = np.empty((height, width, 3), dtype=np.uint8)
+    out[:] = frame[0, 0]
+    top, left = (height - new_h) // 2, (width - new_w) // 2
+    out[top : top + new_h, left : left + new_w] = small
+    return out
+
+
+def mark_failed(frames: np.ndarray, failed: np.ndarray) -> np.ndarray:
+    """Give frames of failed steps a red border and a light red tint.
+
+    Args:
+        frames: clip, shape ``(k, H, W, 3)``, dtype uint8 (not modified).
+        failed: per-frame flag, shape ``(k,)``.
+
+    Returns:
+        Marked copy of the clip, shape ``(k, H, W, 3)``, dtype uint8.
+    """
+    if failed.shape != frames.shape[:1]:
+        raise ValueError(f"failed has shape {failed.shape}, expected ({len(frames)},)")
+    if not failed.any():
+        return frames
+    out = frames.copy()
+    h, w = frames.shape[1:3]
+    b = max(2, min(h, w) // 32)  # 5 px at 160 px: visible in a small clip
+    sel = out[failed].astype(np.float32)  # (m, H, W, 3)
+    sel = 0.7 * sel + 0.3 * FAILED_COLOR  # tint the picture so the whole frame reads "failed"
+    sel[:, :b] = FAILED_COLOR
+    sel[:, -b:] = FAILED_COLOR
+    sel[:, :, :b] = FAILED_COLOR
+    sel[:, :, -b:] = FAILED_COLOR
+    out[failed] = np.clip(np.rint(sel), 0, 255).astype(np.uint8)
+    return out
+
+
+def pad_frames(frames: np.ndarray, length: int) -> np.ndarray:
+    """Lengthen a clip to ``length`` frames by repeating its last frame.
+
+    Args:
+        frames: clip, shape ``(k, H, W, 3)`` with ``k <= length``.
+
+    Returns:
+        Clip, shape ``(length, H, W, 3)``.
+    """
+    k = len(frames)
+    if k > length:
+        raise ValueError(f"cannot pad a clip of {k} frames to a shorter length {length}")
+    if k == length:
+        return frames
+    return np.concatenate([frames, np.repeat(frames[-1:], length - k, axis=0)])
+
+
+def encode_mp4(frames: np.ndarray, fps: int) -> bytes:
+    """Encode frames as a browser-playable H.264 MP4 (yuv420p, ``+faststart``).
+
+    Odd widths or heights are padded by one edge row/column (H.264 with yuv420p needs even
+    sizes).
+
+    Args:
+        frames: clip, shape ``(k, H, W, 3)``, dtype uint8.
+        fps: frames per second, > 0.
+
+    Returns:
+        The MP4 file's bytes.
+    """
+    import imageio_ffmpeg
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or not len(frames):
+        raise ValueError(
+            "encode_mp4 needs uint8 RGB frames of shape (k, H, W, 3) with k >= 1; got "
+            f"shape {frames.shape}, dtype {frames.dtype}"
+        )
+    if fps <= 0:
+        raise ValueError(f"fps must be > 0, got {fps}")
+    h, w = frames.shape[1:3]
+    pad = ((0, 0), (0, h % 2), (0, w % 2), (0, 0))
+    if h % 2 or w % 2:
+        frames = np.pad(frames, pad, mode="edge")
+    h, w = frames.shape[1:3]
+    with tempfile.TemporaryDirectory(prefix="prefrl-clip-") as tmp:
+        # +faststart rewrites the file to put the index first; ffmpeg needs a seekable
+        # output for that, hence a file rather than a pipe.
+        path = str(Path(tmp) / "clip.mp4")
+        writer = imageio_ffmpeg.write_frames(
+            path,
+            (w, h),
+            fps=fps,
+            codec="libx264",
+            pix_fmt_out="yuv420p",
+            macro_block_size=1,  # we padded to even sizes; don't let it rescale
+            output_params=["-movflags", "+faststart", "-preset", "veryfast"],
+        )
+        writer.send(None)
+        for frame in frames:
+            writer.send(np.ascontiguousarray(frame))
+        writer.close()
+        return Path(path).read_bytes()
+
+
+def decode_mp4(data: bytes) -> np.ndarray:
+    """Decode MP4 bytes back to frames.
+
+    Returns:
+        Frames, shape ``(k, H, W, 3)``, dtype uint8.
+    """
+    import imageio.v3 as iio
+
+    return np.asarray(iio.imread(data, index=None, extension=".mp4", plugin="FFMPEG"))
+
+
+def render_pair(
+    renderer: ClipRenderer, left: Segment, right: Segment, fps: int
+) -> tuple[bytes, bytes]:
+    """Render and encode the two clips of a query, of the same length and size.
+
+    The shorter clip is padded with its last frame, so both play in step.
+
+    Returns:
+        (left MP4 bytes, right MP4 bytes).
+    """
+    k = max(len(left), len(right))
+    a = pad_frames(renderer.render(left), k)
+    # ffmpeg encodes the left clip in its own process while this thread renders the right
+    # one; the encoder thread touches no GL state, so the renderer's thread rule holds.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="prefrl-encode") as pool:
+        left_mp4 = pool.submit(encode_mp4, a, fps)
+        b = pad_frames(renderer.render(right), k)
+        if a.shape != b.shape:
+            raise ValueError(f"clips of a pair differ in shape: {a.shape} vs {b.shape}")
+        right_mp4 = encode_mp4(b, fps)
+        return left_mp4.result(), right_mp4

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import time
 from pathlib import Path
 from typing import Any
@@ -51,7 +52,8 @@ def main() -> None:
         out = args.out / f"{tag}-{int(time.time())}"
         m = run_session(cfg, PerfectTeacher(), out, progress=False)
         row = {"env": args.env_id, "seed": seed, "labels": m["labels"],
-               "prefs_final": m["final_eval_return"], "prefs_seconds": round(m["seconds"])}
+               "prefs_final": m["final_eval_return"], "prefs_seconds": round(m["seconds"]),
+               "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}
         if not args.no_baseline:
             t0 = time.monotonic()
             _, base = train_on_true_reward(cfg)

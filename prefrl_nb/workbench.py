@@ -392,6 +392,9 @@ class Workbench:
                 raise RuntimeError(f"worker threads did not stop within {timeout} s: {alive}")
         if self._phase not in ("error", "finished", "created"):
             self._phase = "stopped"
+        if self._ensemble is not None and self._fitted_labels > 0:
+            # The latest normalization statistics, too (refreshed between fits).
+            self._checkpoint_reward(self._ensemble, self._fitted_labels)
         self._save_meta()
 
     def close(self) -> None:

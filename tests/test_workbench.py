@@ -238,3 +238,31 @@ def test_cartpole_learns_from_a_perfect_teacher(tmp_path: Path) -> None:
         final = evaluate_saved_policy(wb, episodes=5)
     # A random policy scores ~20; RL on the true reward reaches 500 by ~25k steps.
     assert final is not None and final >= 300, final
+
+
+def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: Path) -> None:
+    db_path = tmp_path / "s.sqlite"
+    with Workbench(line_config(total_timesteps=3_000, label_budget=20), db_path) as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=60), wb.status()
+        wb.stop()
+        labels = wb.num_labels()
+        assert wb._published is not None
+        before = wb._published.predict(np.array([[1.0, 0.0], [-1.0, 0.0]], dtype=np.float32),
+                                       np.array([0, 0]))
+    wb = Workbench.open(db_path, env_factory=make_line_env, total_timesteps=5_000,
+                        label_budget=30)
+    assert wb.num_labels() == labels
+    # The reward model is the saved one, before any new fit.
+    assert wb._published is not None
+    np.testing.assert_allclose(
+        wb._published.predict(np.array([[1.0, 0.0], [-1.0, 0.0]], dtype=np.float32), np.array([0, 0])),
+        before, rtol=1e-5,
+    )
+    wb.start()
+    wb.teach(PerfectTeacher())
+    assert wb.wait(finished=True, timeout=60), wb.status()
+    assert 5_000 <= wb.status().timesteps < 5_000 + 512  # went on from ~3,000, not from 0
+    assert wb.num_labels() == 30
+    wb.close()

@@ -26,6 +26,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -52,11 +53,12 @@ LATENCY_PROBE_JS = """
     const t0 = performance.now();
     const root = document.querySelector('.prefrl-pair');
     const before = root.dataset.token;
+    const preloaded = Boolean(root.dataset.upcoming);
     const check = () => {
       const v = root.querySelector('video.prefrl-video-left.prefrl-visible');
       if (root.dataset.token && root.dataset.token !== before
           && root.classList.contains('prefrl-ready') && v && v.readyState >= 2) {
-        window.__prefrlLatency.push(performance.now() - t0);
+        window.__prefrlLatency.push([performance.now() - t0, preloaded]);
       } else {
         requestAnimationFrame(check);
       }
@@ -96,21 +98,21 @@ def kernel_round_trips(lab: LabSession, n: int) -> list[float]:
         kc.stop_channels()
 
 
-def page_round_trips(page: object, n: int) -> list[float]:
+def page_round_trips(page: Any, n: int) -> list[float]:
     prompt = ".jp-Notebook .jp-Cell:nth-child(2) .jp-InputPrompt"
     out = []
     for _ in range(n):
-        before = page.inner_text(prompt)  # type: ignore[attr-defined]
-        page.click(".jp-Notebook .jp-Cell:nth-child(2) .jp-InputArea-editor")  # type: ignore[attr-defined]
+        before = page.inner_text(prompt)
+        page.click(".jp-Notebook .jp-Cell:nth-child(2) .jp-InputArea-editor")
         t0 = time.perf_counter()
-        page.keyboard.press("Control+Enter")  # type: ignore[attr-defined]
-        page.wait_for_function(  # type: ignore[attr-defined]
+        page.keyboard.press("Control+Enter")
+        page.wait_for_function(
             "([sel, before]) => { const t = document.querySelector(sel).textContent;"
             " return t !== before && /\\[\\d+\\]/.test(t); }",
             arg=[prompt, before], polling="raf", timeout=30_000,
         )
         out.append(1000 * (time.perf_counter() - t0))
-        page.keyboard.press("Escape")  # type: ignore[attr-defined]
+        page.keyboard.press("Escape")
         time.sleep(0.3)
     return out
 
@@ -146,7 +148,9 @@ def main() -> None:
                     not_ready += 1
                 page.keyboard.press(keys[i % 4])
             person.wait_ready(other_than=token)
-            latency = page.evaluate("() => window.__prefrlLatency")
+            measured = page.evaluate("() => window.__prefrlLatency")
+            latency = [ms for ms, _ in measured]
+            preloaded = [ms for ms, ready in measured if ready]
             answering_s = time.monotonic() - t_start
             status = page.inner_text(".prefrl-status")
 
@@ -156,9 +160,13 @@ def main() -> None:
         finally:
             lab.stop()
 
-    print(summary("answer -> next pair visible", latency, 100))
-    print(f"  {args.answers} answers in {answering_s:.0f} s; {not_ready} found no next pair "
-          "ready within 10 s")
+    print(summary("answer -> next pair visible, all answers", latency, 100))
+    if preloaded:
+        print(summary("answer -> next pair visible, next pair already in the browser",
+                      preloaded, 100))
+    print(f"  {args.answers} answers in {answering_s:.0f} s; {len(latency) - len(preloaded)} "
+          f"came before the next pair had reached the browser ({not_ready} of them after "
+          "waiting 10 s: the label schedule had none to ask)")
     print(summary("kernel round trip of `1 + 1` (jupyter_client)", kernel_ms, 200))
     print(summary("cell `1 + 1` through the page (Ctrl+Enter to prompt)", page_ms, 200))
     print(f"status before: {status}")

@@ -26,6 +26,9 @@ class Config:
     """Extra keyword arguments for ``gymnasium.make``."""
     env_factory: Callable[[], gym.Env] | None = None
     """Builds the env instead of ``gymnasium.make(env_id)``; not saved (pass it again on open)."""
+    true_reward: bool = True
+    """The env's reward measures the task (plots and the teaching aid compare with it).
+    False for a behaviour only the labels define: the env's reward is then ignored."""
     algorithm: Algorithm = "ppo"
     """RL algorithm trained on the learned reward: ``ppo``, ``a2c`` or ``trpo`` (sb3-contrib)."""
     algorithm_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -83,6 +86,8 @@ class Config:
     """Seconds between checkpoints (and one on stop)."""
     seed: int = 0
     """Seed of the env, the agent, the reward model and query selection."""
+    panel_defaults: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -110,6 +115,8 @@ class Config:
             raise ValueError(
                 f"query_selection must be 'disagreement' or 'random', got {self.query_selection!r}"
             )
+        if self.absorb_steps is not None and self.absorb_steps < 1:
+            raise ValueError(f"absorb_steps must be at least 1, got {self.absorb_steps}")
         if self.n_members < 1:
             raise ValueError(f"n_members must be at least 1, got {self.n_members}")
         if self.prefetch < 1:
@@ -123,11 +130,11 @@ class Config:
         return min(self.label_budget, round(self.label_budget * self.initial_label_fraction))
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict of every field but ``env_factory``."""
+        """A JSON-ready dict of every field but ``env_factory`` and ``panel_defaults``."""
         out = {
             f.name: getattr(self, f.name)
             for f in dataclasses.fields(self)
-            if f.name != "env_factory"
+            if f.name not in ("env_factory", "panel_defaults")
         }
         out["clip_size"] = list(self.clip_size)
         out["reward_hidden_sizes"] = list(self.reward_hidden_sizes)

@@ -2,11 +2,14 @@
 
 Early termination leaks the reward (the agent learns "an episode that goes on is good"
 without any label saying so) and starves segment sampling (a random Hopper falls within
-fifty steps). :class:`SessionEnv` with ``termination="absorb"`` turns every episode into
-an unbroken stream for the agent: when the task fails, the env is held in its final
-state with true reward 0 for ``absorb_steps`` steps and only then reset. Clips show the
-failure and the frozen aftermath; dying never shortens the agent's time, so a learned
-reward with any constant offset still gives no incentive to die.
+fifty steps). :class:`SessionEnv` with ``termination="absorb"`` makes a failure an
+absorbing state instead: the env is held in its final state with true reward 0 for
+``absorb_steps`` steps, which clips show, and the episode then ends with the flag
+:data:`INFO_HOLD_END`. The agent is scored as if the hold lasted forever: the reward
+wrapper adds the absorbing state's whole discounted future, γ·r̂/(1−γ), to that last
+step (see :class:`prefrl_nb.reward_wrapper.LearnedRewardBuffer`). So failing is exactly as
+good or bad as the labels make the absorbing state, and a learned reward with any constant
+offset gives no incentive to die or to live on.
 """
 
 from __future__ import annotations
@@ -22,6 +25,11 @@ INFO_TRUE_REWARD = "true_reward"
 """``info`` key of the env's own reward for the step (the agent sees r̂ instead)."""
 INFO_FAILED = "prefrl_failed"
 """``info`` key: the task has failed at or before this step."""
+INFO_ABSORBING = "prefrl_absorbing"
+"""``info`` key: 1.0 while the env is held in its final state after a failure, else 0.0.
+Kept in segments' ``infos``, so that a teacher's ``reward_fn`` scores those steps 0."""
+INFO_HOLD_END = "prefrl_hold_end"
+"""``info`` key on the last step of an absorbing hold (the episode ends there)."""
 INFO_EPISODE_RETURN = "prefrl_episode_true_return"
 """``info`` key present on the last step of an episode: its true return."""
 INFO_PRE_QPOS = "prefrl_qpos"
@@ -94,12 +102,15 @@ class SessionEnv(gym.Wrapper[Any, Any, Any, Any]):
     """
 
     def __init__(self, env: gym.Env, *, absorb_steps: int | None) -> None:
+        if absorb_steps is not None and absorb_steps < 1:
+            raise ValueError(f"absorb_steps must be at least 1, got {absorb_steps}")
         super().__init__(env)
         self.absorb_steps = absorb_steps
         self._absorbing = 0
         self._failed = False
         self._last_obs: Any = None
         self._return = 0.0
+        self._final_info: dict[str, Any] = {}
         self._has_state = hasattr(env.unwrapped, "state") and _physics(env) is None
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
@@ -107,6 +118,7 @@ class SessionEnv(gym.Wrapper[Any, Any, Any, Any]):
         self._absorbing = 0
         self._failed = False
         self._return = 0.0
+        self._final_info = {}
         self._last_obs = obs
         return obs, info
 
@@ -125,25 +137,33 @@ class SessionEnv(gym.Wrapper[Any, Any, Any, Any]):
         if self._failed:
             # Held in the final state: the physics is not stepped, the true reward is 0.
             self._absorbing += 1
-            truncated = self.absorb_steps is not None and self._absorbing >= self.absorb_steps
-            info: dict[str, Any] = {INFO_TRUE_REWARD: 0.0, INFO_FAILED: True, **pre}
-            if truncated:
+            ended = self.absorb_steps is not None and self._absorbing >= self.absorb_steps
+            # The final step's info entries stay readable (a reward_fn finds its keys).
+            info: dict[str, Any] = {
+                **self._final_info, INFO_TRUE_REWARD: 0.0, INFO_FAILED: True,
+                INFO_ABSORBING: 1.0, **pre,
+            }
+            if ended:
                 info[INFO_EPISODE_RETURN] = self._return
-            return self._last_obs, 0.0, False, truncated, info
+                info[INFO_HOLD_END] = True
+            # The end of a hold is a termination: the wrapper supplies the value of staying
+            # absorbed forever, so the critic need not bootstrap it from a frozen observation.
+            return self._last_obs, 0.0, ended, False, info
         obs, reward, terminated, truncated, info = self.env.step(action)
         r = float(reward)
         self._return += r
         info = dict(info)
+        if terminated:
+            self._final_info = dict(info)
         info[INFO_TRUE_REWARD] = r
         info[INFO_FAILED] = bool(terminated)
+        info[INFO_ABSORBING] = 0.0
         info.update(pre)
         self._last_obs = obs
-        if terminated and self.absorb_steps is not None and self.absorb_steps > 0:
+        if terminated and self.absorb_steps is not None:
             # Hide the end: the agent keeps acting in the frozen final state.
             self._failed = True
             terminated = False
-        elif terminated and self.absorb_steps == 0:
-            terminated, truncated = False, True
         if terminated or truncated:
             info[INFO_EPISODE_RETURN] = self._return
         return obs, reward, terminated, truncated, info

@@ -34,7 +34,7 @@ def evaluate_saved_policy(wb: Workbench, *, episodes: int = 5) -> float | None:
     if ref is None:
         return None
     venv = DummyVecEnv([lambda: make_env(wb.config)])
-    model = load_agent(wb.config, wb._resolve(ref["path"]), venv)
+    model = load_agent(wb.config, wb.resolve_path(ref["path"]), venv)
     try:
         return evaluate_model(model, wb.config, episodes=episodes)
     finally:

@@ -45,22 +45,23 @@ def build_vec_env(
     """The agent's VecEnv: one session env, scored by r̂, every step recorded."""
     venv = DummyVecEnv([lambda: make_session_env(config, segment_length)])
     venv.seed(config.seed)
-    buffer = RolloutBuffer(venv.num_envs, max_steps=config.buffer_steps, env_id=config.env_id)
-    wrapper = LearnedRewardVecEnv(
-        venv, buffer, on_episode, failure_flag=failure_flag, deferred=True
+    buffer = RolloutBuffer(
+        venv.num_envs, max_steps=config.buffer_steps, env_id=config.env_id,
+        has_true_reward=config.true_reward,
     )
+    wrapper = LearnedRewardVecEnv(venv, buffer, on_episode, failure_flag=failure_flag)
     return venv, buffer, wrapper
 
 
 def build_agent(config: Config, env: Any) -> BaseAlgorithm:
     """A fresh agent with the algorithm's usual hyperparameters (SB3's defaults).
 
-    On a :class:`LearnedRewardVecEnv` with deferred scoring, the agent's rollout buffer
-    adds the rollout's r̂ in one batch.
+    On a :class:`LearnedRewardVecEnv`, the agent's rollout buffer adds the rollout's r̂
+    in one batch.
     """
     cls = algorithm_class(config.algorithm)
     kwargs: dict[str, Any] = {"seed": config.seed, "verbose": 0, "device": "cpu"}
-    if isinstance(env, LearnedRewardVecEnv) and env.deferred:
+    if isinstance(env, LearnedRewardVecEnv):
         kwargs["rollout_buffer_class"] = LearnedRewardBuffer
     kwargs.update(config.algorithm_kwargs)
     return _attach(cls("MlpPolicy", env, **kwargs), env)

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from prefrl_nb.envs import (
+    INFO_ABSORBING,
     INFO_FAILED,
     INFO_PRE_QPOS,
     INFO_PRE_QVEL,
@@ -28,7 +29,7 @@ def numeric_info(info: Mapping[str, Any]) -> dict[str, float | np.ndarray]:
     """The numeric entries of an ``info`` dict (what a ``reward_fn`` may read)."""
     out: dict[str, float | np.ndarray] = {}
     for key, value in info.items():
-        if key in _SKIP_INFO or key.startswith("prefrl_"):
+        if key in _SKIP_INFO or (key.startswith("prefrl_") and key != INFO_ABSORBING):
             continue
         if isinstance(value, bool | int | float | np.number):
             out[key] = float(value)
@@ -155,6 +156,7 @@ class RolloutBuffer:
 def _pad_step(last: Step) -> Step:
     return Step(
         obs=last.next_obs, action=np.zeros_like(last.action), next_obs=last.next_obs,
-        true_reward=None if last.true_reward is None else 0.0, info=last.info,
+        true_reward=None if last.true_reward is None else 0.0,
+        info={**last.info, INFO_ABSORBING: 1.0},
         qpos=last.qpos, qvel=last.qvel, state=last.state, failed=True,
     )

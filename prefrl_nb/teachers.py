@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
+from prefrl_nb.envs import INFO_ABSORBING
 from prefrl_nb.segments import Comparison, Label, Query, Segment, check_labeller
 
 if TYPE_CHECKING:  # only for annotations: judging needs no database
@@ -157,7 +158,9 @@ class SimulatedTeacher:
 
         Returns:
             Rewards, shape ``(k,)``: ``reward_fn`` applied to each step if the teacher
-            has one, else the segment's true rewards.
+            has one, else the segment's true rewards. Steps held in the absorbing state
+            after a failure (``infos["prefrl_absorbing"]``) earn 0 from a ``reward_fn``,
+            as they do from the true reward: the episode is over.
 
         Raises:
             ValueError: if the teacher has no ``reward_fn`` and the segment no true rewards,
@@ -178,6 +181,9 @@ class SimulatedTeacher:
                     f"teacher {self.labeller!r}: reward_fn returned {r[t]} at step {t}; "
                     "it must return a finite number for every step"
                 )
+            absorbing = seg.infos.get(INFO_ABSORBING)
+            if absorbing is not None:
+                r = np.where(np.asarray(absorbing) > 0, 0.0, r)
             return r
         if seg.true_rewards is None:
             raise ValueError(

@@ -157,7 +157,8 @@ class Workbench:
             self._can_render = "rgb_array" in modes
         finally:
             probe.close()
-        self.clip_fps = config.clip_fps or self.segment_length / 1.5
+        # Encoded at a whole number of frames per second.
+        self.clip_fps = float(round(config.clip_fps or self.segment_length / 1.5))
         self.render_clips = self._can_render if config.render_clips is None else config.render_clips
         self.clips_unavailable: str | None = None
         if not self._can_render:
@@ -436,14 +437,39 @@ class Workbench:
             returns=tuple(self._returns), eval_returns=tuple(self._eval_returns),
             baseline_returns=tuple(tuple(x) for x in self.db.get_meta("baseline_returns", [])),
             labels=tuple(self._label_history), fits=tuple(self._fits),
-            segment_returns=seg, episode_rewards=self._episode_rewards(), has_true_reward=True,
+            segment_returns=seg, episode_rewards=self._episode_rewards(),
+            has_true_reward=self.config.true_reward,
         )
 
-    def panel(self) -> Any:
-        """The labelling panel for this session (a Jupyter widget)."""
+    def panel(self, **kwargs: Any) -> Any:
+        """The labelling panel for this session (a Jupyter widget).
+
+        Keyword arguments go to :class:`prefrl_nb.panel.Panel`, over
+        ``Config.panel_defaults``.
+        """
         from prefrl_nb.panel import Panel
 
-        return Panel(self)
+        return Panel(self, **{**self.config.panel_defaults, **kwargs})
+
+    def requeue(self, query_id: int) -> bool:
+        """Give back a pair taken with :meth:`next_query` but not answered (a closed panel).
+
+        Returns:
+            True if the pair was held and is queued again.
+        """
+        with self._lock:
+            q = self._outstanding.pop(query_id, None)
+        if q is None:
+            return False
+        self._ready.put(q)
+        return True
+
+    def evaluate(self, episodes: int = 5) -> float | None:
+        """Mean true return of the latest saved policy, deterministic, on the env with its
+        own termination (how RL on the true reward is scored); None before any policy."""
+        from prefrl_nb.evaluation import evaluate_saved_policy
+
+        return evaluate_saved_policy(self, episodes=episodes)
 
     # ------------------------------------------------------------------ internals
     def _set_phase(self, phase: str) -> None:
@@ -514,13 +540,14 @@ class Workbench:
         ref = self.db.latest_checkpoint("reward")
         if ref is None:
             return
-        path = self._resolve(ref["path"])
+        path = self.resolve_path(ref["path"])
         ensemble = self._new_ensemble()
         ensemble.load_state_dict(torch.load(path, weights_only=True))
         self._ensemble = ensemble
         self._publish(ensemble)
 
-    def _resolve(self, path: str) -> Path:
+    def resolve_path(self, path: str) -> Path:
+        """A checkpoint path from the database (relative to the database's folder)."""
         p = Path(path)
         return p if p.is_absolute() else self.db_path.parent / p
 
@@ -624,7 +651,7 @@ class Workbench:
                 renderer.close()
 
     def _record_segment_returns(self, pool: list[Segment], ens: RewardEnsemble | None) -> None:
-        if ens is None or pool[0].true_rewards is None:
+        if ens is None or pool[0].true_rewards is None or not self.config.true_reward:
             return
         features = segment_features(pool, self._flag)
         obs = np.concatenate([s.obs for s in features])
@@ -652,7 +679,10 @@ class Workbench:
             except ClipsUnavailable as err:
                 self.clips_unavailable = str(err)
         truth = None
-        if left.true_rewards is not None and right.true_rewards is not None:
+        if (
+            self.config.true_reward
+            and left.true_rewards is not None and right.true_rewards is not None
+        ):
             diff = float(left.true_rewards.sum() - right.true_rewards.sum())
             truth = "left" if diff > 0 else "right" if diff < 0 else "equal"
         self._ready.put(ReadyQuery(
@@ -677,7 +707,7 @@ class Workbench:
         self._buffer = buffer
         ref = self.db.latest_checkpoint("policy")
         if ref is not None:
-            model = load_agent(cfg, self._resolve(ref["path"]), wrapper)
+            model = load_agent(cfg, self.resolve_path(ref["path"]), wrapper)
             self._timesteps = int(model.num_timesteps)
         else:
             model = build_agent(cfg, wrapper)

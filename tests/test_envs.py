@@ -10,6 +10,7 @@ from prefrl_nb.config import Config
 from prefrl_nb.envs import (
     INFO_EPISODE_RETURN,
     INFO_FAILED,
+    INFO_HOLD_END,
     INFO_PRE_QPOS,
     INFO_PRE_STATE,
     INFO_TRUE_REWARD,
@@ -27,15 +28,17 @@ def test_absorbing_hides_termination_and_holds_the_final_state() -> None:
     rewards, failed_at, obs_after = [], None, None
     for t in range(200):
         obs, reward, terminated, truncated, info = env.step(1)  # always push right: falls
-        assert not terminated, "the agent must never see the episode end early"
+        assert not truncated
         rewards.append(info[INFO_TRUE_REWARD])
         if info[INFO_FAILED] and failed_at is None:
             failed_at, obs_after = t, obs
         if failed_at is not None and t > failed_at:
             assert np.array_equal(obs, obs_after), "absorbing state must stay frozen"
             assert reward == 0.0
-        if truncated:
-            assert t == failed_at + 5
+        if terminated:
+            # Only at the end of the hold, flagged so the value of staying absorbed is added.
+            assert failed_at is not None and t == failed_at + 5
+            assert info[INFO_HOLD_END]
             assert info[INFO_EPISODE_RETURN] == pytest.approx(failed_at + 1)
             break
     else:
@@ -119,3 +122,21 @@ def test_buffer_memory_is_bounded() -> None:
     _fill(buffer, [40] * 10)
     assert len(buffer) <= 100 + 40
     assert buffer.episodes == 10
+
+
+def test_absorbing_steps_keep_the_final_info_and_are_marked() -> None:
+    from prefrl_nb.envs import INFO_ABSORBING
+
+    env = SessionEnv(gym.make("Hopper-v5"), absorb_steps=3)
+    env.reset(seed=0)
+    seen = []
+    for _ in range(300):
+        _, _, terminated, truncated, info = env.step(env.action_space.sample())
+        seen.append(info)
+        if terminated or truncated:
+            break
+    final = next(i for i in seen if i[INFO_FAILED])
+    absorbing = [i for i in seen if i[INFO_ABSORBING] == 1.0]
+    assert len(absorbing) == 3
+    assert final[INFO_ABSORBING] == 0.0  # the failing step is a real step
+    assert all(i["x_velocity"] == final["x_velocity"] for i in absorbing)

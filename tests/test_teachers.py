@@ -289,3 +289,11 @@ def test_reward_fn_returning_nan_gives_clear_error() -> None:
     t = PerfectTeacher(reward_fn=lambda o, a, n, info: float("nan"))
     with pytest.raises(ValueError, match="reward_fn returned nan at step 0"):
         t.judge(_seg([1.0]), _seg([2.0]))
+
+
+def test_reward_fn_scores_absorbing_steps_zero() -> None:
+    # Held in the final state after a failure, the episode is over: nothing more to earn.
+    k = 4
+    seg = _seg(None, k=k, position=np.full(k, 3.0), prefrl_absorbing=np.array([0, 0, 1, 1.0]))
+    teacher = PerfectTeacher(reward_fn=lambda obs, act, nxt, info: info["position"])
+    np.testing.assert_array_equal(teacher.segment_rewards(seg), [3.0, 3.0, 0.0, 0.0])

@@ -1,0 +1,833 @@
+"""The labelling panel: judge pairs of clips inline while the workbench trains.
+
+``wb.panel()`` returns a :class:`Panel`, a Jupyter widget that is a thin view over a
+:class:`~prefrl_nb.workbench.Workbench`: it takes ready pairs with ``wb.next_query``,
+records answers with ``wb.answer`` / ``wb.undo``, reads ``wb.status()`` and
+``wb.history()`` for its status line and plots, and calls ``wb.pause`` / ``resume`` /
+``stop``. It holds no training logic.
+
+The clip player runs in the browser (``widgets/clip_pair.js``, an anywidget module). It
+keeps the next pair loaded, so after an answer the next pair is on screen at once while
+Python records the answer; the answer reaches Python as a custom message with the query
+id and the response time measured in the browser (from the moment both clips could play).
+
+A small daemon thread per panel takes pairs from the workbench's prefetch queue, refreshes
+the status line about twice a second and the plots every few seconds (only when their data
+changed). It ends when the workbench stops or the panel is closed; an exception in it, in
+a message handler, or in any of the workbench's workers is shown in the panel's error area
+with its traceback.
+
+Unattended runs: when the environment variable ``PREFRL_AUTO_TEACHER`` is set (``perfect``,
+or a kind with parameters such as ``mistake:eps=0.1``, see :func:`teacher_from_spec`), the
+panel itself lets that synthetic teacher answer every pair through the same handler a
+click reaches, so a notebook that shows a panel runs to the end under nbmake.
+"""
+
+from __future__ import annotations
+
+import html
+import importlib.resources
+import io
+import math
+import os
+import threading
+import time
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import anywidget
+import ipywidgets
+import numpy as np
+import traitlets
+
+from prefrl_nb.database import AlreadyAnsweredError
+from prefrl_nb.segments import LABELS, label_to_mu
+from prefrl_nb.teachers import SimulatedTeacher, make_teacher
+
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable
+
+    from matplotlib.figure import Figure
+
+    from prefrl_nb.workbench import History, ReadyQuery, Status, Workbench
+
+AUTO_TEACHER_ENV = "PREFRL_AUTO_TEACHER"
+"""Environment variable naming a synthetic teacher that answers through the panel."""
+
+KEYMAP: dict[str, str] = {
+    "ArrowLeft": "left",
+    "ArrowRight": "right",
+    "ArrowDown": "equal",
+    "ArrowUp": "cant_tell",
+    "u": "undo",
+    " ": "play_pause",
+    ",": "step_back",
+    ".": "step_forward",
+}
+"""Keys (``KeyboardEvent.key``, letters lower-case) → actions, shared with the browser."""
+
+TEACHER_PRESETS: dict[str, str] = {
+    "perfect": "perfect",
+    "mistake (ε = 0.1)": "mistake:eps=0.1",
+    "stochastic (β = 1)": "stochastic:beta=1",
+    "myopic (γ = 0.9)": "myopic:gamma=0.9",
+    "equal if |ΔR| < 1": "equal:threshold=1",
+}
+"""Teachers offered by the panel's "let a teacher answer" control: label → spec."""
+
+WAITING = "preparing clips…"
+"""What the player says while no pair is ready."""
+
+_HOLD = 2
+"""Pairs the panel keeps: the one on screen and the next, already loaded in the browser."""
+
+_DONE_PHASES = ("finished", "stopped", "error")
+
+
+# --------------------------------------------------------------------------- front end
+
+
+def widget_files() -> Traversable:
+    """The folder holding ``clip_pair.js`` and ``clip_pair.css``.
+
+    In a wheel they are ``prefrl_nb/_widgets``; in a source checkout (editable install)
+    they are the repository's top-level ``widgets/`` folder.
+
+    Raises:
+        FileNotFoundError: neither place has them (a broken install).
+    """
+    installed = importlib.resources.files("prefrl_nb") / "_widgets"
+    if installed.is_dir() and (installed / "clip_pair.js").is_file():
+        return installed
+    checkout = Path(__file__).resolve().parent.parent / "widgets"
+    if (checkout / "clip_pair.js").is_file():
+        return checkout
+    raise FileNotFoundError(
+        f"the labelling panel's front end (clip_pair.js, clip_pair.css) is missing: looked in "
+        f"{installed} and {checkout}; reinstall prefrl-nb (pip install --force-reinstall prefrl-nb)"
+    )
+
+
+_FILES = widget_files()
+
+
+class ClipPair(anywidget.AnyWidget):
+    """The clip-pair player and judgement buttons (browser side: ``clip_pair.js``).
+
+    It owns no data: the panel sets :attr:`pairs` and receives the browser's messages
+    (``{"type": "answer" | "key" | "undo", "query_id", "token", "response_time", ...}``).
+    """
+
+    _esm = (_FILES / "clip_pair.js").read_text(encoding="utf-8")
+    _css = (_FILES / "clip_pair.css").read_text(encoding="utf-8")
+
+    pairs = traitlets.List(traitlets.Dict()).tag(sync=True)
+    """Open pairs, the one to show first: ``token``, ``query_id``, ``left_clip``,
+    ``right_clip`` (MP4 bytes, sent as binary buffers), ``fps``, ``n_frames``,
+    ``clips_unavailable``, ``asked`` (why it was asked)."""
+    waiting_text = traitlets.Unicode(WAITING).tag(sync=True)
+    """Shown in place of the clips while no pair is open."""
+    can_undo = traitlets.Bool(False).tag(sync=True)
+    """Whether the Undo button is active."""
+    keymap = traitlets.Dict(KEYMAP).tag(sync=True)
+    """Key → action; the browser and :meth:`Panel.handle_message` both read it."""
+    min_dwell_ms = traitlets.Int(250).tag(sync=True)
+    """Answers sooner than this after a pair appeared are ignored (double clicks)."""
+    screen_size = traitlets.List(traitlets.Int(), [256, 256]).tag(sync=True)
+    """Displayed size of each clip, (width, height) in CSS pixels."""
+
+
+# ------------------------------------------------------------------------------ teachers
+
+
+def teacher_from_spec(spec: str) -> SimulatedTeacher:
+    """A teacher from a short spec: ``"perfect"``, ``"mistake:eps=0.1"``, ``"myopic:gamma=0.9"``.
+
+    The part before ``:`` is a kind of :func:`prefrl_nb.teachers.make_teacher`; after it come
+    comma-separated ``name=value`` parameters (numbers, or ``seed=3``).
+
+    Raises:
+        ValueError: a malformed spec, or one ``make_teacher`` refuses.
+    """
+    kind, _, rest = spec.strip().partition(":")
+    params: dict[str, Any] = {}
+    for item in filter(None, (p.strip() for p in rest.split(","))):
+        name, eq, value = item.partition("=")
+        if not eq or not name.strip():
+            raise ValueError(
+                f"teacher spec {spec!r}: parameter {item!r} should look like name=value, "
+                "e.g. 'mistake:eps=0.1'"
+            )
+        try:
+            params[name.strip()] = int(value) if name.strip() == "seed" else float(value)
+        except ValueError:
+            raise ValueError(f"teacher spec {spec!r}: {item!r} needs a number") from None
+    return make_teacher(kind, **params)
+
+
+# --------------------------------------------------------------------------------- panel
+
+
+@dataclass(frozen=True)
+class _Held:
+    """A pair the panel holds (on screen or next), with the token the browser knows it by."""
+
+    query: ReadyQuery
+    token: str
+
+
+@dataclass(frozen=True)
+class _Answer:
+    """The panel's last answer, which Undo takes back."""
+
+    comparison_id: int
+    query_id: int
+
+
+class Panel(ipywidgets.VBox):
+    """The labelling panel of a workbench: clips, judgements, status, plots and controls.
+
+    Usually made by ``wb.panel()``. Answers go to the workbench as ``labeller``; the
+    keyboard works while the panel has focus (← left, → right, ↓ equal, ↑ can't tell,
+    ``u`` undo, space pause/play, ``,``/``.`` frame step).
+
+    If the environment variable ``PREFRL_AUTO_TEACHER`` is set (e.g. ``perfect``), the
+    panel lets that teacher answer every pair through :meth:`handle_message`, the handler
+    a click reaches: a notebook then runs unattended.
+
+    Args:
+        wb: The workbench to label for.
+        labeller: Labeller id of the person, ``human:<name>``; default ``human:<login>``.
+        plot_every: Seconds between plot refreshes (only redrawn when the data changed).
+        auto_teacher: Teacher spec (see :func:`teacher_from_spec`) answering every pair;
+            default: the ``PREFRL_AUTO_TEACHER`` variable; ``""`` for none.
+        clip_scale: Clips are shown at this multiple of their size.
+    """
+
+    def __init__(
+        self,
+        wb: Workbench,
+        *,
+        labeller: str | None = None,
+        plot_every: float = 2.5,
+        auto_teacher: str | None = None,
+        clip_scale: float = 1.5,
+    ) -> None:
+        self.wb = wb
+        self.labeller = labeller or _default_labeller()
+        if not self.labeller.startswith("human:"):
+            raise ValueError(
+                f"the panel records a person's answers: labeller must be 'human:<name>', got "
+                f"{self.labeller!r} (a synthetic teacher has its own labeller id)"
+            )
+        if plot_every <= 0:
+            raise ValueError(f"plot_every must be > 0 seconds, got {plot_every}")
+        self.plot_every = float(plot_every)
+        self._lock = threading.RLock()
+        self._held: list[_Held] = []
+        self._answered_ids: set[int] = set()
+        self._last: _Answer | None = None
+        self._tokens = 0
+        self._errors: dict[str, str] = {}  # traceback text -> where it happened
+        self._teacher: SimulatedTeacher | None = None
+        self._teacher_left: int | None = None  # answers still to give; None: all
+        self._teacher_pace = 0.0
+        self._teacher_next = 0.0
+        self._status: Status | None = None
+        self._plot_key: tuple[Any, ...] | None = None
+        self._closed = threading.Event()
+
+        w, h = wb.config.clip_size
+        self.clips = ClipPair(screen_size=[round(w * clip_scale), round(h * clip_scale)])
+        self.clips.on_msg(self._on_browser_msg)
+        self.status_line = ipywidgets.HTML(layout=ipywidgets.Layout(margin="2px 6px"))
+        self.status_line.add_class("prefrl-status")
+        self.plots = ipywidgets.Image(format="png", layout=ipywidgets.Layout(max_width="100%"))
+        self.plots.add_class("prefrl-plots")
+        self.errors = ipywidgets.HTML()
+        self.errors.add_class("prefrl-errors")
+
+        self.pause_button = ipywidgets.Button(description="Pause training", icon="pause")
+        self.resume_button = ipywidgets.Button(description="Resume", icon="play")
+        self.stop_button = ipywidgets.Button(description="Stop", icon="stop",
+                                             button_style="danger")
+        self.teacher_choice = ipywidgets.Dropdown(
+            options=list(TEACHER_PRESETS.items()), value="perfect", description="Teacher",
+            layout=ipywidgets.Layout(width="230px"),
+        )
+        self.teacher_count = ipywidgets.BoundedIntText(
+            value=10, min=1, max=100_000, description="answers",
+            layout=ipywidgets.Layout(width="150px"),
+        )
+        self.teacher_button = ipywidgets.Button(description="Let it answer", icon="magic")
+        self.teacher_stop_button = ipywidgets.Button(description="Stop teacher")
+        for button, action in (
+            (self.pause_button, wb.pause),
+            (self.resume_button, wb.resume),
+            (self.stop_button, self._stop_workbench),
+            (self.teacher_button, self._start_demo_teacher),
+            (self.teacher_stop_button, lambda: self.set_teacher(None)),
+        ):
+            button.on_click(self._guarded(action))
+        controls = ipywidgets.HBox([
+            self.pause_button, self.resume_button, self.stop_button,
+            ipywidgets.HTML("&nbsp;&nbsp;"), self.teacher_choice, self.teacher_count,
+            self.teacher_button, self.teacher_stop_button,
+        ], layout=ipywidgets.Layout(flex_flow="row wrap", align_items="center"))
+
+        super().__init__(
+            [self.clips, self.status_line, controls, self.errors, self.plots],
+            layout=ipywidgets.Layout(padding="4px"),
+        )
+        self.add_class("prefrl-panel")
+
+        spec = os.environ.get(AUTO_TEACHER_ENV, "") if auto_teacher is None else auto_teacher
+        if spec.strip():
+            self.set_teacher(teacher_from_spec(spec))
+
+        self._fill()
+        self.refresh()  # the first plots are drawn by the thread: showing the panel can't wait
+        self._thread = threading.Thread(target=self._run, name="prefrl-panel", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------- answering
+
+    def handle_message(self, content: Mapping[str, Any], *, labeller: str | None = None) -> None:
+        """Act on a message from the browser (or from a teacher driving the panel).
+
+        Messages: ``{"type": "answer", "query_id", "label", "response_time"}`` from a
+        button, ``{"type": "key", "query_id", "key", "response_time"}`` from the keyboard
+        (mapped through :data:`KEYMAP`), ``{"type": "undo"}``. An answer to a pair the
+        panel does not hold, or holds no more (already answered: a double click, a
+        repeated key), is ignored. Errors are shown in the panel, not raised.
+
+        Args:
+            content: The message.
+            labeller: Who answers; default the panel's person (:attr:`labeller`).
+        """
+        label: str
+        try:
+            kind = content.get("type")
+            if kind == "undo":
+                self.undo()
+                return
+            if kind == "key":
+                action = self.clips.keymap.get(str(content.get("key")))
+                if action == "undo":
+                    self.undo()
+                    return
+                if action not in LABELS:
+                    return  # playback keys act in the browser only
+                label = action
+            elif kind == "answer":
+                label = str(content.get("label"))
+                label_to_mu(label)  # a clear error for a label that is none of the four
+            else:
+                raise ValueError(f"the panel got a message it does not know: {dict(content)!r}")
+            rt = content.get("response_time")
+            self._answer(
+                int(content["query_id"]), label,
+                None if rt is None else float(rt), labeller or self.labeller,
+            )
+        except Exception:  # noqa: BLE001 - shown to the person, never swallowed
+            self._report("answering", traceback.format_exc())
+
+    def _on_browser_msg(self, _widget: Any, content: Any, _buffers: Sequence[Any]) -> None:
+        if isinstance(content, Mapping):
+            self.handle_message(content)
+
+    def _answer(
+        self, query_id: int, label: str, response_time: float | None, labeller: str
+    ) -> None:
+        with self._lock:
+            held = next((h for h in self._held if h.query.id == query_id), None)
+            if held is None or query_id in self._answered_ids:
+                return  # a second answer for the same pair
+            self._answered_ids.add(query_id)
+            self._held.remove(held)
+            try:
+                comparison = self.wb.answer(
+                    query_id, label, labeller=labeller, response_time=response_time
+                )
+            except AlreadyAnsweredError:
+                comparison = None  # answered elsewhere meanwhile: nothing to record
+            except Exception:
+                # Not recorded: show the pair again (under a new token, which the browser
+                # has not marked answered) so the answer can be given once more.
+                self._answered_ids.discard(query_id)
+                self._held.insert(0, self._hold(held.query))
+                self._push()
+                raise
+            if comparison is not None and comparison.id is not None:
+                self._last = _Answer(comparison.id, query_id)
+            self._push()
+        self._fill()
+
+    def undo(self) -> None:
+        """Take back the panel's last answer and show its pair again first."""
+        with self._lock:
+            last, self._last = self._last, None
+            if last is None:
+                self._push()
+                return
+            query = self.wb.undo(last.comparison_id)
+            self._answered_ids.discard(last.query_id)
+            if query is not None:
+                self._held.insert(0, self._hold(query))
+            else:
+                self.clips.send({"type": "notice", "text": "Answer removed; its pair will be "
+                                 "asked again once its clips are ready."})
+            self._push()
+
+    def set_teacher(
+        self, teacher: SimulatedTeacher | None, n: int | None = None, pace: float = 0.0
+    ) -> None:
+        """Let a synthetic teacher answer the pairs the panel shows, through its own path.
+
+        Args:
+            teacher: The teacher, or ``None`` to stop the one answering now.
+            n: Answer only the next ``n`` pairs; ``None``: all of them.
+            pace: Seconds between answers, so a demonstration can be watched.
+        """
+        if n is not None and n < 1:
+            raise ValueError(f"a teacher must answer at least 1 pair, got n={n}")
+        with self._lock:
+            self._teacher, self._teacher_left = teacher, n
+            self._teacher_pace = float(pace)
+            self._teacher_next = time.monotonic()
+
+    def _start_demo_teacher(self) -> None:
+        spec = str(self.teacher_choice.value)
+        self.set_teacher(teacher_from_spec(spec), n=int(self.teacher_count.value), pace=0.5)
+        self.refresh()
+
+    def _teach_step(self) -> None:
+        with self._lock:
+            teacher = self._teacher
+            if teacher is None or not self._held or time.monotonic() < self._teacher_next:
+                return
+            query = self._held[0].query
+        try:
+            label = teacher.judge(query.left, query.right)
+        except Exception:  # noqa: BLE001 - e.g. a task without true reward
+            self.set_teacher(None)
+            self._report(f"the teacher {teacher.labeller}", traceback.format_exc())
+            return
+        self.handle_message(
+            {"type": "answer", "query_id": query.id, "label": label, "response_time": None},
+            labeller=teacher.labeller,
+        )
+        with self._lock:
+            if self._teacher is teacher:
+                self._teacher_next = time.monotonic() + self._teacher_pace
+                if self._teacher_left is not None:
+                    self._teacher_left -= 1
+                    if self._teacher_left <= 0:
+                        self._teacher = None
+
+    # ---------------------------------------------------------------- pairs shown
+
+    def _hold(self, query: ReadyQuery) -> _Held:
+        self._tokens += 1
+        return _Held(query, f"{query.id}.{self._tokens}")
+
+    def _fill(self, timeout: float = 0.0) -> None:
+        """Take ready pairs from the workbench until the panel holds two."""
+        while not self._closed.is_set():
+            with self._lock:
+                if len(self._held) >= _HOLD:
+                    return
+            # Outside the lock: waiting here must not hold up an answer.
+            query = self.wb.next_query(timeout=timeout)
+            if query is None:
+                return
+            timeout = 0.0
+            with self._lock:
+                if query.id in self._answered_ids or any(
+                    h.query.id == query.id for h in self._held
+                ):
+                    continue
+                self._held.append(self._hold(query))
+                self._push()
+
+    def _push(self) -> None:
+        """Send the held pairs to the browser (caller holds the lock)."""
+        self.clips.pairs = [_pair_payload(h) for h in self._held]
+        self.clips.can_undo = self._last is not None
+
+    # ------------------------------------------------------------- status and plots
+
+    def refresh(self, plots: bool = False) -> None:
+        """Update the status line, the waiting text and errors now; the plots too if asked."""
+        status = self.wb.status()
+        self._status = status
+        if status.error:
+            self._report("a workbench worker", status.error)
+        with self._lock:
+            teacher = self._teacher
+            left = self._teacher_left
+            held = len(self._held)
+        line = _status_html(status, held=held, teacher=teacher, teacher_left=left)
+        if line != self.status_line.value:
+            self.status_line.value = line
+        waiting = _waiting_text(status)
+        if waiting != self.clips.waiting_text:
+            self.clips.waiting_text = waiting
+        running = status.running and status.phase not in _DONE_PHASES
+        self.pause_button.disabled = not running or status.paused
+        self.resume_button.disabled = not running or not status.paused
+        self.stop_button.disabled = not status.running
+        if plots:
+            self._refresh_plots()
+
+    def _refresh_plots(self) -> None:
+        history = self.wb.history()
+        key = _history_key(history)
+        if key == self._plot_key:
+            return  # same data: keep the image, no flicker and no work
+        self.plots.value = render_plots(history)
+        self._plot_key = key
+
+    def _report(self, where: str, text: str) -> None:
+        """Show an error with its traceback (each distinct one once)."""
+        with self._lock:
+            if text in self._errors:
+                return
+            self._errors[text] = where
+            items = list(self._errors.items())
+        self.errors.value = "".join(
+            f"<details open><summary>Error in {html.escape(w)}</summary>"
+            f"<pre>{html.escape(t)}</pre></details>"
+            for t, w in items
+        )
+
+    @property
+    def error_texts(self) -> list[str]:
+        """The tracebacks shown in the error area, oldest first."""
+        with self._lock:
+            return list(self._errors)
+
+    def _stop_workbench(self) -> None:
+        # wb.stop() joins the worker threads (seconds): not in the kernel's message loop.
+        def stop() -> None:
+            try:
+                self.wb.stop()
+            except Exception:  # noqa: BLE001
+                self._report("stopping the workbench", traceback.format_exc())
+
+        self.stop_button.disabled = True
+        threading.Thread(target=stop, name="prefrl-panel-stop", daemon=True).start()
+
+    def _guarded(self, action: Callable[[], Any]) -> Callable[[Any], None]:
+        def on_click(_button: Any) -> None:
+            try:
+                action()
+            except Exception:  # noqa: BLE001
+                self._report("a control", traceback.format_exc())
+
+        return on_click
+
+    # -------------------------------------------------------------------- lifetime
+
+    def _run(self) -> None:
+        next_status = next_plot = 0.0
+        while not self._closed.is_set():
+            try:
+                self._teach_step()
+                with self._lock:
+                    need = len(self._held) < _HOLD
+                if need:
+                    self._fill(timeout=0.2)
+                else:
+                    self._closed.wait(0.05)
+                now = time.monotonic()
+                if now >= next_status:
+                    plots = now >= next_plot
+                    self.refresh(plots=plots)
+                    next_status = now + 0.5
+                    if plots:
+                        next_plot = now + self.plot_every
+                    status = self._status
+                    if status is not None and not status.running and status.phase != "created":
+                        self.refresh(plots=True)  # the final picture, then this thread ends
+                        return
+            except Exception:  # noqa: BLE001 - the person must see it
+                self._report("the panel's refresh thread", traceback.format_exc())
+                if not self._workbench_alive():
+                    return  # nothing more will change; the error stays on show
+                self._closed.wait(1.0)
+
+    def _workbench_alive(self) -> bool:
+        try:
+            status = self.wb.status()
+        except Exception:  # noqa: BLE001 - e.g. its database was closed
+            return False
+        return status.running or status.phase == "created"
+
+    @property
+    def refreshing(self) -> bool:
+        """Whether the panel's refresh thread is still running."""
+        return self._thread.is_alive()
+
+    def close(self) -> None:
+        """Stop the refresh thread and close the widget (the workbench keeps running)."""
+        # Also reached from __del__ of a panel whose __init__ failed half-way.
+        closed: threading.Event | None = getattr(self, "_closed", None)
+        if closed is not None:
+            closed.set()
+        thread: threading.Thread | None = getattr(self, "_thread", None)
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=5.0)
+        for child in getattr(self, "children", ()):
+            child.close()
+        super().close()
+
+    def _repr_mimebundle_(self, **kwargs: Any) -> Any:
+        bundle = super()._repr_mimebundle_(**kwargs)
+        data = bundle[0] if isinstance(bundle, tuple) else bundle
+        if isinstance(data, dict):
+            # Front ends that cannot show the widget show this text instead.
+            data["text/plain"] = (
+                "prefrl-nb labelling panel. If you can read this, the notebook's front end "
+                "did not load the widget: open the notebook in JupyterLab >= 4 or Notebook "
+                ">= 7 (with ipywidgets 8 and anywidget installed in the same environment), "
+                "trust it, and run the cell again."
+            )
+        return bundle
+
+
+# ------------------------------------------------------------------------- helpers
+
+
+def _default_labeller() -> str:
+    try:
+        import getpass
+
+        name = getpass.getuser()
+    except Exception:  # noqa: BLE001 - no login name in some containers
+        name = ""
+    name = "".join(c for c in name if c.isalnum() or c in "-_.") or "user"
+    return f"human:{name}"
+
+
+def _pair_payload(held: _Held) -> dict[str, Any]:
+    q = held.query
+    if q.disagreement is None:
+        asked = f"Pair {q.id}: chosen at random (no reward model yet)."
+    else:
+        asked = (
+            f"Pair {q.id}: asked because the reward models disagree about it "
+            f"(ensemble disagreement {q.disagreement:.3g})."
+        )
+    return {
+        "token": held.token,
+        "query_id": q.id,
+        "left_clip": q.left_clip,
+        "right_clip": q.right_clip,
+        "fps": float(q.fps),
+        "n_frames": max(len(q.left), len(q.right)),
+        "clips_unavailable": q.clips_unavailable,
+        "asked": asked,
+    }
+
+
+def _waiting_text(status: Status) -> str:
+    if status.phase == "error":
+        return "The workbench stopped with an error: see below."
+    if status.phase in ("finished", "stopped"):
+        return f"Training {status.phase}: no more pairs to judge."
+    if status.phase == "created":
+        return "The workbench has not started yet: run wb.start()."
+    if status.clips_unavailable:
+        return f"{status.clips_unavailable} (the teacher controls are below)"
+    if status.labels >= status.label_budget:
+        return (f"Label budget reached ({status.labels} / {status.label_budget}): "
+                "training goes on with what you taught it.")
+    return WAITING
+
+
+def _fmt_pct(x: float | None) -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{100 * x:.0f} %"
+
+
+def _status_html(
+    status: Status, *, held: int, teacher: SimulatedTeacher | None, teacher_left: int | None
+) -> str:
+    parts = [
+        f"<b>labels</b> {status.labels} / {status.label_budget}",
+        f"<b>ready</b> {status.queue_depth} queued + {held} here",
+        f"<b>RL</b> {status.timesteps:,} / {status.total_timesteps:,} steps "
+        f"({status.fps:,.0f} steps/s)",
+    ]
+    fit = status.fit
+    parts.append(
+        "<b>reward model</b> not fitted yet" if fit is None
+        else f"<b>reward model</b> val. accuracy {_fmt_pct(fit.val_accuracy)}"
+    )
+    if status.human_agreement is not None:
+        parts.append(f"<b>your answers agree with the true reward</b> "
+                     f"{_fmt_pct(status.human_agreement)}")
+    if status.last_true_return is not None:
+        parts.append(f"<b>last true return</b> {status.last_true_return:.4g}")
+    phase = status.phase + (" (paused)" if status.paused and status.phase != "paused" else "")
+    parts.append(f"<b>phase</b> {html.escape(phase)}")
+    if teacher is not None:
+        left = "every pair" if teacher_left is None else f"{teacher_left} more"
+        parts.append(f"<b>teacher</b> {html.escape(teacher.labeller)} answers {left}")
+    return " · ".join(parts)
+
+
+def _history_key(history: History) -> tuple[Any, ...]:
+    """Changes whenever anything drawn changes; cheap next to drawing."""
+
+    def last(series: Sequence[Any]) -> Any:
+        return series[-1] if series else None
+
+    return (
+        len(history.returns), last(history.returns), len(history.eval_returns),
+        len(history.baseline_returns), len(history.fits), last(history.labels),
+        history.segment_returns.shape, float(np.nansum(history.segment_returns)),
+        history.episode_rewards.shape, float(np.nansum(history.episode_rewards)),
+        history.has_true_reward,
+    )
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def _note(ax: Any, text: str) -> None:
+    """Say in an empty plot why it is empty."""
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes,
+            fontsize=9, color="0.35")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _xy(series: Sequence[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    arr = np.asarray(series, dtype=float).reshape(-1, 2)
+    return arr[:, 0], arr[:, 1]
+
+
+def render_plots(history: History, *, dpi: int = 72) -> bytes:
+    """The four live plots of :func:`plot_figure` as one PNG.
+
+    Returns:
+        The PNG file's bytes.
+    """
+    buf = io.BytesIO()
+    plot_figure(history, dpi=dpi).savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def plot_figure(history: History, *, dpi: int = 72) -> Figure:
+    """Draw the four live plots (Agg canvas, no pyplot state: safe in a thread).
+
+    (a) predicted against true segment return with their correlation; (b) true and
+    predicted reward along a recent episode; (c) the agent's true return over timesteps
+    and the baseline's when one was run; (d) the reward model's train and validation loss
+    and its L2 coefficient. Where the task has no true reward, the plots say so and show
+    what exists without it.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 6.2), dpi=dpi)
+    FigureCanvasAgg(fig)
+    # Fixed margins: a layout engine would cost more than all the drawing.
+    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.08, top=0.95, wspace=0.32, hspace=0.38)
+    (ax_seg, ax_ep), (ax_ret, ax_fit) = fig.subplots(2, 2)
+    truth = history.has_true_reward
+
+    # (a) predicted vs true segment return
+    seg = np.asarray(history.segment_returns, dtype=float).reshape(-1, 2)
+    if not truth:
+        if len(seg):
+            ax_seg.hist(seg[:, 0], bins=20, color="C0")
+            ax_seg.set(xlabel="predicted segment return", ylabel="segments")
+        ax_seg.set_title("no true reward: predicted segment returns only", fontsize=10)
+    elif len(seg) == 0:
+        _note(ax_seg, "no reward model yet: nothing to compare")
+        ax_seg.set_title("predicted vs true segment return", fontsize=10)
+    else:
+        ax_seg.scatter(seg[:, 1], seg[:, 0], s=8, alpha=0.5, color="C0")
+        corr = _corr(seg[:, 1], seg[:, 0])
+        r = "–" if corr is None else f"{corr:.2f}"
+        ax_seg.set_title(f"predicted vs true segment return (r = {r}, {len(seg)} segments)",
+                         fontsize=10)
+        ax_seg.set(xlabel="true return", ylabel="predicted return")
+
+    # (b) reward along a recent episode
+    ep = np.asarray(history.episode_rewards, dtype=float).reshape(-1, 2)
+    ax_ep.set_title("reward along a recent episode", fontsize=10)
+    if len(ep) == 0:
+        _note(ax_ep, "no episode scored by a reward model yet")
+    else:
+        t = np.arange(len(ep))
+        ax_ep.plot(t, ep[:, 1], color="C1", label="predicted r̂")
+        ax_ep.set(xlabel="step", ylabel="predicted r̂")
+        if truth:
+            twin = ax_ep.twinx()
+            twin.plot(t, ep[:, 0], color="C2", alpha=0.8, label="true r")
+            twin.set_ylabel("true r")
+            ax_ep.legend(handles=[*ax_ep.get_lines(), *twin.get_lines()], fontsize=8,
+                         loc="upper right")
+        else:
+            ax_ep.set_title("reward along a recent episode (no true reward: r̂ only)",
+                            fontsize=10)
+
+    # (c) true return over timesteps
+    ax_ret.set_title("agent's true episode return", fontsize=10)
+    ax_ret.set_xlabel("timestep")
+    if not truth:
+        ax_ret.set_title("no true reward: labels given over timesteps", fontsize=10)
+        if history.labels:
+            x, y = _xy(history.labels)
+            ax_ret.step(x, y, where="post", color="C4")
+            ax_ret.set_ylabel("labels")
+    elif not (history.returns or history.eval_returns or history.baseline_returns):
+        _note(ax_ret, "no finished episode yet")
+        ax_ret.set_xlabel("")
+    else:
+        if history.returns:
+            x, y = _xy(history.returns)
+            ax_ret.plot(x, y, ".", ms=3, alpha=0.35, color="C0", label="training episodes")
+        if history.eval_returns:
+            x, y = _xy(history.eval_returns)
+            ax_ret.plot(x, y, "o-", ms=4, color="C0", label="evaluation (deterministic policy)")
+        if history.baseline_returns:
+            x, y = _xy(history.baseline_returns)
+            ax_ret.plot(x, y, "--", color="C3", label="baseline (RL on true reward)")
+        ax_ret.set_ylabel("true return")
+        ax_ret.legend(fontsize=8, loc="lower right")
+
+    # (d) reward-model losses and L2
+    ax_fit.set_title("reward model: loss and L2 coefficient", fontsize=10)
+    if not history.fits:
+        _note(ax_fit, "not fitted yet:\nneeds two answers other than “can't tell”")
+    else:
+        n = np.asarray([f[0] for f in history.fits], dtype=float)
+        train = np.asarray([f[1].train_loss for f in history.fits], dtype=float)
+        val = np.asarray([f[1].val_loss for f in history.fits], dtype=float)
+        l2 = np.asarray([np.mean(f[1].l2) if len(f[1].l2) else np.nan for f in history.fits])
+        ax_fit.plot(n, train, "o-", ms=3, color="C0", label="train loss")
+        ax_fit.plot(n, val, "o-", ms=3, color="C1", label="validation loss")
+        ax_fit.set(xlabel="labels", ylabel="Bradley–Terry loss")
+        twin = ax_fit.twinx()
+        twin.plot(n, l2, "s--", ms=3, color="0.45", label="L2 λ (mean of members)")
+        if np.all(np.isfinite(l2)) and np.all(l2 > 0):
+            twin.set_yscale("log")
+        twin.set_ylabel("L2 λ")
+        ax_fit.legend(handles=[*ax_fit.get_lines(), *twin.get_lines()], fontsize=8,
+                      loc="upper right")
+
+    return fig
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 3 or a[ok].std() < 1e-12 or b[ok].std() < 1e-12:
+        return None
+    return float(np.corrcoef(a[ok], b[ok])[0, 1])

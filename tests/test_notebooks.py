@@ -1,0 +1,36 @@
+"""Every notebook runs to the end under nbmake, a synthetic teacher answering its panels.
+
+Each notebook is copied to a temporary folder first, so the session files it writes
+(``runs/…``) stay out of the repository. ``PREFRL_AUTO_TEACHER=perfect`` makes every
+labelling panel answer its own pairs, and a notebook's last cells assert what it teaches
+(the quickstart: the agent learned to balance).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
+
+
+def test_there_are_notebooks() -> None:
+    assert any(nb.name == "01_quickstart.ipynb" for nb in NOTEBOOKS)
+
+
+@pytest.mark.parametrize("notebook", NOTEBOOKS, ids=[nb.stem for nb in NOTEBOOKS])
+def test_notebook_runs_unattended(notebook: Path, tmp_path: Path) -> None:
+    work = tmp_path / notebook.name
+    shutil.copy(notebook, work)
+    env = {**os.environ, "PREFRL_AUTO_TEACHER": "perfect", "MUJOCO_GL": "egl"}
+    result = subprocess.run(
+        [sys.executable, "-m", "pytest", "--nbmake", "--nbmake-timeout=900",
+         "-p", "no:cacheprovider", "-q", str(work)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200,
+    )
+    assert result.returncode == 0, f"{notebook.name} failed under nbmake:\n{result.stdout[-6000:]}"

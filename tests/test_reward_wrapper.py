@@ -1,0 +1,51 @@
+"""The agent's reward is r̂, scored per rollout; a failure is worth the absorbing state forever."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from prefrl_nb.config import Config
+from prefrl_nb.envs import SessionEnv
+from prefrl_nb.reward_wrapper import LearnedRewardVecEnv
+from prefrl_nb.rl import build_agent
+from prefrl_nb.rollouts import RolloutBuffer
+
+
+class BeginRollout(BaseCallback):
+    def __init__(self, wrapper: LearnedRewardVecEnv) -> None:
+        super().__init__()
+        self.wrapper = wrapper
+
+    def _on_rollout_start(self) -> None:
+        self.wrapper.begin_rollout()
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_the_end_of_an_absorbing_hold_carries_the_absorbing_value_forever() -> None:
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"), absorb_steps=3)])
+    wrapper = LearnedRewardVecEnv(venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"))
+    wrapper.set_predictor(lambda obs, act: np.full(len(obs), 2.0, dtype=np.float32))
+    model = build_agent(Config(algorithm_kwargs={"n_steps": 256, "batch_size": 64}), wrapper)
+    model.learn(256, callback=BeginRollout(wrapper))
+    rewards = model.rollout_buffer.rewards[:, 0]
+    ends = model.rollout_buffer.episode_starts[1:, 0].astype(bool)  # step t ended an episode
+    assert ends.sum() >= 3, "a random CartPole policy fails every ~20 steps"
+    gamma = model.gamma
+    # Every episode here ends in a failure + hold (no time limit within 256 steps).
+    np.testing.assert_allclose(rewards[:-1][ends], 2.0 / (1 - gamma), rtol=1e-5)
+    np.testing.assert_allclose(rewards[:-1][~ends], 2.0, rtol=1e-6)
+
+
+def test_no_model_means_zero_reward_and_the_env_reward_never_leaks() -> None:
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"), absorb_steps=3)])
+    wrapper = LearnedRewardVecEnv(venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"))
+    model = build_agent(Config(algorithm_kwargs={"n_steps": 128, "batch_size": 64}), wrapper)
+    model.learn(128, callback=BeginRollout(wrapper))
+    np.testing.assert_array_equal(model.rollout_buffer.rewards, 0.0)
+    _, reward, *_ = wrapper.step(np.array([0]))
+    np.testing.assert_array_equal(reward, 0.0)  # CartPole pays 1 per step; the agent sees 0

@@ -1,0 +1,28 @@
+"""Runs the quick benchmarks one after another (a few minutes in all).
+
+The long ones are run on their own, with the arguments in docs/benchmarks.md:
+``bench.bench_label_efficiency`` (tens of minutes per env), ``bench.bench_throughput`` and
+``bench.bench_panel`` (needs Chromium).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+QUICK = ["bench.bench_database", "bench.bench_reward_model", "bench.bench_clips"]
+
+
+def main() -> int:
+    failed = []
+    for module in QUICK:
+        print(f"\n=== {module}", flush=True)
+        if subprocess.run([sys.executable, "-m", module]).returncode != 0:
+            failed.append(module)
+    if failed:
+        print(f"failed: {', '.join(failed)}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

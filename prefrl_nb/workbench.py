@@ -736,11 +736,12 @@ class Workbench:
                     remaining, callback=callback, reset_num_timesteps=ref is None,
                     progress_bar=False,
                 )
-            if not stop.is_set():
-                self._set_phase("finished")
         finally:
             self._checkpoint_policy(model)
             venv.close()
+        if not stop.is_set():
+            # Only now: whoever waits for "finished" finds the final policy saved.
+            self._set_phase("finished")
 
     def _collect_initial(self, model: Any, wrapper: Any, stop: threading.Event) -> None:
         """Run the untrained policy so the first labels have clips to be asked on."""

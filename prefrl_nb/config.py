@@ -69,13 +69,13 @@ class Config:
     oversampling: int = 10
     """Candidate pairs considered per query asked."""
     termination: Termination = "absorb"
-    """``absorb``: the agent never sees an episode end early; after a failure the env is held
-    in its final state (true reward 0) for ``absorb_steps`` and then reset, so clips show the
-    failure and dying never shortens the agent's time. ``env``: the env's own termination."""
+    """``absorb``: a failure leads to an absorbing state whose worth the labels decide; the
+    agent's last reward is followed by that state's value forever, so ending early carries
+    no reward of its own, and segments show the frozen aftermath (see ``prefrl_nb.envs``).
+    ``env``: the env's own termination (what follows a failure is implicitly worth 0)."""
     absorb_steps: int | None = None
-    """Steps held after a failure; None: a quarter segment (at least 5). Short, because the
-    agent learns nothing while held; segments that run past the hold are padded with the
-    same frozen state."""
+    """Frozen steps appended to a failed episode for segments (the agent never acts in
+    them); None: a quarter segment, at least 5."""
     buffer_steps: int = 20_000
     """Recent steps kept for cutting candidate segments (bounds memory)."""
     eval_every: int | None = None

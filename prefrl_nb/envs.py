@@ -1,15 +1,20 @@
-"""Building the task's env, hiding early termination from the agent, and recording steps.
+"""Building the task's env, recording what segments need, and how failures are treated.
 
-Early termination leaks the reward (the agent learns "an episode that goes on is good"
-without any label saying so) and starves segment sampling (a random Hopper falls within
-fifty steps). :class:`SessionEnv` with ``termination="absorb"`` makes a failure an
-absorbing state instead: the env is held in its final state with true reward 0 for
-``absorb_steps`` steps, which clips show, and the episode then ends with the flag
-:data:`INFO_HOLD_END`. The agent is scored as if the hold lasted forever: the reward
-wrapper adds the absorbing state's whole discounted future, γ·r̂/(1−γ), to that last
-step (see :class:`prefrl_nb.reward_wrapper.LearnedRewardBuffer`). So failing is exactly as
-good or bad as the labels make the absorbing state, and a learned reward with any constant
-offset gives no incentive to die or to live on.
+Early termination leaks the reward (an episode that ends early is implicitly worth 0 from
+then on, so with a learned reward of either sign the agent learns "live on" or "die
+early" without any label saying so) and starves segment sampling (a random Hopper falls
+within fifty steps). With ``termination="absorb"`` a failure leads to an *absorbing
+state* instead, whose worth the labels decide:
+
+- the agent's episode ends at the failure, and its last reward is followed by the
+  absorbing state's value if it lasted forever, γ·r̂_abs/(1−γ) (see
+  :class:`prefrl_nb.reward_wrapper.LearnedRewardVecEnv`). That return equals the one of
+  a fixed-horizon stream held in the final state, so termination carries no reward of its
+  own, and no agent step is spent in a frozen state (holding the env for real cost the
+  agent two thirds of its Hopper return at 300k steps, even on the true reward);
+- for segments, :class:`prefrl_nb.rollouts.RolloutBuffer` appends ``absorb_steps``
+  steps of the frozen final state (true reward 0, flagged), so clips show the fall and
+  what follows, and the reward model learns r̂_abs from labels.
 """
 
 from __future__ import annotations
@@ -26,15 +31,15 @@ INFO_TRUE_REWARD = "true_reward"
 INFO_FAILED = "prefrl_failed"
 """``info`` key: the task has failed at or before this step."""
 INFO_ABSORBING = "prefrl_absorbing"
-"""``info`` key: 1.0 while the env is held in its final state after a failure, else 0.0.
-Kept in segments' ``infos``, so that a teacher's ``reward_fn`` scores those steps 0."""
-INFO_HOLD_END = "prefrl_hold_end"
-"""``info`` key on the last step of an absorbing hold (the episode ends there)."""
+"""Segment ``infos`` key: 1.0 on the frozen steps after a failure, else 0.0; a teacher's
+``reward_fn`` scores those steps 0, as the true reward does."""
 INFO_EPISODE_RETURN = "prefrl_episode_true_return"
 """``info`` key present on the last step of an episode: its true return."""
 INFO_PRE_QPOS = "prefrl_qpos"
 INFO_PRE_QVEL = "prefrl_qvel"
 INFO_PRE_STATE = "prefrl_state"
+FINAL = "_final"
+"""Suffix of the ``info`` keys of the state after a failing step (``prefrl_qpos_final``)."""
 
 
 class UnsupportedEnvError(ValueError):
@@ -94,87 +99,59 @@ def _physics(env: gym.Env) -> Any | None:
 
 
 class SessionEnv(gym.Wrapper[Any, Any, Any, Any]):
-    """Puts what segments need into ``info`` and, optionally, hides early termination.
+    """Puts what segments need into ``info``.
 
-    ``info`` of every step gets the true reward, a failure flag, and the simulator state
-    *before* the step (MuJoCo ``qpos``/``qvel`` or classic control's ``state``), so that
-    clips can be re-rendered later without keeping frames.
+    ``info`` of every step gets the true reward, a failure flag (the env terminated), the
+    simulator state *before* the step (MuJoCo ``qpos``/``qvel`` or classic control's
+    ``state``) and, on a failure, the final state after it, so that clips can be
+    re-rendered later without keeping frames.
     """
 
-    def __init__(self, env: gym.Env, *, absorb_steps: int | None) -> None:
-        if absorb_steps is not None and absorb_steps < 1:
-            raise ValueError(f"absorb_steps must be at least 1, got {absorb_steps}")
+    def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
-        self.absorb_steps = absorb_steps
-        self._absorbing = 0
-        self._failed = False
-        self._last_obs: Any = None
         self._return = 0.0
-        self._final_info: dict[str, Any] = {}
         self._has_state = hasattr(env.unwrapped, "state") and _physics(env) is None
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
-        self._absorbing = 0
-        self._failed = False
         self._return = 0.0
-        self._final_info = {}
-        self._last_obs = obs
         return obs, info
 
-    def _pre_state(self) -> dict[str, np.ndarray]:
+    def _state(self, suffix: str = "") -> dict[str, np.ndarray]:
         data = _physics(self.env)
         if data is not None:
-            return {INFO_PRE_QPOS: data.qpos.copy(), INFO_PRE_QVEL: data.qvel.copy()}
+            return {INFO_PRE_QPOS + suffix: data.qpos.copy(),
+                    INFO_PRE_QVEL + suffix: data.qvel.copy()}
         if self._has_state:
             state = self.env.unwrapped.state  # type: ignore[attr-defined]
             if state is not None:
-                return {INFO_PRE_STATE: np.array(state, dtype=np.float64)}
+                return {INFO_PRE_STATE + suffix: np.array(state, dtype=np.float64)}
         return {}
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        pre = self._pre_state()
-        if self._failed:
-            # Held in the final state: the physics is not stepped, the true reward is 0.
-            self._absorbing += 1
-            ended = self.absorb_steps is not None and self._absorbing >= self.absorb_steps
-            # The final step's info entries stay readable (a reward_fn finds its keys).
-            info: dict[str, Any] = {
-                **self._final_info, INFO_TRUE_REWARD: 0.0, INFO_FAILED: True,
-                INFO_ABSORBING: 1.0, **pre,
-            }
-            if ended:
-                info[INFO_EPISODE_RETURN] = self._return
-                info[INFO_HOLD_END] = True
-            # The end of a hold is a termination: the wrapper supplies the value of staying
-            # absorbed forever, so the critic need not bootstrap it from a frozen observation.
-            return self._last_obs, 0.0, ended, False, info
+        pre = self._state()
         obs, reward, terminated, truncated, info = self.env.step(action)
         r = float(reward)
         self._return += r
         info = dict(info)
-        if terminated:
-            self._final_info = dict(info)
         info[INFO_TRUE_REWARD] = r
         info[INFO_FAILED] = bool(terminated)
         info[INFO_ABSORBING] = 0.0
         info.update(pre)
-        self._last_obs = obs
-        if terminated and self.absorb_steps is not None:
-            # Hide the end: the agent keeps acting in the frozen final state.
-            self._failed = True
-            terminated = False
+        if terminated:
+            info.update(self._state(FINAL))
         if terminated or truncated:
             info[INFO_EPISODE_RETURN] = self._return
         return obs, reward, terminated, truncated, info
 
 
-def make_session_env(config: Config, segment_length: int) -> gym.Env:
+def hold_steps(config: Config, segment_length: int) -> int | None:
+    """Frozen steps appended after a failure for segments; None with the env's termination."""
+    if config.termination != "absorb":
+        return None
+    return config.absorb_steps if config.absorb_steps is not None else max(5, segment_length // 4)
+
+
+def make_session_env(config: Config) -> gym.Env:
     """The env the agent acts in: the task wrapped in :class:`SessionEnv`."""
-    env = make_env(config)
-    absorb: int | None = None
-    if config.termination == "absorb":
-        absorb = config.absorb_steps
-        if absorb is None:
-            absorb = max(5, segment_length // 4)
-    return SessionEnv(env, absorb_steps=absorb)
+    return SessionEnv(make_env(config))

@@ -10,7 +10,7 @@ from stable_baselines3.common.buffers import RolloutBuffer as SB3RolloutBuffer
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from prefrl_nb.envs import INFO_EPISODE_RETURN, INFO_FAILED, INFO_HOLD_END
+from prefrl_nb.envs import INFO_EPISODE_RETURN, INFO_FAILED
 from prefrl_nb.reward_features import with_flag
 from prefrl_nb.rollouts import RolloutBuffer
 
@@ -29,23 +29,31 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     rollout is always scored by one reward model, the one set with :meth:`set_predictor`
     when :meth:`begin_rollout` is called. Before any model exists the reward is 0.
 
-    With ``failure_flag`` the predictor reads each observation with the step's failure
-    flag appended (see :mod:`prefrl_nb.reward_features`).
+    With ``absorbing``, a step on which the env failed is followed by the absorbing
+    state's value if it lasted forever, γ·r̂_abs/(1−γ), with r̂_abs the reward of the
+    frozen final observation (flagged absorbing, zero action): ending the episode then
+    carries no reward of its own (see :mod:`prefrl_nb.envs`). With ``failure_flag`` the
+    predictor reads each observation with the step's failure flag appended (see
+    :mod:`prefrl_nb.reward_features`).
     """
 
     def __init__(
         self, venv: VecEnv, buffer: RolloutBuffer,
         on_episode: Callable[[float], None] | None = None, *, failure_flag: bool = False,
+        absorbing: bool = False,
     ) -> None:
         super().__init__(venv)
         self.buffer = buffer
         self.on_episode = on_episode
         self.failure_flag = failure_flag
+        self.absorbing = absorbing
         self._predictor: Predictor | None = None
         self._rollout_predictor: Predictor | None = None
         self._obs: np.ndarray | None = None
         self._actions: np.ndarray | None = None
-        self._inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._inputs: list[tuple[np.ndarray, np.ndarray]] = []
+        # (step index in the rollout, env index, final observation, zero action)
+        self._tails: list[tuple[int, int, np.ndarray, np.ndarray]] = []
 
     def set_predictor(self, predictor: Predictor | None) -> None:
         """Score rollouts with ``predictor`` from the next :meth:`begin_rollout` on."""
@@ -55,27 +63,37 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         """Take the newest predictor for the rollout that starts now."""
         self._rollout_predictor = self._predictor
         self._inputs.clear()
+        self._tails.clear()
 
-    def score_rollout(self, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """r̂ of the last ``n_steps`` recorded steps, and which of them end an absorbing
-        hold; both of shape (n_steps, n_envs)."""
+    def score_rollout(self, n_steps: int, gamma: float) -> np.ndarray:
+        """The agent's rewards for the last ``n_steps`` recorded steps, (n_steps, n_envs)."""
         if len(self._inputs) < n_steps:
             raise RuntimeError(
                 f"asked to score {n_steps} steps but only {len(self._inputs)} were recorded"
             )
-        inputs = self._inputs[-n_steps:]
+        first = len(self._inputs) - n_steps
+        inputs = self._inputs[first:]
+        tails = [t for t in self._tails if t[0] >= first]
         self._inputs.clear()
-        hold_end = np.stack([h for _, _, h in inputs])
-        if self._rollout_predictor is None:
-            return np.zeros((n_steps, self.num_envs), dtype=np.float32), hold_end
-        obs = np.concatenate([o for o, _, _ in inputs])
-        act = np.concatenate([a for _, a, _ in inputs])
-        rewards = np.asarray(self._rollout_predictor(obs, act), dtype=np.float32)
-        if rewards.shape != (len(obs),):
+        self._tails.clear()
+        predictor = self._rollout_predictor
+        if predictor is None:
+            return np.zeros((n_steps, self.num_envs), dtype=np.float32)
+        obs = np.concatenate([o for o, _ in inputs])
+        act = np.concatenate([a for _, a in inputs])
+        if tails:
+            obs = np.concatenate([obs, np.stack([o for _, _, o, _ in tails])])
+            act = np.concatenate([act, np.stack([a for _, _, _, a in tails])])
+        scored = np.asarray(predictor(obs, act), dtype=np.float32)
+        if scored.shape != (len(obs),):
             raise ValueError(
-                f"reward predictor returned shape {rewards.shape}, expected ({len(obs)},)"
+                f"reward predictor returned shape {scored.shape}, expected ({len(obs)},)"
             )
-        return rewards.reshape(n_steps, self.num_envs), hold_end
+        n = n_steps * self.num_envs
+        rewards = scored[:n].reshape(n_steps, self.num_envs)
+        for (t, i, _, _), value in zip(tails, scored[n:], strict=True):
+            rewards[t - first, i] += gamma * value / (1.0 - gamma)
+        return rewards
 
     def reset(self) -> Any:
         obs = self.venv.reset()
@@ -90,11 +108,16 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         obs, _true_reward, dones, infos = self.venv.step_wait()
         assert self._obs is not None and self._actions is not None, "step before reset"
         prev_obs, actions = self._obs, self._actions
-        inputs = prev_obs
-        if self.failure_flag:
-            inputs = with_flag(prev_obs, np.array([i.get(INFO_FAILED, False) for i in infos]))
-        hold_end = np.array([bool(i.get(INFO_HOLD_END, False)) for i in infos])
-        self._inputs.append((inputs, actions, hold_end))
+        failed = np.array([bool(i.get(INFO_FAILED, False)) for i in infos])
+        inputs = with_flag(prev_obs, failed) if self.failure_flag else prev_obs
+        if self.absorbing:
+            for i in np.flatnonzero(failed & dones):
+                final = np.asarray(infos[i]["terminal_observation"])[None]
+                if self.failure_flag:
+                    final = with_flag(final, np.ones(1, dtype=bool))
+                self._tails.append((len(self._inputs), int(i), final[0],
+                                    np.zeros_like(actions[i])))
+        self._inputs.append((inputs, actions))
         self.buffer.add(prev_obs, actions, np.asarray(obs), dones, infos)
         if self.on_episode is not None:
             for info in infos:
@@ -108,17 +131,13 @@ class LearnedRewardBuffer(SB3RolloutBuffer):
     """SB3's rollout buffer, with the rollout's r̂ added in one batch before advantages.
 
     The env returned reward 0 for every step; SB3 has already added its time-limit
-    bootstrap to those zeros, so r̂ is added on top. On the last step of an absorbing hold
-    (an episode that ended in failure) the reward is the absorbing state's value if it
-    lasted forever, r̂ / (1 − γ): what follows a failure is worth what the labels say the
-    absorbing state is worth, never an implicit 0 for "the episode is over".
+    bootstrap to those zeros, so r̂ is added on top.
     """
 
-    scorer: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None
+    scorer: Callable[[int, float], np.ndarray] | None = None
 
     def compute_returns_and_advantage(self, last_values: Any, dones: np.ndarray) -> None:
         if self.scorer is None:
             raise RuntimeError("LearnedRewardBuffer has no scorer: attach the reward wrapper")
-        rewards, hold_end = self.scorer(self.buffer_size)
-        self.rewards += np.where(hold_end, rewards / (1.0 - self.gamma), rewards)
+        self.rewards += self.scorer(self.buffer_size, self.gamma)
         super().compute_returns_and_advantage(last_values, dones)

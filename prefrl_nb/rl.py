@@ -17,7 +17,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb.config import Config
-from prefrl_nb.envs import make_env, make_session_env
+from prefrl_nb.envs import hold_steps, make_env, make_session_env
 from prefrl_nb.reward_wrapper import LearnedRewardBuffer, LearnedRewardVecEnv
 from prefrl_nb.rollouts import RolloutBuffer
 
@@ -43,13 +43,16 @@ def build_vec_env(
     *, failure_flag: bool = False,
 ) -> tuple[DummyVecEnv, RolloutBuffer, LearnedRewardVecEnv]:
     """The agent's VecEnv: one session env, scored by r̂, every step recorded."""
-    venv = DummyVecEnv([lambda: make_session_env(config, segment_length)])
+    venv = DummyVecEnv([lambda: make_session_env(config)])
     venv.seed(config.seed)
     buffer = RolloutBuffer(
         venv.num_envs, max_steps=config.buffer_steps, env_id=config.env_id,
-        has_true_reward=config.true_reward,
+        has_true_reward=config.true_reward, hold_steps=hold_steps(config, segment_length),
     )
-    wrapper = LearnedRewardVecEnv(venv, buffer, on_episode, failure_flag=failure_flag)
+    wrapper = LearnedRewardVecEnv(
+        venv, buffer, on_episode, failure_flag=failure_flag,
+        absorbing=config.termination == "absorb",
+    )
     return venv, buffer, wrapper
 
 

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from prefrl_nb.envs import (
+    FINAL,
     INFO_ABSORBING,
     INFO_FAILED,
     INFO_PRE_QPOS,
@@ -42,12 +43,17 @@ class RolloutBuffer:
     """Keeps the last ``max_steps`` steps, grouped by episode, for every env of a VecEnv.
 
     Written by the RL thread (:meth:`add`), read by the query thread (:meth:`sample`).
+    With ``hold_steps``, an episode that ends in failure gets that many steps of its
+    frozen final state appended (true reward 0, flagged absorbing), so that segments show
+    the failure and what follows it (see :mod:`prefrl_nb.envs`).
     """
 
     def __init__(
-        self, n_envs: int, *, max_steps: int, env_id: str, has_true_reward: bool = True
+        self, n_envs: int, *, max_steps: int, env_id: str, has_true_reward: bool = True,
+        hold_steps: int | None = None,
     ) -> None:
         self.max_steps = max_steps
+        self.hold_steps = hold_steps
         self.env_id = env_id
         self.has_true_reward = has_true_reward
         self._current: list[list[Step]] = [[] for _ in range(n_envs)]
@@ -80,6 +86,8 @@ class RolloutBuffer:
                 )
                 self._current[i].append(step)
                 self.total_steps += 1
+                if dones[i] and step.failed and self.hold_steps:
+                    self._current[i].extend([_held(step, info)] * self.hold_steps)
                 if dones[i]:
                     self._finish(i)
                 elif len(self._current[i]) >= self.max_steps:
@@ -151,6 +159,17 @@ class RolloutBuffer:
                 Segment.from_steps(piece, env_id=self.env_id, timestep=t, episode=ep, start=start)
             )
         return out
+
+
+def _held(failing: Step, info: Mapping[str, Any]) -> Step:
+    """A step of the frozen state after ``failing``: the final observation and physics."""
+    return Step(
+        obs=failing.next_obs, action=np.zeros_like(failing.action), next_obs=failing.next_obs,
+        true_reward=None if failing.true_reward is None else 0.0,
+        info={**failing.info, INFO_ABSORBING: 1.0},
+        qpos=info.get(INFO_PRE_QPOS + FINAL), qvel=info.get(INFO_PRE_QVEL + FINAL),
+        state=info.get(INFO_PRE_STATE + FINAL), failed=True,
+    )
 
 
 def _pad_step(last: Step) -> Step:

@@ -5,12 +5,14 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb.config import Config
 from prefrl_nb.envs import (
+    FINAL,
+    INFO_ABSORBING,
     INFO_EPISODE_RETURN,
     INFO_FAILED,
-    INFO_HOLD_END,
     INFO_PRE_QPOS,
     INFO_PRE_STATE,
     INFO_TRUE_REWARD,
@@ -22,48 +24,50 @@ from prefrl_nb.envs import (
 from prefrl_nb.rollouts import RolloutBuffer
 
 
-def test_absorbing_hides_termination_and_holds_the_final_state() -> None:
-    env = SessionEnv(gym.make("CartPole-v1"), absorb_steps=5)
+def test_session_env_keeps_the_env_termination_and_records_the_final_state() -> None:
+    env = SessionEnv(gym.make("InvertedPendulum-v5"))
     env.reset(seed=0)
-    rewards, failed_at, obs_after = [], None, None
-    for t in range(200):
-        obs, reward, terminated, truncated, info = env.step(1)  # always push right: falls
-        assert not truncated
-        rewards.append(info[INFO_TRUE_REWARD])
-        if info[INFO_FAILED] and failed_at is None:
-            failed_at, obs_after = t, obs
-        if failed_at is not None and t > failed_at:
-            assert np.array_equal(obs, obs_after), "absorbing state must stay frozen"
-            assert reward == 0.0
-        if terminated:
-            # Only at the end of the hold, flagged so the value of staying absorbed is added.
-            assert failed_at is not None and t == failed_at + 5
-            assert info[INFO_HOLD_END]
-            assert info[INFO_EPISODE_RETURN] == pytest.approx(failed_at + 1)
-            break
-    else:
-        pytest.fail("episode never ended")
-    assert sum(rewards) == failed_at + 1
-
-
-def test_env_termination_option_ends_episodes() -> None:
-    env = SessionEnv(gym.make("CartPole-v1"), absorb_steps=None)
-    env.reset(seed=0)
+    total = 0.0
     for _ in range(200):
-        _, _, terminated, _, info = env.step(1)
+        _, reward, terminated, truncated, info = env.step(np.ones(1, dtype=np.float32))
+        assert info[INFO_TRUE_REWARD] == reward
+        total += float(reward)
         if terminated:
-            assert INFO_EPISODE_RETURN in info
+            assert info[INFO_FAILED]
+            np.testing.assert_array_equal(info[INFO_PRE_QPOS + FINAL], env.unwrapped.data.qpos)
+            assert info[INFO_EPISODE_RETURN] == pytest.approx(total)
             return
-    pytest.fail("CartPole pushed right must terminate")
+        assert not info[INFO_FAILED] and INFO_PRE_QPOS + FINAL not in info
+    pytest.fail("a pendulum pushed one way must fall")
+
+
+def test_a_failure_is_followed_by_frozen_steps_in_segments_only() -> None:
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
+    buffer = RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1", hold_steps=5)
+    obs = venv.reset()
+    agent_steps = 0
+    while buffer.episodes == 0:
+        action = np.array([1])  # always push right: the pole falls
+        new_obs, _, dones, infos = venv.step(action)
+        buffer.add(obs, action, new_obs, dones, infos)
+        obs, agent_steps = new_obs, agent_steps + 1
+    steps = buffer.recent_episode()
+    assert steps is not None and len(steps) == agent_steps + 5
+    failing, held = steps[agent_steps - 1], steps[agent_steps:]
+    assert failing.failed and failing.info[INFO_ABSORBING] == 0.0
+    for step in held:
+        assert step.failed and step.true_reward == 0.0 and step.info[INFO_ABSORBING] == 1.0
+        np.testing.assert_array_equal(step.obs, failing.next_obs)
+        np.testing.assert_allclose(step.state, failing.next_obs)  # CartPole's state is its obs
 
 
 def test_pre_step_state_is_recorded_for_mujoco_and_classic_control() -> None:
-    env = SessionEnv(gym.make("InvertedPendulum-v5"), absorb_steps=10)
+    env = SessionEnv(gym.make("InvertedPendulum-v5"))
     env.reset(seed=0)
     qpos0 = env.unwrapped.data.qpos.copy()
     _, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
     np.testing.assert_array_equal(info[INFO_PRE_QPOS], qpos0)
-    cart = SessionEnv(gym.make("CartPole-v1"), absorb_steps=10)
+    cart = SessionEnv(gym.make("CartPole-v1"))
     obs, _ = cart.reset(seed=0)
     _, _, _, _, info = cart.step(0)
     np.testing.assert_allclose(info[INFO_PRE_STATE], obs)
@@ -122,21 +126,3 @@ def test_buffer_memory_is_bounded() -> None:
     _fill(buffer, [40] * 10)
     assert len(buffer) <= 100 + 40
     assert buffer.episodes == 10
-
-
-def test_absorbing_steps_keep_the_final_info_and_are_marked() -> None:
-    from prefrl_nb.envs import INFO_ABSORBING
-
-    env = SessionEnv(gym.make("Hopper-v5"), absorb_steps=3)
-    env.reset(seed=0)
-    seen = []
-    for _ in range(300):
-        _, _, terminated, truncated, info = env.step(env.action_space.sample())
-        seen.append(info)
-        if terminated or truncated:
-            break
-    final = next(i for i in seen if i[INFO_FAILED])
-    absorbing = [i for i in seen if i[INFO_ABSORBING] == 1.0]
-    assert len(absorbing) == 3
-    assert final[INFO_ABSORBING] == 0.0  # the failing step is a real step
-    assert all(i["x_velocity"] == final["x_velocity"] for i in absorbing)

@@ -26,9 +26,11 @@ class BeginRollout(BaseCallback):
         return True
 
 
-def test_the_end_of_an_absorbing_hold_carries_the_absorbing_value_forever() -> None:
-    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"), absorb_steps=3)])
-    wrapper = LearnedRewardVecEnv(venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"))
+def test_a_failure_is_followed_by_the_absorbing_value_forever() -> None:
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
+    wrapper = LearnedRewardVecEnv(
+        venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"), absorbing=True
+    )
     wrapper.set_predictor(lambda obs, act: np.full(len(obs), 2.0, dtype=np.float32))
     model = build_agent(Config(algorithm_kwargs={"n_steps": 256, "batch_size": 64}), wrapper)
     model.learn(256, callback=BeginRollout(wrapper))
@@ -36,13 +38,14 @@ def test_the_end_of_an_absorbing_hold_carries_the_absorbing_value_forever() -> N
     ends = model.rollout_buffer.episode_starts[1:, 0].astype(bool)  # step t ended an episode
     assert ends.sum() >= 3, "a random CartPole policy fails every ~20 steps"
     gamma = model.gamma
-    # Every episode here ends in a failure + hold (no time limit within 256 steps).
+    # Every episode here ends in a failure (no time limit within 256 steps): its last
+    # reward is followed by r̂_abs forever: 2 + γ·2/(1−γ) = 2/(1−γ).
     np.testing.assert_allclose(rewards[:-1][ends], 2.0 / (1 - gamma), rtol=1e-5)
     np.testing.assert_allclose(rewards[:-1][~ends], 2.0, rtol=1e-6)
 
 
 def test_no_model_means_zero_reward_and_the_env_reward_never_leaks() -> None:
-    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"), absorb_steps=3)])
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
     wrapper = LearnedRewardVecEnv(venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"))
     model = build_agent(Config(algorithm_kwargs={"n_steps": 128, "batch_size": 64}), wrapper)
     model.learn(128, callback=BeginRollout(wrapper))

@@ -56,7 +56,7 @@ def final_positions(model: PPO, episodes: int = 3) -> float:
 
 def test_the_policy_trains_on_learned_reward_not_the_env_reward() -> None:
     # The env pays +x; the "learned" reward pays -x. The agent must go left.
-    venv = DummyVecEnv([lambda: SessionEnv(make_line_env(), absorb_steps=10)])
+    venv = DummyVecEnv([lambda: SessionEnv(make_line_env())])
     buffer = RolloutBuffer(1, max_steps=1000, env_id="Line")
     wrapper = LearnedRewardVecEnv(venv, buffer)
     wrapper.set_predictor(lambda obs, act: -obs[:, 0])

@@ -75,7 +75,7 @@ class Config:
     ``env``: the env's own termination (what follows a failure is implicitly worth 0)."""
     absorb_steps: int | None = None
     """Frozen steps appended to a failed episode for segments (the agent never acts in
-    them); None: a quarter segment, at least 5."""
+    them); None: one segment length."""
     buffer_steps: int = 20_000
     """Recent steps kept for cutting candidate segments (bounds memory)."""
     eval_every: int | None = None

@@ -149,7 +149,11 @@ def hold_steps(config: Config, segment_length: int) -> int | None:
     """Frozen steps appended after a failure for segments; None with the env's termination."""
     if config.termination != "absorb":
         return None
-    return config.absorb_steps if config.absorb_steps is not None else max(5, segment_length // 4)
+    # A whole segment: some windows then lie mostly in the absorbing state, and their labels
+    # pin r̂_abs down against living states. The agent's value of failing is r̂_abs/(1−γ),
+    # so a weakly identified r̂_abs (a hold of a quarter segment on Hopper) taught it to dive
+    # forward and fall.
+    return config.absorb_steps if config.absorb_steps is not None else segment_length
 
 
 def make_session_env(config: Config) -> gym.Env:

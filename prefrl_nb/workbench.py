@@ -578,6 +578,10 @@ class Workbench:
                 self._fits.append((n, report))
                 self._publish(ensemble)
                 self._checkpoint_reward(ensemble, n)
+                if self._rl_started.is_set():
+                    # At most half a core: on two cores the agent needs the rest. Labels that
+                    # arrive meanwhile are all in the next fit.
+                    stop.wait(report.seconds)
             elif self._fitted_labels > 0 and time.monotonic() - last_norm > 5.0:
                 # Keep r̂'s scale tied to what the agent does now.
                 if self._update_normalization(ensemble):

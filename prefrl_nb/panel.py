@@ -581,6 +581,13 @@ class Panel(ipywidgets.VBox):
         thread: threading.Thread | None = getattr(self, "_thread", None)
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5.0)
+        lock = getattr(self, "_lock", None)
+        if lock is not None:
+            with lock:
+                # Pairs taken from the workbench but never answered go back to its queue.
+                for held in self._held:
+                    self.wb.requeue(held.query.id)
+                self._held.clear()
         for child in getattr(self, "children", ()):
             child.close()
         super().close()

@@ -187,6 +187,7 @@ class Workbench:
         self._lock = threading.Lock()
         self._ready: queue.Queue[ReadyQuery] = queue.Queue()
         self._requeue_ids: deque[int] = deque()  # asked but not shown: render again first
+        self._returned: deque[ReadyQuery] = deque()  # given back unanswered: show first
         self._outstanding: dict[int, ReadyQuery] = {}
         self._answered: dict[int, ReadyQuery] = {}  # comparison id -> query, for undo
         self._workers: Workers | None = None
@@ -250,6 +251,11 @@ class Workbench:
 
     def next_query(self, timeout: float | None = 0.0) -> ReadyQuery | None:
         """The next pair to judge, waiting up to ``timeout`` seconds; ``None`` if none."""
+        with self._lock:
+            if self._returned:
+                q = self._returned.popleft()
+                self._outstanding[q.id] = q
+                return q
         try:
             q = self._ready.get_nowait() if timeout == 0 else self._ready.get(timeout=timeout)
         except queue.Empty:
@@ -424,8 +430,8 @@ class Workbench:
             phase=phase, running=running, paused=self._paused.is_set(),
             timesteps=self._timesteps, total_timesteps=self.config.total_timesteps,
             fps=self._fps, labels=self.num_labels(), label_budget=self.config.label_budget,
-            queue_depth=self._ready.qsize(), fit=fit, true_pred_correlation=corr,
-            human_agreement=human,
+            queue_depth=self._ready.qsize() + len(self._returned), fit=fit,
+            true_pred_correlation=corr, human_agreement=human,
             last_true_return=self._returns[-1][1] if self._returns else None,
             error=self._error, clips_unavailable=self.clips_unavailable,
         )
@@ -459,9 +465,9 @@ class Workbench:
         """
         with self._lock:
             q = self._outstanding.pop(query_id, None)
-        if q is None:
-            return False
-        self._ready.put(q)
+            if q is None:
+                return False
+            self._returned.append(q)  # shown before newer pairs: it was asked first
         return True
 
     def evaluate(self, episodes: int = 5) -> float | None:
@@ -626,7 +632,7 @@ class Workbench:
                     left, right = self.db.get_segments([query.left_id, query.right_id])
                     renderer = self._prepare(renderer, qid, left, right, query.disagreement)
                 buffer = getattr(self, "_buffer", None)
-                want = min(cfg.prefetch - self._ready.qsize(),
+                want = min(cfg.prefetch - self._ready.qsize() - len(self._returned),
                            self._allowed_queries() - self._queries_made)
                 if buffer is None or want <= 0 or buffer.episodes == 0:
                     stop.wait(0.05)

@@ -361,3 +361,13 @@ def test_a_panel_needs_a_human_labeller(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="human:<name>"):
         Panel(wb, labeller="teacher:perfect")
     wb.db.close()
+
+
+def test_closing_the_panel_gives_its_unanswered_pairs_back(
+    session: Callable[..., Panel],
+) -> None:
+    panel = session(line_config())
+    held = int(first_pair(panel)["query_id"])
+    panel.close()
+    again = [panel.wb.next_query(timeout=5) for _ in range(2)]
+    assert held in {q.id for q in again if q is not None}

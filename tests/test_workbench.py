@@ -264,3 +264,40 @@ def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: P
     assert 5_000 <= wb.status().timesteps < 5_000 + 512  # went on from ~3,000, not from 0
     assert wb.num_labels() == 30
     wb.close()
+
+
+def test_rl_waits_while_the_labeller_is_too_far_behind(tmp_path: Path) -> None:
+    cfg = line_config(wait_for_initial_labels=False, max_labels_behind=1, label_budget=20,
+                      total_timesteps=4_000)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        deadline = time.monotonic() + 30
+        while wb._queries_made < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        stalled = wb.status().timesteps
+        time.sleep(1.0)
+        assert wb.status().timesteps == stalled < 4_000  # nobody answers: RL waits
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=60), wb.status()
+
+
+def test_the_cli_reports_bad_input_clearly(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from prefrl_nb.cli import main
+
+    cases = {
+        "NoSuchEnv-v0": ["--labels", "10"],
+        "CartPole-v1": ["--labels", "0"],
+        "Acrobot-v1": ["--segment-length", "900"],
+    }
+    expected = {"NoSuchEnv-v0": "Check the id", "CartPole-v1": "label_budget",
+                "Acrobot-v1": "episode limit"}
+    for env_id, extra in cases.items():
+        code = main(["run", env_id, "--out", str(tmp_path / env_id), "--no-progress", *extra])
+        err = capsys.readouterr().err
+        assert code == 2 and expected[env_id] in err, err
+    code = main(["run", "CartPole-v1", "--teacher", "oracle", "--out", str(tmp_path / "t"),
+                 "--no-progress"])
+    assert code == 2 and "perfect" in capsys.readouterr().err

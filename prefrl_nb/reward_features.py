@@ -7,6 +7,10 @@ the observation alone must learn a sharp threshold from a few labels. As in
 Discriminator-Actor-Critic (Kostrikov et al., 2019), the reward model gets one more input
 that says "this step is in the absorbing state": the env declares that a failure happened,
 and the labels alone decide whether it is bad. The agent's own observations are untouched.
+
+Only the frozen steps after a failure are flagged, not the failing step itself: that one is
+a real step, taken by the agent with a real action. The reward model gives all flagged
+steps one learned value (``RewardEnsemble(absorbing_flag=True)``), r̂_abs.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
+from prefrl_nb.envs import INFO_ABSORBING
 from prefrl_nb.segments import Segment, Step
 
 
@@ -51,11 +56,18 @@ def segment_features(segments: Sequence[Segment], flag: bool) -> list[Segment]:
         return list(segments)
     out = []
     for seg in segments:
-        failed = seg.failed if seg.failed is not None else np.zeros(len(seg), dtype=bool)
+        absorbing = absorbing_steps(seg)
         out.append(dataclasses.replace(
-            seg, obs=with_flag(seg.obs, failed), next_obs=with_flag(seg.next_obs, failed)
+            seg, obs=with_flag(seg.obs, absorbing), next_obs=with_flag(seg.next_obs, absorbing)
         ))
     return out
+
+
+def absorbing_steps(segment: Segment) -> np.ndarray:
+    """Which steps of ``segment`` lie in the absorbing state, shape ``(k,)`` bool."""
+    if INFO_ABSORBING in segment.infos:
+        return np.asarray(segment.infos[INFO_ABSORBING]) > 0.5
+    return np.zeros(len(segment), dtype=bool)
 
 
 def step_features(steps: Sequence[Step], flag: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -63,5 +75,5 @@ def step_features(steps: Sequence[Step], flag: bool) -> tuple[np.ndarray, np.nda
     obs = np.stack([s.obs for s in steps])
     act = np.stack([s.action for s in steps])
     if flag:
-        obs = with_flag(obs, np.array([s.failed for s in steps]))
+        obs = with_flag(obs, np.array([s.info.get(INFO_ABSORBING, 0.0) > 0.5 for s in steps]))
     return obs, act

@@ -48,6 +48,8 @@ LEAKY_SLOPE = 0.01
 CONV_LAYERS = ((7, 3), (5, 2), (3, 1), (3, 1))
 """(kernel, stride) of the image trunk: the paper's Atari predictor, 16 filters each."""
 CONV_FILTERS = 16
+ABSORBING_LR_SCALE = 10.0
+"""Step size of the absorbing state's reward relative to the net's (see ``_train``)."""
 _FORMAT = 1
 """Version of :meth:`RewardEnsemble.state_dict`'s layout."""
 
@@ -442,10 +444,13 @@ class _EnsembleNet(nn.Module):
 
     def __init__(
         self, m: int, layout: _Layout, hidden_sizes: Sequence[int], dropout: float,
-        gen: torch.Generator,
+        gen: torch.Generator, *, absorbing_flag: bool = False,
     ) -> None:
         super().__init__()
         self.m, self.dropout = m, dropout
+        self.absorbing_flag = absorbing_flag
+        # One reward per member for the absorbing state (see RewardEnsemble).
+        self.absorbing = nn.Parameter(torch.zeros(m, 1)) if absorbing_flag else None
         self.convs = nn.ModuleList()
         if layout.image is not None:
             c, h, w = layout.image
@@ -459,7 +464,7 @@ class _EnsembleNet(nn.Module):
                 c = CONV_FILTERS
             n_in = c * h * w + layout.act_dim
         else:
-            n_in = layout.obs_dim + layout.act_dim
+            n_in = layout.obs_dim - int(absorbing_flag) + layout.act_dim
         self.fcs = nn.ModuleList()
         for size in hidden_sizes:
             self.fcs.append(_MemberLinear(m, n_in, int(size), gen))
@@ -507,11 +512,17 @@ class _EnsembleNet(nn.Module):
             h = x.reshape(x.shape[0], m, -1).transpose(0, 1)  # (M, N, F)
             a = act.expand(m, *act.shape) if shared else act
             h = torch.cat([h, a], dim=-1)
+        elif self.absorbing is not None:
+            h = torch.cat([obs[..., :-1], act], dim=-1)
         else:
             h = torch.cat([obs, act], dim=-1)  # (N, D) shared or (M, N, D)
         for fc in self.fcs:
             h = self._act(fc(h), dropout_gen)
-        return self.out(h).squeeze(-1)  # (M, N, 1) → (M, N)
+        raw = self.out(h).squeeze(-1)  # (M, N, 1) → (M, N)
+        if self.absorbing is not None:
+            flagged = obs[..., -1] > 0.5  # (N,) shared or (M, N)
+            raw = torch.where(flagged, self.absorbing, raw)
+        return raw
 
     def weight_sq_norms(self) -> Tensor:
         """Σ w² per member over all weights (not biases), shape ``(M,)``."""
@@ -624,13 +635,20 @@ class RewardEnsemble:
         norm_window: Most recent steps kept for the normalization statistics; ``None``:
             10,000 for vector observations, 2,000 for images.
         seed: Seeds the initial weights, the validation splits and the default fit rng.
+        absorbing_flag: The last entry of each (vector) observation says "this step is in
+            the absorbing state" (see :mod:`prefrl_nb.reward_features`). Flagged steps get
+            one learned reward per member instead of the net's output: the absorbing state
+            is a single state, so its reward must not depend on the frozen observation or
+            on the placeholder action, which a net would confuse with real ones (a zero
+            action looks like CartPole's "push left"). The net reads the observation
+            without the flag.
     """
 
     def __init__(
         self, observation_space: gym.Space, action_space: gym.Space, *, n_members: int = 3,
         hidden_sizes: Sequence[int] = (64, 64), dropout: float = 0.0, lr: float = 3e-4,
         batch_size: int = 64, l2_init: float = 1e-4, noise: float = 0.1,
-        norm_window: int | None = None, seed: int = 0,
+        norm_window: int | None = None, seed: int = 0, absorbing_flag: bool = False,
     ) -> None:
         if n_members < 1:
             raise ValueError(f"n_members must be at least 1, got {n_members}")
@@ -654,6 +672,16 @@ class RewardEnsemble:
         self.noise = float(noise)
         self.seed = int(seed)
         self._layout = _Layout(observation_space, action_space)
+        lay = self._layout
+        if absorbing_flag and (
+            lay.image is not None or lay.obs_discrete is not None or len(lay.obs_shape) != 1
+            or lay.obs_dim < 2
+        ):
+            raise ValueError(
+                "absorbing_flag needs vector observations whose last entry is the flag, "
+                f"got an observation space {observation_space}"
+            )
+        self.absorbing_flag = bool(absorbing_flag)
         image = self._layout.image is not None
         self.norm_window = int(norm_window or (2_000 if image else 10_000))
         # Bounds the steps in one forward pass so that image batches stay within memory.
@@ -676,7 +704,10 @@ class RewardEnsemble:
     # -- the published model -----------------------------------------------------------
 
     def _new_net(self, gen: torch.Generator) -> _EnsembleNet:
-        net = _EnsembleNet(self.n_members, self._layout, self.hidden_sizes, self.dropout, gen)
+        net = _EnsembleNet(
+            self.n_members, self._layout, self.hidden_sizes, self.dropout, gen,
+            absorbing_flag=self.absorbing_flag,
+        )
         return net.requires_grad_(False)
 
     @property
@@ -950,7 +981,13 @@ class RewardEnsemble:
         """
         net.requires_grad_(True)
         dropout_gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        optimizer = torch.optim.Adam(net.parameters(), lr=self.lr)
+        # The absorbing reward is one number per member; at the net's step size it would
+        # take thousands of steps to move by one unit.
+        layers = [p for name, p in net.named_parameters() if name != "absorbing"]
+        groups: list[dict[str, Any]] = [{"params": layers, "lr": self.lr}]
+        if net.absorbing is not None:
+            groups.append({"params": [net.absorbing], "lr": self.lr * ABSORBING_LR_SCALE})
+        optimizer = torch.optim.Adam(groups)
         l2 = self._l2.copy()
         for epoch in range(epochs):
             order = rng.permuted(train, axis=1)  # each member shuffles its own resample
@@ -1053,6 +1090,7 @@ class RewardEnsemble:
             "act_shape": list(lay.act_shape),
             "act_dim": lay.act_dim,
             "norm_window": self.norm_window,
+            "absorbing_flag": self.absorbing_flag,
         }
 
     def state_dict(self) -> dict[str, Any]:
@@ -1085,6 +1123,7 @@ class RewardEnsemble:
         if state.get("format") != _FORMAT:
             raise ValueError(f"unknown reward-model state format {state.get('format')!r}")
         saved, mine = dict(state["config"]), self._config()
+        saved.setdefault("absorbing_flag", False)  # saved before the option existed
         if saved != mine:
             diff = {k: (saved.get(k), mine[k]) for k in mine if saved.get(k) != mine[k]}
             raise ValueError(

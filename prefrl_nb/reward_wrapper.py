@@ -33,8 +33,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     state's value if it lasted forever, γ·r̂_abs/(1−γ), with r̂_abs the reward of the
     frozen final observation (flagged absorbing, zero action): ending the episode then
     carries no reward of its own (see :mod:`prefrl_nb.envs`). With ``failure_flag`` the
-    predictor reads each observation with the step's failure flag appended (see
-    :mod:`prefrl_nb.reward_features`).
+    predictor reads each observation with the absorbing-state flag appended (see
+    :mod:`prefrl_nb.reward_features`): 0 on the agent's steps, 1 for the tail.
     """
 
     def __init__(
@@ -109,7 +109,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         assert self._obs is not None and self._actions is not None, "step before reset"
         prev_obs, actions = self._obs, self._actions
         failed = np.array([bool(i.get(INFO_FAILED, False)) for i in infos])
-        inputs = with_flag(prev_obs, failed) if self.failure_flag else prev_obs
+        # The agent only acts in live states; the absorbing state comes in the tail.
+        live = np.zeros(len(infos), dtype=bool)
+        inputs = with_flag(prev_obs, live) if self.failure_flag else prev_obs
         if self.absorbing:
             for i in np.flatnonzero(failed & dones):
                 final = np.asarray(infos[i]["terminal_observation"])[None]

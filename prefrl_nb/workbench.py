@@ -530,7 +530,7 @@ class Workbench:
             reward_observation_space(self.observation_space, self._flag), self.action_space,
             n_members=cfg.n_members,
             hidden_sizes=cfg.reward_hidden_sizes, dropout=cfg.reward_dropout, lr=cfg.reward_lr,
-            seed=cfg.seed,
+            seed=cfg.seed, absorbing_flag=self._flag,
         )
 
     def _publish(self, ensemble: RewardEnsemble) -> None:

@@ -21,6 +21,7 @@ from prefrl_nb.envs import (
     default_segment_length,
     make_env,
 )
+from prefrl_nb.reward_features import segment_features, step_features
 from prefrl_nb.rollouts import RolloutBuffer
 
 
@@ -59,6 +60,13 @@ def test_a_failure_is_followed_by_frozen_steps_in_segments_only() -> None:
         assert step.failed and step.true_reward == 0.0 and step.info[INFO_ABSORBING] == 1.0
         np.testing.assert_array_equal(step.obs, failing.next_obs)
         np.testing.assert_allclose(step.state, failing.next_obs)  # CartPole's state is its obs
+    # What the reward model reads: only the frozen steps carry the absorbing flag.
+    (segment,) = buffer.sample(1, len(steps), np.random.default_rng(0))
+    (features,) = segment_features([segment], flag=True)
+    assert features.obs.shape == (len(steps), 5)
+    np.testing.assert_array_equal(features.obs[:, -1], [0.0] * agent_steps + [1.0] * 5)
+    obs_in, _ = step_features(steps, flag=True)
+    np.testing.assert_array_equal(obs_in, features.obs)
 
 
 def test_pre_step_state_is_recorded_for_mujoco_and_classic_control() -> None:

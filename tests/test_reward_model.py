@@ -530,3 +530,64 @@ def test_stack_segments_checks_shapes() -> None:
         stack_segments(make_segments(1, 5, rng) + make_segments(1, 4, rng))
     with pytest.raises(ValueError, match="no segments"):
         stack_segments([])
+
+
+# ---------------------------------------------------------------------------------------
+# The absorbing state
+# ---------------------------------------------------------------------------------------
+
+FLAGGED = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)  # two features + the flag
+
+
+def failing_segments(
+    n: int, k: int, rng: np.random.Generator,
+) -> list[Segment]:
+    """CartPole-like segments: true reward 1 per live step, 0 once absorbed; the absorbed
+    steps carry the placeholder action 0, the live ones random actions in {0, 1}."""
+    out = []
+    for _ in range(n):
+        live = int(rng.integers(0, k + 1))
+        absorbed = np.arange(k) >= live
+        obs = np.concatenate(
+            [rng.normal(size=(k, 2)), absorbed[:, None]], axis=1
+        ).astype(np.float32)
+        act = np.where(absorbed, 0, rng.integers(0, 2, size=k))
+        out.append(Segment(obs=obs, actions=act, next_obs=obs,
+                           true_rewards=(~absorbed).astype(float)))
+    return out
+
+
+def test_flagged_steps_share_one_learned_reward_per_member() -> None:
+    rng = np.random.default_rng(0)
+    ens = RewardEnsemble(FLAGGED, gym.spaces.Discrete(2), absorbing_flag=True, seed=0)
+    left, right = failing_segments(120, 10, rng), failing_segments(120, 10, rng)
+    ens.fit(left, right, true_labels(left, right), epochs=60)
+    probe = np.concatenate([rng.normal(size=(50, 2)) * 3, np.ones((50, 1))], axis=1)
+    per_member = ens.member_predict(probe, rng.integers(0, 2, size=50))
+    # Whatever the frozen observation or the action: one value per member.
+    np.testing.assert_allclose(per_member, per_member[:, :1].repeat(50, axis=1), atol=1e-6)
+    live = np.concatenate([rng.normal(size=(200, 2)), np.zeros((200, 1))], axis=1)
+    r_push_left = ens.predict(live, np.zeros(200, dtype=int)).mean()
+    r_push_right = ens.predict(live, np.ones(200, dtype=int)).mean()
+    r_abs = ens.predict(probe[:1], np.zeros(1, dtype=int))[0]
+    # The labels only say "alive beats absorbed": the live reward must not depend on the
+    # action, although action 0 is the one that co-occurs with the absorbing state.
+    gap = min(r_push_left, r_push_right) - r_abs
+    assert gap > 1.0, (r_push_left, r_push_right, r_abs)
+    assert abs(r_push_left - r_push_right) < 0.2 * gap, (r_push_left, r_push_right, r_abs)
+
+
+def test_absorbing_flag_needs_vector_observations_and_round_trips() -> None:
+    with pytest.raises(ValueError, match="absorbing_flag needs vector observations"):
+        RewardEnsemble(gym.spaces.Discrete(4), ACT, absorbing_flag=True)
+    rng = np.random.default_rng(1)
+    ens = RewardEnsemble(FLAGGED, gym.spaces.Discrete(2), absorbing_flag=True, seed=3)
+    left, right = failing_segments(20, 6, rng), failing_segments(20, 6, rng)
+    ens.fit(left, right, true_labels(left, right), epochs=5)
+    other = RewardEnsemble(FLAGGED, gym.spaces.Discrete(2), absorbing_flag=True, seed=4)
+    other.load_state_dict(ens.state_dict())
+    obs = np.concatenate([rng.normal(size=(8, 2)), rng.integers(0, 2, (8, 1))], axis=1)
+    act = rng.integers(0, 2, size=8)
+    assert np.array_equal(other.predict(obs, act), ens.predict(obs, act))
+    with pytest.raises(ValueError, match="absorbing_flag"):
+        RewardEnsemble(FLAGGED, gym.spaces.Discrete(2)).load_state_dict(ens.state_dict())

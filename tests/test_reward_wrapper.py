@@ -52,3 +52,30 @@ def test_no_model_means_zero_reward_and_the_env_reward_never_leaks() -> None:
     np.testing.assert_array_equal(model.rollout_buffer.rewards, 0.0)
     _, reward, *_ = wrapper.step(np.array([0]))
     np.testing.assert_array_equal(reward, 0.0)  # CartPole pays 1 per step; the agent sees 0
+
+
+def test_the_agent_acts_in_live_states_and_only_the_tail_is_absorbing() -> None:
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
+    wrapper = LearnedRewardVecEnv(
+        venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"), absorbing=True,
+        failure_flag=True,
+    )
+    seen: list[np.ndarray] = []
+
+    def predictor(obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        seen.append(obs.copy())
+        return np.where(obs[:, -1] > 0.5, -1.0, 1.0).astype(np.float32)
+
+    wrapper.set_predictor(predictor)
+    model = build_agent(Config(algorithm_kwargs={"n_steps": 256, "batch_size": 64}), wrapper)
+    model.learn(256, callback=BeginRollout(wrapper))
+    (obs,) = seen
+    ends = model.rollout_buffer.episode_starts[1:, 0].astype(bool)
+    n_tails = int(ends.sum())
+    assert obs.shape == (256 + n_tails, 5)
+    # The agent's 256 steps, the failing one included, are live; one flagged tail per failure.
+    np.testing.assert_array_equal(obs[:256, -1], 0.0)
+    np.testing.assert_array_equal(obs[256:, -1], 1.0)
+    rewards = model.rollout_buffer.rewards[:, 0]
+    np.testing.assert_allclose(rewards[:-1][ends], 1.0 - model.gamma / (1 - model.gamma),
+                               rtol=1e-5)

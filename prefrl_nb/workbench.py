@@ -42,6 +42,7 @@ from prefrl_nb.segments import Comparison, Segment, check_labeller, label_to_mu
 from prefrl_nb.workers import Workers
 
 if TYPE_CHECKING:
+    from prefrl_nb.fit_process import FitProcess
     from prefrl_nb.reward_model import FitReport, RewardEnsemble
     from prefrl_nb.teachers import SimulatedTeacher
 
@@ -522,16 +523,19 @@ class Workbench:
         self.db.set_meta("fit_rng_state", self._fit_rng.bit_generator.state)
 
     # ---- the reward model
+    def _ensemble_kwargs(self) -> dict[str, Any]:
+        cfg = self.config
+        return {
+            "observation_space": reward_observation_space(self.observation_space, self._flag),
+            "action_space": self.action_space, "n_members": cfg.n_members,
+            "hidden_sizes": cfg.reward_hidden_sizes, "dropout": cfg.reward_dropout,
+            "lr": cfg.reward_lr, "seed": cfg.seed, "absorbing_flag": self._flag,
+        }
+
     def _new_ensemble(self) -> RewardEnsemble:
         from prefrl_nb.reward_model import RewardEnsemble
 
-        cfg = self.config
-        return RewardEnsemble(
-            reward_observation_space(self.observation_space, self._flag), self.action_space,
-            n_members=cfg.n_members,
-            hidden_sizes=cfg.reward_hidden_sizes, dropout=cfg.reward_dropout, lr=cfg.reward_lr,
-            seed=cfg.seed, absorbing_flag=self._flag,
-        )
+        return RewardEnsemble(**self._ensemble_kwargs())
 
     def _publish(self, ensemble: RewardEnsemble) -> None:
         # The RL and query threads read a separate copy, replaced by one assignment, so a
@@ -566,42 +570,80 @@ class Workbench:
     def _fit_loop(self, stop: threading.Event) -> None:
         import torch
 
+        from prefrl_nb.fit_process import FitProcess
+
         torch.set_num_threads(1)
         if self._ensemble is None:
             self._ensemble = self._new_ensemble()
         ensemble = self._ensemble
+        process: FitProcess | None = None
         last_norm = 0.0
-        while not stop.is_set():
-            n = self.db.num_comparisons(trainable_only=True)
-            if n >= 2 and n != self._fitted_labels:
-                left, right, mu = self.db.training_set()
-                report = ensemble.fit(
-                    segment_features(left, self._flag), segment_features(right, self._flag), mu,
-                    epochs=fit_epochs(n), rng=self._fit_rng,
-                )
-                self._update_normalization(ensemble)
-                self._fitted_labels = n
-                self._fits.append((n, report))
-                self._publish(ensemble)
-                self._checkpoint_reward(ensemble, n)
-                if self._rl_started.is_set():
-                    # At most half a core: on two cores the agent needs the rest. Labels that
-                    # arrive meanwhile are all in the next fit.
-                    stop.wait(report.seconds)
-            elif self._fitted_labels > 0 and time.monotonic() - last_norm > 5.0:
-                # Keep r̂'s scale tied to what the agent does now.
-                if self._update_normalization(ensemble):
+        try:
+            while not stop.is_set():
+                n = self.db.num_comparisons(trainable_only=True)
+                if n >= 2 and n != self._fitted_labels:
+                    if self.config.fit_in_process:
+                        if process is None:
+                            process = FitProcess(
+                                str(self.db_path), self._ensemble_kwargs(), self._flag
+                            )
+                        fitted = self._fit_in(process, ensemble, stop)
+                    else:
+                        fitted = self._fit_here(ensemble)
+                    if fitted is None:
+                        stop.wait(0.2)
+                        continue
+                    report, labels = fitted
+                    self._fitted_labels = labels
+                    self._fits.append((labels, report))
                     self._publish(ensemble)
-                last_norm = time.monotonic()
-            else:
-                stop.wait(0.2)
+                    self._checkpoint_reward(ensemble, labels)
+                    if self._rl_started.is_set() and process is None:
+                        # A fit thread takes at most half a core: on two cores the agent
+                        # needs the rest. Labels that arrive meanwhile are all in the next fit.
+                        stop.wait(report.seconds)
+                elif self._fitted_labels > 0 and time.monotonic() - last_norm > 5.0:
+                    # Keep r̂'s scale tied to what the agent does now.
+                    if self._update_normalization(ensemble):
+                        self._publish(ensemble)
+                    last_norm = time.monotonic()
+                else:
+                    stop.wait(0.2)
+        finally:
+            if process is not None:
+                process.close()
 
-    def _update_normalization(self, ensemble: RewardEnsemble) -> bool:
+    def _fit_here(self, ensemble: RewardEnsemble) -> tuple[FitReport, int] | None:
+        from prefrl_nb.fit_process import fit_from_db
+
+        return fit_from_db(ensemble, self.db, self._flag, self._fit_rng, self._recent_features())
+
+    def _fit_in(
+        self, process: FitProcess, ensemble: RewardEnsemble, stop: threading.Event,
+    ) -> tuple[FitReport, int] | None:
+        result = process.fit(
+            ensemble.state_dict(), self._fit_rng.bit_generator.state,
+            self._recent_features(), stop,
+        )
+        if result is None:
+            return None
+        ensemble.load_state_dict(result.state)
+        self._fit_rng.bit_generator.state = result.rng_state
+        return result.report, result.labels
+
+    def _recent_features(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The agent's recent steps as the reward model reads them (for normalization)."""
         buffer = getattr(self, "_buffer", None)
         steps = buffer.recent_steps(4096) if buffer is not None else []
         if len(steps) < 16:
+            return None
+        return step_features(steps, self._flag)
+
+    def _update_normalization(self, ensemble: RewardEnsemble) -> bool:
+        features = self._recent_features()
+        if features is None:
             return False
-        ensemble.update_normalization(*step_features(steps, self._flag))
+        ensemble.update_normalization(*features)
         return True
 
     def _checkpoint_reward(self, ensemble: RewardEnsemble, labels: int) -> None:
@@ -775,11 +817,6 @@ class Workbench:
         os.replace(tmp, path)
         self.db.add_checkpoint("policy", self._relative(path), int(model.num_timesteps))
         self._save_meta()
-
-
-def fit_epochs(n_labels: int, batch_size: int = 64) -> int:
-    """Epochs per refit: at least ~200 gradient steps on small data, 10 on large."""
-    return min(100, max(10, math.ceil(200 * batch_size / max(n_labels, 1))))
 
 
 def _correlation(pairs: np.ndarray) -> float | None:

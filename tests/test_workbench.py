@@ -39,7 +39,12 @@ def line_config(**kw: object) -> Config:
 
 
 def prefrl_threads() -> list[str]:
-    return [t.name for t in threading.enumerate() if t.name.startswith("prefrl-")]
+    """Threads, and child processes, of prefrl-nb still running."""
+    import multiprocessing
+
+    threads = [t.name for t in threading.enumerate() if t.name.startswith("prefrl-")]
+    return threads + [p.name for p in multiprocessing.active_children()
+                      if p.name.startswith("prefrl-")]
 
 
 def final_positions(model: PPO, episodes: int = 3) -> float:
@@ -129,7 +134,7 @@ def test_start_stop_twenty_times_leaks_no_threads(tmp_path: Path) -> None:
         assert db.get_config() is not None
 
 
-@pytest.mark.parametrize("worker", ["fit", "queries", "rl", "teacher"])
+@pytest.mark.parametrize("worker", ["fit", "fit-process", "queries", "rl", "teacher"])
 def test_an_error_in_any_worker_surfaces_and_stops_the_session(
     worker: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -141,8 +146,14 @@ def test_an_error_in_any_worker_surfaces_and_stops_the_session(
 
     cfg = line_config()
     teacher = PerfectTeacher()
+    expected = "injected failure"
     if worker == "fit":
+        cfg = line_config(fit_in_process=False)
         monkeypatch.setattr(prefrl_nb.reward_model.RewardEnsemble, "fit", boom)
+    elif worker == "fit-process":
+        # A real failure inside the child: a step size that overflows the weights.
+        cfg = line_config(reward_lr=1e30)
+        expected = "lower the learning rate"
     elif worker == "queries":
         monkeypatch.setattr(prefrl_nb.query_selection, "select_pairs", boom)
     elif worker == "rl":
@@ -156,12 +167,12 @@ def test_an_error_in_any_worker_surfaces_and_stops_the_session(
     while wb.status().error is None and time.monotonic() < deadline:
         time.sleep(0.05)
     status = wb.status()
-    assert status.error is not None and "injected failure" in status.error
+    assert status.error is not None and expected in status.error, status.error
     assert "Traceback" in status.error or worker == "teacher"
     assert status.phase == "error"
     wb.stop(timeout=5)
     assert prefrl_threads() == []
-    with pytest.raises(Exception, match="injected failure"):
+    with pytest.raises(Exception, match=expected):
         wb.wait(labels=1000, timeout=1)
     labels = wb.num_labels()
     wb.db.close()
@@ -301,3 +312,63 @@ def test_the_cli_reports_bad_input_clearly(
     code = main(["run", "CartPole-v1", "--teacher", "oracle", "--out", str(tmp_path / "t"),
                  "--no-progress"])
     assert code == 2 and "perfect" in capsys.readouterr().err
+
+
+def test_a_killed_fit_process_surfaces_and_a_new_start_goes_on(tmp_path: Path) -> None:
+    import multiprocessing
+
+    db_path = tmp_path / "s.sqlite"
+    wb = Workbench(line_config(total_timesteps=200_000), db_path)
+    wb.start()
+    wb.teach(PerfectTeacher())
+    deadline = time.monotonic() + 30
+    children: list[multiprocessing.process.BaseProcess] = []
+    while not children and time.monotonic() < deadline:
+        children = [p for p in multiprocessing.active_children() if p.name == "prefrl-fit"]
+        time.sleep(0.05)
+    assert children, "the reward model is fitted in a child process"
+    labels_before = wb.num_labels()
+    os.kill(children[0].pid or 0, signal.SIGKILL)
+    while wb.status().error is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    error = wb.status().error
+    assert error is not None and "died" in error and "Workbench.open" in error, error
+    wb.stop(timeout=5)
+    assert prefrl_threads() == []
+    wb.close()
+    wb = Workbench.open(db_path, env_factory=make_line_env, total_timesteps=7_000)
+    assert wb.num_labels() >= labels_before
+    wb.start()
+    wb.teach(PerfectTeacher())
+    assert wb.wait(finished=True, timeout=60), wb.status()
+    assert wb._fits, "fits go on in a new child"
+    wb.close()
+
+
+def test_fits_in_a_child_process_match_fits_in_a_thread(tmp_path: Path) -> None:
+    from prefrl_nb.fit_process import FitProcess, fit_from_db
+
+    rng = np.random.default_rng(0)
+    cfg = line_config(total_timesteps=2_000, label_budget=12)
+    with Workbench(cfg, tmp_path / "a.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(labels=12, timeout=60)
+        wb.stop()
+        here, there = wb._new_ensemble(), wb._new_ensemble()
+        norm = (np.concatenate([rng.normal(size=(64, 1)), np.zeros((64, 1))], axis=1)
+                .astype(np.float32), rng.integers(0, 2, size=64))
+        local = fit_from_db(here, wb.db, wb._flag, np.random.default_rng(5), norm)
+        process = FitProcess(str(wb.db_path), wb._ensemble_kwargs(), wb._flag)
+        try:
+            result = process.fit(there.state_dict(), np.random.default_rng(5).bit_generator.state,
+                                 norm, threading.Event())
+        finally:
+            process.close()
+        assert local is not None and result is not None
+        assert result.labels == local[1] == wb.db.num_comparisons(trainable_only=True)
+        there.load_state_dict(result.state)
+        probe = norm[0][:16]
+        np.testing.assert_allclose(there.predict(probe, norm[1][:16]),
+                                   here.predict(probe, norm[1][:16]), rtol=1e-5, atol=1e-6)
+        assert result.report.val_accuracy == pytest.approx(local[0].val_accuracy, nan_ok=True)

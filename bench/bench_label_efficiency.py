@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import time
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 def main() -> None:
     import torch
 
+    from bench.memory import PeakMemory
     from prefrl_nb.cli import run_session
     from prefrl_nb.config import Config
     from prefrl_nb.evaluation import train_on_true_reward
@@ -50,10 +50,12 @@ def main() -> None:
                      query_selection=args.selection)
         tag = f"{args.env_id}-s{seed}-a{args.absorb_steps}-{args.termination}-{args.selection}"
         out = args.out / f"{tag}-{int(time.time())}"
+        memory = PeakMemory()
         m = run_session(cfg, PerfectTeacher(), out, progress=False)
+        peaks = memory.stop()
         row = {"env": args.env_id, "seed": seed, "labels": m["labels"],
                "prefs_final": m["final_eval_return"], "prefs_seconds": round(m["seconds"]),
-               "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}
+               **peaks}
         if not args.no_baseline:
             t0 = time.monotonic()
             _, base = train_on_true_reward(cfg)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import resource
 import tempfile
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ def main() -> None:
     import torch
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    from bench.memory import PeakMemory
     from prefrl_nb import Config, Workbench
     from prefrl_nb.envs import make_env
     from prefrl_nb.rl import build_agent
@@ -37,12 +37,14 @@ def main() -> None:
     p.add_argument("--labels", type=int, default=200)
     p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
     p.add_argument("--no-clips", action="store_true")
+    p.add_argument("--fit-thread", action="store_true", help="fit in a thread, not a process")
     args = p.parse_args()
 
     cfg = Config(env_id=args.env_id, total_timesteps=args.timesteps, label_budget=args.labels,
                  render_clips=not args.no_clips, initial_label_fraction=0.05,
-                 labels_done_at=1.0)
+                 labels_done_at=1.0, fit_in_process=not args.fit_thread)
     db = Path(tempfile.mkdtemp()) / "throughput.sqlite"
+    memory = PeakMemory(every=0.5)
     with Workbench(cfg, db) as wb:
         wb.start()
         wb.teach(PerfectTeacher(), interval=args.interval)
@@ -57,6 +59,7 @@ def main() -> None:
         steps = wb.status().timesteps - n0
         labels = wb.num_labels() - labels0
         fits = len(wb.history().fits)
+    peaks = memory.stop()
     session_fps = steps / seconds
 
     venv = DummyVecEnv([lambda: make_env(cfg)])
@@ -64,11 +67,12 @@ def main() -> None:
     t0 = time.monotonic()
     model.learn(args.timesteps)
     plain_fps = args.timesteps / (time.monotonic() - t0)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"{args.env_id}: session {session_fps:.0f} steps/s ({labels} labels answered, "
           f"{fits} fits, clips {'off' if args.no_clips else 'on'}, queue empty in "
           f"{empty_polls}/{polls} polls); plain PPO {plain_fps:.0f} steps/s; "
-          f"ratio {session_fps / plain_fps:.2f}; peak RSS {rss:.0f} MiB")
+          f"ratio {session_fps / plain_fps:.2f}; peak RSS {peaks['peak_rss_mib']} MiB "
+          f"(+ {peaks['fit_process_peak_rss_mib']} MiB fit process; fit in "
+          f"{'a process' if cfg.fit_in_process else 'a thread'})")
 
 
 if __name__ == "__main__":

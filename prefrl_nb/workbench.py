@@ -6,8 +6,9 @@ It runs the paper's three processes at the same time:
    reward model's normalized prediction; the true reward only goes to plots.
 2. **ask** (thread ``queries``): pairs of recent segments are chosen (most ensemble
    disagreement), stored, rendered to clips and queued for whoever labels.
-3. **fit** (thread ``fit``): the reward ensemble is refitted whenever new labels arrive
-   and the fresh model is handed to the agent between rollouts.
+3. **fit** (thread ``fit``, which drives a child process, see :mod:`prefrl_nb.fit_process`):
+   the reward ensemble is refitted whenever new labels arrive and the fresh model is
+   handed to the agent between rollouts.
 
 A person (through :meth:`Workbench.answer`) and a synthetic teacher (:meth:`teach`) are
 both just labellers: they answer queries through the same call, which returns only once
@@ -206,7 +207,7 @@ class Workbench:
         self._human = [0, 0]  # agreeing, total
         self._error: str | None = None
         self._queries_made = self.db.num_queries()
-        self._ensemble: RewardEnsemble | None = None  # trained by the fit thread
+        self._ensemble: RewardEnsemble | None = None  # owned by the fit thread (fitted in its child)
         self._published: RewardEnsemble | None = None  # read by the RL and query threads
         self._fitted_labels = -1
         self._rl_started = threading.Event()

@@ -1,0 +1,42 @@
+"""Peak memory of this process and of its reward-fitting child."""
+
+from __future__ import annotations
+
+import multiprocessing
+import resource
+import threading
+from pathlib import Path
+
+
+def _peak_mib(pid: int) -> float:
+    """VmHWM (peak resident set) of a live process, MiB; 0 if it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+class PeakMemory:
+    """Watches the ``prefrl-fit`` child while it lives (it is not our waited-for child:
+    forkserver children are the server's, so ``RUSAGE_CHILDREN`` never counts them)."""
+
+    def __init__(self, every: float = 1.0) -> None:
+        self.child_mib = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, args=(every,), daemon=True)
+        self._thread.start()
+
+    def _watch(self, every: float) -> None:
+        while not self._stop.wait(every):
+            for p in multiprocessing.active_children():
+                if p.name == "prefrl-fit" and p.pid is not None:
+                    self.child_mib = max(self.child_mib, _peak_mib(p.pid))
+
+    def stop(self) -> dict[str, int]:
+        self._stop.set()
+        self._thread.join()
+        own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        return {"peak_rss_mib": round(own), "fit_process_peak_rss_mib": round(self.child_mib)}

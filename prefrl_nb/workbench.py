@@ -599,9 +599,11 @@ class Workbench:
                     self._fits.append((labels, report))
                     self._publish(ensemble)
                     self._checkpoint_reward(ensemble, labels)
-                    if self._rl_started.is_set() and process is None:
-                        # A fit thread takes at most half a core: on two cores the agent
-                        # needs the rest. Labels that arrive meanwhile are all in the next fit.
+                    if self._rl_started.is_set() and (process is None or _cores() <= 2):
+                        # Fitting takes at most half a core where the agent and the clip
+                        # renderer need the rest (two cores), or where it shares the agent's
+                        # interpreter (a thread). Labels that arrive meanwhile are all in
+                        # the next fit.
                         stop.wait(report.seconds)
                 elif self._fitted_labels > 0 and time.monotonic() - last_norm > 5.0:
                     # Keep r̂'s scale tied to what the agent does now.
@@ -818,6 +820,14 @@ class Workbench:
         os.replace(tmp, path)
         self.db.add_checkpoint("policy", self._relative(path), int(model.num_timesteps))
         self._save_meta()
+
+
+def _cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def _correlation(pairs: np.ndarray) -> float | None:

@@ -207,7 +207,7 @@ class Workbench:
         self._human = [0, 0]  # agreeing, total
         self._error: str | None = None
         self._queries_made = self.db.num_queries()
-        self._ensemble: RewardEnsemble | None = None  # owned by the fit thread (fitted in its child)
+        self._ensemble: RewardEnsemble | None = None  # owned by the fit thread
         self._published: RewardEnsemble | None = None  # read by the RL and query threads
         self._fitted_labels = -1
         self._rl_started = threading.Event()

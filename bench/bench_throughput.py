@@ -37,12 +37,13 @@ def main() -> None:
     p.add_argument("--labels", type=int, default=200)
     p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
     p.add_argument("--no-clips", action="store_true")
-    p.add_argument("--fit-thread", action="store_true", help="fit in a thread, not a process")
+    p.add_argument("--threads", action="store_true",
+                   help="fit and render in threads, not child processes")
     args = p.parse_args()
 
     cfg = Config(env_id=args.env_id, total_timesteps=args.timesteps, label_budget=args.labels,
                  render_clips=not args.no_clips, initial_label_fraction=0.05,
-                 labels_done_at=1.0, fit_in_process=not args.fit_thread)
+                 labels_done_at=1.0, child_processes=not args.threads)
     db = Path(tempfile.mkdtemp()) / "throughput.sqlite"
     memory = PeakMemory(every=0.5)
     with Workbench(cfg, db) as wb:
@@ -71,8 +72,8 @@ def main() -> None:
           f"{fits} fits, clips {'off' if args.no_clips else 'on'}, queue empty in "
           f"{empty_polls}/{polls} polls); plain PPO {plain_fps:.0f} steps/s; "
           f"ratio {session_fps / plain_fps:.2f}; peak RSS {peaks['peak_rss_mib']} MiB "
-          f"(+ {peaks['fit_process_peak_rss_mib']} MiB fit process; fit in "
-          f"{'a process' if cfg.fit_in_process else 'a thread'})")
+          f"(+ {peaks['fit_process_peak_rss_mib']} MiB fit process; fit and clips in "
+          f"{'child processes' if cfg.child_processes else 'threads'})")
 
 
 if __name__ == "__main__":

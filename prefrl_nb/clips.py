@@ -440,7 +440,11 @@ def encode_mp4(frames: np.ndarray, fps: int) -> bytes:
             codec="libx264",
             pix_fmt_out="yuv420p",
             macro_block_size=1,  # we padded to even sizes; don't let it rescale
-            output_params=["-movflags", "+faststart", "-preset", "veryfast"],
+            output_params=[
+                "-movflags", "+faststart", "-preset", "veryfast",
+                # Clip-sized frames gain nothing from more threads; the cores are RL's.
+                "-threads", "1",
+            ],
         )
         writer.send(None)
         for frame in frames:

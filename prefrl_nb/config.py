@@ -64,10 +64,10 @@ class Config:
     """Reward-model learning rate."""
     reward_dropout: float = 0.0
     """Dropout inside each reward-model member."""
-    fit_in_process: bool = True
-    """Fit the reward model in a child process, beside the agent rather than sharing its
-    interpreter (a fit thread costs the agent about a third of its steps on two cores);
-    False: in a thread of this process."""
+    child_processes: bool = True
+    """Fit the reward model and render clips in child processes, beside the agent rather
+    than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this
+    process (slower RL, but no processes to start)."""
     query_selection: QuerySelection = "disagreement"
     """``disagreement``: ask about pairs whose P̂ varies most across members; or ``random``."""
     oversampling: int = 10

@@ -583,7 +583,7 @@ class Workbench:
             while not stop.is_set():
                 n = self.db.num_comparisons(trainable_only=True)
                 if n >= 2 and n != self._fitted_labels:
-                    if self.config.fit_in_process:
+                    if self.config.child_processes:
                         if process is None:
                             process = FitProcess(
                                 str(self.db_path), self._ensemble_kwargs(), self._flag
@@ -675,7 +675,9 @@ class Workbench:
                     qid = self._requeue_ids.popleft()
                     query = self.db.get_query(qid)
                     left, right = self.db.get_segments([query.left_id, query.right_id])
-                    renderer = self._prepare(renderer, qid, left, right, query.disagreement)
+                    renderer = self._prepare(
+                        renderer, qid, left, right, query.disagreement, stop
+                    )
                 buffer = getattr(self, "_buffer", None)
                 want = min(cfg.prefetch - self._ready.qsize() - len(self._returned),
                            self._allowed_queries() - self._queries_made)
@@ -700,7 +702,9 @@ class Workbench:
                         max(left.timestep, right.timestep),
                     )
                     self._queries_made += 1
-                    renderer = self._prepare(renderer, query.id, left, right, choice.disagreement)
+                    renderer = self._prepare(
+                        renderer, query.id, left, right, choice.disagreement, stop
+                    )
         finally:
             if renderer is not None:
                 renderer.close()
@@ -717,20 +721,30 @@ class Workbench:
 
     def _prepare(
         self, renderer: Any, query_id: int, left: Segment, right: Segment,
-        disagreement: float | None,
+        disagreement: float | None, stop: threading.Event,
     ) -> Any:
-        """Render a pair (in this thread, which owns the renderer) and queue it."""
+        """Render a pair (in a child process, or in this thread, which then owns the
+        renderer) and queue it. Returns the renderer, made on the first call."""
         left_clip = right_clip = None
         if self.render_clips and self.clips_unavailable is None:
+            from prefrl_nb.clip_process import ClipProcess
             from prefrl_nb.clips import ClipRenderer, ClipsUnavailable, render_pair
 
+            fps = round(self.clip_fps)
             try:
                 if renderer is None:
                     w, h = self.config.clip_size
-                    renderer = ClipRenderer(
+                    kind = ClipProcess if self.config.child_processes else ClipRenderer
+                    renderer = kind(
                         self.config.env_id, width=w, height=h, env_kwargs=self.config.env_kwargs
                     )
-                left_clip, right_clip = render_pair(renderer, left, right, round(self.clip_fps))
+                if isinstance(renderer, ClipProcess):
+                    clips = renderer.render_pair(left, right, fps, stop)
+                    if clips is None:
+                        return renderer  # stopping: the query is asked again on restart
+                    left_clip, right_clip = clips
+                else:
+                    left_clip, right_clip = render_pair(renderer, left, right, fps)
             except ClipsUnavailable as err:
                 self.clips_unavailable = str(err)
         truth = None

@@ -355,3 +355,32 @@ def test_no_opengl_is_unavailable_with_a_hint(monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
     with pytest.raises(ClipsUnavailable, match="could not render a frame.*MUJOCO_GL=egl"):
         ClipRenderer("InvertedPendulum-v5", width=32, height=32)
+
+
+def test_a_clip_process_renders_what_a_clip_thread_renders(
+    hopper_segs: tuple[Segment, Segment],
+) -> None:
+    from prefrl_nb.clip_process import ClipProcess
+
+    left, right = hopper_segs
+
+    def work() -> tuple[bytes, bytes]:
+        with ClipRenderer("Hopper-v5", width=64, height=48) as r:
+            return render_pair(r, left, right, fps=30)
+
+    here = [decode_mp4(c) for c in in_thread(work)]
+    process = ClipProcess("Hopper-v5", width=64, height=48)
+    try:
+        clips = process.render_pair(left, right, fps=30)
+        assert clips is not None
+        there = [decode_mp4(c) for c in clips]
+        for a, b in zip(here, there, strict=True):
+            assert a.shape == b.shape == (8, 48, 64, 3)
+            assert np.abs(a.astype(int) - b).mean() < 1.0
+        # What cannot be shown is said in the parent, in the same words, and the child lives on.
+        bare = with_fields(left, qpos=None, qvel=None)
+        with pytest.raises(ClipsUnavailable, match="no recorded MuJoCo state"):
+            process.render_pair(bare, right, fps=30)
+        assert process.render_pair(left, right, fps=30) is not None
+    finally:
+        process.close()

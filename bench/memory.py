@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import resource
 import threading
 from pathlib import Path
+
+from prefrl_nb.child import running
 
 
 def _peak_mib(pid: int) -> float:
@@ -20,8 +21,8 @@ def _peak_mib(pid: int) -> float:
 
 
 class PeakMemory:
-    """Watches the ``prefrl-fit`` child while it lives (it is not our waited-for child:
-    forkserver children are the server's, so ``RUSAGE_CHILDREN`` never counts them)."""
+    """Watches the ``prefrl-fit`` child while it lives (``RUSAGE_CHILDREN`` only counts
+    children after they were waited for)."""
 
     def __init__(self, every: float = 1.0) -> None:
         self.child_mib = 0.0
@@ -31,9 +32,9 @@ class PeakMemory:
 
     def _watch(self, every: float) -> None:
         while not self._stop.wait(every):
-            for p in multiprocessing.active_children():
-                if p.name == "prefrl-fit" and p.pid is not None:
-                    self.child_mib = max(self.child_mib, _peak_mib(p.pid))
+            for name, pid in running():
+                if name == "prefrl-fit":
+                    self.child_mib = max(self.child_mib, _peak_mib(pid))
 
     def stop(self) -> dict[str, int]:
         self._stop.set()

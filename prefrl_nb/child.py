@@ -6,23 +6,35 @@ driving torch or OpenGL, and in a thread it would share the interpreter lock wit
 agent's loop. Measured on two cores, Hopper PPO kept 73 % of its steps with a clip thread
 rendering a pair per second and 87 % with the same work in a child process.
 
-Children are forked from a ``forkserver`` that has imported torch once: starting one takes
-milliseconds, and no process that runs threads is ever forked. A child exits when its
-parent goes away (the pipe closes) and ignores Ctrl-C, which is meant for the notebook.
+A child is a fresh interpreter, ``python -m prefrl_nb.child``, with two pipes to its
+parent. Unlike ``multiprocessing``'s spawn and forkserver, it never imports the parent's
+main script, so a plain script that starts a workbench without an
+``if __name__ == "__main__":`` guard works; and nothing is forked from a process that runs
+threads. It sees the parent's ``sys.path``. A child exits when its parent goes away (its
+pipe closes) and runs in its own session, so the notebook's Ctrl-C (interrupt) is the
+notebook's alone.
 """
 
 from __future__ import annotations
 
-import multiprocessing
+import os
 import signal
+import subprocess
+import sys
 import threading
 import traceback
+import weakref
 from collections.abc import Callable
+from multiprocessing.connection import Connection
 from typing import Any
 
 _POLL_S = 0.05
-PRELOAD = ["prefrl_nb.fit_process"]
-"""Modules the forkserver imports once, so children start with them loaded."""
+_LIVE: weakref.WeakSet[Child] = weakref.WeakSet()
+
+
+def running() -> list[tuple[str, int]]:
+    """(name, pid) of every child process of this one that is still running."""
+    return [(c.name, c.pid) for c in list(_LIVE) if c.alive()]
 
 
 class ChildError(RuntimeError):
@@ -33,9 +45,11 @@ class Child:
     """A child process that answers requests with ``handler(request)``.
 
     Args:
-        name: Process name, ``prefrl-<what>``.
+        name: Names the child in :func:`running`, ``prefrl-<what>``.
         what: Says what the child does, for error messages ("reward fitting").
-        setup: Called in the child with ``args``; returns the handler of requests.
+        setup: A picklable callable (a module-level class or function), called in the
+            child with ``args``; returns the handler of requests. A handler with a
+            ``close()`` method has it called when the child ends.
         args: Picklable arguments of ``setup``.
     """
 
@@ -43,19 +57,39 @@ class Child:
         self, name: str, what: str, setup: Callable[..., Callable[[Any], Any]],
         args: tuple[Any, ...],
     ) -> None:
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(PRELOAD)
-        self.what = what
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, setup, args), name=name,
-                                 daemon=True)
-        self._proc.start()
-        child.close()
+        self.name, self.what = name, what
+        to_child_r, to_child_w = os.pipe()
+        from_child_r, from_child_w = os.pipe()
+        paths = [p or os.getcwd() for p in sys.path]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths),
+               "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "prefrl_nb.child", str(to_child_r), str(from_child_w)],
+                pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL, env=env,
+                start_new_session=True,
+            )
+        except BaseException:
+            for fd in (to_child_r, to_child_w, from_child_r, from_child_w):
+                os.close(fd)
+            raise
+        os.close(to_child_r)
+        os.close(from_child_w)
+        self._out = Connection(to_child_w, readable=False)
+        self._in = Connection(from_child_r, writable=False)
         self._busy = False
+        _LIVE.add(self)
+        try:
+            self._out.send((setup, args))
+        except (BrokenPipeError, OSError) as err:
+            raise self._died() from err
 
     @property
-    def pid(self) -> int | None:
+    def pid(self) -> int:
         return self._proc.pid
+
+    def alive(self) -> bool:
+        return self._proc.poll() is None
 
     def call(self, request: Any, stop: threading.Event | None = None) -> tuple[bool, Any]:
         """Send ``request`` and wait for the handler's result.
@@ -69,17 +103,17 @@ class Child:
                 the child died.
         """
         try:
-            self._conn.send(request)
+            self._out.send(request)
         except (BrokenPipeError, OSError) as err:
             raise self._died() from err
         self._busy = True
-        while not self._conn.poll(_POLL_S):
+        while not self._in.poll(_POLL_S):
             if stop is not None and stop.is_set():
                 return False, None
-            if not self._proc.is_alive():
+            if not self.alive():
                 raise self._died()
         try:
-            kind, payload = self._conn.recv()
+            kind, payload = self._in.recv()
         except (EOFError, OSError) as err:
             raise self._died() from err
         self._busy = False
@@ -89,58 +123,82 @@ class Child:
 
     def _died(self) -> ChildError:
         self._busy = False
-        self._proc.join(1.0)
+        try:
+            code = self._proc.wait(1.0)
+        except subprocess.TimeoutExpired:
+            code = None
         return ChildError(
-            f"the {self.what} process (pid {self._proc.pid}) died with exit code "
-            f"{self._proc.exitcode}; the session's labels are safe in its database: "
-            "reopen it with Workbench.open to go on"
+            f"the {self.what} process (pid {self._proc.pid}) died with exit code {code}; "
+            "the session's labels are safe in its database: reopen it with "
+            "Workbench.open to go on"
         )
 
     def close(self, timeout: float = 2.0) -> None:
         """End the child: at once if it is idle, by signal if it is busy."""
-        if self._proc.is_alive() and not self._busy:
+        if self.alive() and not self._busy:
             try:
-                self._conn.send(None)
+                self._out.send(None)
             except (BrokenPipeError, OSError):
                 pass
-            self._proc.join(timeout)
-        if self._proc.is_alive():
-            self._proc.terminate()  # mid-request: nothing of it is kept
-            self._proc.join(timeout)
-        if self._proc.is_alive():
-            self._proc.kill()
-            self._proc.join(timeout)
-        self._conn.close()
+        for end in (None, self._proc.terminate, self._proc.kill):
+            if end is not None and self.alive():
+                end()  # busy or stuck: nothing of its request is kept
+            try:
+                self._proc.wait(timeout)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        self._out.close()
+        self._in.close()
+        _LIVE.discard(self)
 
 
-def _serve(conn: Any, setup: Callable[..., Callable[[Any], Any]], args: tuple[Any, ...]) -> None:
+class _Unreadable:
+    def __init__(self, text: str) -> None:
+        self.text = text
+
+
+def _serve(conn_in: Connection, conn_out: Connection) -> None:
     """The child's loop: one request at a time until told to stop or the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    handler: Callable[[Any], Any] | None = None
+    failure = ""
     try:
-        import torch
-
-        torch.set_num_threads(1)
+        setup, args = conn_in.recv()
         handler = setup(*args)
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(1)
+    except (EOFError, OSError):
+        return
     except Exception:  # noqa: BLE001 - reported with the first request
-        handler, failure = None, traceback.format_exc()
+        failure = traceback.format_exc()
     while True:
         try:
-            request = conn.recv()
+            request = conn_in.recv()
         except (EOFError, OSError):
             break  # the parent is gone
+        except Exception:  # noqa: BLE001 - a request this child cannot unpickle
+            request = _Unreadable(traceback.format_exc())
         if request is None:
             break
         try:
-            if handler is None:
-                reply: tuple[str, Any] = ("error", failure)
+            if isinstance(request, _Unreadable):
+                reply: tuple[str, Any] = ("error", request.text)
+            elif handler is None:
+                reply = ("error", failure)
             else:
                 reply = ("ok", handler(request))
         except Exception:  # noqa: BLE001 - sent to the parent, which shows it
             reply = ("error", traceback.format_exc())
         try:
-            conn.send(reply)
+            conn_out.send(reply)
         except (BrokenPipeError, OSError):
             break
     close = getattr(handler, "close", None)
     if callable(close):
         close()
+
+
+if __name__ == "__main__":
+    _serve(Connection(int(sys.argv[1]), writable=False),
+           Connection(int(sys.argv[2]), readable=False))

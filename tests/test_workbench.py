@@ -40,11 +40,10 @@ def line_config(**kw: object) -> Config:
 
 def prefrl_threads() -> list[str]:
     """Threads, and child processes, of prefrl-nb still running."""
-    import multiprocessing
+    from prefrl_nb.child import running
 
     threads = [t.name for t in threading.enumerate() if t.name.startswith("prefrl-")]
-    return threads + [p.name for p in multiprocessing.active_children()
-                      if p.name.startswith("prefrl-")]
+    return threads + [name for name, _ in running()]
 
 
 def final_positions(model: PPO, episodes: int = 3) -> float:
@@ -315,20 +314,20 @@ def test_the_cli_reports_bad_input_clearly(
 
 
 def test_a_killed_fit_process_surfaces_and_a_new_start_goes_on(tmp_path: Path) -> None:
-    import multiprocessing
+    from prefrl_nb.child import running
 
     db_path = tmp_path / "s.sqlite"
     wb = Workbench(line_config(total_timesteps=200_000), db_path)
     wb.start()
     wb.teach(PerfectTeacher())
     deadline = time.monotonic() + 30
-    children: list[multiprocessing.process.BaseProcess] = []
+    children: list[int] = []
     while not children and time.monotonic() < deadline:
-        children = [p for p in multiprocessing.active_children() if p.name == "prefrl-fit"]
+        children = [pid for name, pid in running() if name == "prefrl-fit"]
         time.sleep(0.05)
     assert children, "the reward model is fitted in a child process"
     labels_before = wb.num_labels()
-    os.kill(children[0].pid or 0, signal.SIGKILL)
+    os.kill(children[0], signal.SIGKILL)
     while wb.status().error is None and time.monotonic() < deadline:
         time.sleep(0.05)
     error = wb.status().error
@@ -372,3 +371,32 @@ def test_fits_in_a_child_process_match_fits_in_a_thread(tmp_path: Path) -> None:
         np.testing.assert_allclose(there.predict(probe, norm[1][:16]),
                                    here.predict(probe, norm[1][:16]), rtol=1e-5, atol=1e-6)
         assert result.report.val_accuracy == pytest.approx(local[0].val_accuracy, nan_ok=True)
+
+
+UNGUARDED_SCRIPT = textwrap.dedent("""
+    import sys
+    from prefrl_nb import Config, Workbench
+    from prefrl_nb.teachers import PerfectTeacher
+    cfg = Config(env_id="CartPole-v1", total_timesteps=3_000, label_budget=12,
+                 render_clips=True, algorithm_kwargs={"n_steps": 256, "batch_size": 64})
+    with Workbench(cfg, sys.argv[1]) as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.history().fits, "the fit process fitted"
+        assert wb.clips_unavailable is None
+        print("fits", len(wb.history().fits))
+""")
+
+
+def test_a_script_without_a_main_guard_can_run_a_session(tmp_path: Path) -> None:
+    # Child processes never import the parent's main script (multiprocessing's spawn
+    # would run this one again in every child).
+    script = tmp_path / "session.py"
+    script.write_text(UNGUARDED_SCRIPT)
+    result = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "s.sqlite")], capture_output=True,
+        text=True, timeout=180, cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.startswith("fits "), result.stdout

@@ -247,7 +247,7 @@ def test_cartpole_learns_from_a_perfect_teacher(tmp_path: Path) -> None:
         assert wb.num_labels() == 60
         final = evaluate_saved_policy(wb, episodes=5)
     # A random policy scores ~20; RL on the true reward reaches 500 by ~25k steps. Thread
-    # timing makes runs differ despite the seed: eight runs gave 223–500 (median 440).
+    # timing makes runs differ despite the seed: eight runs gave 236–500 (median 411).
     assert final is not None and final >= 150, final
 
 

@@ -186,6 +186,9 @@ class ImportResult:
     """Exported comparison id → id in this database."""
     query_ids: dict[int, int]
     """Exported query id → id of the query recreated in this database."""
+    already_here: dict[int, int] = dataclasses.field(default_factory=dict)
+    """Exported comparison id → id of the same comparison found here, not imported again
+    (same labeller, answer and time, on segments of the same content)."""
 
 
 # ---------------------------------------------------------------------------------------
@@ -1148,8 +1151,10 @@ class PreferenceDB:
         """Add the contents of an :meth:`export` directory to this database.
 
         Segments, comparisons and the queries comparisons answered get new ids; everything
-        else is kept as exported. All or nothing: one transaction. Importing the same export
-        twice stores it twice.
+        else is kept as exported. All or nothing: one transaction. A comparison already in
+        this database (same labeller, answer and time, on segments of the same content) is
+        not added again, so importing an export twice, or merging overlapping ones, keeps
+        one copy of each label.
 
         Raises:
             ExportFormatError: the directory is not a complete, consistent export.
@@ -1212,13 +1217,38 @@ class PreferenceDB:
                 f"{src}: comparisons refer to segments {unknown[:10]} missing from segments.npz"
             )
 
-        blobs = [(sid, seg, encode_segment(seg)) for sid, seg in segs.items()]
+        blobs = {sid: encode_segment(seg) for sid, seg in segs.items()}
         now = time.time()
         seg_map: dict[int, int] = {}
         comp_map: dict[int, int] = {}
         query_map: dict[int, int] = {}
+        here: dict[int, int] = {}
         with self._write() as con:
-            for sid, seg, blob in blobs:
+            # One pass over what is here; segment contents only for the few that match.
+            existing: dict[tuple[str, str, float], list[tuple[int, int, int]]] = {}
+            for cid_, left_, right_, label_, labeller_, created_ in con.execute(
+                "SELECT id, left_id, right_id, label, labeller, created_at FROM comparisons"
+            ):
+                existing.setdefault((labeller_, label_, created_), []).append(
+                    (cid_, left_, right_))
+            fresh = []
+            for comp, query in comps:
+                match = next((
+                    cid_ for cid_, left_, right_ in existing.get(
+                        (comp.labeller, comp.label, comp.created_at), [])
+                    if self._blob(con, left_) == blobs[comp.left_id]
+                    and self._blob(con, right_) == blobs[comp.right_id]
+                ), None)
+                if match is None:
+                    fresh.append((comp, query))
+                elif comp.id is not None:
+                    here[comp.id] = int(match)
+            comps = fresh
+            needed = {c.left_id for c, _ in comps} | {c.right_id for c, _ in comps}
+            for sid, seg in segs.items():
+                if sid not in needed:
+                    continue
+                blob = blobs[sid]
                 seg_map[sid] = cast(int, con.execute(
                     "INSERT INTO segments (env_id, timestep, episode, start, length, "
                     "created_at, checksum, data) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
@@ -1240,7 +1270,13 @@ class PreferenceDB:
                 ))
                 if comp.id is not None:
                     comp_map[comp.id] = cast(int, new.id)
-        return ImportResult(segment_ids=seg_map, comparison_ids=comp_map, query_ids=query_map)
+        return ImportResult(segment_ids=seg_map, comparison_ids=comp_map, query_ids=query_map,
+                            already_here=here)
+
+    @staticmethod
+    def _blob(con: sqlite3.Connection, segment_id: int) -> bytes | None:
+        row = con.execute("SELECT data FROM segments WHERE id = ?", (segment_id,)).fetchone()
+        return None if row is None else bytes(row[0])
 
     @classmethod
     def import_export(

@@ -643,3 +643,24 @@ def test_file_is_in_wal_mode_with_full_sync(tmp_path: Path) -> None:
         con = sqlite3.connect(path)
         assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         con.close()
+
+
+def test_importing_an_export_twice_keeps_one_copy_of_each_label(tmp_path: Path) -> None:
+    with PreferenceDB(tmp_path / "src.db") as src:
+        a, b, c = src.add_segments([tiny_segment(0.0), tiny_segment(1.0), tiny_segment(2.0)])
+        first = src.add_comparison(a, b, "left", "human:ana")
+        src.add_comparison(b, c, "equal", "teacher:perfect")
+        out = src.export(tmp_path / "export")
+        src.add_comparison(a, c, "right", "human:ana")
+        later = src.export(tmp_path / "export-later")  # overlaps the first export
+    with PreferenceDB(tmp_path / "dst.db") as dst:
+        once = dst.import_from(out)
+        assert len(once.comparison_ids) == 2 and once.already_here == {}
+        twice = dst.import_from(out)
+        assert twice.comparison_ids == {} and twice.segment_ids == {}
+        assert twice.already_here == once.comparison_ids
+        merged = dst.import_from(later)
+        assert len(merged.comparison_ids) == 1 and len(merged.already_here) == 2
+        assert merged.already_here[cid(first)] == once.comparison_ids[cid(first)]
+        assert dst.num_comparisons() == 3
+        assert [x.label for x in dst.comparisons()] == ["left", "equal", "right"]

@@ -72,7 +72,8 @@ def main() -> None:
           f"{fits} fits, clips {'off' if args.no_clips else 'on'}, queue empty in "
           f"{empty_polls}/{polls} polls); plain PPO {plain_fps:.0f} steps/s; "
           f"ratio {session_fps / plain_fps:.2f}; peak RSS {peaks['peak_rss_mib']} MiB "
-          f"(+ {peaks['fit_process_peak_rss_mib']} MiB fit process; fit and clips in "
+          f"(+ {peaks['fit_process_peak_rss_mib']} MiB fit process, "
+          f"{peaks['clip_process_peak_rss_mib']} MiB clip process; fit and clips in "
           f"{'child processes' if cfg.child_processes else 'threads'})")
 
 

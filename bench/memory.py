@@ -21,11 +21,11 @@ def _peak_mib(pid: int) -> float:
 
 
 class PeakMemory:
-    """Watches the ``prefrl-fit`` child while it lives (``RUSAGE_CHILDREN`` only counts
-    children after they were waited for)."""
+    """Watches the ``prefrl-fit`` and ``prefrl-clips`` children while they live
+    (``RUSAGE_CHILDREN`` only counts children after they were waited for)."""
 
     def __init__(self, every: float = 1.0) -> None:
-        self.child_mib = 0.0
+        self.child_mib = {"prefrl-fit": 0.0, "prefrl-clips": 0.0}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, args=(every,), daemon=True)
         self._thread.start()
@@ -33,11 +33,13 @@ class PeakMemory:
     def _watch(self, every: float) -> None:
         while not self._stop.wait(every):
             for name, pid in running():
-                if name == "prefrl-fit":
-                    self.child_mib = max(self.child_mib, _peak_mib(pid))
+                if name in self.child_mib:
+                    self.child_mib[name] = max(self.child_mib[name], _peak_mib(pid))
 
     def stop(self) -> dict[str, int]:
         self._stop.set()
         self._thread.join()
         own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        return {"peak_rss_mib": round(own), "fit_process_peak_rss_mib": round(self.child_mib)}
+        return {"peak_rss_mib": round(own),
+                "fit_process_peak_rss_mib": round(self.child_mib["prefrl-fit"]),
+                "clip_process_peak_rss_mib": round(self.child_mib["prefrl-clips"])}

@@ -10,7 +10,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
-QUICK = ["bench.bench_database", "bench.bench_reward_model", "bench.bench_clips"]
+QUICK = ["bench.bench_database", "bench.bench_reward_model", "bench.bench_clips",
+         "bench.bench_render_contention"]
 
 
 def main() -> int:

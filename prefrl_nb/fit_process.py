@@ -94,10 +94,6 @@ class FitProcess:
         self._child = Child("prefrl-fit", "reward fitting", _Fitter,
                             (db_path, ensemble_kwargs, flag))
 
-    @property
-    def pid(self) -> int | None:
-        return self._child.pid
-
     def fit(
         self, state: dict[str, Any], rng_state: Mapping[str, Any],
         normalization: tuple[np.ndarray, np.ndarray] | None, stop: threading.Event,

@@ -78,6 +78,7 @@ class Child:
         self._out = Connection(to_child_w, readable=False)
         self._in = Connection(from_child_r, writable=False)
         self._busy = False
+        self._answered = False  # a first reply shows that the child is set up
         _LIVE.add(self)
         try:
             self._out.send((setup, args))
@@ -117,6 +118,7 @@ class Child:
         except (EOFError, OSError) as err:
             raise self._died() from err
         self._busy = False
+        self._answered = True
         if kind == "error":
             raise ChildError(f"{self.what} failed (in its own process):\n{payload}")
         return True, payload
@@ -134,15 +136,19 @@ class Child:
         )
 
     def close(self, timeout: float = 2.0) -> None:
-        """End the child: at once if it is idle, by signal if it is busy."""
-        if self.alive() and not self._busy:
+        """End the child: asked to if it is idle, by signal if it is busy or still
+        starting (nothing it holds needs saving)."""
+        asked = False
+        if self.alive() and not self._busy and self._answered:
             try:
                 self._out.send(None)
+                asked = True
             except (BrokenPipeError, OSError):
                 pass
-        for end in (None, self._proc.terminate, self._proc.kill):
+        ends = (None, self._proc.terminate, self._proc.kill)
+        for end in ends if asked else ends[1:]:
             if end is not None and self.alive():
-                end()  # busy or stuck: nothing of its request is kept
+                end()  # busy, starting or stuck: nothing of its request is kept
             try:
                 self._proc.wait(timeout)
                 break

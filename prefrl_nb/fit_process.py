@@ -28,7 +28,8 @@ from prefrl_nb.reward_model import FitReport, RewardEnsemble
 
 
 def fit_epochs(n_labels: int, batch_size: int = 64) -> int:
-    """Epochs per refit: at least ~200 gradient steps on small data, 10 on large."""
+    """Epochs per refit: about 200 gradient steps on small data (at most 100 epochs, so
+    below one batch of labels 100 steps), 10 epochs on large."""
     return min(100, max(10, math.ceil(200 * batch_size / max(n_labels, 1))))
 
 

@@ -577,17 +577,18 @@ class Workbench:
         if self._ensemble is None:
             self._ensemble = self._new_ensemble()
         ensemble = self._ensemble
-        process: FitProcess | None = None
+        # Started now, so that it has imported torch by the time the first labels come.
+        process = (
+            FitProcess(str(self.db_path), self._ensemble_kwargs(), self._flag)
+            if self.config.child_processes else None
+        )
         last_norm = 0.0
         try:
             while not stop.is_set():
                 n = self.db.num_comparisons(trainable_only=True)
                 if n >= 2 and n != self._fitted_labels:
-                    if self.config.child_processes:
-                        if process is None:
-                            process = FitProcess(
-                                str(self.db_path), self._ensemble_kwargs(), self._flag
-                            )
+                    beside_rl = self._rl_started.is_set()
+                    if process is not None:
                         fitted = self._fit_in(process, ensemble, stop)
                     else:
                         fitted = self._fit_here(ensemble)
@@ -595,15 +596,17 @@ class Workbench:
                         stop.wait(0.2)
                         continue
                     report, labels = fitted
+                    # Published first: RL, waiting for the initial fit, starts on this model.
+                    self._publish(ensemble)
                     self._fitted_labels = labels
                     self._fits.append((labels, report))
-                    self._publish(ensemble)
                     self._checkpoint_reward(ensemble, labels)
-                    if self._rl_started.is_set() and (process is None or _cores() <= 2):
-                        # Fitting takes at most half a core where the agent and the clip
-                        # renderer need the rest (two cores), or where it shares the agent's
-                        # interpreter (a thread). Labels that arrive meanwhile are all in
-                        # the next fit.
+                    if beside_rl and (process is None or _cores() <= 2):
+                        # Fitting beside the agent takes at most half a core where the agent
+                        # and the clip renderer need the rest (two cores), or where it shares
+                        # the agent's interpreter (a thread). Labels that arrive meanwhile
+                        # are all in the next fit. A fit that ran while RL waited for it
+                        # (the initial labels) is followed at once by the next.
                         stop.wait(report.seconds)
                 elif self._fitted_labels > 0 and time.monotonic() - last_norm > 5.0:
                     # Keep r̂'s scale tied to what the agent does now.

@@ -89,7 +89,9 @@ def test_the_policy_trains_on_learned_reward_not_the_env_reward() -> None:
 def test_a_reward_fn_teacher_teaches_what_the_env_reward_does_not_ask_for(tmp_path: Path) -> None:
     # The env rewards going right; the teacher prefers segments that end further left.
     teacher = PerfectTeacher(reward_fn=lambda obs, act, nxt, info: -info["position"])
-    cfg = line_config(total_timesteps=8_000, label_budget=40)
+    # 12k steps: at 8k, PPO sometimes settled at x ≈ -2 on the first models (4 of 8 runs on
+    # a loaded machine); at 12k it reached the far left in 8 of 8.
+    cfg = line_config(total_timesteps=12_000, label_budget=40)
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         wb.teach(teacher)

@@ -90,6 +90,12 @@ class Config:
     """Seconds between checkpoints (and one on stop)."""
     seed: int = 0
     """Seed of the env, the agent, the reward model and query selection."""
+    lockstep: bool | None = None
+    """Reproducible schedule: the three processes take turns at fixed points (queries are
+    made and answered, the fit for that label count is published, then RL runs to the
+    next point), so a session with a synthetic teacher depends only on its seed. False:
+    they run at the same time, as a person needs (the agent trains while you label).
+    None: lockstep when ``PREFRL_AUTO_TEACHER`` is set (unattended notebooks), else not."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 

@@ -72,7 +72,7 @@ def run_session(
     """
     from tqdm import tqdm
 
-    from prefrl_nb.evaluation import evaluate_saved_policy, train_on_true_reward
+    from prefrl_nb.evaluation import train_on_true_reward
     from prefrl_nb.workbench import Workbench
 
     out.mkdir(parents=True, exist_ok=True)
@@ -99,7 +99,7 @@ def run_session(
         seconds = time.monotonic() - t0
         history = wb.history()
         status = wb.status()
-        final = evaluate_saved_policy(wb, episodes=eval_episodes)
+        final = wb.evaluate(episodes=eval_episodes)
     metrics: dict[str, Any] = {
         "env_id": config.env_id, "algorithm": config.algorithm, "seed": config.seed,
         "timesteps": status.timesteps, "labels": status.labels, "label_budget": config.label_budget,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -14,6 +15,10 @@ Termination = Literal["absorb", "env"]
 QuerySelection = Literal["disagreement", "random"]
 
 ALGORITHMS: tuple[str, ...] = ("ppo", "a2c", "trpo")
+
+AUTO_TEACHER_ENV = "PREFRL_AUTO_TEACHER"
+"""Environment variable naming a synthetic teacher that answers every labelling panel
+(unattended notebooks); sessions run in lockstep while it is set (``Config.lockstep``)."""
 
 
 @dataclass
@@ -96,6 +101,9 @@ class Config:
     next point), so a session with a synthetic teacher depends only on its seed. False:
     they run at the same time, as a person needs (the agent trains while you label).
     None: lockstep when ``PREFRL_AUTO_TEACHER`` is set (unattended notebooks), else not."""
+    lockstep_rounds: int = 20
+    """Lockstep only: rounds in which the labels after the initial batch are asked; each
+    round's labels are answered and fitted before RL goes on."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 
@@ -129,10 +137,21 @@ class Config:
             raise ValueError(f"absorb_steps must be at least 1, got {self.absorb_steps}")
         if self.n_members < 1:
             raise ValueError(f"n_members must be at least 1, got {self.n_members}")
+        if self.lockstep_rounds < 1:
+            raise ValueError(f"lockstep_rounds must be at least 1, got {self.lockstep_rounds}")
+        if self.lockstep not in (None, True, False):
+            raise ValueError(f"lockstep must be True, False or None, got {self.lockstep!r}")
         if self.prefetch < 1:
             raise ValueError(f"prefetch must be at least 1, got {self.prefetch}")
         self.clip_size = (int(self.clip_size[0]), int(self.clip_size[1]))
         self.reward_hidden_sizes = tuple(int(h) for h in self.reward_hidden_sizes)
+
+    @property
+    def uses_lockstep(self) -> bool:
+        """Whether this session runs in lockstep (``lockstep=None`` resolved)."""
+        if self.lockstep is None:
+            return bool(os.environ.get(AUTO_TEACHER_ENV, "").strip())
+        return self.lockstep
 
     @property
     def initial_labels(self) -> int:

@@ -96,6 +96,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         return rewards
 
     def reset(self) -> Any:
+        # The episodes in progress end here: no segment may run across a reset.
+        self.buffer.cut()
         obs = self.venv.reset()
         self._obs = np.asarray(obs)
         return obs

@@ -94,6 +94,13 @@ class RolloutBuffer:
                     # An endless episode: keep its recent part only.
                     self._finish(i)
 
+    def cut(self) -> None:
+        """End every episode in progress (the envs are being reset): its steps are kept
+        as a finished piece, and the next step starts a new episode."""
+        with self._lock:
+            for i in range(len(self._current)):
+                self._finish(i)
+
     def _finish(self, i: int) -> None:
         steps = self._current[i]
         self._current[i] = []

@@ -1,4 +1,4 @@
-"""Background threads with one owner: started together, stopped together, errors kept."""
+"""Background threads with one owner: started together, stopped together, errors reported."""
 
 from __future__ import annotations
 
@@ -8,19 +8,18 @@ from collections.abc import Callable
 
 
 class Workers:
-    """Runs named worker functions in daemon threads and keeps the first error.
+    """Runs named worker functions in daemon threads.
 
     Each function gets the shared stop event and should return soon after it is set.
-    An exception in any worker is caught with its traceback, passed to ``on_error`` and
-    stops every worker; nothing is swallowed.
+    An exception in any worker is caught with its traceback, passed to ``on_error`` (which
+    keeps the first one, see :meth:`prefrl_nb.session.state.SessionState.fail`) and stops
+    every worker; nothing is swallowed.
     """
 
-    def __init__(self, on_error: Callable[[str, str], None]) -> None:
+    def __init__(self, on_error: Callable[[str, str], object]) -> None:
         self.stop_event = threading.Event()
         self._threads: list[threading.Thread] = []
         self._on_error = on_error
-        self.error: str | None = None
-        self._lock = threading.Lock()
 
     def spawn(self, name: str, fn: Callable[[threading.Event], None]) -> None:
         """Start ``fn(stop_event)`` in a thread called ``prefrl-<name>``."""
@@ -29,13 +28,7 @@ class Workers:
             try:
                 fn(self.stop_event)
             except BaseException:  # noqa: BLE001 - every error must reach the person
-                text = traceback.format_exc()
-                with self._lock:
-                    first = self.error is None
-                    if first:
-                        self.error = f"error in the {name} worker:\n{text}"
-                if first:
-                    self._on_error(name, text)
+                self._on_error(name, traceback.format_exc())
                 self.stop_event.set()
 
         thread = threading.Thread(target=run, name=f"prefrl-{name}", daemon=True)

@@ -1,0 +1,198 @@
+"""Process 1 of the paper: the agent acts in the env and learns on r̂.
+
+The agent is a stable-baselines3 algorithm (see :mod:`prefrl_nb.rl`) whose VecEnv replaces
+the env's reward by the published reward model's prediction, scored once per rollout. It
+first runs untrained so that the first labels have clips to be asked on, then lets the
+session's turns (:mod:`prefrl_nb.session.turns`) decide when it may train and, in
+lockstep, when it must wait for a round of labels and its fit.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+
+from prefrl_nb.config import Config
+from prefrl_nb.reward_wrapper import LearnedRewardVecEnv, Predictor
+from prefrl_nb.rl import build_agent, build_vec_env, load_agent
+from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.session.checkpoints import Checkpoints
+from prefrl_nb.session.state import SessionState
+
+if TYPE_CHECKING:
+    from prefrl_nb.session.turns import Turns
+
+
+@dataclass(frozen=True)
+class TrainingHooks:
+    """What the SB3 callback may do to the session: these callables, nothing else."""
+
+    predictor: Callable[[], Predictor | None]
+    """The newest published r̂ (taken at the start of each rollout)."""
+    before_rollout: Callable[[int, threading.Event], None]
+    """Called with the timestep before each rollout (lockstep takes its turns here)."""
+    hold: Callable[[], bool]
+    """Whether RL must wait now (paused, or the labeller too far behind)."""
+    report: Callable[[int, float | None], None]
+    """(timesteps, steps per second or None) after every step."""
+    evaluate: Callable[[BaseAlgorithm], float]
+    """Mean true return of the model's deterministic policy."""
+    on_eval: Callable[[int, float], None]
+    checkpoint: Callable[[BaseAlgorithm], None]
+    eval_every: int
+    checkpoint_every: float
+    """Seconds between checkpoints."""
+
+
+class SessionCallback(BaseCallback):
+    """Connects SB3's loop to the session: reward swaps, turns, pause, evaluation, checkpoints."""
+
+    def __init__(
+        self, wrapper: LearnedRewardVecEnv, stop: threading.Event, hooks: TrainingHooks,
+    ) -> None:
+        super().__init__()
+        self.wrapper = wrapper
+        self.stop = stop
+        self.hooks = hooks
+        self._next_eval = hooks.eval_every
+        self._last_ckpt = time.monotonic()
+        self._t0 = time.monotonic()
+        self._n0 = 0
+
+    def _on_training_start(self) -> None:
+        self._n0 = self.num_timesteps
+        self._t0 = time.monotonic()
+        every = self.hooks.eval_every
+        self._next_eval = (self.num_timesteps // every + 1) * every
+
+    def _on_rollout_start(self) -> None:
+        self.hooks.before_rollout(self.num_timesteps, self.stop)
+        # Between rollouts: the newest reward model scores the whole next rollout.
+        self.wrapper.set_predictor(self.hooks.predictor())
+        self.wrapper.begin_rollout()
+
+    def _on_step(self) -> bool:
+        elapsed = time.monotonic() - self._t0
+        fps = None
+        if elapsed > 1.0:
+            fps = (self.num_timesteps - self._n0) / elapsed
+            if elapsed > 10.0:
+                self._t0, self._n0 = time.monotonic(), self.num_timesteps
+        self.hooks.report(self.num_timesteps, fps)
+        while not self.stop.is_set() and self.hooks.hold():
+            self.stop.wait(0.05)
+        if self.num_timesteps >= self._next_eval:
+            self._next_eval += self.hooks.eval_every
+            self.hooks.on_eval(self.num_timesteps, self.hooks.evaluate(self.model))
+        return not self.stop.is_set()
+
+    def _on_rollout_end(self) -> None:
+        if time.monotonic() - self._last_ckpt > self.hooks.checkpoint_every:
+            self._last_ckpt = time.monotonic()
+            self.hooks.checkpoint(self.model)
+
+
+class Actor:
+    """Runs the agent for one start of a session.
+
+    Args:
+        config: The session's settings.
+        state: Where progress, episode returns and evaluations are reported.
+        checkpoints: Where the policy is saved (and resumed from).
+        buffer: This run's rollout buffer (made before any thread runs, so every process
+            cuts segments from this run's steps).
+        segment_length: Steps per segment.
+        flag: Whether the reward model reads the absorbing-state flag.
+        turns: When the agent may train (concurrently or in lockstep).
+        hold: Whether RL must wait now (paused, or the labeller too far behind).
+    """
+
+    def __init__(
+        self, config: Config, state: SessionState, checkpoints: Checkpoints,
+        buffer: RolloutBuffer, *, segment_length: int, flag: bool, turns: Turns,
+        hold: Callable[[], bool],
+    ) -> None:
+        self.config = config
+        self.state = state
+        self.checkpoints = checkpoints
+        self.buffer = buffer
+        self.segment_length = segment_length
+        self.flag = flag
+        self.turns = turns
+        self.hold = hold
+        self.collected = threading.Event()
+        """The untrained policy's steps exist: the initial queries can be cut."""
+        self.started = threading.Event()
+        """The agent trains on r̂ now."""
+
+    def run(self, stop: threading.Event) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+        cfg = self.config
+        venv, wrapper = build_vec_env(cfg, self.buffer, self.state.add_return,
+                                      failure_flag=self.flag)
+        path = self.checkpoints.policy_path()
+        if path is not None:
+            model = load_agent(cfg, path, wrapper)
+            self.state.report_timesteps(int(model.num_timesteps))
+        else:
+            model = build_agent(cfg, wrapper)
+        self.turns.open()
+        try:
+            if self.state.labels < cfg.initial_labels or path is None:
+                self._collect_initial(model, wrapper, stop)
+            self.collected.set()
+            self.turns.before_training(stop)
+            if stop.is_set():
+                return
+            wrapper.set_predictor(self.turns.predictor())
+            self.state.set_phase("training")
+            self.started.set()
+            remaining = cfg.total_timesteps - int(model.num_timesteps)
+            if remaining > 0:
+                model.learn(remaining, callback=SessionCallback(wrapper, stop, self._hooks()),
+                            reset_num_timesteps=path is None, progress_bar=False)
+        finally:
+            self.turns.close()
+            self._checkpoint(model)
+            venv.close()
+        if not stop.is_set():
+            # Only now: whoever waits for "finished" finds the final policy saved.
+            self.state.set_phase("finished")
+
+    def _hooks(self) -> TrainingHooks:
+        from prefrl_nb.evaluation import evaluate_model
+
+        cfg = self.config
+        return TrainingHooks(
+            predictor=self.turns.predictor, before_rollout=self.turns.before_rollout,
+            hold=self.hold, report=self.state.report_timesteps,
+            evaluate=lambda model: evaluate_model(model, cfg, episodes=cfg.eval_episodes,
+                                                  seed=cfg.seed + 10_000),
+            on_eval=self.state.add_eval, checkpoint=self._checkpoint,
+            eval_every=cfg.eval_every or max(1, cfg.total_timesteps // 10),
+            checkpoint_every=cfg.checkpoint_every,
+        )
+
+    def _collect_initial(self, model: Any, wrapper: LearnedRewardVecEnv,
+                         stop: threading.Event) -> None:
+        """Run the untrained policy so the first labels have clips to be asked on."""
+        cfg = self.config
+        steps = min(cfg.buffer_steps, max(2048, cfg.initial_labels * self.segment_length))
+        obs = wrapper.reset()
+        for _ in range(steps):
+            if stop.is_set():
+                return
+            action, _ = model.predict(obs, deterministic=False)
+            obs, _, _, _ = wrapper.step(action)
+
+    def _checkpoint(self, model: BaseAlgorithm) -> None:
+        self.checkpoints.save_policy(model)
+        self.checkpoints.save_progress(self.state.saved())

@@ -1,0 +1,198 @@
+"""Process 2 of the paper: choose pairs of recent segments, store, render and queue them.
+
+Candidates are cut from the agent's recent episodes; the pairs the reward ensemble
+disagrees about most (or random ones) are stored as queries, rendered to clips (in a
+child process, see :mod:`prefrl_nb.clip_process`) and queued for whoever labels. The
+query generator belongs to this process alone and is saved by it after every round, so a
+resumed session continues the same stream.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from prefrl_nb.config import Config
+from prefrl_nb.database import PreferenceDB
+from prefrl_nb.reward_features import segment_features
+from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.segments import Segment
+from prefrl_nb.session.pairs import PairQueue, ReadyQuery
+from prefrl_nb.session.state import SessionState
+
+if TYPE_CHECKING:
+    from prefrl_nb.reward_model import RewardEnsemble
+
+RNG_KEY = "rng_state"
+"""``meta`` key of the query generator's state."""
+MAX_POOL = 200
+"""Candidate segments cut per round at most."""
+
+
+class QueryMaker:
+    """Chooses, stores, renders and queues query pairs.
+
+    Args:
+        config: The session's settings.
+        db: The session's database.
+        state: Where queries asked and segment returns are reported.
+        pairs: Where rendered pairs go.
+        segment_length: Steps per segment.
+        flag: Whether the reward model reads the absorbing-state flag.
+        published: The reward model queries are chosen with (None before the first fit).
+        clip_fps: Playback rate of the clips.
+        clips_unavailable: Why clips cannot be rendered, if known already.
+    """
+
+    def __init__(
+        self, config: Config, db: PreferenceDB, state: SessionState, pairs: PairQueue, *,
+        segment_length: int, flag: bool, published: Callable[[], RewardEnsemble | None],
+        clip_fps: float, clips_unavailable: str | None,
+    ) -> None:
+        self.config = config
+        self.db = db
+        self.state = state
+        self.pairs = pairs
+        self.segment_length = segment_length
+        self.flag = flag
+        self.published = published
+        self.clip_fps = clip_fps
+        self.clips_unavailable = clips_unavailable
+        self.render_clips = (clips_unavailable is None if config.render_clips is None
+                             else config.render_clips)
+        self._rng = np.random.default_rng(np.random.SeedSequence(config.seed).spawn(2)[0])
+        saved = db.get_meta(RNG_KEY)
+        if saved is not None:
+            self._rng.bit_generator.state = saved
+        self._renderer: Any = None
+
+    # ------------------------------------------------------------------ one round
+    def ask(self, buffer: RolloutBuffer, want: int, stop: threading.Event) -> int:
+        """Choose up to ``want`` pairs from ``buffer``'s recent episodes and queue them.
+
+        Returns:
+            How many were asked (0 while there are no episodes to cut from).
+        """
+        cfg = self.config
+        if want <= 0 or buffer.episodes == 0:
+            return 0
+        pool = buffer.sample(min(2 * want * cfg.oversampling, MAX_POOL), self.segment_length,
+                             self._rng)
+        if len(pool) < 2:
+            return 0
+        from prefrl_nb.query_selection import select_pairs
+
+        ensemble = self.published()
+        self._record_segment_returns(pool, ensemble)
+        choices = select_pairs(
+            segment_features(pool, self.flag), want, ensemble=ensemble,
+            method=cfg.query_selection, oversampling=cfg.oversampling, rng=self._rng,
+        )
+        self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
+        for choice in choices:
+            left, right = pool[choice.left], pool[choice.right]
+            left_id, right_id = self.db.add_segments([left, right])
+            query = self.db.add_query(left_id, right_id, choice.disagreement,
+                                      max(left.timestep, right.timestep))
+            self.state.query_asked()
+            if not self._prepare(query.id, left, right, choice.disagreement, stop):
+                break
+        return len(choices)
+
+    def render_pending(self, stop: threading.Event) -> None:
+        """Render again the pairs asked before a stop (or undone long ago), first."""
+        while not stop.is_set():
+            qid = self.pairs.next_to_render_again()
+            if qid is None:
+                return
+            query = self.db.get_query(qid)
+            left, right = self.db.get_segments([query.left_id, query.right_id])
+            if not self._prepare(qid, left, right, query.disagreement, stop):
+                self.pairs.render_again(qid)
+                return
+
+    # ------------------------------------------------------------------ concurrently
+    def run(
+        self, stop: threading.Event, buffer: RolloutBuffer, allowed: Callable[[], int],
+    ) -> None:
+        """Keep ``prefetch`` pairs ready, within what the label schedule ``allowed``."""
+        import torch
+
+        torch.set_num_threads(1)
+        try:
+            while not stop.is_set():
+                self.render_pending(stop)
+                want = min(self.config.prefetch - self.pairs.depth(),
+                           allowed() - self.state.queries_made)
+                if self.ask(buffer, want, stop) == 0:
+                    stop.wait(0.05)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Close the renderer (from the thread that rendered with it)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ------------------------------------------------------------------ internals
+    def _record_segment_returns(self, pool: list[Segment], ens: RewardEnsemble | None) -> None:
+        if ens is None or pool[0].true_rewards is None or not self.config.true_reward:
+            return
+        features = segment_features(pool, self.flag)
+        obs = np.concatenate([s.obs for s in features])
+        act = np.concatenate([s.actions for s in features])
+        pred = ens.predict(obs, act).reshape(len(pool), -1).sum(axis=1)
+        self.state.add_segment_returns(pred, np.array([s.true_return or 0.0 for s in pool]))
+
+    def _prepare(
+        self, query_id: int, left: Segment, right: Segment, disagreement: float | None,
+        stop: threading.Event,
+    ) -> bool:
+        """Render a pair and queue it; False when stopped first (asked again on restart)."""
+        left_clip = right_clip = None
+        if self.render_clips and self.clips_unavailable is None:
+            clips = self._render(left, right, stop)
+            if clips is False:
+                return False
+            if isinstance(clips, tuple):
+                left_clip, right_clip = clips
+        truth = None
+        if (
+            self.config.true_reward
+            and left.true_rewards is not None and right.true_rewards is not None
+        ):
+            diff = float(left.true_rewards.sum() - right.true_rewards.sum())
+            truth = "left" if diff > 0 else "right" if diff < 0 else "equal"
+        self.pairs.put(ReadyQuery(
+            id=query_id, left=left, right=right, left_clip=left_clip, right_clip=right_clip,
+            fps=self.clip_fps, disagreement=disagreement,
+            clips_unavailable=self.clips_unavailable if left_clip is None else None,
+            true_preference=truth,
+        ))
+        return True
+
+    def _render(
+        self, left: Segment, right: Segment, stop: threading.Event,
+    ) -> tuple[bytes, bytes] | None | bool:
+        """(left, right) MP4s; None when the env turned out not to render; False if stopped."""
+        from prefrl_nb.clip_process import ClipProcess
+        from prefrl_nb.clips import ClipRenderer, ClipsUnavailable, render_pair
+
+        fps = round(self.clip_fps)
+        try:
+            if self._renderer is None:
+                w, h = self.config.clip_size
+                kind = ClipProcess if self.config.child_processes else ClipRenderer
+                self._renderer = kind(self.config.env_id, width=w, height=h,
+                                      env_kwargs=self.config.env_kwargs)
+            if isinstance(self._renderer, ClipProcess):
+                clips = self._renderer.render_pair(left, right, fps, stop)
+                return False if clips is None else clips
+            return render_pair(self._renderer, left, right, fps)
+        except ClipsUnavailable as err:
+            self.clips_unavailable = str(err)
+            return None

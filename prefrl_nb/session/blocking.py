@@ -1,0 +1,34 @@
+"""Waiting in a notebook cell without freezing the labelling panel.
+
+While a cell runs, ipykernel handles no widget messages, so a panel shown above a
+blocking ``wb.wait()`` would receive no answers. Inside a kernel, :func:`ui_polling`
+uses jupyter-ui-poll to process pending UI events (comm messages) from inside the wait;
+requests to run other cells (Run All) are kept and run after this cell, in order.
+Outside a kernel (scripts, tests) it does nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterator
+
+
+def _in_kernel() -> bool:
+    try:
+        from IPython import get_ipython
+    except ImportError:
+        return False
+    shell = get_ipython()
+    return shell is not None and getattr(shell, "kernel", None) is not None
+
+
+@contextlib.contextmanager
+def ui_polling() -> Iterator[Callable[[], None]]:
+    """Yields ``poll()``: call it often while blocking; it handles waiting UI events."""
+    if not _in_kernel():
+        yield lambda: None
+        return
+    from jupyter_ui_poll import ui_events
+
+    with ui_events() as poll:
+        yield lambda: poll(20)

@@ -1,0 +1,91 @@
+"""Where a session keeps its models: a folder beside the database, indexed in it."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from prefrl_nb.database import PreferenceDB
+
+if TYPE_CHECKING:
+    from prefrl_nb.reward_model import RewardEnsemble
+
+
+class NoPolicyError(RuntimeError):
+    """The session has no saved policy yet; the message says what to do."""
+
+
+class Checkpoints:
+    """The latest reward model and policy of a session, written atomically.
+
+    Args:
+        db: The session's database (holds the index of checkpoints).
+        db_path: Its file; checkpoints go to ``<name>.ckpt/`` beside it, and paths in the
+            index are relative to its folder, so a session folder can be moved whole.
+    """
+
+    def __init__(self, db: PreferenceDB, db_path: Path) -> None:
+        self.db = db
+        self.db_path = db_path
+        self.folder = db_path.with_suffix(".ckpt")
+
+    def resolve(self, path: str) -> Path:
+        """A checkpoint path from the database (relative to the database's folder)."""
+        p = Path(path)
+        return p if p.is_absolute() else self.db_path.parent / p
+
+    def _relative(self, path: Path) -> str:
+        try:
+            return str(path.relative_to(self.db_path.parent))
+        except ValueError:
+            return str(path)
+
+    def save_reward(self, ensemble: RewardEnsemble, labels: int, timesteps: int) -> None:
+        import torch
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / "reward_latest.pt"
+        tmp = path.with_suffix(".tmp")
+        torch.save(ensemble.state_dict(), tmp)
+        os.replace(tmp, path)  # a crash mid-write never leaves a half file as "latest"
+        self.db.add_checkpoint("reward", self._relative(path), timesteps, {"labels": labels})
+
+    def latest_reward(self) -> dict[str, Any] | None:
+        """The reward ensemble's saved state dict, or None."""
+        import torch
+
+        ref = self.db.latest_checkpoint("reward")
+        if ref is None:
+            return None
+        state: dict[str, Any] = torch.load(self.resolve(ref["path"]), weights_only=True)
+        return state
+
+    def save_policy(self, model: Any) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / "policy_latest.zip"
+        tmp = self.folder / "policy_tmp.zip"
+        model.save(tmp)
+        os.replace(tmp, path)
+        self.db.add_checkpoint("policy", self._relative(path), int(model.num_timesteps))
+
+    def policy_path(self) -> Path | None:
+        """The latest saved policy (an SB3 zip), or None before the first."""
+        ref = self.db.latest_checkpoint("policy")
+        return None if ref is None else self.resolve(ref["path"])
+
+    def require_policy(self) -> Path:
+        """Like :meth:`policy_path`, but a clear error when there is none."""
+        path = self.policy_path()
+        if path is None:
+            raise NoPolicyError(
+                f"the session {self.db_path} has no policy yet: start it (wb.start()) and "
+                "let it train; a policy is saved when it stops, when it finishes and every "
+                "Config.checkpoint_every seconds"
+            )
+        return path
+
+    def save_progress(self, saved: dict[str, Any]) -> None:
+        """The session's counters and series (``SessionState.saved()``), in ``meta``."""
+        for key, value in saved.items():
+            self.db.set_meta(key, value)

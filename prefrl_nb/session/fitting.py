@@ -1,0 +1,218 @@
+"""Process 3 of the paper: fit the reward ensemble to the labels and publish it.
+
+The fit itself runs in a child process beside the agent (see
+:mod:`prefrl_nb.fit_process`), or in the calling thread with
+``Config(child_processes=False)``. This object is the one owner of the ensemble: it
+publishes a separate copy for the agent and the query process (replaced by one
+assignment, so a fit in progress never changes the model they score with), keeps r̂'s
+normalization tied to what the agent does now, checkpoints, and saves its generator's
+state after every fit so a resumed session continues the same stream.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from prefrl_nb.config import Config
+from prefrl_nb.database import PreferenceDB
+from prefrl_nb.reward_features import step_features
+from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.session.checkpoints import Checkpoints
+from prefrl_nb.session.state import SessionState
+
+if TYPE_CHECKING:
+    from prefrl_nb.fit_process import FitProcess
+    from prefrl_nb.reward_model import FitReport, RewardEnsemble
+
+RNG_KEY = "fit_rng_state"
+"""``meta`` key of the fit generator's state."""
+NORMALIZE_EVERY_S = 5.0
+"""Between fits, how often r̂'s normalization is refreshed on the agent's recent steps."""
+NORMALIZATION_STEPS = 4096
+"""Recent agent steps the normalization statistics are computed on."""
+
+
+class RewardFitter:
+    """Fits, normalizes, publishes and checkpoints the reward ensemble.
+
+    Args:
+        config: The session's settings.
+        db: The session's database (the labels).
+        state: Where fits are reported.
+        checkpoints: Where the fitted model is saved.
+        ensemble_kwargs: Arguments of :class:`prefrl_nb.reward_model.RewardEnsemble`.
+        flag: Whether the reward model reads the absorbing-state flag.
+    """
+
+    def __init__(
+        self, config: Config, db: PreferenceDB, state: SessionState, checkpoints: Checkpoints,
+        ensemble_kwargs: dict[str, Any], flag: bool,
+    ) -> None:
+        self.config = config
+        self.db = db
+        self.state = state
+        self.checkpoints = checkpoints
+        self.ensemble_kwargs = ensemble_kwargs
+        self.flag = flag
+        self._rng = np.random.default_rng(np.random.SeedSequence(config.seed).spawn(2)[1])
+        saved = db.get_meta(RNG_KEY)
+        if saved is not None:
+            self._rng.bit_generator.state = saved
+        self._ensemble: RewardEnsemble | None = None
+        self._published: RewardEnsemble | None = None
+        self._process: FitProcess | None = None
+        self.fitted_labels = -1
+        """Trainable labels the latest fit used (-1 before any fit in this run)."""
+        saved_state = checkpoints.latest_reward()
+        if saved_state is not None:
+            self._ensemble = self.new_ensemble()
+            self._ensemble.load_state_dict(saved_state)
+            self._publish()
+
+    def new_ensemble(self) -> RewardEnsemble:
+        """A fresh ensemble of this session's shape."""
+        from prefrl_nb.reward_model import RewardEnsemble
+
+        return RewardEnsemble(**self.ensemble_kwargs)
+
+    @property
+    def published(self) -> RewardEnsemble | None:
+        """The model the agent and the query process use now (None before any fit)."""
+        return self._published
+
+    # ------------------------------------------------------------------ one fit
+    def fit_now(self, buffer: RolloutBuffer | None, stop: threading.Event) -> bool:
+        """Fit to every trainable label, then publish and checkpoint.
+
+        Returns:
+            False when there were fewer than two trainable labels or ``stop`` came first.
+        """
+        ensemble = self._ensure_ensemble()
+        normalization = self._recent_features(buffer)
+        if self.config.child_processes:
+            fitted = self._fit_in_child(ensemble, normalization, stop)
+        else:
+            from prefrl_nb.fit_process import fit_from_db
+
+            fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization)
+        if fitted is None:
+            return False
+        report, labels = fitted
+        self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
+        # Published first: an agent waiting for the initial fit starts on this model.
+        self._publish()
+        self.fitted_labels = labels
+        self.state.add_fit(labels, report)
+        self.checkpoints.save_reward(ensemble, labels, self.state.timesteps)
+        return True
+
+    def refresh_normalization(self, buffer: RolloutBuffer | None) -> bool:
+        """Keep r̂'s scale tied to what the agent does now (between fits)."""
+        features = self._recent_features(buffer)
+        if self._ensemble is None or self.fitted_labels <= 0 or features is None:
+            return False
+        self._ensemble.update_normalization(*features)
+        self._publish()
+        return True
+
+    # ------------------------------------------------------------------ concurrently
+    def run(
+        self, stop: threading.Event, buffer: RolloutBuffer, beside_rl: Callable[[], bool],
+    ) -> None:
+        """Refit whenever new labels arrive, until ``stop``."""
+        import torch
+
+        torch.set_num_threads(1)
+        self.open()
+        last_norm = 0.0
+        try:
+            while not stop.is_set():
+                n = self.db.num_comparisons(trainable_only=True)
+                if n >= 2 and n != self.fitted_labels:
+                    alongside = beside_rl()
+                    t0 = time.monotonic()
+                    if not self.fit_now(buffer, stop):
+                        stop.wait(0.2)
+                        continue
+                    if alongside and (not self.config.child_processes or _cores() <= 2):
+                        # Fitting beside the agent takes at most half a core where the agent
+                        # and the clip renderer need the rest (two cores), or where it
+                        # shares the agent's interpreter (a thread). Labels that arrive
+                        # meanwhile are all in the next fit. A fit that ran while RL waited
+                        # for it (the initial labels) is followed at once by the next.
+                        stop.wait(time.monotonic() - t0)
+                elif self.fitted_labels > 0 and time.monotonic() - last_norm > NORMALIZE_EVERY_S:
+                    self.refresh_normalization(buffer)
+                    last_norm = time.monotonic()
+                else:
+                    stop.wait(0.2)
+        finally:
+            self.close()
+
+    def open(self) -> None:
+        """Start the fit process now, so it has imported torch when the first labels come."""
+        if self.config.child_processes and self._process is None:
+            from prefrl_nb.fit_process import FitProcess
+
+            self._process = FitProcess(str(self.db.path), self.ensemble_kwargs, self.flag)
+
+    def close(self) -> None:
+        """End the fit process of this run (a later run starts a new one)."""
+        if self._process is not None:
+            self._process.close()
+            self._process = None
+
+    def save(self) -> None:
+        """Checkpoint the latest model, normalization included (on stop)."""
+        if self._ensemble is not None and self.fitted_labels > 0:
+            self.checkpoints.save_reward(self._ensemble, self.fitted_labels,
+                                         self.state.timesteps)
+
+    # ------------------------------------------------------------------ internals
+    def _ensure_ensemble(self) -> RewardEnsemble:
+        if self._ensemble is None:
+            self._ensemble = self.new_ensemble()
+        return self._ensemble
+
+    def _publish(self) -> None:
+        assert self._ensemble is not None
+        copy = self.new_ensemble()
+        copy.load_state_dict(self._ensemble.state_dict())
+        self._published = copy
+
+    def _fit_in_child(
+        self, ensemble: RewardEnsemble, normalization: tuple[np.ndarray, np.ndarray] | None,
+        stop: threading.Event,
+    ) -> tuple[FitReport, int] | None:
+        self.open()
+        assert self._process is not None
+        result = self._process.fit(ensemble.state_dict(), self._rng.bit_generator.state,
+                                   normalization, stop)
+        if result is None:
+            return None
+        ensemble.load_state_dict(result.state)
+        self._rng.bit_generator.state = result.rng_state
+        return result.report, result.labels
+
+    def _recent_features(
+        self, buffer: RolloutBuffer | None,
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The agent's recent steps as the reward model reads them (for normalization)."""
+        steps = buffer.recent_steps(NORMALIZATION_STEPS) if buffer is not None else []
+        if len(steps) < 16:
+            return None
+        return step_features(steps, self.flag)
+
+
+def _cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1

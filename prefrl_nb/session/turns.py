@@ -1,0 +1,116 @@
+"""How the three processes take turns: concurrently for a person, in lockstep for a seed.
+
+:class:`Concurrent` is the paper's asynchronous schedule: the query and fit processes run
+in threads of their own beside the agent, which only waits for the initial labels (and
+for a labeller too far behind). A person labels while the agent trains.
+
+:class:`Lockstep` runs everything in the agent's thread at fixed points: before RL starts
+and at the first rollout after each scheduled round (:func:`~prefrl_nb.session.schedule.
+lockstep_queries`), the round's queries are made, the agent waits until whoever labels
+has answered them all, the fit on that label count finishes and is published, then RL
+runs on. Query choices, answers of a synthetic teacher, fits and RL then depend only on
+the seed: two runs on one machine (CPU, one torch thread) are bitwise equal.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Protocol
+
+from prefrl_nb.config import Config
+from prefrl_nb.database import PreferenceDB
+from prefrl_nb.reward_wrapper import Predictor
+from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.session.asking import QueryMaker
+from prefrl_nb.session.fitting import RewardFitter
+from prefrl_nb.session.schedule import lockstep_queries
+from prefrl_nb.session.state import SessionState
+
+
+class Turns(Protocol):
+    """What the agent's thread asks of a schedule."""
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+    def predictor(self) -> Predictor | None: ...
+    def before_training(self, stop: threading.Event) -> None: ...
+    def before_rollout(self, timesteps: int, stop: threading.Event) -> None: ...
+
+
+class _Shared:
+    def __init__(self, config: Config, db: PreferenceDB, state: SessionState,
+                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer) -> None:
+        self.config = config
+        self.db = db
+        self.state = state
+        self.asker = asker
+        self.fitter = fitter
+        self.buffer = buffer
+
+    def predictor(self) -> Predictor | None:
+        published = self.fitter.published
+        return None if published is None else published.predict
+
+    def _fit_due(self) -> bool:
+        trainable = self.db.num_comparisons(trainable_only=True)
+        return trainable >= 2 and self.fitter.fitted_labels < trainable
+
+
+class Concurrent(_Shared):
+    """The asynchronous schedule: queries and fits run in their own threads."""
+
+    def open(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def before_training(self, stop: threading.Event) -> None:
+        """Hold RL until the initial labels are answered and r̂ is fitted on them."""
+        if not self.config.wait_for_initial_labels:
+            return
+        self.state.set_phase("waiting_for_labels")
+        needed = min(self.config.initial_labels, self.config.label_budget)
+        while not stop.is_set() and (self.state.labels < needed or self._fit_due()):
+            stop.wait(0.05)
+
+    def before_rollout(self, timesteps: int, stop: threading.Event) -> None:
+        pass
+
+
+class Lockstep(_Shared):
+    """The reproducible schedule: every process in the agent's thread, in turn."""
+
+    def open(self) -> None:
+        self.fitter.open()
+
+    def close(self) -> None:
+        self.asker.close()
+        self.fitter.close()
+
+    def before_training(self, stop: threading.Event) -> None:
+        self._round(self.config.initial_labels, stop)
+
+    def before_rollout(self, timesteps: int, stop: threading.Event) -> None:
+        target = lockstep_queries(self.config, timesteps)
+        if target > self.state.queries_made or self._fit_due():
+            self._round(target, stop)
+            self.state.set_phase("training")
+        else:
+            self.fitter.refresh_normalization(self.buffer)
+
+    def _round(self, target: int, stop: threading.Event) -> None:
+        """Ask up to ``target`` queries in all, wait for every answer, then fit."""
+        self.asker.render_pending(stop)
+        want = target - self.state.queries_made
+        while want > 0 and not stop.is_set():
+            asked = self.asker.ask(self.buffer, want, stop)
+            if asked == 0:
+                break  # no episode to cut segments from yet: asked at a later turn
+            want -= asked
+        self.state.set_phase("waiting_for_labels")
+        while not stop.is_set() and self.state.labels < self.state.queries_made:
+            self.asker.render_pending(stop)  # an answer undone long ago is asked again
+            stop.wait(0.02)
+        if not stop.is_set() and self._fit_due():
+            self.fitter.fit_now(self.buffer, stop)

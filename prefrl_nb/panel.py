@@ -494,12 +494,12 @@ class Panel(ipywidgets.VBox):
             if text in self._errors:
                 return
             self._errors[text] = where
-            items = list(self._errors.items())
-        self.errors.value = "".join(
-            f"<details open><summary>Error in {html.escape(w)}</summary>"
-            f"<pre>{html.escape(t)}</pre></details>"
-            for t, w in items
-        )
+            # Set under the lock: two reports at once must not leave the older list shown.
+            self.errors.value = "".join(
+                f"<details open><summary>Error in {html.escape(w)}</summary>"
+                f"<pre>{html.escape(t)}</pre></details>"
+                for t, w in self._errors.items()
+            )
 
     @property
     def error_texts(self) -> list[str]:

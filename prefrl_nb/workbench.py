@@ -176,7 +176,7 @@ class Workbench:
         self._pairs = PairQueue()
         self._flag = flag
         self._fitter = RewardFitter(config, self.db, self._state, self.checkpoints,
-                                    self._ensemble_kwargs(), flag)
+                                    self.reward_model_kwargs(), flag)
         # Encoded at a whole number of frames per second.
         self.clip_fps = float(round(config.clip_fps or self.segment_length / 1.5))
         self._asker = QueryMaker(
@@ -546,7 +546,9 @@ class Workbench:
             thread.join(5.0)
         self._teacher_thread = None
 
-    def _ensemble_kwargs(self) -> dict[str, Any]:
+    def reward_model_kwargs(self) -> dict[str, Any]:
+        """Arguments of :class:`prefrl_nb.reward_model.RewardEnsemble` for this session's
+        spaces and settings (to fit one offline, e.g. with other settings)."""
         cfg = self.config
         return {
             "observation_space": reward_observation_space(self.observation_space, self._flag),

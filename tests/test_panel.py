@@ -18,10 +18,10 @@ from prefrl_nb.panel import (
     KEYMAP,
     ClipPair,
     Panel,
-    plot_figure,
     teacher_from_spec,
     widget_files,
 )
+from prefrl_nb.plots import plot_figure
 from prefrl_nb.teachers import PerfectTeacher
 from prefrl_nb.workbench import History
 from tests.envs_for_tests import LineEnv, make_line_env

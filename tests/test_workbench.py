@@ -101,11 +101,7 @@ def test_a_reward_fn_teacher_teaches_what_the_env_reward_does_not_ask_for(tmp_pa
         assert status.clips_unavailable is not None and "cannot render" in status.clips_unavailable
         comps = wb.db.comparisons()
         assert {c.labeller for c in comps} == {teacher.labeller}
-        from prefrl_nb.rl import load_agent
-
-        ref = wb.db.latest_checkpoint("policy")
-        assert ref is not None
-        model = load_agent(cfg, wb.resolve_path(ref["path"]), DummyVecEnv([make_line_env]))
+        model = wb.agent()
     assert final_positions(model) < -3.0
 
 
@@ -238,16 +234,14 @@ def test_bad_input_gives_clear_errors(tmp_path: Path) -> None:
 
 
 def test_cartpole_learns_from_a_perfect_teacher(tmp_path: Path) -> None:
-    from prefrl_nb.evaluation import evaluate_saved_policy
-
     cfg = Config(env_id="CartPole-v1", total_timesteps=30_000, label_budget=60, seed=0,
-                 render_clips=False)
+                 render_clips=False, lockstep=False)
     with Workbench(cfg, tmp_path / "cartpole.sqlite") as wb:
         wb.start()
         wb.teach(PerfectTeacher())
         assert wb.wait(finished=True, timeout=150), wb.status()
         assert wb.num_labels() == 60
-        final = evaluate_saved_policy(wb, episodes=5)
+        final = wb.evaluate(episodes=5)
     # A random policy scores ~20; RL on the true reward reaches 500 by ~25k steps. Thread
     # timing makes runs differ despite the seed: eight runs gave 236–500 (median 411).
     assert final is not None and final >= 150, final
@@ -261,16 +255,16 @@ def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: P
         assert wb.wait(finished=True, timeout=60), wb.status()
         wb.stop()
         labels = wb.num_labels()
-        assert wb._published is not None
-        before = wb._published.predict(np.array([[1.0, 0.0], [-1.0, 0.0]], dtype=np.float32),
+        assert wb.reward_model is not None
+        before = wb.reward_model.predict(np.array([[1.0, 0.0], [-1.0, 0.0]], dtype=np.float32),
                                        np.array([0, 0]))
     wb = Workbench.open(db_path, env_factory=make_line_env, total_timesteps=5_000,
                         label_budget=30)
     assert wb.num_labels() == labels
     # The reward model is the saved one, before any new fit.
-    assert wb._published is not None
+    assert wb.reward_model is not None
     probe = np.array([[1.0, 0.0], [-1.0, 0.0]], dtype=np.float32)
-    np.testing.assert_allclose(wb._published.predict(probe, np.array([0, 0])), before, rtol=1e-5)
+    np.testing.assert_allclose(wb.reward_model.predict(probe, np.array([0, 0])), before, rtol=1e-5)
     wb.start()
     wb.teach(PerfectTeacher())
     assert wb.wait(finished=True, timeout=60), wb.status()
@@ -285,7 +279,7 @@ def test_rl_waits_while_the_labeller_is_too_far_behind(tmp_path: Path) -> None:
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         deadline = time.monotonic() + 30
-        while wb._queries_made < 2 and time.monotonic() < deadline:
+        while wb.status().queue_depth < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.5)
         stalled = wb.status().timesteps
@@ -343,12 +337,13 @@ def test_a_killed_fit_process_surfaces_and_a_new_start_goes_on(tmp_path: Path) -
     wb.start()
     wb.teach(PerfectTeacher())
     assert wb.wait(finished=True, timeout=60), wb.status()
-    assert wb._fits, "fits go on in a new child"
+    assert wb.history().fits, "fits go on in a new child"
     wb.close()
 
 
 def test_fits_in_a_child_process_match_fits_in_a_thread(tmp_path: Path) -> None:
     from prefrl_nb.fit_process import FitProcess, fit_from_db
+    from prefrl_nb.reward_model import RewardEnsemble
 
     rng = np.random.default_rng(0)
     cfg = line_config(total_timesteps=2_000, label_budget=12)
@@ -357,11 +352,13 @@ def test_fits_in_a_child_process_match_fits_in_a_thread(tmp_path: Path) -> None:
         wb.teach(PerfectTeacher())
         assert wb.wait(labels=12, timeout=60)
         wb.stop()
-        here, there = wb._new_ensemble(), wb._new_ensemble()
+        kwargs = wb.reward_model_kwargs()
+        here, there = RewardEnsemble(**kwargs), RewardEnsemble(**kwargs)
         norm = (np.concatenate([rng.normal(size=(64, 1)), np.zeros((64, 1))], axis=1)
                 .astype(np.float32), rng.integers(0, 2, size=64))
-        local = fit_from_db(here, wb.db, wb._flag, np.random.default_rng(5), norm)
-        process = FitProcess(str(wb.db_path), wb._ensemble_kwargs(), wb._flag)
+        flag = kwargs["absorbing_flag"]
+        local = fit_from_db(here, wb.db, flag, np.random.default_rng(5), norm)
+        process = FitProcess(str(wb.db_path), kwargs, flag)
         try:
             result = process.fit(there.state_dict(), np.random.default_rng(5).bit_generator.state,
                                  norm, threading.Event())

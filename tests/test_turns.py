@@ -1,0 +1,86 @@
+"""Lockstep sessions: the same seed gives the same session, bit for bit."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from prefrl_nb import Config, Workbench
+from prefrl_nb.teachers import PerfectTeacher, make_teacher
+
+SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 4}
+
+
+def run_lockstep(path: Path, seed: int, teacher: Any) -> dict[str, Any]:
+    """A lockstep CartPole session; returns what must be equal between same-seed runs."""
+    cfg = Config(env_id="CartPole-v1", total_timesteps=3_000, label_budget=16, seed=seed,
+                 render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=True,
+                 lockstep_rounds=3, eval_episodes=1)
+    with Workbench(cfg, path) as wb:
+        assert wb.lockstep
+        wb.start()
+        wb.teach(teacher)
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        wb.stop()
+        comparisons = []
+        for c in wb.db.comparisons():
+            left, right = wb.db.get_segments([c.left_id, c.right_id])
+            comparisons.append((c.label, c.labeller, digest(left.obs, left.actions),
+                                digest(right.obs, right.actions)))
+        reward = wb.reward_model
+        assert reward is not None
+        reward_params = digest(*(v.numpy() for _, v in sorted(reward.state_dict().items())
+                                 if hasattr(v, "numpy")))
+        policy = digest(*(p.detach().numpy() for p in wb.agent().policy.parameters()))
+        return {"comparisons": comparisons, "reward": reward_params, "policy": policy,
+                "fit_labels": [n for n, _ in wb.history().fits],
+                "labels": wb.num_labels()}
+
+
+def digest(*arrays: Any) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def test_two_lockstep_runs_with_one_seed_are_identical_and_another_seed_differs(
+    tmp_path: Path,
+) -> None:
+    a = run_lockstep(tmp_path / "a.sqlite", 3, make_teacher("stochastic", seed=0, beta=1.0))
+    b = run_lockstep(tmp_path / "b.sqlite", 3, make_teacher("stochastic", seed=0, beta=1.0))
+    c = run_lockstep(tmp_path / "c.sqlite", 4, make_teacher("stochastic", seed=0, beta=1.0))
+    assert a["labels"] == 16 and len(a["comparisons"]) == 16
+    assert a["comparisons"] == b["comparisons"]
+    assert a["reward"] == b["reward"]
+    assert a["policy"] == b["policy"]
+    assert a["fit_labels"] == b["fit_labels"]
+    assert a["comparisons"] != c["comparisons"]
+    assert a["reward"] != c["reward"] and a["policy"] != c["policy"]
+
+
+def test_lockstep_fits_once_per_round_on_every_label_asked(tmp_path: Path) -> None:
+    cfg = Config(env_id="CartPole-v1", total_timesteps=4_000, label_budget=20, seed=0,
+                 render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=True,
+                 lockstep_rounds=3, eval_episodes=1)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        fits = [n for n, _ in wb.history().fits]
+        labels = [n for _, n in wb.history().labels]
+    # The initial 5, then rounds of ceil(15 / 3) = 5: each fit sees every label asked so
+    # far, answered (a perfect teacher never says "can't tell").
+    assert fits == [5, 10, 15, 20]
+    assert labels[-1] == 20
+
+
+def test_lockstep_is_the_default_while_a_teacher_answers_panels(monkeypatch: Any) -> None:
+    monkeypatch.delenv("PREFRL_AUTO_TEACHER", raising=False)
+    assert not Config().uses_lockstep
+    monkeypatch.setenv("PREFRL_AUTO_TEACHER", "perfect")
+    assert Config().uses_lockstep
+    assert not Config(lockstep=False).uses_lockstep

@@ -31,9 +31,9 @@ RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results" / "label_e
 def commit() -> str:
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, check=True, cwd=RESULTS.parent)
+                             text=True, check=True, cwd=RESULTS.parents[2])
         dirty = subprocess.run(["git", "status", "--porcelain", "--", "prefrl_nb"],
-                               capture_output=True, text=True, cwd=RESULTS.parent).stdout
+                               capture_output=True, text=True, cwd=RESULTS.parents[2]).stdout
         return out.stdout.strip() + ("+dirty" if dirty.strip() else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

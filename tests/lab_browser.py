@@ -105,16 +105,22 @@ class LabSession:
 
     Args:
         workdir: Empty folder to serve (the notebook and the session database go here).
-        cells: The notebook's code cells.
+        cells: The notebook's code cells, or a path to an existing notebook to serve a
+            copy of (e.g. the course's quickstart).
         env: Extra environment variables for the server and its kernels.
     """
 
-    def __init__(self, workdir: Path, cells: Sequence[str], env: dict[str, str] | None = None):
+    def __init__(self, workdir: Path, cells: Sequence[str] | Path,
+                 env: dict[str, str] | None = None):
         self.workdir = workdir
         self.port = free_port()
         self.token = secrets.token_hex(16)
-        self.notebook = workdir / "panel.ipynb"
-        write_notebook(self.notebook, cells)
+        if isinstance(cells, Path):
+            self.notebook = workdir / cells.name
+            shutil.copy(cells, self.notebook)
+        else:
+            self.notebook = workdir / "panel.ipynb"
+            write_notebook(self.notebook, cells)
         self.log_path = workdir / "jupyter.log"
         self._env = dict(os.environ)
         # The test answers itself: no synthetic teacher may answer through the panel.

@@ -79,3 +79,25 @@ def test_the_agent_acts_in_live_states_and_only_the_tail_is_absorbing() -> None:
     rewards = model.rollout_buffer.rewards[:, 0]
     np.testing.assert_allclose(rewards[:-1][ends], 1.0 - model.gamma / (1 - model.gamma),
                                rtol=1e-5)
+
+
+def test_a_reset_ends_the_episode_in_progress_so_no_segment_crosses_it() -> None:
+    from tests.envs_for_tests import make_line_env
+
+    venv = DummyVecEnv([lambda: SessionEnv(make_line_env())])
+    buffer = RolloutBuffer(1, max_steps=1000, env_id="Line")
+    wrapper = LearnedRewardVecEnv(venv, buffer)
+    wrapper.reset()
+    for _ in range(7):
+        wrapper.step(np.array([1]))  # right: positions rise from the start
+    assert buffer.episodes == 0
+    wrapper.reset()  # as SB3's learn() does after the initial collection
+    for _ in range(7):
+        wrapper.step(np.array([0]))  # left
+    assert buffer.episodes == 1
+    first = buffer.recent_episode()
+    assert first is not None and len(first) == 7
+    assert all(s.action == 1 for s in first)
+    for seg in buffer.sample(50, 3, np.random.default_rng(0)):
+        # Every window lies in one episode: its actions are all right or all left.
+        assert len(set(seg.actions.tolist())) == 1

@@ -10,6 +10,7 @@ Outside a kernel (scripts, tests) it does nothing.
 from __future__ import annotations
 
 import contextlib
+import warnings
 from collections.abc import Callable, Iterator
 
 
@@ -26,6 +27,17 @@ def _in_kernel() -> bool:
 def ui_polling() -> Iterator[Callable[[], None]]:
     """Yields ``poll()``: call it often while blocking; it handles waiting UI events."""
     if not _in_kernel():
+        yield lambda: None
+        return
+    from IPython import get_ipython
+
+    kernel = get_ipython().kernel
+    if not hasattr(kernel, "do_one_iteration"):
+        # ipykernel 7.4 dropped the call jupyter-ui-poll drives: polling would do nothing.
+        warnings.warn(
+            "this kernel's ipykernel cannot process widget messages during a wait, so the "
+            "labelling panel does not respond while this cell runs; install ipykernel<7 "
+            "(pip install 'ipykernel<7') and restart the kernel", stacklevel=3)
         yield lambda: None
         return
     from jupyter_ui_poll import ui_events

@@ -1,14 +1,20 @@
-"""Measuring the agent on the true reward, and the baseline trained on it."""
+"""Measuring the agent on the true reward, and the baselines trained on it."""
 
 from __future__ import annotations
 
+import copy
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
+from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from prefrl_nb.config import Config
 from prefrl_nb.envs import make_env
@@ -18,25 +24,60 @@ if TYPE_CHECKING:
     from prefrl_nb.workbench import Workbench
 
 
-def evaluate_model(model: Any, config: Config, *, episodes: int = 5) -> float:
+def evaluate_model(
+    model: Any, config: Config, *, episodes: int = 5, normalization: VecNormalize | None = None,
+) -> float:
     """Mean true return of ``model``'s deterministic policy on the env with its own
-    termination (the standard task, as RL on the true reward is scored)."""
+    termination (the standard task, as RL on the true reward is scored).
+
+    Args:
+        model: The agent.
+        config: Names the env (its ``env_kwargs`` too) and the seed.
+        episodes: Episodes to average.
+        normalization: The ``VecNormalize`` the agent was trained behind, if any: its
+            observation statistics are used frozen (the agent never saw raw observations),
+            and the return is the env's own, unnormalized.
+    """
+    return _evaluate(model, config, episodes, config.seed + 20_000, normalization)
+
+
+def _evaluate(
+    model: Any, config: Config, episodes: int, seed: int, normalization: VecNormalize | None,
+) -> float:
     env = Monitor(make_env(config))
-    env.reset(seed=config.seed + 20_000)
-    mean, _ = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True)
+    env.reset(seed=seed)
+    target: Any = env
+    if normalization is not None:
+        # The same start states as without normalization: the env was reset with the seed
+        # above, and evaluate_policy's own reset continues from there in both cases.
+        frozen = VecNormalize(DummyVecEnv([lambda: env]), training=False, norm_reward=False)
+        frozen.obs_rms = copy.deepcopy(normalization.obs_rms)
+        frozen.clip_obs, frozen.epsilon = normalization.clip_obs, normalization.epsilon
+        target = frozen
+    mean, _ = evaluate_policy(model, target, n_eval_episodes=episodes, deterministic=True)
     env.close()
     return float(np.asarray(mean))
 
 
-def evaluate_saved_policy(wb: Workbench, *, episodes: int = 5) -> float | None:
-    """Evaluate a stopped session's latest saved policy; None if it never trained."""
+def evaluate_saved_policy(
+    wb: Workbench, *, episodes: int = 5, task: Config | None = None,
+) -> float | None:
+    """Evaluate a stopped session's latest saved policy; None if it never trained.
+
+    Args:
+        wb: The session.
+        episodes: Episodes to average.
+        task: Config of the env that scores the policy, when it differs from the one the
+            session trained on (e.g. the standard task after training without early
+            termination); None: the session's own.
+    """
     ref = wb.db.latest_checkpoint("policy")
     if ref is None:
         return None
     venv = DummyVecEnv([lambda: make_env(wb.config)])
     model = load_agent(wb.config, wb.resolve_path(ref["path"]), venv)
     try:
-        return evaluate_model(model, wb.config, episodes=episodes)
+        return evaluate_model(model, task or wb.config, episodes=episodes)
     finally:
         venv.close()
 
@@ -73,3 +114,219 @@ def train_on_true_reward(
     final = evaluate_model(model, config, episodes=eval_episodes)
     venv.close()
     return returns, final
+
+
+# --------------------------------------------------------------------- tuned PPO baseline
+# PPO hyperparameters tuned per task, as published in rl-baselines3-zoo's
+# hyperparams/ppo.yml (entries CartPole-v1, InvertedPendulum-v4 (-v2/-v3),
+# InvertedDoublePendulum-v4 (-v2/-v3), Hopper-v4 (= -v3), HalfCheetah-v4 (= -v3),
+# Walker2d-v4, Swimmer-v4, Reacher-v2; the values are the same in every version of those
+# entries; read at commit 208b6fd). Keyed by the task's family, so they apply to -v5 too.
+# "lin_<x>" is the zoo's linear schedule from x down to 0 over training; "normalize" is
+# VecNormalize on observations and rewards with the agent's gamma, as the zoo builds it.
+_ZOO_MUJOCO_POLICY = {
+    "log_std_init": -2, "ortho_init": False, "activation_fn": "relu",
+    "net_arch": {"pi": [256, 256], "vf": [256, 256]},
+}
+TUNED_PPO: dict[str, dict[str, Any]] = {
+    "CartPole": {
+        "n_envs": 8, "normalize": False, "n_steps": 32, "batch_size": 256,
+        "gae_lambda": 0.8, "gamma": 0.98, "n_epochs": 20, "ent_coef": 0.0,
+        "learning_rate": "lin_0.001", "clip_range": "lin_0.2",
+    },
+    "InvertedPendulum": {
+        "n_envs": 1, "normalize": True, "batch_size": 64, "n_steps": 32, "gamma": 0.999,
+        "learning_rate": 0.000222425, "ent_coef": 1.37976e-07, "clip_range": 0.4,
+        "n_epochs": 5, "gae_lambda": 0.9, "max_grad_norm": 0.3, "vf_coef": 0.19816,
+    },
+    "InvertedDoublePendulum": {
+        "n_envs": 1, "normalize": True, "batch_size": 512, "n_steps": 128, "gamma": 0.98,
+        "learning_rate": 0.000155454, "ent_coef": 1.05057e-06, "clip_range": 0.4,
+        "n_epochs": 10, "gae_lambda": 0.8, "max_grad_norm": 0.5, "vf_coef": 0.695929,
+    },
+    "Hopper": {
+        "n_envs": 1, "normalize": True, "batch_size": 32, "n_steps": 512, "gamma": 0.999,
+        "learning_rate": 9.80828e-05, "ent_coef": 0.00229519, "clip_range": 0.2,
+        "n_epochs": 5, "gae_lambda": 0.99, "max_grad_norm": 0.7, "vf_coef": 0.835671,
+        "policy_kwargs": _ZOO_MUJOCO_POLICY,
+    },
+    "HalfCheetah": {
+        "n_envs": 1, "normalize": True, "batch_size": 64, "n_steps": 512, "gamma": 0.98,
+        "learning_rate": 2.0633e-05, "ent_coef": 0.000401762, "clip_range": 0.1,
+        "n_epochs": 20, "gae_lambda": 0.92, "max_grad_norm": 0.8, "vf_coef": 0.58096,
+        "policy_kwargs": _ZOO_MUJOCO_POLICY,
+    },
+    "Walker2d": {
+        "n_envs": 1, "normalize": True, "batch_size": 32, "n_steps": 512, "gamma": 0.99,
+        "learning_rate": 5.05041e-05, "ent_coef": 0.000585045, "clip_range": 0.1,
+        "n_epochs": 20, "gae_lambda": 0.95, "max_grad_norm": 1, "vf_coef": 0.871923,
+    },
+    "Swimmer": {
+        "n_envs": 4, "normalize": True, "gamma": 0.9999, "n_steps": 1024, "batch_size": 256,
+        "learning_rate": 6e-4, "gae_lambda": 0.98,
+    },
+    "Reacher": {
+        "n_envs": 1, "normalize": True, "batch_size": 32, "n_steps": 512, "gamma": 0.9,
+        "learning_rate": 0.000104019, "ent_coef": 7.52585e-08, "clip_range": 0.3,
+        "n_epochs": 5, "gae_lambda": 1.0, "max_grad_norm": 0.9, "vf_coef": 0.950368,
+    },
+}
+_ACTIVATIONS: dict[str, type[torch.nn.Module]] = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
+
+
+def tuned_ppo_hyperparameters(env_id: str) -> dict[str, Any]:
+    """The published tuned PPO hyperparameters of ``env_id``'s task (see ``TUNED_PPO``).
+
+    Raises:
+        ValueError: none are published for that task.
+    """
+    family = env_id.split("/")[-1].split("-v")[0]
+    if family not in TUNED_PPO:
+        raise ValueError(
+            f"no tuned PPO hyperparameters for {env_id!r}: known tasks are "
+            f"{', '.join(sorted(TUNED_PPO))} (add an entry to TUNED_PPO)"
+        )
+    return copy.deepcopy(TUNED_PPO[family])
+
+
+def linear_schedule(start: float) -> Callable[[float], float]:
+    """SB3 schedule going linearly from ``start`` (first update) to 0 (end of training)."""
+
+    def schedule(progress_remaining: float) -> float:
+        return progress_remaining * start
+
+    return schedule
+
+
+def ppo_kwargs(hyperparameters: dict[str, Any]) -> dict[str, Any]:
+    """PPO constructor arguments from a ``TUNED_PPO``-style dict (which stays JSON-ready).
+
+    ``n_envs`` and ``normalize`` describe the env, not the agent, and are left out.
+    """
+    kwargs: dict[str, Any] = {}
+    for name, value in hyperparameters.items():
+        if name in ("n_envs", "normalize"):
+            continue
+        if isinstance(value, str) and value.startswith("lin_"):
+            value = linear_schedule(float(value[4:]))
+        elif name == "policy_kwargs":
+            value = dict(value)
+            if "activation_fn" in value:
+                value["activation_fn"] = _ACTIVATIONS[value["activation_fn"]]
+        kwargs[name] = value
+    return kwargs
+
+
+@dataclass(frozen=True)
+class BaselineRun:
+    """An agent trained on the true reward, and how it scored."""
+
+    returns: tuple[tuple[int, float], ...]
+    """(timestep, true return) of every training episode, in order of timestep."""
+    eval_returns: tuple[tuple[int, float], ...]
+    """(timestep, mean true return) of the deterministic evaluations during training,
+    on the session's schedule (``Config.eval_every``, ``Config.eval_episodes``)."""
+    final_return: float
+    """Mean true return of the final deterministic evaluation."""
+    hyperparameters: dict[str, Any]
+    """What the agent was built with, JSON-ready: ``n_envs``, ``normalize`` and the
+    algorithm's arguments (schedules as ``"lin_<start>"``)."""
+
+
+def train_baseline(
+    config: Config, *, hyperparameters: dict[str, Any] | None = None, final_episodes: int = 10,
+) -> BaselineRun:
+    """Train on the env's own reward, with an evaluation curve.
+
+    Args:
+        config: The task, seed, steps and evaluation schedule. With ``hyperparameters``
+            None the agent is the session's own algorithm with its usual settings
+            (``build_agent``: SB3's defaults plus ``config.algorithm_kwargs``).
+        hyperparameters: A ``TUNED_PPO``-style dict: PPO with those settings on
+            ``n_envs`` copies of the env (stepped in one process), behind VecNormalize
+            when ``normalize`` is set. ``config.algorithm_kwargs`` is then not used.
+        final_episodes: Episodes of the final evaluation.
+    """
+    hp = hyperparameters or {"n_envs": 1, "normalize": False, "algorithm": config.algorithm,
+                             **config.algorithm_kwargs}
+    n_envs = int(hp.get("n_envs", 1))
+    monitors = [Monitor(make_env(config)) for _ in range(n_envs)]
+    venv: VecEnv = DummyVecEnv([lambda m=m: m for m in monitors])  # type: ignore[misc]
+    venv.seed(config.seed)
+    normalization = None
+    if hp.get("normalize"):
+        normalization = VecNormalize(venv, gamma=float(hp.get("gamma", 0.99)))
+        venv = normalization
+    if hyperparameters is None:
+        model = build_agent(config, venv)
+    else:
+        with warnings.catch_warnings():
+            # The zoo's InvertedPendulum entry asks for minibatches of 64 from rollouts of
+            # 32 steps: SB3 warns and uses the whole rollout, as the zoo's runs did.
+            warnings.filterwarnings("ignore", message="You have specified a mini-batch size")
+            model = PPO("MlpPolicy", venv, seed=config.seed, verbose=0, device="cpu",
+                        **ppo_kwargs(hyperparameters))
+    curve = _EvalCurve(config, normalization)
+    model.learn(config.total_timesteps, callback=curve)
+    curve.close()
+    final = evaluate_model(model, config, episodes=final_episodes, normalization=normalization)
+    venv.close()
+    return BaselineRun(
+        returns=_training_returns(monitors), eval_returns=tuple(curve.points),
+        final_return=final, hyperparameters=hp,
+    )
+
+
+def _training_returns(monitors: list[Monitor]) -> tuple[tuple[int, float], ...]:
+    # DummyVecEnv steps its envs together, so after k steps of one env the agent has taken
+    # k x n_envs steps: an episode ending at an env's k-th step ends at timestep k x n_envs.
+    n = len(monitors)
+    out: list[tuple[int, float]] = []
+    for m in monitors:
+        ends = np.cumsum(m.get_episode_lengths()) * n
+        out.extend((int(t), float(r)) for t, r in zip(ends, m.get_episode_rewards(), strict=True))
+    return tuple(sorted(out))
+
+
+class _EvalCurve(BaseCallback):
+    """Deterministic evaluations every ``eval_every`` steps, as a session makes them."""
+
+    def __init__(self, config: Config, normalization: VecNormalize | None) -> None:
+        super().__init__()
+        self.config = config
+        self.normalization = normalization
+        self.every = config.eval_every or max(1, config.total_timesteps // 10)
+        self.points: list[tuple[int, float]] = []
+        self._next = self.every
+        self._env: Any = None
+        self._frozen: VecNormalize | None = None
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._next += self.every
+            self.points.append((self.num_timesteps, self._evaluate()))
+        return True
+
+    def _evaluate(self) -> float:
+        cfg = self.config
+        if self._env is None:
+            # One env for the whole curve, seeded once, as the session's evaluations are.
+            self._env = Monitor(make_env(cfg))
+            self._env.reset(seed=cfg.seed + 10_000)
+            if self.normalization is not None:
+                self._frozen = VecNormalize(
+                    DummyVecEnv([lambda: self._env]), training=False, norm_reward=False,
+                    clip_obs=self.normalization.clip_obs,
+                )
+        target: Any = self._env
+        if self._frozen is not None and self.normalization is not None:
+            self._frozen.obs_rms = copy.deepcopy(self.normalization.obs_rms)
+            target = self._frozen
+        mean, _ = evaluate_policy(
+            self.model, target, n_eval_episodes=cfg.eval_episodes, deterministic=True,
+        )
+        return float(np.asarray(mean))
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()

@@ -1,0 +1,215 @@
+"""The benchmark grid: variants, rows and the named grids, checked before anything runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+CONVERGED_STEPS = 1_000_000
+"""Steps of the converged reference (the zoo's budget for its tuned MuJoCo entries)."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    """How one row is trained: a learned-reward session, or PPO on the true reward."""
+
+    name: str
+    kind: Literal["prefrl", "ppo-default", "ppo-tuned"]
+    """``prefrl``: a session with a PerfectTeacher; ``ppo-default``: the session's
+    algorithm with SB3's defaults on the true reward; ``ppo-tuned``: PPO with the
+    published tuned hyperparameters (``prefrl_nb.evaluation.TUNED_PPO``)."""
+    doc: str
+    """One line for ``grids`` and the report."""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """``Config`` fields this variant sets (ablations)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra ``gymnasium.make`` arguments for training; the final evaluation is on the
+    standard task."""
+    families: tuple[str, ...] | None = None
+    """Tasks it applies to (e.g. ``("Hopper",)``); None: all."""
+    steps: int | None = None
+    """Fixed training steps (the converged reference), whatever the grid says."""
+
+    @property
+    def is_baseline(self) -> bool:
+        return self.kind != "prefrl"
+
+
+_UNHEALTHY = ("Hopper", "Walker2d", "Ant", "Humanoid")  # envs with terminate_when_unhealthy
+
+VARIANTS: dict[str, Variant] = {v.name: v for v in (
+    Variant("prefrl", "prefrl", "learned reward, PerfectTeacher, the defaults"),
+    Variant("random-queries", "prefrl", "queries chosen at random, not by disagreement",
+            overrides={"query_selection": "random"}),
+    Variant("ensemble-1", "prefrl", "one reward model instead of an ensemble of three",
+            overrides={"n_members": 1}),
+    Variant("env-termination", "prefrl", "the env's own termination, no absorbing state",
+            overrides={"termination": "env"}),
+    Variant("no-early-termination", "prefrl",
+            "trained with terminate_when_unhealthy=False (fixed-length episodes)",
+            env_kwargs={"terminate_when_unhealthy": False}, families=_UNHEALTHY),
+    Variant("ppo-default", "ppo-default", "PPO on the true reward, SB3's defaults"),
+    Variant("ppo-tuned", "ppo-tuned", "PPO on the true reward, rl-baselines3-zoo's tuned "
+            "hyperparameters (VecNormalize on MuJoCo)"),
+    Variant("ppo-tuned-1M", "ppo-tuned", "ppo-tuned for 1M steps: the converged reference",
+            steps=CONVERGED_STEPS),
+)}
+"""Every variant a row can name. Add an ablation here: a name, ``kind="prefrl"`` and the
+``Config`` fields it changes."""
+
+
+def family(env_id: str) -> str:
+    """``Hopper-v5`` → ``Hopper`` (namespaces dropped: ``ALE/Pong-v5`` → ``Pong``)."""
+    return env_id.split("/")[-1].split("-v")[0]
+
+
+# --------------------------------------------------------------------------- rows and grids
+@dataclass(frozen=True)
+class Row:
+    """One run of the grid. Its key is (env, steps, labels, seed, variant)."""
+
+    env: str
+    steps: int
+    labels: int
+    """Label budget; 0 for baselines (they use none, so one baseline row serves every
+    budget)."""
+    seed: int
+    variant: str
+
+    @property
+    def key(self) -> tuple[str, int, int, int, str]:
+        return (self.env, self.steps, self.labels, self.seed, self.variant)
+
+    @property
+    def slug(self) -> str:
+        """A file-name-safe name of the row."""
+        text = f"{self.env}-{self.steps}-{self.labels}-s{self.seed}-{self.variant}"
+        return re.sub(r"[^A-Za-z0-9._-]", "_", text)
+
+    def describe(self) -> str:
+        labels = "" if self.labels == 0 else f" {self.labels} labels"
+        return f"{self.env} {steps_text(self.steps)}{labels} seed {self.seed} {self.variant}"
+
+
+def make_row(env: str, steps: int, labels: int, seed: int, variant: str) -> Row:
+    """The row for these axes, with the variant's fixed steps and no labels for baselines."""
+    v = variant_named(variant)
+    return Row(env=env, steps=v.steps or steps, labels=0 if v.is_baseline else labels,
+               seed=seed, variant=variant)
+
+
+def row_key(row: dict[str, Any]) -> tuple[str, int, int, int, str]:
+    """The key of a row read back from a results file."""
+    return (row["env"], int(row["steps"]), int(row["labels"]), int(row["seed"]),
+            row["variant"])
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A named set of rows: every (env, steps) setting × label budget × seed × variant."""
+
+    name: str
+    doc: str
+    settings: tuple[tuple[str, int, tuple[int, ...]], ...]
+    """(env, steps, label budgets)."""
+    seeds: tuple[int, ...]
+    variants: tuple[str, ...]
+
+    def rows(self) -> list[Row]:
+        return expand(self.settings, self.seeds, self.variants)
+
+
+def expand(
+    settings: Sequence[tuple[str, int, Sequence[int]]], seeds: Sequence[int],
+    variants: Sequence[str],
+) -> list[Row]:
+    """All rows of a grid, each once, seed-major so that early rows cover every setting."""
+    rows: dict[tuple[Any, ...], Row] = {}
+    for seed in seeds:
+        for env, steps, budgets in settings:
+            for variant in variants:
+                for labels in budgets:
+                    row = make_row(env, steps, labels, seed, variant)
+                    rows.setdefault(row.key, row)
+    return list(rows.values())
+
+
+_SEEDS = (0, 1, 2)
+_BASELINES = ("ppo-default", "ppo-tuned")
+GRIDS: dict[str, Grid] = {g.name: g for g in (
+    Grid("quick", "classic control: CartPole and InvertedPendulum, 50k steps, 100 labels",
+         (("CartPole-v1", 50_000, (100,)), ("InvertedPendulum-v5", 50_000, (100,))),
+         _SEEDS, ("prefrl", *_BASELINES)),
+    Grid("mujoco", "Hopper and HalfCheetah, 300k steps, 700 labels, with the converged "
+         "reference", (("Hopper-v5", 300_000, (700,)), ("HalfCheetah-v5", 300_000, (700,))),
+         _SEEDS, ("prefrl", *_BASELINES, "ppo-tuned-1M")),
+    Grid("labels", "Hopper, 300k steps, label budgets from 175 to 1,400 (the paper's Figure 2)",
+         (("Hopper-v5", 300_000, (175, 350, 700, 1400)),), _SEEDS, ("prefrl", *_BASELINES)),
+    Grid("ablations", "Hopper, 300k steps, 700 labels: one change to the method at a time",
+         (("Hopper-v5", 300_000, (700,)),), _SEEDS,
+         ("prefrl", "random-queries", "ensemble-1", "env-termination", "no-early-termination",
+          *_BASELINES)),
+)}
+
+
+# --------------------------------------------------------------------------- validation
+class GridError(ValueError):
+    """A grid that cannot run; the message says which input is wrong and what to use."""
+
+
+def variant_named(name: str) -> Variant:
+    if name not in VARIANTS:
+        raise GridError(f"unknown variant {name!r}: choose from {', '.join(VARIANTS)}")
+    return VARIANTS[name]
+
+
+def validate(rows: Sequence[Row], overrides: dict[str, Any]) -> None:
+    """Refuse a grid before anything runs: unknown envs, variants that do not apply,
+    bad budgets or ``--set`` fields.
+
+    Raises:
+        GridError: the first problem found.
+    """
+    import gymnasium as gym
+
+    from prefrl_nb.config import Config
+    from prefrl_nb.evaluation import tuned_ppo_hyperparameters
+
+    if not rows:
+        raise GridError("the grid has no rows: give at least one env, seed and variant")
+    names = {f.name for f in dataclasses.fields(Config)}
+    fixed = {"env_id", "total_timesteps", "label_budget", "seed", "lockstep", "env_factory"}
+    for name in overrides:
+        if name not in names:
+            raise GridError(f"--set {name}: Config has no such field")
+        if name in fixed:
+            raise GridError(f"--set {name}: set by the grid itself (use --env/--steps/"
+                            "--labels/--seeds)")
+    for env in sorted({r.env for r in rows}):
+        try:
+            gym.spec(env)
+        except gym.error.Error as err:
+            raise GridError(f"unknown env {env!r}: {err}") from None
+    for row in rows:
+        v = variant_named(row.variant)
+        if v.families is not None and family(row.env) not in v.families:
+            raise GridError(f"variant {v.name!r} applies to {', '.join(v.families)} only, "
+                            f"not {row.env}")
+        if v.kind == "ppo-tuned":
+            try:
+                tuned_ppo_hyperparameters(row.env)
+            except ValueError as err:
+                raise GridError(f"variant {v.name!r}: {err}") from None
+        if row.steps < 1:
+            raise GridError(f"steps must be positive, got {row.steps}")
+        if not v.is_baseline and row.labels < 1:
+            raise GridError(f"label budget must be at least 1, got {row.labels}")
+
+
+def steps_text(n: int) -> str:
+    """``300000`` → ``300k``, ``1000000`` → ``1M``."""
+    return f"{n // 1_000_000}M" if n % 1_000_000 == 0 else (
+        f"{n // 1000}k" if n % 1000 == 0 else str(n))

@@ -1,0 +1,455 @@
+"""Resumable benchmark grid: one JSON line per (env, steps, labels, seed, variant).
+
+Usage::
+
+    python -m bench.reproduce grids                      # the named grids and the variants
+    python -m bench.reproduce run --grid quick           # fills docs/results/quick.jsonl
+    python -m bench.reproduce run --grid mujoco --jobs 4
+    python -m bench.reproduce run --name hopper --env Hopper-v5 --steps 300000 \\
+        --labels 350 700 --seeds 0 1 2 --variants prefrl ppo-default ppo-tuned
+    python -m bench.reproduce report                     # tables, figures, docs/benchmarks.md
+
+Every finished run appends one line to ``docs/results/<name>.jsonl``; a run that fails or
+is interrupted leaves none. Rows already in the file are skipped, so a grid can be filled
+by several invocations, one after another or at the same time (a row being run by another
+invocation is skipped too). Each row runs in a fresh process with one torch thread, so its
+peak memory and its wall time are its own; ``--jobs N`` runs N rows at once.
+
+A row (``SCHEMA`` 1) holds:
+
+- the key: ``env``, ``steps``, ``labels`` (the budget; 0 for baselines), ``seed``,
+  ``variant``;
+- ``final_return``: mean true return of the final deterministic evaluation, on the
+  standard task, over ``final_episodes`` episodes (``--eval-episodes``, 10 by default);
+- ``eval_curve``: [timestep, mean true return] of the deterministic evaluations during
+  training (``Config.eval_every``, ``eval_episodes`` episodes each);
+- ``labels_used``, ``timesteps`` (steps actually trained), ``train_seconds`` and
+  ``wall_seconds`` (training; the whole row with the final evaluation);
+- ``peak_rss_mib``, ``fit_process_peak_rss_mib``, ``clip_process_peak_rss_mib``
+  (``bench/memory.py``);
+- for sessions ``reward_model`` (the last fit's validation accuracy and segment-return
+  correlation) and ``true_pred_correlation``; for baselines ``hyperparameters``;
+- ``overrides`` (``--set``), ``config`` (the whole ``Config``), ``commit`` and ``dirty``
+  (code outside ``docs/`` differs from it), ``machine`` (cores, CPU model, memory, load),
+  ``versions``, ``jobs`` (rows running at once), ``started_at`` (UTC).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from bench.grid import (
+    GRIDS,
+    VARIANTS,
+    GridError,
+    Row,
+    Variant,
+    expand,
+    row_key,
+    validate,
+    variant_named,
+)
+from bench.results import REPO, append_row, check_settings, commit, machine, read_rows, row_lock
+from bench.results import versions as package_versions
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+RESULTS_DIR = REPO / "docs" / "results"
+WORK_DIR = REPO / "runs" / "reproduce"
+SCHEMA = 1
+"""Version of the row format (the module docstring); bumped when a field changes meaning."""
+
+# Exit codes of a row process that ran nothing.
+_BUSY, _DONE = 3, 4
+
+
+# --------------------------------------------------------------------------- one row
+def build_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
+    """The row's training config and the config of the task it is scored on.
+
+    They differ only in the variant's ``env_kwargs``: the final evaluation is always on
+    the standard task (with ``--set env_kwargs`` if given).
+    """
+    from prefrl_nb.config import Config
+
+    v = variant_named(row.variant)
+    base_kwargs = dict(overrides.get("env_kwargs", {}))
+    fields = {**overrides, **v.overrides}
+    fields["env_kwargs"] = {**base_kwargs, **v.env_kwargs}
+    if not v.is_baseline:
+        # Clips are for people; a PerfectTeacher reads the segments' true rewards.
+        fields.setdefault("render_clips", False)
+        fields.update(label_budget=row.labels, lockstep=True)
+    train = Config(env_id=row.env, total_timesteps=row.steps, seed=row.seed, **fields)
+    task = dataclasses.replace(train, env_kwargs=base_kwargs)
+    return train, task
+
+
+def run_row(row: Row, *, final_episodes: int, overrides: dict[str, Any], out: Path,
+            jobs: int = 1) -> dict[str, Any]:
+    """Train one row and measure it; the returned dict is the row's line.
+
+    Args:
+        row: What to run.
+        final_episodes: Episodes of the final deterministic evaluation.
+        overrides: ``Config`` fields set for every row (``--set``).
+        out: Folder for the session's database and checkpoints.
+        jobs: Rows running at once on this machine (recorded: it changes the timings).
+    """
+    import torch
+
+    from bench.memory import PeakMemory
+
+    torch.set_num_threads(1)
+    started = datetime.datetime.now(datetime.timezone.utc)
+    provenance = {**commit(), "machine": machine(), "versions": package_versions()}
+    train, task = build_config(row, overrides)
+    t0 = time.monotonic()
+    memory = PeakMemory()
+    v = variant_named(row.variant)
+    if v.is_baseline:
+        measured = _run_baseline(v, train, final_episodes)
+    else:
+        measured = _run_session(train, task, final_episodes, out)
+    peaks = memory.stop()
+    return {
+        "schema": SCHEMA, "env": row.env, "steps": row.steps, "labels": row.labels,
+        "seed": row.seed, "variant": row.variant,
+        **measured, "final_episodes": final_episodes, "eval_episodes": train.eval_episodes,
+        "wall_seconds": round(time.monotonic() - t0, 1), **peaks,
+        "overrides": overrides, "config": train.to_dict(), **provenance, "jobs": jobs,
+        "started_at": started.isoformat(timespec="seconds"),
+    }
+
+
+def _run_baseline(v: Variant, config: Any, final_episodes: int) -> dict[str, Any]:
+    from prefrl_nb.evaluation import train_baseline, tuned_ppo_hyperparameters
+
+    hp = tuned_ppo_hyperparameters(config.env_id) if v.kind == "ppo-tuned" else None
+    print(f"progress: training {v.name} on the true reward", flush=True)
+    t0 = time.monotonic()
+    run = train_baseline(config, hyperparameters=hp, final_episodes=final_episodes)
+    return {
+        "final_return": run.final_return, "eval_curve": [list(p) for p in run.eval_returns],
+        "labels_used": 0, "timesteps": config.total_timesteps,
+        "train_seconds": round(time.monotonic() - t0, 1),
+        "hyperparameters": run.hyperparameters,
+    }
+
+
+def _run_session(config: Any, task: Any, final_episodes: int, out: Path) -> dict[str, Any]:
+    from prefrl_nb.evaluation import evaluate_saved_policy
+    from prefrl_nb.teachers import PerfectTeacher
+    from prefrl_nb.workbench import Workbench
+
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    with Workbench(config, out / "session.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher(seed=config.seed))
+        while not wb.wait(finished=True, timeout=30.0):
+            s = wb.status()
+            if s.phase in ("stopped", "error"):
+                break
+            print(f"progress: {s.timesteps}/{s.total_timesteps} steps, {s.labels}/"
+                  f"{s.label_budget} labels, {s.fps:.0f} steps/s", flush=True)
+        status = wb.status()
+        if status.phase != "finished":
+            raise RuntimeError(f"the session ended in phase {status.phase!r}: {status.error}")
+        wb.stop()
+        train_seconds = time.monotonic() - t0
+        history = wb.history()
+        final = evaluate_saved_policy(wb, episodes=final_episodes, task=task)
+    if final is None:
+        raise RuntimeError("the session saved no policy to evaluate")
+    fit = status.fit
+    return {
+        "final_return": final, "eval_curve": [list(p) for p in history.eval_returns],
+        "labels_used": status.labels, "timesteps": status.timesteps,
+        "train_seconds": round(train_seconds, 1),
+        "reward_model": None if fit is None else {
+            "val_accuracy": fit.val_accuracy, "return_correlation": fit.return_correlation},
+        "true_pred_correlation": status.true_pred_correlation,
+    }
+
+
+def row_main(spec_json: str) -> int:
+    """Entry of a row process: run the row unless it is done or running elsewhere."""
+    spec = json.loads(spec_json)
+    row, results = Row(**spec["row"]), Path(spec["results"])
+    with row_lock(results, row) as mine:
+        if not mine:
+            return _BUSY
+        if row.key in {row_key(r) for r in read_rows(results)}:
+            return _DONE
+        line = run_row(row, final_episodes=spec["final_episodes"],
+                       overrides=spec["overrides"], out=Path(spec["out"]), jobs=spec["jobs"])
+        # Written only now: a run that fails or is interrupted leaves no line.
+        append_row(results, line)
+    print(f"progress: done, final return {line['final_return']:.1f}", flush=True)
+    return 0
+
+
+# --------------------------------------------------------------------------- the grid
+@dataclass
+class _Running:
+    row: Row
+    proc: subprocess.Popen[bytes]
+    log: Path
+    log_file: IO[bytes]
+    number: int
+    t0: float = field(default_factory=time.monotonic)
+
+
+def run_grid(
+    rows: Sequence[Row], results: Path, *, jobs: int = 1, final_episodes: int = 10,
+    overrides: dict[str, Any] | None = None, work_dir: Path = WORK_DIR,
+    progress_every: float = 60.0,
+) -> dict[str, Any]:
+    """Run the rows not yet in ``results``, ``jobs`` at a time, each in its own process.
+
+    Returns:
+        Counts of rows run, skipped and failed, and the failures' logs.
+    """
+    overrides = overrides or {}
+    # Row processes run in the repository root: hand them absolute paths.
+    results, work_dir = results.resolve(), work_dir.resolve()
+    settings = {"overrides": overrides, "final_episodes": final_episodes}
+    existing = read_rows(results)
+    check_settings(existing, settings, results)
+    done = {row_key(r) for r in existing}
+    todo = [r for r in rows if r.key not in done]
+    print(f"{results}: {len(rows)} rows, {len(rows) - len(todo)} done already, "
+          f"{len(todo)} to run, {jobs} at a time", flush=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    # The row processes import this checkout's code, whatever is installed.
+    path = [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join(path)}
+    counts: dict[str, Any] = {"ran": 0, "skipped": len(rows) - len(todo), "failed": []}
+    running: list[_Running] = []
+    pending = list(enumerate(todo, 1))
+    last_report = time.monotonic()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        # A runner stopped with `kill` stops its rows too (Ctrl-C reaches them directly).
+        previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                number, row = pending.pop(0)
+                out = work_dir / results.stem / f"{row.slug}-{stamp}"
+                out.mkdir(parents=True, exist_ok=True)
+                spec = {"row": dataclasses.asdict(row), "results": str(results),
+                        "final_episodes": final_episodes, "overrides": overrides,
+                        "out": str(out), "jobs": jobs}
+                log = out / "log.txt"
+                log_file = open(log, "wb")
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "bench.reproduce", "row", json.dumps(spec)],
+                    cwd=REPO, env=env, stdin=subprocess.DEVNULL, stdout=log_file,
+                    stderr=subprocess.STDOUT,
+                )
+                running.append(_Running(row, proc, log, log_file, number))
+                print(f"[{number}/{len(todo)}] start {row.describe()} (log {log})", flush=True)
+            time.sleep(0.2)
+            for r in [r for r in running if r.proc.poll() is not None]:
+                running.remove(r)
+                r.log_file.close()
+                _finished(r, len(todo), results, counts)
+            if running and time.monotonic() - last_report > progress_every:
+                last_report = time.monotonic()
+                for r in running:
+                    print(f"[{r.number}/{len(todo)}] {r.row.describe()}: "
+                          f"{_last_progress(r.log)} ({time.monotonic() - r.t0:.0f} s)",
+                          flush=True)
+    finally:
+        for r in running:  # interrupted: the runs in flight write no line
+            r.proc.terminate()
+        for r in running:
+            try:
+                r.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                r.proc.kill()
+            r.log_file.close()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    return counts
+
+
+def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _finished(r: _Running, total: int, results: Path, counts: dict[str, Any]) -> None:
+    code, head = r.proc.returncode, f"[{r.number}/{total}]"
+    if code == 0:
+        counts["ran"] += 1
+        line = next(x for x in reversed(read_rows(results)) if row_key(x) == r.row.key)
+        print(f"{head} done  {r.row.describe()}: final return {line['final_return']:.1f}, "
+              f"{line['wall_seconds']:.0f} s", flush=True)
+    elif code in (_BUSY, _DONE):
+        counts["skipped"] += 1
+        why = "running in another invocation" if code == _BUSY else "finished meanwhile"
+        print(f"{head} skip  {r.row.describe()}: {why}", flush=True)
+    else:
+        counts["failed"].append({"row": r.row.describe(), "exit_code": code, "log": str(r.log)})
+        tail = r.log.read_text(errors="replace").splitlines()[-15:]
+        print(f"{head} FAILED {r.row.describe()} (exit code {code}), log {r.log}:\n  "
+              + "\n  ".join(tail), file=sys.stderr, flush=True)
+
+
+def _last_progress(log: Path) -> str:
+    try:
+        lines = [x for x in log.read_text(errors="replace").splitlines()
+                 if x.startswith("progress: ")]
+    except OSError:
+        return "starting"
+    return lines[-1].removeprefix("progress: ") if lines else "starting"
+
+
+# --------------------------------------------------------------------------- command line
+def _parse_set(items: Sequence[str]) -> dict[str, Any]:
+    """``NAME=VALUE`` pairs; a value is JSON if it parses (numbers, objects), else text."""
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise GridError(f"--set {item!r} must look like NAME=VALUE, e.g. n_members=5")
+        try:
+            out[name] = json.loads(value)
+        except json.JSONDecodeError:
+            out[name] = value
+    return out
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m bench.reproduce", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("grids", help="list the named grids and the variants")
+    run = sub.add_parser("run", help="run the rows of a grid not yet in its results file")
+    run.add_argument("--grid", choices=sorted(GRIDS), help="a named grid (see `grids`)")
+    run.add_argument("--name", help="results file docs/results/NAME.jsonl (default: the grid's "
+                     "name; required with --env)")
+    run.add_argument("--env", nargs="+", default=[], help="env ids, instead of --grid")
+    run.add_argument("--steps", type=int, nargs="+", default=[], help="training steps, one "
+                     "for all envs or one per env")
+    run.add_argument("--labels", type=int, nargs="+", default=[100], help="label budgets")
+    run.add_argument("--seeds", type=int, nargs="+", help="seeds (default: the grid's, or 0)")
+    run.add_argument("--variants", nargs="+", help="variants (default: the grid's, or prefrl)")
+    run.add_argument("--jobs", type=int, default=1, help="rows at once, one process each")
+    run.add_argument("--eval-episodes", type=int, default=10,
+                     help="episodes of the final deterministic evaluation (default 10)")
+    run.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                     help="a Config field for every row, JSON value (repeatable), e.g. "
+                          "--set 'algorithm_kwargs={\"n_steps\": 256}'")
+    run.add_argument("--results-dir", type=Path, default=RESULTS_DIR)
+    run.add_argument("--work-dir", type=Path, default=WORK_DIR,
+                     help="sessions' databases and logs (default runs/reproduce)")
+    run.add_argument("--progress-every", type=float, default=60.0,
+                     help="seconds between progress lines of running rows")
+    run.add_argument("--dry-run", action="store_true", help="list the rows to run, run none")
+    rep = sub.add_parser("report", help="tables, figures and the docs section from results")
+    rep.add_argument("--results-dir", type=Path, default=RESULTS_DIR)
+    rep.add_argument("--docs", type=Path, default=REPO / "docs" / "benchmarks.md")
+    row = sub.add_parser("row", help="run one row (used by `run`, one process per row)")
+    row.add_argument("spec")
+    return p.parse_args(argv)
+
+
+def _grid_rows(args: argparse.Namespace) -> tuple[str, list[Row]]:
+    if args.grid and args.env:
+        raise GridError("give --grid or --env, not both")
+    if args.grid:
+        g = GRIDS[args.grid]
+        seeds = tuple(args.seeds) if args.seeds else g.seeds
+        variants = tuple(args.variants) if args.variants else g.variants
+        for v in variants:
+            variant_named(v)
+        return args.name or g.name, expand(g.settings, seeds, variants)
+    if not args.env:
+        raise GridError("give a named --grid (see `grids`) or --env with --steps")
+    if not args.name:
+        raise GridError("--name is required with --env: it names docs/results/NAME.jsonl")
+    if not args.steps:
+        raise GridError("--steps is required with --env, e.g. --steps 50000")
+    if len(args.steps) not in (1, len(args.env)):
+        raise GridError(f"--steps: give one value, or one per env ({len(args.env)})")
+    steps = args.steps * len(args.env) if len(args.steps) == 1 else args.steps
+    names: list[str] = args.variants or ["prefrl"]
+    for v in names:
+        variant_named(v)
+    settings = [(e, s, tuple(args.labels)) for e, s in zip(args.env, steps, strict=True)]
+    return args.name, expand(settings, args.seeds or [0], names)
+
+
+def _list_grids() -> None:
+    print("grids:")
+    for g in GRIDS.values():
+        print(f"  {g.name}: {g.doc}; {len(g.rows())} rows")
+    print("variants:")
+    for v in VARIANTS.values():
+        print(f"  {v.name}: {v.doc}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.command == "row":
+        return row_main(args.spec)
+    if args.command == "grids":
+        _list_grids()
+        return 0
+    if args.command == "report":
+        from bench.report import write_report
+
+        print(json.dumps(write_report(args.results_dir, args.docs)))
+        return 0
+    try:
+        if not re.fullmatch(r"[A-Za-z0-9._-]+", args.name or args.grid or "x"):
+            raise GridError(f"--name {args.name!r}: use letters, digits, '.', '_' or '-'")
+        if args.jobs < 1 or args.eval_episodes < 1:
+            raise GridError("--jobs and --eval-episodes must be at least 1")
+        name, rows = _grid_rows(args)
+        overrides = _parse_set(args.set)
+        validate(rows, overrides)
+        for row in rows:
+            try:
+                build_config(row, overrides)
+            except (TypeError, ValueError) as err:
+                raise GridError(f"{row.describe()}: {err}") from None
+        results = args.results_dir / f"{name}.jsonl"
+        if args.dry_run:
+            done = {row_key(r) for r in read_rows(results)}
+            for row in rows:
+                print(("done  " if row.key in done else "to run ") + row.describe())
+            return 0
+        counts = run_grid(rows, results, jobs=args.jobs, final_episodes=args.eval_episodes,
+                          overrides=overrides, work_dir=args.work_dir,
+                          progress_every=args.progress_every)
+    except GridError as err:
+        print(f"bench.reproduce: error: {err}", file=sys.stderr)
+        return 2
+    from bench.report import summarize
+
+    figures = [s.figures() for s in summarize(read_rows(results))]
+    print(json.dumps({"results": str(results), **counts, "figures": figures}))
+    return 1 if counts["failed"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

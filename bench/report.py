@@ -74,6 +74,8 @@ class Setting:
     """Mean peak memory of a run, all its processes."""
     curves: tuple[tuple[tuple[int, float], ...], ...]
     """Each seed's evaluation curve, (timestep, mean true return)."""
+    curve_on_training_env: bool = False
+    """The curves were measured on the variant's training env, not the standard task."""
 
     def figures(self) -> dict[str, Any]:
         """The setting's numbers as one JSON-ready dict."""
@@ -136,6 +138,7 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[Setting]:
             peak_mib=float(np.mean(peaks)) if peaks else None,
             curves=tuple(tuple((int(t), float(v)) for t, v in r.get("eval_curve", []))
                          for r in group),
+            curve_on_training_env=any(r.get("curve_on") == "training env" for r in group),
         ))
     rank = {name: i for i, name in enumerate(_ORDER)}
     settings.sort(key=lambda s: (s.env, s.steps, rank.get(s.variant, len(rank)), s.variant,
@@ -199,8 +202,9 @@ def provenance(rows: Sequence[dict[str, Any]]) -> str:
     dates = sorted(r["started_at"][:10] for r in rows if r.get("started_at"))
     span = "?" if not dates else dates[0] if dates[0] == dates[-1] else (
         f"{dates[0]} to {dates[-1]}")
-    return (f"{len(rows)} runs, {span}; commits {', '.join(commits)} (+: with uncommitted "
-            f"changes); machines: {'; '.join(machines) or '?'}")
+    dirty = " (+: with uncommitted changes)" if any(c.endswith("+") for c in commits) else ""
+    return (f"{len(rows)} runs, {span}; commits {', '.join(commits)}{dirty}; "
+            f"machines: {'; '.join(machines) or '?'}")
 
 
 # --------------------------------------------------------------------------- figures
@@ -221,11 +225,13 @@ def plot(settings: Sequence[Setting], path: Path, title: str) -> bool:
         return False
     cols = min(3, len(panels))
     rows = math.ceil(len(panels) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.6 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 5 * rows), squeeze=False)
     for ax, ((env, steps), group) in zip(axes.flat, sorted(panels.items()), strict=False):
         for s in group:
             t, mean, lo, hi = _band(s.curves)
             label = s.variant + (f", {s.labels} labels" if s.labels else "")
+            if s.curve_on_training_env:
+                label += ", on its training env"
             line = ax.plot(t, mean, label=f"{label} (n={s.final.n})")[0]
             ax.fill_between(t, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
         if env in converged:
@@ -234,7 +240,8 @@ def plot(settings: Sequence[Setting], path: Path, title: str) -> bool:
         ax.set_title(f"{env}, {steps_text(steps)} steps")
         ax.set_xlabel("timesteps")
         ax.set_ylabel("true return (deterministic eval)")
-        ax.legend(fontsize=7)
+        # Below the panel: curves fill the whole height early in training.
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     for ax in list(axes.flat)[len(panels):]:
         ax.set_visible(False)
     fig.suptitle(title)

@@ -22,7 +22,8 @@ A row (``SCHEMA`` 1) holds:
 - ``final_return``: mean true return of the final deterministic evaluation, on the
   standard task, over ``final_episodes`` episodes (``--eval-episodes``, 10 by default);
 - ``eval_curve``: [timestep, mean true return] of the deterministic evaluations during
-  training (``Config.eval_every``, ``eval_episodes`` episodes each);
+  training (``Config.eval_every``, ``eval_episodes`` episodes each), on the standard task
+  or, for variants that change the env (``curve_on``: ``"training env"``), on that env;
 - ``labels_used``, ``timesteps`` (steps actually trained), ``train_seconds`` and
   ``wall_seconds`` (training; the whole row with the final evaluation);
 - ``peak_rss_mib``, ``fit_process_peak_rss_mib``, ``clip_process_peak_rss_mib``
@@ -130,6 +131,9 @@ def run_row(row: Row, *, final_episodes: int, overrides: dict[str, Any], out: Pa
         "schema": SCHEMA, "env": row.env, "steps": row.steps, "labels": row.labels,
         "seed": row.seed, "variant": row.variant,
         **measured, "final_episodes": final_episodes, "eval_episodes": train.eval_episodes,
+        # A session's evaluations during training run on its own env (prefrl_nb.rl), so a
+        # variant that changes the env has its curve there; the final return is standard.
+        "curve_on": "standard" if train.env_kwargs == task.env_kwargs else "training env",
         "wall_seconds": round(time.monotonic() - t0, 1), **peaks,
         "overrides": overrides, "config": train.to_dict(), **provenance, "jobs": jobs,
         "started_at": started.isoformat(timespec="seconds"),

@@ -51,7 +51,7 @@ def test_a_row_is_recorded_in_full_and_a_second_invocation_skips_it(
     assert row["timesteps"] >= 2000
     # CartPole's returns are episode lengths: at least 8 steps, at most 500.
     assert 8 <= row["final_return"] <= 500
-    assert row["final_episodes"] == 2
+    assert row["final_episodes"] == 2 and row["curve_on"] == "standard"
     steps = [t for t, _ in row["eval_curve"]]
     assert len(steps) >= 9 and steps == sorted(steps) and steps[-1] >= 1800
     assert all(8 <= r <= 500 for _, r in row["eval_curve"])

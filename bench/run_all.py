@@ -2,7 +2,8 @@
 
 The long ones are run on their own, with the arguments in docs/benchmarks.md:
 ``bench.bench_label_efficiency`` (tens of minutes per env), ``bench.bench_throughput`` and
-``bench.bench_panel`` (needs Chromium).
+``bench.bench_panel`` (needs Chromium); the reproduction grid (learned reward against PPO
+baselines over seeds) is ``bench.reproduce``.
 """
 
 from __future__ import annotations

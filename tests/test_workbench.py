@@ -400,3 +400,24 @@ def test_a_script_without_a_main_guard_can_run_a_session(tmp_path: Path) -> None
     )
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.startswith("fits "), result.stdout
+
+
+def test_the_rl_gate_counts_labels_without_asking_the_database_every_step(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls = {"rl": 0}
+    original = PreferenceDB.num_comparisons
+
+    def counting(self: PreferenceDB, **kwargs: bool) -> int:
+        if threading.current_thread().name == "prefrl-rl":
+            calls["rl"] += 1
+        return original(self, **kwargs)
+
+    monkeypatch.setattr(PreferenceDB, "num_comparisons", counting)
+    cfg = line_config(max_labels_behind=50, total_timesteps=6_000, lockstep=False)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=60), wb.status()
+    # Asked while RL waits for the initial fit (every 50 ms), never once per step.
+    assert calls["rl"] < 1_000, calls

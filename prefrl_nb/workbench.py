@@ -22,8 +22,6 @@ from __future__ import annotations
 import os
 import threading
 import time
-import traceback
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -44,18 +42,20 @@ from prefrl_nb.session.asking import QueryMaker
 from prefrl_nb.session.blocking import ui_polling
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
+from prefrl_nb.session.labellers import TeacherThread
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.runner_lock import RunnerLock, SessionBusyError
 from prefrl_nb.session.schedule import queries_allowed
 from prefrl_nb.session.state import RECENT_SEGMENTS, SessionState
 from prefrl_nb.session.turns import Concurrent, Lockstep
+from prefrl_nb.session.views import History, Status
 from prefrl_nb.session.workers import Workers
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.base_class import BaseAlgorithm
 
-    from prefrl_nb.reward_model import FitReport, RewardEnsemble
+    from prefrl_nb.reward_model import RewardEnsemble
     from prefrl_nb.teachers import SimulatedTeacher
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -68,57 +68,6 @@ __all__ = [
 
 class WorkbenchError(RuntimeError):
     """The session stopped because a worker failed; the message holds the traceback."""
-
-
-@dataclass(frozen=True)
-class Status:
-    """A snapshot of the session."""
-
-    phase: str
-    """``created``, ``collecting``, ``waiting_for_labels``, ``training``, ``paused``,
-    ``finished``, ``stopped`` or ``error``."""
-    running: bool
-    paused: bool
-    timesteps: int
-    total_timesteps: int
-    fps: float
-    """RL environment steps per second, recent."""
-    labels: int
-    """Comparisons answered (can't tell included)."""
-    label_budget: int
-    queue_depth: int
-    """Pairs ready to be shown."""
-    fit: FitReport | None
-    true_pred_correlation: float | None
-    """Correlation of predicted and true returns over recent segments."""
-    human_agreement: float | None
-    """How often a person's left/right answers agree with the true reward."""
-    last_true_return: float | None
-    error: str | None
-    clips_unavailable: str | None
-    lockstep: bool = False
-    """Whether the processes take turns (reproducible) rather than run at once."""
-
-
-@dataclass(frozen=True)
-class History:
-    """Series for the live plots."""
-
-    returns: tuple[tuple[int, float], ...]
-    """(timestep, true return) of the agent's training episodes."""
-    eval_returns: tuple[tuple[int, float], ...]
-    """(timestep, mean true return) of deterministic evaluations."""
-    baseline_returns: tuple[tuple[int, float], ...]
-    """(timestep, true return) of RL on the true reward, when one was run."""
-    labels: tuple[tuple[int, int], ...]
-    """(timestep, labels so far)."""
-    fits: tuple[tuple[int, FitReport], ...]
-    """(labels at fit time, report)."""
-    segment_returns: np.ndarray
-    """(N, 2): predicted and true return of recent segments."""
-    episode_rewards: np.ndarray
-    """(T, 2): true and predicted reward per step along a recent episode."""
-    has_true_reward: bool
 
 
 class Workbench:
@@ -190,8 +139,7 @@ class Workbench:
         self._actor: Actor | None = None  # this run's agent (made by start())
         self._workers: Workers | None = None
         self._paused = threading.Event()
-        self._teacher_stop = threading.Event()
-        self._teacher_thread: threading.Thread | None = None
+        self._teacher: TeacherThread | None = None
 
     # ------------------------------------------------------------------ public API
     @classmethod
@@ -336,29 +284,11 @@ class Workbench:
         self._stop_teacher()
         if teacher is None:
             return
-        stop = threading.Event()
-        self._teacher_stop = stop
-
-        def run() -> None:
-            try:
-                done = 0
-                while not stop.is_set() and (n is None or done < n):
-                    q = self.next_query(timeout=0.2)
-                    if q is None:
-                        if self._workers is None or self._workers.stop_event.is_set():
-                            break
-                        continue
-                    self.answer(q.id, teacher.judge(q.left, q.right), labeller=teacher.labeller)
-                    done += 1
-                    if interval:
-                        stop.wait(interval)
-            except BaseException:  # noqa: BLE001 - a teacher's error must reach the person
-                self._state.fail("teacher", traceback.format_exc())
-                if self._workers is not None:
-                    self._workers.stop_event.set()
-
-        self._teacher_thread = threading.Thread(target=run, name="prefrl-teacher", daemon=True)
-        self._teacher_thread.start()
+        self._teacher = TeacherThread(
+            teacher, take=self.next_query, answer=self.answer, n=n, interval=interval,
+            running=lambda: self._workers is not None and not self._workers.stop_event.is_set(),
+            on_error=self._on_teacher_error,
+        )
 
     def wait(
         self, *, labels: int | None = None, timesteps: int | None = None,
@@ -539,12 +469,15 @@ class Workbench:
         asked = self._state.queries_made
         return asked - self._state.labels > behind and asked < self.config.label_budget
 
+    def _on_teacher_error(self, text: str) -> None:
+        self._state.fail("teacher", text)
+        if self._workers is not None:
+            self._workers.stop_event.set()
+
     def _stop_teacher(self) -> None:
-        self._teacher_stop.set()
-        thread = self._teacher_thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(5.0)
-        self._teacher_thread = None
+        if self._teacher is not None:
+            self._teacher.stop()
+            self._teacher = None
 
     def reward_model_kwargs(self) -> dict[str, Any]:
         """Arguments of :class:`prefrl_nb.reward_model.RewardEnsemble` for this session's

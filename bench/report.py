@@ -264,9 +264,11 @@ def _band(curves: Sequence[Sequence[tuple[int, float]]]) -> tuple[np.ndarray, ..
 
 # --------------------------------------------------------------------------- documents
 def read_results(path: Path) -> list[dict[str, Any]]:
+    """The grid's rows of a results file (other benchmarks' files, e.g.
+    ``label_efficiency.jsonl``, have rows of their own shape and are left out)."""
     from bench.reproduce import read_rows
 
-    return read_rows(path)
+    return [row for row in read_rows(path) if "schema" in row]
 
 
 def section(results_dir: Path, docs: Path) -> tuple[str, list[str]]:

@@ -58,7 +58,8 @@ class Config:
     clip_size: tuple[int, int] = (160, 160)
     """Clip width and height in pixels."""
     render_clips: bool | None = None
-    """Render clips for queries; None: when the env can render (a person needs them)."""
+    """Render clips for queries. None: when the env can render and a viewer (the panel) is
+    open, only the next pairs it will show; True: every pair, viewer or not; False: never."""
     prefetch: int = 2
     """Pairs kept ready ahead of the labeller."""
     n_members: int = 3

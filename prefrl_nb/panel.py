@@ -285,6 +285,9 @@ class Panel(ipywidgets.VBox):
         if spec.strip():
             self.set_teacher(teacher_from_spec(spec))
 
+        # Clips are rendered for eyes only: from now on the next pairs get them.
+        wb.add_viewer()
+        self._viewing = True
         self._fill()
         self.refresh()  # the first plots are drawn by the thread: showing the panel can't wait
         self._thread = threading.Thread(target=self._run, name="prefrl-panel", daemon=True)
@@ -438,7 +441,7 @@ class Panel(ipywidgets.VBox):
                 if len(self._held) >= _HOLD:
                     return
             # Outside the lock: waiting here must not hold up an answer.
-            query = self.wb.next_query(timeout=timeout)
+            query = self.wb.next_query(timeout=timeout, with_clips=True)
             if query is None:
                 return
             timeout = 0.0
@@ -585,6 +588,9 @@ class Panel(ipywidgets.VBox):
                 for held in self._held:
                     self.wb.requeue(held.query.id)
                 self._held.clear()
+                if getattr(self, "_viewing", False):
+                    self._viewing = False
+                    self.wb.remove_viewer()
         for child in getattr(self, "children", ()):
             child.close()
         super().close()

@@ -222,9 +222,28 @@ class Workbench:
                     collected=actor.collected.is_set())))
         workers.spawn("rl", actor.run)
 
-    def next_query(self, timeout: float | None = 0.0) -> ReadyQuery | None:
-        """The next pair to judge, waiting up to ``timeout`` seconds; ``None`` if none."""
-        return self._pairs.take(timeout)
+    def next_query(
+        self, timeout: float | None = 0.0, *, with_clips: bool = False,
+    ) -> ReadyQuery | None:
+        """The next pair to judge, waiting up to ``timeout`` seconds; ``None`` if none.
+
+        Args:
+            timeout: Seconds to wait (None: until one is ready).
+            with_clips: Only a pair whose clips are rendered, or cannot be (what a viewer
+                shows). Clips are rendered only while a viewer is open
+                (:meth:`add_viewer`) or with ``Config(render_clips=True)``.
+        """
+        return self._pairs.take(timeout, viewable=with_clips)
+
+    def add_viewer(self) -> None:
+        """Say that a view showing clips is open (the panel does): from now on the next
+        pairs get clips, rendered ahead of the person. Without a viewer, no clip is
+        rendered: a synthetic teacher judges segments, not videos."""
+        self._asker.viewer_opened()
+
+    def remove_viewer(self) -> None:
+        """The view of :meth:`add_viewer` closed."""
+        self._asker.viewer_closed()
 
     def answer(
         self, query_id: int, label: str, *, labeller: str = "human:user",

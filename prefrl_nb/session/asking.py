@@ -1,10 +1,12 @@
 """Process 2 of the paper: choose pairs of recent segments, store, render and queue them.
 
 Candidates are cut from the agent's recent episodes; the pairs the reward ensemble
-disagrees about most (or random ones) are stored as queries, rendered to clips (in a
-child process, see :mod:`prefrl_nb.clip_process`) and queued for whoever labels. The
-query generator belongs to this process alone and is saved by it after every round, so a
-resumed session continues the same stream.
+disagrees about most (or random ones) are stored as queries and queued for whoever labels.
+Clips are only for eyes: a synthetic teacher judges segments, so pairs are rendered (in a
+child process, see :mod:`prefrl_nb.clip_process`) only while a viewer such as the panel is
+open, and then only the next few it will show. The query generator belongs to this
+process alone and is saved by it after every round, so a resumed session continues the
+same stream.
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ class QueryMaker:
         self.clips_unavailable = clips_unavailable
         self.render_clips = (clips_unavailable is None if config.render_clips is None
                              else config.render_clips)
+        self._viewers = 0
+        self._viewers_lock = threading.Lock()
         self._rng = np.random.default_rng(np.random.SeedSequence(config.seed).spawn(2)[0])
         saved = db.get_meta(RNG_KEY)
         if saved is not None:
@@ -98,8 +102,7 @@ class QueryMaker:
             query = self.db.add_query(left_id, right_id, choice.disagreement,
                                       max(left.timestep, right.timestep))
             self.state.query_asked()
-            if not self._prepare(query.id, left, right, choice.disagreement, stop):
-                break
+            self._queue(query.id, left, right, choice.disagreement)
         return len(choices)
 
     def render_pending(self, stop: threading.Event) -> None:
@@ -110,8 +113,45 @@ class QueryMaker:
                 return
             query = self.db.get_query(qid)
             left, right = self.db.get_segments([query.left_id, query.right_id])
-            if not self._prepare(qid, left, right, query.disagreement, stop):
-                self.pairs.render_again(qid)
+            self._queue(qid, left, right, query.disagreement)
+
+    # ------------------------------------------------------------------ clips for eyes
+    def viewer_opened(self) -> None:
+        """A view that shows clips (the panel) opened: the next pairs get clips."""
+        with self._viewers_lock:
+            self._viewers += 1
+
+    def viewer_closed(self) -> None:
+        with self._viewers_lock:
+            self._viewers = max(0, self._viewers - 1)
+
+    def _ahead(self) -> int | None:
+        """How many of the next pairs need clips now (None: all of them)."""
+        if not self.render_clips or self.clips_unavailable is not None:
+            return 0
+        if self.config.render_clips:
+            return None  # asked for always (e.g. a custom viewer reading next_query)
+        with self._viewers_lock:
+            viewers = self._viewers
+        # Two ahead of the person: the pair on screen is already rendered.
+        return max(2, self.config.prefetch) if viewers else 0
+
+    def render_ahead(self, stop: threading.Event) -> None:
+        """Render the clips of the next pairs a viewer will show (none without a viewer)."""
+        ahead = self._ahead()
+        if ahead == 0:
+            return
+        for query in self.pairs.unrendered(ahead):
+            if stop.is_set():
+                return
+            clips = self._render(query.left, query.right, stop)
+            if clips is False:
+                return  # stopping: the pair stays queued without clips
+            if isinstance(clips, tuple):
+                self.pairs.set_clips(query.id, clips[0], clips[1], None)
+            else:  # this env cannot be rendered here: no waiting pair will have clips
+                for waiting in self.pairs.unrendered(None):
+                    self.pairs.set_clips(waiting.id, None, None, self.clips_unavailable)
                 return
 
     # ------------------------------------------------------------------ concurrently
@@ -125,6 +165,7 @@ class QueryMaker:
         try:
             while not stop.is_set():
                 self.render_pending(stop)
+                self.render_ahead(stop)
                 want = min(self.config.prefetch - self.pairs.depth(),
                            allowed() - self.state.queries_made)
                 if self.ask(buffer, want, stop) == 0:
@@ -148,18 +189,10 @@ class QueryMaker:
         pred = ens.predict(obs, act).reshape(len(pool), -1).sum(axis=1)
         self.state.add_segment_returns(pred, np.array([s.true_return or 0.0 for s in pool]))
 
-    def _prepare(
+    def _queue(
         self, query_id: int, left: Segment, right: Segment, disagreement: float | None,
-        stop: threading.Event,
-    ) -> bool:
-        """Render a pair and queue it; False when stopped first (asked again on restart)."""
-        left_clip = right_clip = None
-        if self.render_clips and self.clips_unavailable is None:
-            clips = self._render(left, right, stop)
-            if clips is False:
-                return False
-            if isinstance(clips, tuple):
-                left_clip, right_clip = clips
+    ) -> None:
+        """Queue a pair, without clips: :meth:`render_ahead` adds them when eyes need them."""
         truth = None
         if (
             self.config.true_reward
@@ -167,13 +200,14 @@ class QueryMaker:
         ):
             diff = float(left.true_rewards.sum() - right.true_rewards.sum())
             truth = "left" if diff > 0 else "right" if diff < 0 else "equal"
+        unavailable = self.clips_unavailable
+        if unavailable is None and not self.render_clips:
+            unavailable = "clips are turned off for this session (Config.render_clips=False)"
         self.pairs.put(ReadyQuery(
-            id=query_id, left=left, right=right, left_clip=left_clip, right_clip=right_clip,
-            fps=self.clip_fps, disagreement=disagreement,
-            clips_unavailable=self.clips_unavailable if left_clip is None else None,
+            id=query_id, left=left, right=right, left_clip=None, right_clip=None,
+            fps=self.clip_fps, disagreement=disagreement, clips_unavailable=unavailable,
             true_preference=truth,
         ))
-        return True
 
     def _render(
         self, left: Segment, right: Segment, stop: threading.Event,

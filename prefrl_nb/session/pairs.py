@@ -8,6 +8,7 @@ that was asked but never shown before a stop is rendered again on the next start
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections import OrderedDict, deque
 from dataclasses import dataclass
@@ -37,6 +38,11 @@ class ReadyQuery:
     true_preference: str | None
     """What the env's true reward says (``left``/``right``/``equal``), if it exists."""
 
+    @property
+    def viewable(self) -> bool:
+        """Ready for eyes: its clips are rendered, or it is known that none can be."""
+        return self.left_clip is not None or self.clips_unavailable is not None
+
 
 class PairQueue:
     """Ready pairs in the order they were asked, and the ones labellers hold."""
@@ -55,17 +61,49 @@ class PairQueue:
             self._ready.append(query)
             self._cond.notify_all()
 
-    def take(self, timeout: float | None = 0.0) -> ReadyQuery | None:
-        """The next pair to judge, waiting up to ``timeout`` s (None: forever)."""
+    def take(self, timeout: float | None = 0.0, *, viewable: bool = False) -> ReadyQuery | None:
+        """The next pair to judge, waiting up to ``timeout`` s (None: forever).
+
+        With ``viewable``, only a pair whose clips are rendered (or cannot be): the next
+        pair waits for its clips rather than being skipped, so pairs keep their order.
+        """
+
+        def head() -> ReadyQuery | None:
+            source = self._returned or self._ready
+            if not source or (viewable and not source[0].viewable):
+                return None
+            return source[0]
+
         with self._cond:
             if timeout != 0:
-                self._cond.wait_for(lambda: bool(self._returned or self._ready), timeout)
-            source = self._returned or self._ready
-            if not source:
+                self._cond.wait_for(lambda: head() is not None, timeout)
+            query = head()
+            if query is None:
                 return None
-            query = source.popleft()
+            (self._returned if self._returned and self._returned[0] is query
+             else self._ready).popleft()
             self._outstanding[query.id] = query
             return query
+
+    def unrendered(self, limit: int | None) -> list[ReadyQuery]:
+        """Those of the next ``limit`` waiting pairs (None: all) that have no clips yet."""
+        with self._cond:
+            waiting = list(self._returned) + list(self._ready)
+            head = waiting if limit is None else waiting[:limit]
+            return [q for q in head if not q.viewable]
+
+    def set_clips(
+        self, query_id: int, left: bytes | None, right: bytes | None, unavailable: str | None,
+    ) -> None:
+        """The clips of a waiting pair were rendered (or turned out impossible)."""
+        with self._cond:
+            for source in (self._returned, self._ready):
+                for i, q in enumerate(source):
+                    if q.id == query_id:
+                        source[i] = dataclasses.replace(
+                            q, left_clip=left, right_clip=right, clips_unavailable=unavailable)
+                        self._cond.notify_all()
+                        return
 
     def give_back(self, query_id: int) -> bool:
         """A pair taken but not answered goes back to the front. False if not held."""

@@ -111,6 +111,7 @@ class Lockstep(_Shared):
         self.state.set_phase("waiting_for_labels")
         while not stop.is_set() and self.state.labels < self.state.queries_made:
             self.asker.render_pending(stop)  # an answer undone long ago is asked again
+            self.asker.render_ahead(stop)  # clips for the pairs a viewer shows next
             stop.wait(0.02)
         if not stop.is_set() and self._fit_due():
             self.fitter.fit_now(self.buffer, stop)

@@ -1,53 +1,51 @@
-"""Throughput: env steps/s of a full session vs plain SB3 PPO on the true reward.
+"""Throughput: env steps/s of a whole session vs plain SB3 PPO on the true reward.
 
-The session runs everything at once: RL on r̂, reward fitting as labels arrive, clip
-rendering and encoding for every query, and a teacher answering one query per second.
-Only the RL phase is timed (after the initial labels). Also reports peak RSS.
+The session runs all of the paper's processes at once (asynchronous schedule): RL on r̂,
+reward fitting as labels arrive, and a teacher answering one pair every ``--interval``
+seconds. With ``--viewer`` a viewer is open, as a panel is for a person, so the next pairs
+are rendered to clips; without it no clip is rendered (a synthetic teacher judges
+segments). Session and plain PPO alternate ``--repeats`` times in this one process, and
+both count the steps the agent really took (``model.num_timesteps``; PPO rounds up to whole
+rollouts). The training phase is timed for the ratio (after the initial labels), and the
+whole session too (start to finish). Peak memory is summed over the session's processes.
 
 Usage::
 
-    python -m bench.bench_throughput Hopper-v5 --timesteps 30000
+    python -m bench.bench_throughput Hopper-v5 --timesteps 30000 --repeats 3
+    python -m bench.bench_throughput Hopper-v5 --viewer --interval 3
+
+The last line printed is one JSON object with every figure.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def main() -> None:
-    import torch
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
+def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     from bench.memory import PeakMemory
     from prefrl_nb import Config, Workbench
-    from prefrl_nb.envs import make_env
-    from prefrl_nb.rl import build_agent
     from prefrl_nb.teachers import PerfectTeacher
 
-    torch.set_num_threads(1)
-    p = argparse.ArgumentParser()
-    p.add_argument("env_id", nargs="?", default="Hopper-v5")
-    p.add_argument("--timesteps", type=int, default=30_000)
-    p.add_argument("--labels", type=int, default=200)
-    p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
-    p.add_argument("--no-clips", action="store_true")
-    p.add_argument("--threads", action="store_true",
-                   help="fit and render in threads, not child processes")
-    args = p.parse_args()
-
     cfg = Config(env_id=args.env_id, total_timesteps=args.timesteps, label_budget=args.labels,
-                 render_clips=not args.no_clips, initial_label_fraction=0.05,
-                 labels_done_at=1.0, child_processes=not args.threads)
+                 initial_label_fraction=0.05, labels_done_at=1.0, seed=seed, lockstep=False,
+                 child_processes=not args.threads)
     db = Path(tempfile.mkdtemp()) / "throughput.sqlite"
     memory = PeakMemory(every=0.5)
+    t_start = time.monotonic()
     with Workbench(cfg, db) as wb:
         wb.start()
+        if args.viewer:
+            wb.add_viewer()
         wb.teach(PerfectTeacher(), interval=args.interval)
         while wb.status().phase != "training":
             time.sleep(0.01)
@@ -57,24 +55,67 @@ def main() -> None:
             polls += 1
             empty_polls += wb.status().queue_depth == 0
         seconds = time.monotonic() - t0
+        whole = time.monotonic() - t_start
         steps = wb.status().timesteps - n0
-        labels = wb.num_labels() - labels0
-        fits = len(wb.history().fits)
-    peaks = memory.stop()
-    session_fps = steps / seconds
+        out = {"fps": steps / seconds, "whole_seconds": whole,
+               "labels": wb.num_labels() - labels0, "fits": len(wb.history().fits),
+               "queue_empty_share": empty_polls / max(polls, 1)}
+    out.update(memory.stop())
+    return out
 
+
+def plain_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from prefrl_nb import Config
+    from prefrl_nb.envs import make_env
+    from prefrl_nb.rl import build_agent
+
+    cfg = Config(env_id=args.env_id, total_timesteps=args.timesteps, seed=seed)
     venv = DummyVecEnv([lambda: make_env(cfg)])
     model = build_agent(cfg, venv)
     t0 = time.monotonic()
     model.learn(args.timesteps)
-    plain_fps = args.timesteps / (time.monotonic() - t0)
-    print(f"{args.env_id}: session {session_fps:.0f} steps/s ({labels} labels answered, "
-          f"{fits} fits, clips {'off' if args.no_clips else 'on'}, queue empty in "
-          f"{empty_polls}/{polls} polls); plain PPO {plain_fps:.0f} steps/s; "
-          f"ratio {session_fps / plain_fps:.2f}; peak RSS {peaks['peak_rss_mib']} MiB "
-          f"(+ {peaks['fit_process_peak_rss_mib']} MiB fit process, "
-          f"{peaks['clip_process_peak_rss_mib']} MiB clip process; fit and clips in "
-          f"{'child processes' if cfg.child_processes else 'threads'})")
+    seconds = time.monotonic() - t0
+    return {"fps": model.num_timesteps / seconds, "whole_seconds": seconds}
+
+
+def main() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    p = argparse.ArgumentParser()
+    p.add_argument("env_id", nargs="?", default="Hopper-v5")
+    p.add_argument("--timesteps", type=int, default=30_000)
+    p.add_argument("--labels", type=int, default=200)
+    p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
+    p.add_argument("--viewer", action="store_true", help="a viewer is open: clips rendered")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--threads", action="store_true",
+                   help="fit and render in threads, not child processes")
+    args = p.parse_args()
+    sessions, plains = [], []
+    for rep in range(args.repeats):
+        sessions.append(session_run(args, rep))
+        plains.append(plain_run(args, rep))
+        print(f"repeat {rep}: session {sessions[-1]['fps']:.0f} steps/s, plain PPO "
+              f"{plains[-1]['fps']:.0f} steps/s", flush=True)
+    ratios = [s["fps"] / q["fps"] for s, q in zip(sessions, plains, strict=True)]
+    whole = [s["whole_seconds"] / q["whole_seconds"] for s, q in zip(sessions, plains,
+                                                                      strict=True)]
+    summary = {
+        "env": args.env_id, "timesteps": args.timesteps, "viewer": args.viewer,
+        "interval": args.interval, "repeats": args.repeats, "cores": os.cpu_count(),
+        "session_fps": [round(s["fps"]) for s in sessions],
+        "plain_fps": [round(q["fps"]) for q in plains],
+        "ratio_mean": statistics.mean(ratios), "ratio_min": min(ratios),
+        "ratio_sd": statistics.stdev(ratios) if len(ratios) > 1 else 0.0,
+        "whole_session_time_ratio_mean": statistics.mean(whole),
+        "queue_empty_share": [round(s["queue_empty_share"], 3) for s in sessions],
+        "peak_rss_mib_total": max(s["peak_rss_mib"] + s["fit_process_peak_rss_mib"]
+                                  + s["clip_process_peak_rss_mib"] for s in sessions),
+    }
+    print(json.dumps(summary))
 
 
 if __name__ == "__main__":

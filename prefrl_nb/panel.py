@@ -251,6 +251,7 @@ class Panel(ipywidgets.VBox):
         self.resume_button = ipywidgets.Button(description="Resume", icon="play")
         self.stop_button = ipywidgets.Button(description="Stop", icon="stop",
                                              button_style="danger")
+        self.stop_button.add_class("prefrl-stop")
         self.teacher_choice = ipywidgets.Dropdown(
             options=list(TEACHER_PRESETS.items()), value="perfect", description="Teacher",
             layout=ipywidgets.Layout(width="230px"),

@@ -5,7 +5,8 @@ A person opens ``notebooks/01_quickstart.ipynb`` in JupyterLab 4 or Notebook 7 a
 (its prompt shows ``[*]``); the person answers pairs with the keyboard meanwhile, judging by
 what the clips show (the test reads each pair's true returns from the session database,
 as a person reads the clips). The database must hold exactly those answers, and the
-notebook's last cells must run once training has finished. Without Debian's Chromium the
+notebook's last cells must run once training has finished (JupyterLab) or the person
+pressed the panel's Stop (Notebook 7). Without Debian's Chromium the
 test is skipped, except under ``PREFRL_REQUIRE_BROWSER=1`` (CI), where it fails.
 """
 
@@ -107,7 +108,10 @@ def test_run_all_on_the_quickstart_keeps_the_panel_live(ui: str, tmp_path: Path)
             time.sleep(0.2)
         assert stored == answered
 
-        # Training finishes with no more answers; then the later cells run, in order.
+        if ui == "notebook":
+            # Stopping from the panel also ends the wait (JupyterLab runs to the end).
+            page.click(".prefrl-panel button.prefrl-stop")
+        # Training ends with no more answers; then the later cells run, in order.
         page.wait_for_function(
             "(needle) => [...document.querySelectorAll('.jp-Cell')].some(c =>"
             " (c.querySelector('.jp-InputArea')?.innerText || '').includes(needle) &&"
@@ -116,9 +120,11 @@ def test_run_all_on_the_quickstart_keeps_the_panel_live(ui: str, tmp_path: Path)
         )
         waited = cell(page, "wb.wait(finished=True")
         assert f"labels given: {ANSWERS}" in waited["output"], waited
+        verdict = cell(page, "UNTRAINED_RETURN = 10")["output"]
+        assert ("Training stopped" in verdict) == (ui == "notebook"), verdict
         assert cell(page, "wb.plot()")["images"] >= 1  # the static figure
         video = db_path.with_suffix(".mp4")
-        assert video.exists() and video.stat().st_size > 10_000  # the trained agent
+        assert video.exists() and video.stat().st_size > 1_000  # the agent, however trained
         with PreferenceDB(db_path) as db:
             assert [(c.query_id, c.label) for c in db.comparisons()] == answered
             assert {c.labeller.split(":")[0] for c in db.comparisons()} == {"human"}

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from prefrl_nb.stats import correlation
+
 if TYPE_CHECKING:
     from prefrl_nb.workbench import History
 
@@ -120,7 +122,7 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
         ax_seg.set_title("predicted vs true segment return", fontsize=10)
     else:
         ax_seg.scatter(seg[:, 1], seg[:, 0], s=8, alpha=0.5, color="C0")
-        corr = _corr(seg[:, 1], seg[:, 0])
+        corr = correlation(seg[:, 1], seg[:, 0])
         r = "–" if corr is None else f"{corr:.2f}"
         ax_seg.set_title(f"predicted vs true segment return (r = {r}, {len(seg)} segments)",
                          fontsize=10)
@@ -191,11 +193,3 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
                       loc="upper right")
 
     return fig
-
-
-def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
-    ok = np.isfinite(a) & np.isfinite(b)
-    if ok.sum() < 3 or a[ok].std() < 1e-12 or b[ok].std() < 1e-12:
-        return None
-    return float(np.corrcoef(a[ok], b[ok])[0, 1])
-

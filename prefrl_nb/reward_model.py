@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from prefrl_nb.segments import Segment
+from prefrl_nb.stats import correlation
 
 VAL_FRACTION = 1.0 / math.e
 """Share of the comparisons each member holds out for validation (the paper's 1/e)."""
@@ -1072,10 +1073,7 @@ class RewardEnsemble:
             return None
         obs, act = stack_segments(segments)
         predicted = self.predict(obs, act).sum(-1).astype(np.float64)  # (S,)
-        t = np.asarray(true, dtype=np.float64)
-        if np.std(predicted) == 0 or np.std(t) == 0:
-            return None
-        return float(np.corrcoef(predicted, t)[0, 1])
+        return correlation(predicted, np.asarray(true, dtype=np.float64), min_points=2)
 
     # -- saving ------------------------------------------------------------------------
 

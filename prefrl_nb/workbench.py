@@ -50,6 +50,7 @@ from prefrl_nb.session.state import RECENT_SEGMENTS, SessionState
 from prefrl_nb.session.turns import Concurrent, Lockstep
 from prefrl_nb.session.views import History, Status
 from prefrl_nb.session.workers import Workers
+from prefrl_nb.stats import correlation
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -394,7 +395,8 @@ class Workbench:
             timesteps=p.timesteps, total_timesteps=self.config.total_timesteps, fps=p.fps,
             labels=p.labels, label_budget=self.config.label_budget,
             queue_depth=self._pairs.depth(), fit=p.last_fit,
-            true_pred_correlation=_correlation(series.segment_returns),
+            true_pred_correlation=correlation(series.segment_returns[:, 0],
+                                              series.segment_returns[:, 1]),
             human_agreement=p.human_agreement, last_true_return=p.last_true_return,
             error=p.error, clips_unavailable=self.clips_unavailable, lockstep=self.lockstep,
         )
@@ -518,12 +520,3 @@ class Workbench:
         true = np.array([s.true_reward or 0.0 for s in steps])
         pred = ens.predict(*step_features(steps, self._flag))
         return np.stack([true, pred], axis=1)
-
-
-def _correlation(pairs: np.ndarray) -> float | None:
-    if len(pairs) < 3:
-        return None
-    a, b = pairs[:, 0], pairs[:, 1]
-    if a.std() < 1e-12 or b.std() < 1e-12:
-        return None
-    return float(np.corrcoef(a, b)[0, 1])

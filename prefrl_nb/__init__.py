@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
+
+# Headless MuJoCo rendering: EGL, set before mujoco is first imported (by any module of the
+# package, or by a gymnasium env it makes). A value the user set wins.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
 

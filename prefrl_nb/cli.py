@@ -11,14 +11,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from prefrl_nb.config import ALGORITHMS, QuerySelection, Termination
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -36,10 +35,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     run.add_argument("--labels", type=int, default=100, help="label budget (default 100)")
     run.add_argument("--timesteps", type=int, default=50_000, help="RL timesteps (default 50k)")
     run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--algorithm", default="ppo", choices=["ppo", "a2c", "trpo"])
+    run.add_argument("--algorithm", default="ppo", choices=ALGORITHMS)
     run.add_argument("--segment-length", type=int, default=None)
-    run.add_argument("--selection", default="disagreement", choices=["disagreement", "random"])
-    run.add_argument("--termination", default="absorb", choices=["absorb", "env"])
+    run.add_argument("--selection", default="disagreement", choices=get_args(QuerySelection))
+    run.add_argument("--termination", default="absorb", choices=get_args(Termination))
     run.add_argument("--out", type=Path, required=True, help="output folder")
     run.add_argument("--baseline", action="store_true",
                      help="also train on the true reward with the same settings and report "

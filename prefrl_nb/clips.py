@@ -20,8 +20,7 @@ from __future__ import annotations
 
 import os
 
-# Headless MuJoCo needs EGL (or OSMesa); this must be set before mujoco builds a context.
-os.environ.setdefault("MUJOCO_GL", "egl")
+# (MUJOCO_GL=egl for headless MuJoCo is set by the package, see prefrl_nb/__init__.py.)
 # Mesa's software renderer (llvmpipe, what EGL gives on a machine without a GPU) splits
 # each frame over all cores; for clip-sized frames the syncing costs more than it gains
 # (measured: Hopper 160×160, 176 → 267 frames/s with one thread), and it leaves the other

@@ -59,7 +59,6 @@ if TYPE_CHECKING:
     from prefrl_nb.reward_model import RewardEnsemble
     from prefrl_nb.teachers import SimulatedTeacher
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 __all__ = [
     "RECENT_SEGMENTS", "History", "NoPolicyError", "ReadyQuery", "SessionBusyError",

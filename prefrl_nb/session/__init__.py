@@ -9,6 +9,8 @@
 - :mod:`~prefrl_nb.session.fitting`: fit r̂ to the labels and publish it;
 - :mod:`~prefrl_nb.session.turns`: concurrently (for a person) or in lockstep
   (reproducible);
+- :mod:`~prefrl_nb.session.labellers`: a synthetic teacher answering as a person does;
+- :mod:`~prefrl_nb.session.views`: the ``Status`` and ``History`` the workbench returns;
 - :mod:`~prefrl_nb.session.checkpoints`, :mod:`~prefrl_nb.session.runner_lock`,
   :mod:`~prefrl_nb.session.workers`, :mod:`~prefrl_nb.session.blocking`: saved models, one
   runner per session, the threads' owner, and waiting without freezing the panel.

@@ -12,6 +12,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "prefrl_nb"
 LAYERS: dict[str, int] = {
     "config": 0, "envs": 0, "segments": 0, "database": 0,
     "reward_model": 1, "reward_features": 1, "query_selection": 1, "teachers": 1,
+    "analysis": 1,
     "reward_wrapper": 2, "rollouts": 2, "rl": 2, "evaluation": 2, "clips": 2,
     "child": 3, "fit_process": 3, "clip_process": 3, "session": 3, "workbench": 3,
     "plots": 4, "panel": 4, "cli": 4, "demo": 4,

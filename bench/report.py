@@ -268,7 +268,7 @@ def read_results(path: Path) -> list[dict[str, Any]]:
     ``label_efficiency.jsonl``, have rows of their own shape and are left out)."""
     from bench.reproduce import read_rows
 
-    return [row for row in read_rows(path) if "schema" in row]
+    return [row for row in read_rows(path) if "variant" in row]
 
 
 def section(results_dir: Path, docs: Path) -> tuple[str, list[str]]:

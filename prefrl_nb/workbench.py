@@ -121,6 +121,7 @@ class Workbench:
             returns=self.db.get_meta("returns", []),
             eval_returns=self.db.get_meta("eval_returns", []),
             label_history=self.db.get_meta("label_history", []),
+            fits=SessionState.fits_from_saved(self.db.get_meta("fits", [])),
         )
         self._pairs = PairQueue()
         self._flag = flag
@@ -431,6 +432,17 @@ class Workbench:
         """The published reward ensemble (what the agent trains on now), or None."""
         return self._fitter.published
 
+    def reward_model_kwargs(self) -> dict[str, Any]:
+        """Arguments of :class:`prefrl_nb.reward_model.RewardEnsemble` for this session's
+        spaces and settings (to fit one offline, e.g. with other settings)."""
+        cfg = self.config
+        return {
+            "observation_space": reward_observation_space(self.observation_space, self._flag),
+            "action_space": self.action_space, "n_members": cfg.n_members,
+            "hidden_sizes": cfg.reward_hidden_sizes, "dropout": cfg.reward_dropout,
+            "lr": cfg.reward_lr, "seed": cfg.seed, "absorbing_flag": self._flag,
+        }
+
     def evaluate(self, episodes: int = 5) -> float | None:
         """Mean true return of the latest saved policy, deterministic, on the env with its
         own termination (how RL on the true reward is scored); None before any policy."""
@@ -498,17 +510,6 @@ class Workbench:
         if self._teacher is not None:
             self._teacher.stop()
             self._teacher = None
-
-    def reward_model_kwargs(self) -> dict[str, Any]:
-        """Arguments of :class:`prefrl_nb.reward_model.RewardEnsemble` for this session's
-        spaces and settings (to fit one offline, e.g. with other settings)."""
-        cfg = self.config
-        return {
-            "observation_space": reward_observation_space(self.observation_space, self._flag),
-            "action_space": self.action_space, "n_members": cfg.n_members,
-            "hidden_sizes": cfg.reward_hidden_sizes, "dropout": cfg.reward_dropout,
-            "lr": cfg.reward_lr, "seed": cfg.seed, "absorbing_flag": self._flag,
-        }
 
     def _episode_rewards(self) -> np.ndarray:
         ens = self._fitter.published

@@ -7,6 +7,7 @@ worker appends to it, and an error, once set, is never hidden by a later phase.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections import deque
 from collections.abc import Iterable
@@ -60,7 +61,8 @@ class SessionState:
     Args:
         labels: Comparisons in the database when the session was opened.
         queries_made: Queries in the database when the session was opened.
-        timesteps, returns, eval_returns, label_history: Saved series of a resumed session.
+        timesteps, returns, eval_returns, label_history, fits: Saved series of a resumed
+            session.
     """
 
     def __init__(
@@ -68,6 +70,7 @@ class SessionState:
         returns: Iterable[tuple[int, float]] = (),
         eval_returns: Iterable[tuple[int, float]] = (),
         label_history: Iterable[tuple[int, int]] = (),
+        fits: Iterable[tuple[int, FitReport]] = (),
     ) -> None:
         self._lock = threading.Lock()
         self._phase = "created"
@@ -80,7 +83,7 @@ class SessionState:
             ((int(t), float(r)) for t, r in returns), 10_000)
         self._eval_returns = [(int(t), float(r)) for t, r in eval_returns]
         self._label_history = [(int(t), int(n)) for t, n in label_history]
-        self._fits: list[tuple[int, FitReport]] = []
+        self._fits: list[tuple[int, FitReport]] = [(int(n), r) for n, r in fits]
         self._segment_returns: deque[tuple[float, float]] = deque(maxlen=RECENT_SEGMENTS)
         self._human = [0, 0]  # agreeing, total
 
@@ -188,6 +191,18 @@ class SessionState:
                 segment_returns=np.array(self._segment_returns, dtype=float).reshape(-1, 2),
             )
 
+    @staticmethod
+    def fits_from_saved(saved: Iterable[tuple[int, dict[str, object]]]) -> list[
+            tuple[int, FitReport]]:
+        """The fit reports of :meth:`saved` read back (JSON lists become tuples)."""
+        from prefrl_nb.reward_model import FitReport
+
+        out = []
+        for n, fields in saved:
+            values = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
+            out.append((int(n), FitReport(**values)))  # type: ignore[arg-type]
+        return out
+
     def saved(self) -> dict[str, object]:
         """What a checkpoint keeps of the series (the database's ``meta``)."""
         with self._lock:
@@ -196,4 +211,5 @@ class SessionState:
                 "returns": list(self._returns)[-2000:],
                 "eval_returns": list(self._eval_returns),
                 "label_history": self._label_history[-5000:],
+                "fits": [(n, dataclasses.asdict(r)) for n, r in self._fits[-2000:]],
             }

@@ -109,7 +109,9 @@ class Lockstep(_Shared):
                 break  # no episode to cut segments from yet: asked at a later turn
             want -= asked
         self.state.set_phase("waiting_for_labels")
-        while not stop.is_set() and self.state.labels < self.state.queries_made:
+        # Every query asked is answered (a second opinion on an old pair adds an answer
+        # without asking anything of this round, so answers are not counted).
+        while not stop.is_set() and self.db.num_queries(pending_only=True) > 0:
             self.asker.render_pending(stop)  # an answer undone long ago is asked again
             self.asker.render_ahead(stop)  # clips for the pairs a viewer shows next
             stop.wait(0.02)

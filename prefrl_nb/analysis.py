@@ -36,6 +36,7 @@ from prefrl_nb.database import PreferenceDB, encode_segment
 from prefrl_nb.reward_features import segment_features
 from prefrl_nb.reward_model import RewardEnsemble, stack_segments
 from prefrl_nb.segments import Comparison, Segment, label_to_mu
+from prefrl_nb.stats import correlation
 from prefrl_nb.teachers import PerfectTeacher
 
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "cant_tell": "cant_tell"}
@@ -336,10 +337,9 @@ def return_correlation(ensemble: RewardEnsemble, segments: Sequence[Segment]) ->
     true = [s.true_return for s in segments]
     if len(segments) < 2 or any(t is None for t in true):
         return math.nan
-    pred, t = predicted_returns(ensemble, segments), np.asarray(true, dtype=np.float64)
-    if pred.std() == 0 or t.std() == 0:
-        return math.nan
-    return float(np.corrcoef(pred, t)[0, 1])
+    r = correlation(predicted_returns(ensemble, segments), np.asarray(true, dtype=np.float64),
+                    min_points=2)
+    return math.nan if r is None else r
 
 
 @dataclass(frozen=True)

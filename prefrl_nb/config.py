@@ -70,10 +70,10 @@ class Config:
     """Reward-model learning rate."""
     reward_dropout: float = 0.0
     """Dropout inside each reward-model member."""
-    normalize_on_labels: bool = True
-    """r̂'s normalization (zero mean, unit std) is computed on the agent's recent steps and
-    as many steps of the labelled segments; False: on recent steps only, which loses the
-    scale of failure once the agent stops failing (see ``prefrl_nb.session.fitting``)."""
+    normalize_on_labels: bool = False
+    """Compute r̂'s normalization (zero mean, unit std) on the agent's recent steps and as
+    many steps of the labelled segments, not on recent steps alone (which lose the scale of
+    failure once the agent stops failing). Experimental: see ``prefrl_nb.session.fitting``."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this

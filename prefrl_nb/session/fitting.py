@@ -208,9 +208,11 @@ class RewardFitter:
 
         The agent's recent steps, and with ``Config.normalize_on_labels`` as many steps of
         the labelled segments. Recent steps alone lose the scale of failure once the agent
-        stops failing: then they are all alive, their small spread in r̂ is stretched to unit
-        std, and the agent chases it out of balance (InvertedPendulum, 50k steps, 100 labels,
-        held-out seeds 10–12: 213 / 156 / 280 with recent steps only; mixed in, 1000 / 1000).
+        stops failing: then they are all alive and their spread in r̂ is stretched to unit
+        std. On InvertedPendulum (50k steps, 100 labels) the agent reaches a balance and
+        loses it again (held-out seeds 10–12: 213 / 156 / 280 at the end). Mixing labelled
+        steps in gave 1000 / 1000 on seeds 10 / 11 in one trial and 257 on seed 10 with
+        another draw of the labelled steps, so it stays off by default until measured.
         """
         steps = buffer.recent_steps(NORMALIZATION_STEPS) if buffer is not None else []
         if len(steps) < 16:

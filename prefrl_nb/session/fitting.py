@@ -210,9 +210,9 @@ class RewardFitter:
         the labelled segments. Recent steps alone lose the scale of failure once the agent
         stops failing: then they are all alive and their spread in r̂ is stretched to unit
         std. On InvertedPendulum (50k steps, 100 labels) the agent reaches a balance and
-        loses it again (held-out seeds 10–12: 213 / 156 / 280 at the end). Mixing labelled
-        steps in gave 1000 / 1000 on seeds 10 / 11 in one trial and 257 on seed 10 with
-        another draw of the labelled steps, so it stays off by default until measured.
+        loses it again (held-out seeds 10–12: 213 / 156 / 280 at the end); with labelled steps
+        mixed in, 257 / 1000 / 1000 (docs/results/quick.jsonl). Off by default until more
+        seeds and tasks have measured it.
         """
         steps = buffer.recent_steps(NORMALIZATION_STEPS) if buffer is not None else []
         if len(steps) < 16:

@@ -22,6 +22,7 @@ from prefrl_nb.database import PreferenceDB
 from prefrl_nb.reward_features import segment_features
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.segments import Segment
+from prefrl_nb.session.checkpoints import session_rng
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.state import SessionState
 
@@ -67,10 +68,7 @@ class QueryMaker:
                              else config.render_clips)
         self._viewers = 0
         self._viewers_lock = threading.Lock()
-        self._rng = np.random.default_rng(np.random.SeedSequence(config.seed).spawn(2)[0])
-        saved = db.get_meta(RNG_KEY)
-        if saved is not None:
-            self._rng.bit_generator.state = saved
+        self._rng = session_rng(db, config.seed, 0, RNG_KEY)
         self._renderer: Any = None
 
     # ------------------------------------------------------------------ one round

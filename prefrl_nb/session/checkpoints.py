@@ -6,6 +6,8 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from prefrl_nb.database import PreferenceDB
 
 if TYPE_CHECKING:
@@ -89,3 +91,13 @@ class Checkpoints:
         """The session's counters and series (``SessionState.saved()``), in ``meta``."""
         for key, value in saved.items():
             self.db.set_meta(key, value)
+
+
+def session_rng(db: PreferenceDB, seed: int, stream: int, key: str) -> np.random.Generator:
+    """Generator ``stream`` of a session's seed (0: queries, 1: fits), continued from the
+    state its owner saved under ``key`` when the session is resumed."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[stream])
+    saved = db.get_meta(key)
+    if saved is not None:
+        rng.bit_generator.state = saved
+    return rng

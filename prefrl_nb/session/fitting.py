@@ -23,7 +23,7 @@ from prefrl_nb.config import Config
 from prefrl_nb.database import PreferenceDB
 from prefrl_nb.reward_features import step_features
 from prefrl_nb.rollouts import RolloutBuffer
-from prefrl_nb.session.checkpoints import Checkpoints
+from prefrl_nb.session.checkpoints import Checkpoints, session_rng
 from prefrl_nb.session.state import SessionState
 
 if TYPE_CHECKING:
@@ -60,10 +60,7 @@ class RewardFitter:
         self.checkpoints = checkpoints
         self.ensemble_kwargs = ensemble_kwargs
         self.flag = flag
-        self._rng = np.random.default_rng(np.random.SeedSequence(config.seed).spawn(2)[1])
-        saved = db.get_meta(RNG_KEY)
-        if saved is not None:
-            self._rng.bit_generator.state = saved
+        self._rng = session_rng(db, config.seed, 1, RNG_KEY)
         self._ensemble: RewardEnsemble | None = None
         self._published: RewardEnsemble | None = None
         self._process: FitProcess | None = None

@@ -251,6 +251,20 @@ def ale_state_bytes(state: np.ndarray) -> bytes:
     return np.ascontiguousarray(state[4:4 + n]).tobytes()
 
 
+class StepInfo(dict[str, Any]):
+    """One step's ``info``: a new dict with new arrays every step, so a copy may share them.
+
+    SB3's ``DummyVecEnv`` deep-copies every step's infos (for envs that reuse theirs);
+    with the simulator state in them that copy cost about half as much as Hopper's own
+    step. A shallow copy is as safe here and costs next to nothing.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> StepInfo:
+        return StepInfo(self)
+
+
 class SessionEnv(gym.Wrapper[Any, Any, Any, Any]):
     """Puts what segments need into ``info``.
 
@@ -289,7 +303,7 @@ class SessionEnv(gym.Wrapper[Any, Any, Any, Any]):
         obs, reward, terminated, truncated, info = self.env.step(action)
         r = float(reward)
         self._return += r
-        info = dict(info)
+        info = StepInfo(info)
         info[INFO_TRUE_REWARD] = r
         info[INFO_FAILED] = bool(terminated)
         info[INFO_ABSORBING] = 0.0

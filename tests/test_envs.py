@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -79,6 +81,25 @@ def test_pre_step_state_is_recorded_for_mujoco_and_classic_control() -> None:
     obs, _ = cart.reset(seed=0)
     _, _, _, _, info = cart.step(0)
     np.testing.assert_allclose(info[INFO_PRE_STATE], obs)
+
+
+def test_a_vecenv_step_keeps_each_steps_own_state_without_deep_copies() -> None:
+    # SB3's DummyVecEnv deep-copies infos every step; a step's info is new each step, so
+    # the copy may share its arrays, and every step still keeps the state before it.
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make("InvertedPendulum-v5"))])
+    venv.seed(0)
+    venv.reset()
+    data = venv.envs[0].unwrapped.data
+    before = data.qpos.copy()
+    _, _, _, infos = venv.step(np.zeros((1, 1), dtype=np.float32))
+    after = data.qpos.copy()
+    _, _, _, infos2 = venv.step(np.zeros((1, 1), dtype=np.float32))
+    np.testing.assert_array_equal(infos[0][INFO_PRE_QPOS], before)
+    np.testing.assert_array_equal(infos2[0][INFO_PRE_QPOS], after)
+    assert infos[0][INFO_PRE_QPOS] is not infos2[0][INFO_PRE_QPOS]
+    copied = copy.deepcopy(infos[0])
+    assert copied is not infos[0] and copied == infos[0]
+    assert copied[INFO_PRE_QPOS] is infos[0][INFO_PRE_QPOS]
 
 
 def test_unsupported_spaces_and_unknown_ids_are_refused_clearly() -> None:

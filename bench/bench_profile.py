@@ -58,7 +58,7 @@ class Timers:
     def __init__(self) -> None:
         self.seconds: defaultdict[str, float] = defaultdict(float)
         self.thread: str = AGENT_THREAD
-        self._stack: list[list[Any]] = []  # [name, start, seconds of timed children, clock]
+        self._stack: list[list[Any]] = []  # [name, start, seconds of timed children]
         self._patched: list[tuple[Any, str, Any]] = []
 
     def wrap(self, owner: Any, attr: str, name: str) -> None:
@@ -73,13 +73,13 @@ class Timers:
                     or (stack and stack[-1][0] == "evaluation")):
                 return original(*args, **kwargs)
             clock = time.perf_counter if name == "waits" else time.thread_time
-            frame = [name, clock(), 0.0, clock]
+            frame: list[Any] = [name, clock(), 0.0]
             stack.append(frame)
             try:
                 return original(*args, **kwargs)
             finally:
                 stack.pop()
-                inclusive = frame[3]() - frame[1]
+                inclusive = clock() - frame[1]
                 timers.seconds[name] += inclusive - frame[2]
                 if stack:
                     stack[-1][2] += inclusive

@@ -87,10 +87,36 @@ class Timers:
         setattr(owner, attr, timed)
         self._patched.append((owner, attr, original))
 
+    def watch_gc(self) -> None:
+        """Count the garbage collector's passes in the timed thread as ``gc``."""
+        import gc
+
+        started: list[float] = []
+
+        def callback(phase: str, info: dict[str, Any]) -> None:
+            if threading.current_thread().name != self.thread:
+                return
+            if phase == "start":
+                started.append(time.thread_time())
+            elif started:
+                spent = time.thread_time() - started.pop()
+                self.seconds["gc"] += spent
+                self.seconds[f"gc{info['generation']}"] += spent
+                if self._stack:  # not the piece that happened to allocate
+                    self._stack[-1][2] += spent
+
+        gc.callbacks.append(callback)
+        self._gc_callback = callback
+
     def restore(self) -> None:
         for owner, attr, original in reversed(self._patched):
             setattr(owner, attr, original)
         self._patched.clear()
+        callback = getattr(self, "_gc_callback", None)
+        if callback is not None:
+            import gc
+
+            gc.callbacks.remove(callback)
 
     @contextmanager
     def counting(self, thread: str) -> Iterator[None]:
@@ -139,7 +165,7 @@ def install(timers: Timers) -> None:
 
 
 PIECES = ("env", "policy", "train", "scoring", "bookkeeping", "callback", "evaluation",
-          "waits", "sb3")
+          "waits", "sb3", "gc", "gc0", "gc1", "gc2")
 
 
 def breakdown(seconds: dict[str, float], wall: float, cpu: float,
@@ -172,6 +198,9 @@ def run_session(args: argparse.Namespace, timers: Timers) -> dict[str, Any]:
             os.sched_setaffinity(0, {0})  # this thread only (Linux)
             for _, pid in child.running():
                 os.sched_setaffinity(pid, {1})
+            for t in threading.enumerate():
+                if t is not threading.current_thread() and t.native_id is not None:
+                    os.sched_setaffinity(t.native_id, {1})
         timers.seconds.clear()  # count the training phase only
         clock["wall"], clock["cpu"] = time.perf_counter(), time.thread_time()
         clock["n0"] = self.num_timesteps
@@ -179,28 +208,47 @@ def run_session(args: argparse.Namespace, timers: Timers) -> dict[str, Any]:
     original_end = acting.SessionCallback._on_training_end
 
     def on_training_end(self: Any) -> None:
+        clock["wall_total"] = time.perf_counter() - clock["session_start"]
         clock["wall"] = time.perf_counter() - clock["wall"]
         clock["cpu"] = time.thread_time() - clock["cpu"]
         clock["steps"] = self.num_timesteps - clock["n0"]
         original_end(self)
 
+    from prefrl_nb.session.fitting import RewardFitter
+
+    fit_now = RewardFitter.fit_now
+
+    def first_fits_only(self: Any, *a: Any, **k: Any) -> bool:
+        if self.fitted_labels > 0 and "n0" in clock:
+            self.fitted_labels = self.db.num_comparisons(trainable_only=True)
+            return True
+        return fit_now(self, *a, **k)
+
+    if args.no_refits:
+        RewardFitter.fit_now = first_fits_only  # type: ignore[method-assign]
     acting.SessionCallback._on_training_start = on_training_start  # type: ignore[method-assign]
     acting.SessionCallback._on_training_end = on_training_end  # type: ignore[method-assign]
     try:
         db = Path(tempfile.mkdtemp()) / "profile.sqlite"
         with Workbench(cfg, db) as wb:
+            clock["session_start"] = time.perf_counter()
             wb.start()
             wb.teach(PerfectTeacher(), interval=args.interval)
             wait_for_phase(wb, {"training"}, timeout=600)
             wait_until_finished(wb, stall_timeout=300, poll=0.5)
-            fits = len(wb.history().fits)
+            reports = [report for _, report in wb.history().fits]
     finally:
         acting.SessionCallback._on_training_start = start  # type: ignore[method-assign]
+        RewardFitter.fit_now = fit_now  # type: ignore[method-assign]
         acting.SessionCallback._on_training_end = original_end  # type: ignore[method-assign]
     rollouts = round(clock["steps"] / 2048)
     out = breakdown(dict(timers.seconds), clock["wall"], clock["cpu"], rollouts)
+    fit_seconds = sum(r.seconds for r in reports)
     return {"per_rollout_s": out, "rollouts": rollouts, "fps": clock["steps"] / clock["wall"],
-            "fits": fits}
+            "fits": len(reports), "fit_seconds": fit_seconds,
+            "fits_per_minute": 60 * len(reports) / clock["wall_total"],
+            "fit_share_of_wall": fit_seconds / clock["wall_total"],
+            "fit_epochs": [r.epochs for r in reports]}
 
 
 def run_plain(args: argparse.Namespace, timers: Timers) -> dict[str, Any]:
@@ -242,11 +290,33 @@ def main(argv: list[str] | None = None, report: Callable[[str], None] = print) -
     p.add_argument("--labels", type=int, default=200)
     p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--slow-polls", action="store_true",
+                   help="experiment: other threads poll at most 4 times a second")
+    p.add_argument("--no-refits", action="store_true",
+                   help="fit only until the agent starts (to see what refits cost it)")
     p.add_argument("--pin", action="store_true",
                    help="pin the agent's thread to core 0 and the child processes to core 1")
     args = p.parse_args(argv)
+    if args.slow_polls:
+        from prefrl_nb import child
+
+        child._POLL_S = 0.25
+        event_wait, sleep = threading.Event.wait, time.sleep
+
+        def slow_wait(self: Any, timeout: float | None = None) -> bool:
+            if timeout is not None and threading.current_thread().name != AGENT_THREAD:
+                timeout = max(timeout, 0.25)
+            return event_wait(self, timeout)
+
+        def slow_sleep(seconds: float) -> None:
+            sleep(max(seconds, 0.25) if threading.current_thread().name != AGENT_THREAD
+                  else seconds)
+
+        threading.Event.wait = slow_wait  # type: ignore[method-assign]
+        time.sleep = slow_sleep  # type: ignore[assignment]
     timers = Timers()
     install(timers)
+    timers.watch_gc()
     try:
         session = run_session(args, timers)
         plain = run_plain(args, timers)

@@ -28,7 +28,10 @@ from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
 
-_POLL_S = 0.05
+_POLL_S = 0.25
+"""How often a waiting parent looks at its stop flag. Every wake-up takes the interpreter
+lock from the agent's thread for a moment; at 20 a second, these wake-ups across the
+session's threads cost the agent ~15 % of its speed (``bench/bench_profile.py``)."""
 _LIVE: weakref.WeakSet[Child] = weakref.WeakSet()
 
 

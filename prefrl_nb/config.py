@@ -80,6 +80,15 @@ class Config:
     """Upper bound of that coefficient. On a few hundred labels the adaptation meets the
     bound of 1 in every fit and flattens r̂ (``bench/bench_small_data_fit.py``); a lower one
     (e.g. 1e-3) is an experiment for small budgets, not yet the default."""
+    fit_patience: int | None = 5
+    """Beside a running agent (the concurrent schedule), a refit stops once the reward
+    model's held-out loss has not improved for this many epochs; None: every refit runs
+    all its epochs. Each new label starts a refit from the last model, which is near its
+    optimum already: on Hopper with a teacher answering once a second, full refits kept the
+    spare core busy 42 % of the time and slowed the agent's own core by ~15 %
+    (``bench/bench_profile.py``). Lockstep fits always run in full: their results are the
+    ones the benchmarks and notebooks report.
+    """
     normalize_on_labels: bool = False
     """Compute r̂'s normalization (zero mean, unit std) on the agent's recent steps and as
     many steps of the labelled segments, not on recent steps alone (which lose the scale of
@@ -150,6 +159,11 @@ class Config:
             )
         if not 1e-6 <= self.reward_l2_max < math.inf:
             raise ValueError(f"reward_l2_max must be a number >= 1e-6, got {self.reward_l2_max}")
+        if self.fit_patience is not None and self.fit_patience < 1:
+            raise ValueError(
+                f"fit_patience must be at least 1 epoch, or None to run every epoch; "
+                f"got {self.fit_patience}"
+            )
         if self.segment_length is not None and self.segment_length < 2:
             raise ValueError(f"segment_length must be at least 2, got {self.segment_length}")
         if self.termination not in ("absorb", "env"):

@@ -55,15 +55,52 @@ _SKIP_INFO = {
 
 def numeric_info(info: Mapping[str, Any]) -> dict[str, float | np.ndarray]:
     """The numeric entries of an ``info`` dict (what a ``reward_fn`` may read)."""
+    # Called on every step the agent takes: which keys to keep, and how, is worked out
+    # once per set of keys (an env's infos have the same few sets, step after step).
+    keys = tuple(info)
+    plan = _INFO_PLANS.get(keys)
+    if plan is None:
+        plan = _info_plan(info)
+        if len(_INFO_PLANS) < 64:
+            _INFO_PLANS[keys] = plan
     out: dict[str, float | np.ndarray] = {}
+    for key, scalar in plan:
+        value = info[key]
+        if scalar and isinstance(value, bool | int | float | np.number):
+            out[key] = float(value)
+        elif not scalar and _small_numeric_array(value):
+            out[key] = value.astype(np.float64, copy=True)
+        else:  # this key changed kind: decide again for this step
+            return _numeric_info_slow(info)
+    return out
+
+
+def _small_numeric_array(value: Any) -> bool:
+    return isinstance(value, np.ndarray) and value.dtype.kind in "biuf" and value.size <= 16
+
+
+def _info_plan(info: Mapping[str, Any]) -> tuple[tuple[str, bool], ...]:
+    """(key, is a scalar) of the entries :func:`numeric_info` keeps."""
+    plan = []
     for key, value in info.items():
         if key in _SKIP_INFO or (key.startswith("prefrl_") and key != INFO_ABSORBING):
             continue
         if isinstance(value, bool | int | float | np.number):
-            out[key] = float(value)
-        elif isinstance(value, np.ndarray) and value.dtype.kind in "biuf" and value.size <= 16:
-            out[key] = value.astype(np.float64, copy=True)
+            plan.append((key, True))
+        elif _small_numeric_array(value):
+            plan.append((key, False))
+    return tuple(plan)
+
+
+def _numeric_info_slow(info: Mapping[str, Any]) -> dict[str, float | np.ndarray]:
+    out: dict[str, float | np.ndarray] = {}
+    for key, scalar in _info_plan(info):
+        value = info[key]
+        out[key] = float(value) if scalar else value.astype(np.float64, copy=True)
     return out
+
+
+_INFO_PLANS: dict[tuple[str, ...], tuple[tuple[str, bool], ...]] = {}
 
 
 ATARI_FRAME_SKIP = 4

@@ -48,19 +48,20 @@ class FitResult:
 
 def fit_from_db(
     ensemble: RewardEnsemble, db: PreferenceDB, flag: bool, rng: np.random.Generator,
-    normalization: tuple[np.ndarray, np.ndarray] | None,
+    normalization: tuple[np.ndarray, np.ndarray] | None, patience: int | None = None,
 ) -> tuple[FitReport, int] | None:
     """Fit ``ensemble`` to every trainable comparison in ``db``; None if fewer than two.
 
     ``normalization``: recent steps (obs, actions) as the reward model reads them, for
-    the normalization statistics after the fit.
+    the normalization statistics after the fit. ``patience``: early stopping (see
+    :meth:`RewardEnsemble.fit`).
     """
     left, right, mu = db.training_set()
     if len(mu) < 2:
         return None
     report = ensemble.fit(
         segment_features(left, flag), segment_features(right, flag), mu,
-        epochs=fit_epochs(len(mu)), rng=rng,
+        epochs=fit_epochs(len(mu)), rng=rng, patience=patience,
     )
     if normalization is not None:
         ensemble.update_normalization(*normalization)
@@ -98,6 +99,7 @@ class FitProcess:
     def fit(
         self, state: dict[str, Any], rng_state: Mapping[str, Any],
         normalization: tuple[np.ndarray, np.ndarray] | None, stop: threading.Event,
+        patience: int | None = None,
     ) -> FitResult | None:
         """Fit the ensemble ``state`` to the database's comparisons.
 
@@ -109,7 +111,7 @@ class FitProcess:
                 the child died.
         """
         done, payload = self._child.call(
-            (state_to_bytes(state), dict(rng_state), normalization), stop
+            (state_to_bytes(state), dict(rng_state), normalization, patience), stop
         )
         if not done or payload is None:
             return None
@@ -128,12 +130,12 @@ class _Fitter:
         self.ensemble = RewardEnsemble(**ensemble_kwargs)
         self.flag = flag
 
-    def __call__(self, request: tuple[bytes, dict[str, Any], Any]) -> Any:
-        data, rng_state, normalization = request
+    def __call__(self, request: tuple[bytes, dict[str, Any], Any, int | None]) -> Any:
+        data, rng_state, normalization, patience = request
         self.ensemble.load_state_dict(state_from_bytes(data))
         rng = np.random.default_rng()
         rng.bit_generator.state = rng_state
-        out = fit_from_db(self.ensemble, self.db, self.flag, rng, normalization)
+        out = fit_from_db(self.ensemble, self.db, self.flag, rng, normalization, patience)
         if out is None:
             return None
         report, labels = out

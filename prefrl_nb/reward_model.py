@@ -874,6 +874,7 @@ class RewardEnsemble:
     def fit(
         self, left: Sequence[Segment], right: Sequence[Segment], mu: np.ndarray | Sequence[float],
         *, epochs: int = 10, rng: np.random.Generator | None = None, warm_start: bool = True,
+        patience: int | None = None,
     ) -> FitReport:
         """Fit every member to the comparisons (σ_left, σ_right, μ) and publish the result.
 
@@ -891,6 +892,9 @@ class RewardEnsemble:
             epochs: Passes over each member's bootstrap resample.
             rng: Bootstrap draws and batch order; ``None``: the ensemble's own generator.
             warm_start: Start from the published weights (else from a fresh initialization).
+            patience: Stop early once the held-out loss (mean over members) has not
+                improved for this many epochs in a row; ``None``: run all ``epochs``. A
+                warm refit on a few new labels then costs a few epochs, not ``epochs``.
 
         Returns:
             A :class:`FitReport`.
@@ -903,6 +907,8 @@ class RewardEnsemble:
         start = time.perf_counter()
         if epochs < 1:
             raise ValueError(f"epochs must be at least 1, got {epochs}")
+        if patience is not None and patience < 1:
+            raise ValueError(f"patience must be at least 1 epoch or None, got {patience}")
         pairs, keys = self._comparisons(left, right, mu)
         rng = self._rng if rng is None else rng
         with self._fit_lock:
@@ -911,8 +917,8 @@ class RewardEnsemble:
                 net = copy.deepcopy(self._snapshot.net)
             else:
                 net = self._new_net(torch.Generator().manual_seed(int(rng.integers(2**62))))
-            l2, (train_loss, _), (val_loss, val_acc) = self._train(
-                net, pairs, train, val, epochs, rng
+            l2, (train_loss, _), (val_loss, val_acc), ran = self._train(
+                net, pairs, train, val, epochs, rng, patience
             )
             segments = _unique(left, right)
             with self._state_lock:
@@ -932,7 +938,7 @@ class RewardEnsemble:
             val_loss=float(val_loss.mean()) if held_out else math.nan,
             val_accuracy=float(val_acc.mean()) if np.all(np.isfinite(val_acc)) else math.nan,
             l2=tuple(float(x) for x in l2),
-            epochs=epochs,
+            epochs=ran,
             seconds=time.perf_counter() - start,
             n_train=int(train.shape[1]),
             n_val=int(val.shape[1]),
@@ -983,17 +989,19 @@ class RewardEnsemble:
 
     def _train(
         self, net: _EnsembleNet, pairs: _Pairs, train: np.ndarray, val: np.ndarray,
-        epochs: int, rng: np.random.Generator,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        epochs: int, rng: np.random.Generator, patience: int | None = None,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray], int]:
         """Train ``net`` in place; adapt λ after every epoch.
 
         Args:
             train: Each member's bootstrap pairs, shape ``(M, n_train)``.
             val: Each member's held-out pairs, shape ``(M, n_val)``.
+            patience: Stop once the mean held-out loss has not improved for this many
+                epochs (None, or nothing held out: all ``epochs``).
 
         Returns:
             The new λ ``(M,)``, (train loss, train accuracy) and (val loss, val accuracy)
-            per member after the last epoch, each ``(M,)``.
+            per member after the last epoch, each ``(M,)``, and the epochs run.
         """
         net.requires_grad_(True)
         dropout_gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
@@ -1005,7 +1013,9 @@ class RewardEnsemble:
             groups.append({"params": [net.absorbing], "lr": self.lr * ABSORBING_LR_SCALE})
         optimizer = torch.optim.Adam(groups)
         l2 = self._l2.copy()
+        best, since_best, ran = math.inf, 0, 0
         for epoch in range(epochs):
+            ran = epoch + 1
             order = rng.permuted(train, axis=1)  # each member shuffles its own resample
             l2_t = torch.as_tensor(l2, dtype=torch.float32, device=self.device)
             for s in range(0, order.shape[1], self.batch_size):
@@ -1030,8 +1040,16 @@ class RewardEnsemble:
             on_val = self._evaluate(net, pairs, val)
             if val.shape[1] > 0:
                 l2 = adapt_l2(l2, on_train[0], on_val[0], bounds=(1e-6, self.l2_max))
+                if patience is not None:
+                    loss_now = float(np.nanmean(on_val[0]))
+                    if loss_now < best * (1 - 1e-4):  # losses are >= 0
+                        best, since_best = loss_now, 0
+                    else:
+                        since_best += 1
+                        if since_best >= patience:
+                            break
         net.requires_grad_(False)
-        return l2, on_train, on_val
+        return l2, on_train, on_val, ran
 
     @staticmethod
     def _pair_returns(

@@ -44,6 +44,7 @@ class RolloutBuffer:
         self._done_steps = 0
         self._episodes = 0
         self._lock = threading.Lock()
+        self._last_next: np.ndarray | None = None  # the previous add()'s next_obs batch
         self.total_steps = 0
 
     def add(
@@ -51,19 +52,21 @@ class RolloutBuffer:
         dones: np.ndarray, infos: list[dict[str, Any]],
     ) -> None:
         """Record one VecEnv step; ``next_obs`` are the observations *before* auto-reset."""
+        # A step's observation is the previous step's next one: keep one copy (image
+        # observations are most of a step's memory). The agent's env passes the very
+        # array it was given as next_obs before; anything else is compared.
+        continued = obs is self._last_next
+        self._last_next = next_obs
         with self._lock:
             for i, info in enumerate(infos):
                 nxt = next_obs[i]
                 if dones[i] and "terminal_observation" in info:
                     nxt = info["terminal_observation"]
                 current = self._current[i]
-                o = np.asarray(obs[i])
-                # A step's observation is the previous step's next one: keep one copy
-                # (image observations are most of a step's memory).
-                if current and _same(current[-1].next_obs, o):
+                if current and (continued or _same(current[-1].next_obs, obs[i])):
                     o = current[-1].next_obs
                 else:
-                    o = np.array(o)
+                    o = np.array(obs[i])
                 step = Step(
                     obs=o,
                     action=np.array(actions[i]),
@@ -159,7 +162,8 @@ class RolloutBuffer:
         return out
 
 
-def _same(a: np.ndarray, b: np.ndarray) -> bool:
+def _same(a: np.ndarray, b: Any) -> bool:
+    b = np.asarray(b)
     return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b)
 
 

@@ -46,7 +46,7 @@ from prefrl_nb.rl import make_rollout_buffer
 from prefrl_nb.segments import Comparison, check_labeller, label_to_mu
 from prefrl_nb.session.acting import Actor
 from prefrl_nb.session.asking import QueryMaker
-from prefrl_nb.session.blocking import ui_polling
+from prefrl_nb.session.blocking import in_kernel, ui_polling
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
 from prefrl_nb.session.labellers import TeacherThread
@@ -350,6 +350,9 @@ class Workbench:
             WorkbenchError: a worker failed.
         """
         deadline = None if timeout is None else time.monotonic() + timeout
+        # In a kernel the panel's clicks are handled at each poll, so often; elsewhere
+        # rarely: every wake-up takes the interpreter lock from the agent for a moment.
+        interval = 0.05 if in_kernel() else 0.25
         with ui_polling() as poll:
             while True:
                 p = self._state.progress()
@@ -367,7 +370,7 @@ class Workbench:
                 if deadline is not None and time.monotonic() > deadline:
                     return False
                 poll()
-                time.sleep(0.05)
+                time.sleep(interval)
 
     def pause(self) -> None:
         """Pause RL (labelling and reward fitting go on)."""

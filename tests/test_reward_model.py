@@ -205,6 +205,32 @@ def test_l2_max_caps_the_controller() -> None:
         Config(reward_l2_max=math.inf)
 
 
+def test_patience_stops_a_refit_that_no_longer_improves() -> None:
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=6)
+    left, right = make_segments(60, 5, rng, reward=w), make_segments(60, 5, rng, reward=w)
+    mu = true_labels(left, right)
+    first = RewardEnsemble(VEC, ACT, seed=0)
+    first.fit(left, right, mu, epochs=100, rng=np.random.default_rng(1))
+
+    def copy_of_first() -> RewardEnsemble:
+        ens = RewardEnsemble(VEC, ACT, seed=0)
+        ens.load_state_dict(first.state_dict())
+        return ens
+
+    # Warm refits on the same labels: the held-out loss is near its best already.
+    full = copy_of_first().fit(left, right, mu, epochs=100, rng=np.random.default_rng(2))
+    early = copy_of_first().fit(left, right, mu, epochs=100, rng=np.random.default_rng(2),
+                                patience=3)
+    assert full.epochs == 100
+    assert 3 < early.epochs < 50
+    assert early.val_accuracy >= 0.8 and early.seconds < full.seconds
+    with pytest.raises(ValueError, match="patience"):
+        first.fit(left, right, mu, epochs=5, patience=0)
+    with pytest.raises(ValueError, match="fit_patience"):
+        Config(fit_patience=0)
+
+
 def test_fit_report_sizes() -> None:
     rng = np.random.default_rng(0)
     w = rng.normal(size=6)

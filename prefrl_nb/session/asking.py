@@ -33,6 +33,8 @@ RNG_KEY = "rng_state"
 """``meta`` key of the query generator's state."""
 MAX_POOL = 200
 """Candidate segments cut per round at most."""
+IDLE_WAIT_S = 0.25
+"""Longest wait between rounds when no query is due."""
 
 
 class QueryMaker:
@@ -169,8 +171,11 @@ class QueryMaker:
                 self.render_ahead(stop)
                 want = min(self.config.prefetch - self.pairs.depth(),
                            allowed() - self.state.queries_made)
-                if self.ask(buffer, want, stop) == 0:
-                    stop.wait(0.05)
+                if self.ask(buffer, want, stop) == 0 and not stop.is_set():
+                    # Until a pair is taken (or a while: the schedule allows more queries
+                    # as the agent trains, and a viewer may open). Not a fast poll: each
+                    # wake-up takes the interpreter lock from the agent.
+                    self.pairs.wait_for_change(IDLE_WAIT_S)
         finally:
             self.close()
 

@@ -14,7 +14,8 @@ import warnings
 from collections.abc import Callable, Iterator
 
 
-def _in_kernel() -> bool:
+def in_kernel() -> bool:
+    """Whether this runs inside an IPython kernel (a notebook)."""
     try:
         from IPython import get_ipython
     except ImportError:
@@ -26,7 +27,7 @@ def _in_kernel() -> bool:
 @contextlib.contextmanager
 def ui_polling() -> Iterator[Callable[[], None]]:
     """Yields ``poll()``: call it often while blocking; it handles waiting UI events."""
-    if not _in_kernel():
+    if not in_kernel():
         yield lambda: None
         return
     from IPython import get_ipython

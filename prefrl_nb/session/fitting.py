@@ -41,6 +41,9 @@ IMAGE_NORMALIZATION_STEPS = 512
 agent steps: a CNN pass over 4,096 frames per rollout held A2C on Pong (5-step rollouts,
 lockstep) at ~3 steps/s on a CPU core where it runs ~80 alone."""
 IMAGE_NORMALIZE_EVERY = 2048
+IDLE_WAIT_S = 0.5
+"""How often the fit thread looks for new labels when idle (each look is a wake-up that
+takes the interpreter lock from the agent, and a database query)."""
 
 
 class RewardFitter:
@@ -96,8 +99,14 @@ class RewardFitter:
         return self._published
 
     # ------------------------------------------------------------------ one fit
-    def fit_now(self, buffer: RolloutBuffer | None, stop: threading.Event) -> bool:
+    def fit_now(
+        self, buffer: RolloutBuffer | None, stop: threading.Event, *,
+        patience: int | None = None,
+    ) -> bool:
         """Fit to every trainable label, then publish and checkpoint.
+
+        Args:
+            patience: Early stopping of this fit (see :meth:`RewardEnsemble.fit`).
 
         Returns:
             False when there were fewer than two trainable labels or ``stop`` came first.
@@ -105,11 +114,12 @@ class RewardFitter:
         ensemble = self._ensure_ensemble()
         normalization = self._normalization_steps(buffer)
         if self.config.child_processes:
-            fitted = self._fit_in_child(ensemble, normalization, stop)
+            fitted = self._fit_in_child(ensemble, normalization, stop, patience)
         else:
             from prefrl_nb.fit_process import fit_from_db
 
-            fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization)
+            fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization,
+                                 patience)
         if fitted is None:
             return False
         report, labels = fitted
@@ -148,8 +158,11 @@ class RewardFitter:
                 if n >= 2 and n != self.fitted_labels:
                     alongside = beside_rl()
                     t0 = time.monotonic()
-                    if not self.fit_now(buffer, stop):
-                        stop.wait(0.2)
+                    # A refit beside the agent stops when it stops improving; the fit the
+                    # agent waits for (the initial labels) runs in full.
+                    patience = self.config.fit_patience if alongside else None
+                    if not self.fit_now(buffer, stop, patience=patience):
+                        stop.wait(IDLE_WAIT_S)
                         continue
                     if alongside and (not self.config.child_processes or _cores() <= 2):
                         # Fitting beside the agent takes at most half a core where the agent
@@ -162,7 +175,7 @@ class RewardFitter:
                     self.refresh_normalization(buffer)
                     last_norm = time.monotonic()
                 else:
-                    stop.wait(0.2)
+                    stop.wait(IDLE_WAIT_S)
         finally:
             self.close()
 
@@ -199,12 +212,12 @@ class RewardFitter:
 
     def _fit_in_child(
         self, ensemble: RewardEnsemble, normalization: tuple[np.ndarray, np.ndarray] | None,
-        stop: threading.Event,
+        stop: threading.Event, patience: int | None,
     ) -> tuple[FitReport, int] | None:
         self.open()
         assert self._process is not None
         result = self._process.fit(ensemble.state_dict(), self._rng.bit_generator.state,
-                                   normalization, stop)
+                                   normalization, stop, patience)
         if result is None:
             return None
         ensemble.load_state_dict(result.state)

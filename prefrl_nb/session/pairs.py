@@ -83,7 +83,13 @@ class PairQueue:
             (self._returned if self._returned and self._returned[0] is query
              else self._ready).popleft()
             self._outstanding[query.id] = query
+            self._cond.notify_all()  # one fewer ready: whoever keeps the queue full
             return query
+
+    def wait_for_change(self, timeout: float) -> None:
+        """Block until a pair is put, taken, given back or rendered, or ``timeout`` s."""
+        with self._cond:
+            self._cond.wait(timeout)
 
     def unrendered(self, limit: int | None) -> list[ReadyQuery]:
         """Those of the next ``limit`` waiting pairs (None: all) that have no clips yet."""

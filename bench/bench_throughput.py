@@ -116,6 +116,12 @@ def main() -> None:
         "queue_empty_share": [round(s["queue_empty_share"], 3) for s in sessions],
         "peak_rss_mib_total": max(s["peak_rss_mib"] + s["fit_process_peak_rss_mib"]
                                   + s["clip_process_peak_rss_mib"] for s in sessions),
+        "peak_rss_mib_by_process": {
+            key: max(round(s[f"{key}peak_rss_mib"]) for s in sessions)
+            for key in ("", "fit_process_", "clip_process_")
+        },
+        "fits": [s["fits"] for s in sessions],
+        "labels": [s["labels"] for s in sessions],
     }
     print(json.dumps(summary))
 

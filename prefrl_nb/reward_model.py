@@ -697,8 +697,11 @@ class RewardEnsemble:
         self.absorbing_flag = bool(absorbing_flag)
         image = self._layout.image is not None
         self.norm_window = int(norm_window or (2_000 if image else 10_000))
-        # Bounds the steps in one forward pass so that image batches stay within memory.
-        self._chunk_steps = 512 if image else 65_536
+        # Bounds the steps in one forward pass, and with it the activations' memory: each
+        # member's hidden layers hold chunk × width floats. 65,536 vector steps took ~250 MiB
+        # at the peak of a fit on 700 labels (bench/bench_session_memory.py); 8,192 ~30 MiB,
+        # still one call for an agent's 2,048-step rollout.
+        self._chunk_steps = 512 if image else 8_192
         self._rng = np.random.default_rng(seed)
         self.l2_max = float(l2_max)
         self._l2 = np.full(self.n_members, min(float(l2_init), self.l2_max))

@@ -290,6 +290,8 @@ def main(argv: list[str] | None = None, report: Callable[[str], None] = print) -
     p.add_argument("--labels", type=int, default=200)
     p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--record", action="store_true",
+                   help="append the summary to docs/results/profile.jsonl")
     p.add_argument("--slow-polls", action="store_true",
                    help="experiment: other threads poll at most 4 times a second")
     p.add_argument("--no-refits", action="store_true",
@@ -326,6 +328,11 @@ def main(argv: list[str] | None = None, report: Callable[[str], None] = print) -
     summary = {"env": args.env_id, "timesteps": args.timesteps, "cores": os.cpu_count(),
                "session": session, "plain": plain,
                "fps_ratio": session["fps"] / plain["fps"]}
+    if args.record:
+        from bench.results import record
+
+        record("profile", {**summary, "slow_polls": args.slow_polls,
+                           "no_refits": args.no_refits, "pin": args.pin})
     report(json.dumps(summary))
     return summary
 

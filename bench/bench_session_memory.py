@@ -13,7 +13,9 @@ Usage::
     python -m bench.bench_session_memory Hopper-v5 --timesteps 100000 --labels 700
 
 The last line printed is one JSON object: peak resident memory (VmHWM) of the session's
-process, its fit process and its clip process, and their sum.
+process, its fit process and its clip process, and their sum; and the peak of the
+processes' summed proportional set size (shared library pages counted once; see
+:mod:`bench.memory`).
 """
 
 from __future__ import annotations
@@ -44,6 +46,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--labels", type=int, default=700)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-viewer", action="store_true", help="no clip process")
+    p.add_argument("--record", action="store_true",
+                   help="append the summary to docs/results/session_memory.jsonl")
     args = p.parse_args(argv)
     cfg = Config(env_id=args.env_id, total_timesteps=args.timesteps, label_budget=args.labels,
                  seed=args.seed, lockstep=True)
@@ -61,8 +65,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "env": args.env_id, "timesteps": timesteps, "labels": labels,
         "viewer": not args.no_viewer, "seconds": round(time.monotonic() - t0),
         **peaks,
-        "total_peak_rss_mib": sum(peaks.values()),
+        "total_peak_rss_mib": sum(v for k, v in peaks.items() if k.endswith("rss_mib")),
     }
+    if args.record:
+        from bench.results import record
+
+        record("session_memory", summary)
     print(json.dumps(summary))
     return summary
 

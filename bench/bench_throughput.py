@@ -93,6 +93,8 @@ def main() -> None:
     p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
     p.add_argument("--viewer", action="store_true", help="a viewer is open: clips rendered")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--record", action="store_true",
+                   help="append the summary to docs/results/throughput.jsonl")
     p.add_argument("--threads", action="store_true",
                    help="fit and render in threads, not child processes")
     args = p.parse_args()
@@ -123,6 +125,10 @@ def main() -> None:
         "fits": [s["fits"] for s in sessions],
         "labels": [s["labels"] for s in sessions],
     }
+    if args.record:
+        from bench.results import record
+
+        record("throughput", summary)
     print(json.dumps(summary))
 
 

@@ -1,4 +1,11 @@
-"""Peak memory of this process and of its reward-fitting child."""
+"""Peak memory of this process and of its children (the reward fit, the clips).
+
+Two measures. Each process's own peak resident set (VmHWM) counts the pages of shared
+libraries it touched, so summing them over processes counts libtorch or MuJoCo's GL
+stack once per process that loaded them. The proportional set size (Pss) splits each
+shared page between the processes that map it; the peak of its sum over the session's
+processes, sampled at one moment, is what the session really holds.
+"""
 
 from __future__ import annotations
 
@@ -20,21 +27,36 @@ def _peak_mib(pid: int) -> float:
     return 0.0
 
 
+def _pss_mib(pid: int | str) -> float:
+    """Proportional set size of a live process, MiB; 0 if it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
 class PeakMemory:
     """Watches the ``prefrl-fit`` and ``prefrl-clips`` children while they live
     (``RUSAGE_CHILDREN`` only counts children after they were waited for)."""
 
     def __init__(self, every: float = 1.0) -> None:
         self.child_mib = {"prefrl-fit": 0.0, "prefrl-clips": 0.0}
+        self.total_pss_mib = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, args=(every,), daemon=True)
         self._thread.start()
 
     def _watch(self, every: float) -> None:
         while not self._stop.wait(every):
+            pss = _pss_mib("self")
             for name, pid in running():
                 if name in self.child_mib:
                     self.child_mib[name] = max(self.child_mib[name], _peak_mib(pid))
+                    pss += _pss_mib(pid)
+            self.total_pss_mib = max(self.total_pss_mib, pss)
 
     def stop(self) -> dict[str, int]:
         self._stop.set()
@@ -42,4 +64,5 @@ class PeakMemory:
         own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         return {"peak_rss_mib": round(own),
                 "fit_process_peak_rss_mib": round(self.child_mib["prefrl-fit"]),
-                "clip_process_peak_rss_mib": round(self.child_mib["prefrl-clips"])}
+                "clip_process_peak_rss_mib": round(self.child_mib["prefrl-clips"]),
+                "peak_total_pss_mib": round(self.total_pss_mib)}

@@ -100,6 +100,17 @@ def commit() -> dict[str, Any]:
     return {"commit": head, "dirty": dirty}
 
 
+def record(name: str, summary: dict[str, Any]) -> Path:
+    """Append a benchmark's summary, with the commit, machine and date, to
+    ``docs/results/<name>.jsonl`` (every run is kept)."""
+    import time
+
+    path = REPO / "docs" / "results" / f"{name}.jsonl"
+    append_row(path, {**summary, **commit(), "machine": machine(),
+                      "date": time.strftime("%Y-%m-%d %H:%M")})
+    return path
+
+
 def machine() -> dict[str, Any]:
     """What the timings depend on: cores, CPU model, memory, load when the run started."""
     model = platform.processor() or platform.machine()

@@ -151,6 +151,9 @@ class ClipRenderer:
         if self.is_mujoco:
             kwargs.setdefault("width", self.width)
             kwargs.setdefault("height", self.height)
+        from prefrl_nb.envs import route_mujoco_warnings
+
+        route_mujoco_warnings()  # else MuJoCo writes MUJOCO_LOG.TXT beside the notebook
         self.env = gymnasium.make(env_id, render_mode="rgb_array", **kwargs)
         try:
             self.env.reset(seed=0)

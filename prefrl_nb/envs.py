@@ -175,7 +175,7 @@ def _mujoco_warning(message: str) -> None:
         warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
 
 
-def _route_mujoco_warnings() -> None:
+def route_mujoco_warnings() -> None:
     """MuJoCo prints its warnings to the terminal itself; send them through Python's
     ``warnings`` instead (shown once, filterable), without gymnasium's upstream noise."""
     try:
@@ -188,7 +188,7 @@ def _route_mujoco_warnings() -> None:
 
 def make_env(config: Config, *, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
     """Build the task's env from ``config.env_factory``, or an Atari game, or ``gymnasium.make``."""
-    _route_mujoco_warnings()
+    route_mujoco_warnings()
     if config.env_factory is not None:
         env = config.env_factory()
     elif is_atari(config.env_id):

@@ -384,3 +384,20 @@ def test_a_clip_process_renders_what_a_clip_thread_renders(
         assert process.render_pair(left, right, fps=30) is not None
     finally:
         process.close()
+
+
+def test_the_renderer_leaves_no_mujoco_log_beside_the_notebook(tmp_path: Any) -> None:
+    # HalfCheetah's model makes MuJoCo warn; unrouted, MuJoCo writes MUJOCO_LOG.TXT into
+    # the working directory (a notebook's folder). A fresh interpreter: the route is
+    # process-wide, and this test must see the renderer set it up itself.
+    import subprocess
+    import sys
+
+    code = ("import warnings; warnings.simplefilter('ignore')\n"
+            "from prefrl_nb.clips import ClipRenderer\n"
+            "r = ClipRenderer('HalfCheetah-v5', width=32, height=32); r.close()\n")
+    env = {**os.environ, "MUJOCO_GL": "egl",
+           "PYTHONPATH": os.pathsep.join([os.getcwd(), *sys.path])}
+    subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, check=True,
+                   timeout=120)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()

@@ -423,7 +423,10 @@ class Workbench:
             queue_depth=self._pairs.depth(), fit=p.last_fit,
             true_pred_correlation=correlation(series.segment_returns[:, 0],
                                               series.segment_returns[:, 1]),
-            human_agreement=p.human_agreement, last_true_return=p.last_true_return,
+            human_agreement=p.human_agreement,
+            # Where the task's reward is not the task (Config.true_reward=False), the env's
+            # return is no measure of it: show none.
+            last_true_return=p.last_true_return if self.config.true_reward else None,
             error=p.error, clips_unavailable=self.clips_unavailable, lockstep=self.lockstep,
         )
 

@@ -172,6 +172,8 @@ def test_an_image_env_of_ones_own_learns_from_a_reward_fn_teacher(tmp_path: Path
         assert wb.wait(finished=True, timeout=300), wb.status()
         assert wb.status().fit is not None and wb.status().error is None
         assert type(wb.agent().policy).__name__ == "ActorCriticCnnPolicy"
+        # Episodes ended (30 steps each), but this task's own reward is not the task.
+        assert wb.history().returns and wb.status().last_true_return is None
         answers = wb.db.comparisons()
         assert [c.labeller for c in answers] == ["teacher:stay-left"] * 4
         for c in answers:

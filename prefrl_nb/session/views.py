@@ -35,6 +35,8 @@ class Status:
     human_agreement: float | None
     """How often a person's left/right answers agree with the true reward."""
     last_true_return: float | None
+    """The true return of the agent's latest episode; None where the task has no true
+    reward (``Config.true_reward=False``)."""
     error: str | None
     clips_unavailable: str | None
     lockstep: bool = False

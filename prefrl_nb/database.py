@@ -196,9 +196,15 @@ class ImportResult:
 # ---------------------------------------------------------------------------------------
 
 # A blob is: magic, header length (uint32 LE), a JSON header listing each array as
-# [name, dtype, shape, offset], then the raw C-order bytes of the arrays, each starting at a
-# multiple of 8 so np.frombuffer gives aligned, read-only views without copying.
+# [name, dtype, shape, offset] (or [name, dtype, shape, offset, stored bytes] for an array
+# stored deflated), then the C-order bytes of the arrays, each starting at a multiple of 8
+# so np.frombuffer gives aligned, read-only views without copying. Only pictures are
+# deflated (byte arrays of at least _DEFLATE_MIN bytes: stacked Atari frames repeat three
+# of their four frames from one step to the next, and a game's screen is mostly flat
+# colour); vector segments stay raw views.
 _BLOB_MAGIC = b"PSG1"
+_DEFLATE_MIN = 16 * 1024
+_DEFLATE_LEVEL = 1  # fast: ~10x smaller on Pong's stacked frames already
 _BLOB_PREFIX = struct.Struct("<4sI")
 _ARRAY_FIELDS = ("obs", "actions", "next_obs", "true_rewards", "qpos", "qvel", "state", "failed")
 _INFO_PREFIX = "info:"
@@ -247,18 +253,25 @@ def encode_segment(seg: Segment) -> bytes:
         for name, value in _named_arrays(seg)
     ]
 
-    entries = []
+    entries: list[list[Any]] = []
+    payloads = []
     offset = 0
     for name, value in arrays:
-        entries.append([name, value.dtype.str, list(value.shape), offset])
-        offset = _align8(offset + value.nbytes)
+        raw = np.ascontiguousarray(value).tobytes()
+        entry: list[Any] = [name, value.dtype.str, list(value.shape), offset]
+        if value.dtype.itemsize == 1 and len(raw) >= _DEFLATE_MIN:
+            raw = zlib.compress(raw, _DEFLATE_LEVEL)
+            entry.append(len(raw))
+        entries.append(entry)
+        payloads.append(raw)
+        offset = _align8(offset + len(raw))
     header = json.dumps({"arrays": entries, "next_obs_tail": next_obs_tail}).encode()
     start = _align8(_BLOB_PREFIX.size + len(header))
     out = bytearray(start + offset)
     _BLOB_PREFIX.pack_into(out, 0, _BLOB_MAGIC, len(header))
     out[_BLOB_PREFIX.size : _BLOB_PREFIX.size + len(header)] = header
-    for (_, _, _, off), (_, value) in zip(entries, arrays, strict=True):
-        raw = np.ascontiguousarray(value).tobytes()
+    for entry, raw in zip(entries, payloads, strict=True):
+        off = entry[3]
         out[start + off : start + off + len(raw)] = raw
     return bytes(out)
 
@@ -271,18 +284,19 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 @functools.lru_cache(maxsize=256)
 def _parse_header(
     header: bytes,
-) -> tuple[tuple[tuple[str, bool, np.dtype[Any], tuple[int, ...], int, int], ...], bool]:
-    """Parsed blob header: (name, is_info, dtype, shape, offset, count) per array, and
-    whether next_obs is stored as its last row. Cached: segments of one environment all
-    share the same header, and parsing it anew took longer than the rest of decoding."""
+) -> tuple[tuple[tuple[str, bool, np.dtype[Any], tuple[int, ...], int, int, int], ...], bool]:
+    """Parsed blob header: (name, is_info, dtype, shape, offset, count, deflated bytes or 0)
+    per array, and whether next_obs is stored as its last row. Cached: segments of one
+    environment all share the same header (deflated ones rarely), and parsing it anew took
+    longer than the rest of decoding."""
     parsed = json.loads(header)
     entries = tuple(
         (
             name[len(_INFO_PREFIX) :] if name.startswith(_INFO_PREFIX) else name,
             name.startswith(_INFO_PREFIX), np.dtype(dtype_str), tuple(shape), offset,
-            math.prod(shape),
+            math.prod(shape), int(rest[0]) if rest else 0,
         )
-        for name, dtype_str, shape, offset in parsed["arrays"]
+        for name, dtype_str, shape, offset, *rest in parsed["arrays"]
     )
     return entries, bool(parsed["next_obs_tail"])
 
@@ -304,9 +318,12 @@ def decode_segment(
     base = _align8(_BLOB_PREFIX.size + header_len)
     fields: dict[str, Any] = {}
     infos: dict[str, np.ndarray] = {}
-    for name, is_info, dtype, shape, offset, count in entries:
+    for name, is_info, dtype, shape, offset, count, deflated in entries:
         if count == 0:
             value = _readonly(np.empty(shape, dtype))
+        elif deflated:
+            raw = zlib.decompress(blob[base + offset : base + offset + deflated])
+            value = np.frombuffer(raw, dtype, count).reshape(shape)
         else:
             value = np.frombuffer(blob, dtype, count, base + offset).reshape(shape)
         (infos if is_info else fields)[name] = value

@@ -2,12 +2,14 @@
 
 Run from the repository root::
 
-    .venv/bin/python -m bench.bench_clips
+    .venv/bin/python -m bench.bench_clips                     # 45 frames, a thread
+    .venv/bin/python -m bench.bench_clips --frames 60 --process  # a session's clips
 
-A clip of 1.5 s is 45 frames played at 30 frames/s (one frame per environment step).
-The renderer lives in a worker thread, as in the workbench; the first pair pays for the
-GL context and llvmpipe's shader compilation, so it is reported apart from the median.
-Target: ≤ 0.5 s per pair once warm.
+A clip of 1.5 s is 45 frames played at 30 frames/s (one frame per environment step); a
+Hopper session's segments have 60 steps. The renderer lives in a worker thread, or with
+``--process`` in the clip process a session uses (the pair is sent to it and the MP4s come
+back); the first pair pays for the GL context and llvmpipe's shader compilation, so it is
+reported apart from the median. The last line printed is one JSON object.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import argparse
+import json
 import statistics
 import threading
 import time
@@ -71,10 +75,50 @@ def _cpu_seconds() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
+def in_process(left: Segment, right: Segment) -> dict[str, object]:
+    """Pairs rendered by the session's clip process (wall time, as the session waits)."""
+    from prefrl_nb.clip_process import ClipProcess
+
+    t0 = time.perf_counter()
+    proc = ClipProcess(ENV_ID, width=SIZE, height=SIZE)
+    try:
+        first = proc.render_pair(left, right, FPS)
+        created_and_first = time.perf_counter() - t0
+        pairs = []
+        for _ in range(REPEATS):
+            t0 = time.perf_counter()
+            mp4s = proc.render_pair(left, right, FPS)
+            pairs.append(time.perf_counter() - t0)
+    finally:
+        proc.close()
+    assert first is not None and mp4s is not None
+    return {"first_pair_with_start": created_and_first, "pairs": pairs,
+            "sizes": [len(m) for m in mp4s]}
+
+
 def main() -> None:
     torch.set_num_threads(1)
-    k = round(SECONDS * FPS)
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--frames", type=int, default=round(SECONDS * FPS))
+    parser.add_argument("--process", action="store_true",
+                        help="render in the session's clip process instead of a thread")
+    args = parser.parse_args()
+    k = args.frames
     left, right = record(ENV_ID, k, seed=0), record(ENV_ID, k, seed=1)
+    if args.process:
+        out = in_process(left, right)
+        pairs = out["pairs"]
+        assert isinstance(pairs, list)
+        print(f"{ENV_ID}, {SIZE}x{SIZE}, {k} frames per clip, in the clip process; load "
+              f"average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+        print(f"  start + first pair   {out['first_pair_with_start']:.3f} s")
+        print(f"  pair, median of {REPEATS}   {statistics.median(pairs):.3f} s "
+              f"(min {min(pairs):.3f}, max {max(pairs):.3f})")
+        print(json.dumps({"env": ENV_ID, "frames": k, "size": SIZE, "where": "process",
+                          "pair_median_s": statistics.median(pairs), "pair_min_s": min(pairs),
+                          "first_pair_with_start_s": out["first_pair_with_start"],
+                          "load": os.getloadavg()[0], "clip_bytes": out["sizes"]}))
+        return
     result: dict[str, object] = {}
 
     def worker() -> None:
@@ -121,6 +165,11 @@ def main() -> None:
     print(f"  one clip render, median     {render_med:.3f} s ({k / render_med:.0f} frames/s)")
     print(f"  one clip encode, median     {statistics.median(result['encodes']):.3f} s")  # type: ignore[arg-type]
     print(f"  MP4 sizes                   {result['sizes']} bytes")
+    print(json.dumps({"env": ENV_ID, "frames": k, "size": SIZE, "where": "thread",
+                      "pair_median_s": med, "pair_min_s": min(pairs),
+                      "first_pair_s": result["first_pair"], "render_median_s": render_med,
+                      "cpu_per_pair_s": statistics.median(result["cpus"]),  # type: ignore[arg-type]
+                      "load": load, "clip_bytes": result["sizes"]}))
 
 
 if __name__ == "__main__":

@@ -26,8 +26,13 @@ class ClipProcess:
     def __init__(
         self, env_id: str, *, width: int, height: int, env_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        self._child = Child("prefrl-clips", "clip rendering", _ClipMaker,
-                            (env_id, width, height, dict(env_kwargs or {})))
+        self._args = (env_id, width, height, dict(env_kwargs or {}))
+        self._child = self._start()
+        self.restarts = 0
+        """Times the child died and was started again."""
+
+    def _start(self) -> Child:
+        return Child("prefrl-clips", "clip rendering", _ClipMaker, self._args)
 
     def render_pair(
         self, left: Segment, right: Segment, fps: int, stop: threading.Event | None = None,
@@ -38,9 +43,21 @@ class ClipProcess:
             prefrl_nb.clips.ClipsUnavailable: this environment cannot be rendered here.
             prefrl_nb.child.ChildError: rendering failed otherwise, or the child died.
         """
+        from prefrl_nb.child import ChildError
         from prefrl_nb.clips import ClipsUnavailable
 
-        done, payload = self._child.call((left, right, fps), stop)
+        try:
+            done, payload = self._child.call((left, right, fps), stop)
+        except ChildError:
+            if self._child.alive():
+                raise  # the renderer raised: its traceback is in the message
+            # The child died (software GL has crashed it, rarely, on its first pair): the
+            # clips are only pictures of stored segments, so start a new one and try once
+            # more; a second death is reported.
+            self._child.close()
+            self._child = self._start()
+            self.restarts += 1
+            done, payload = self._child.call((left, right, fps), stop)
         if not done:
             return None
         kind, value = payload

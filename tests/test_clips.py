@@ -386,6 +386,41 @@ def test_a_clip_process_renders_what_a_clip_thread_renders(
         process.close()
 
 
+def test_a_clip_process_that_dies_is_started_again_once(
+    hopper_segs: tuple[Segment, Segment],
+) -> None:
+    import signal
+
+    from prefrl_nb.child import ChildError
+    from prefrl_nb.clip_process import ClipProcess
+
+    left, right = hopper_segs
+    process = ClipProcess("Hopper-v5", width=32, height=32)
+    try:
+        assert process.render_pair(left, right, fps=30) is not None
+        os.kill(process._child.pid, signal.SIGKILL)  # as a crash of software GL would
+        process._child._proc.wait()
+        clips = process.render_pair(left, right, fps=30)
+        assert clips is not None and decode_mp4(clips[0]).shape[1:] == (32, 32, 3)
+        assert process.restarts == 1
+        # Dying again on the retry is reported, not retried forever.
+        real_start = process._start
+
+        def start_a_dead_child() -> Any:
+            child = real_start()
+            os.kill(child.pid, signal.SIGKILL)
+            child._proc.wait()
+            return child
+
+        os.kill(process._child.pid, signal.SIGKILL)
+        process._child._proc.wait()
+        process._start = start_a_dead_child  # type: ignore[method-assign]
+        with pytest.raises(ChildError, match="died"):
+            process.render_pair(left, right, fps=30)
+    finally:
+        process.close()
+
+
 def test_the_renderer_leaves_no_mujoco_log_beside_the_notebook(tmp_path: Any) -> None:
     # HalfCheetah's model makes MuJoCo warn; unrouted, MuJoCo writes MUJOCO_LOG.TXT into
     # the working directory (a notebook's folder). A fresh interpreter: the route is

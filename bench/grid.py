@@ -221,6 +221,13 @@ def validate(rows: Sequence[Row], overrides: dict[str, Any]) -> None:
             raise GridError(f"--set {name}: set by the grid itself (use --env/--steps/"
                             "--labels/--seeds)")
     for env in sorted({r.env for r in rows}):
+        if env.startswith("ALE/"):
+            try:
+                import ale_py
+            except ImportError:
+                raise GridError(f"{env} needs the atari extra: pip install "
+                                "'prefrl-nb[atari]'") from None
+            gym.register_envs(ale_py)
         try:
             gym.spec(env)
         except gym.error.Error as err:

@@ -15,6 +15,7 @@ import gymnasium as gym
 Algorithm = Literal["ppo", "a2c", "trpo"]
 Termination = Literal["absorb", "env"]
 QuerySelection = Literal["disagreement", "random"]
+NormalizeOn = Literal["recent", "labels"]
 
 ALGORITHMS: tuple[str, ...] = ("ppo", "a2c", "trpo")
 _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?|mps")
@@ -84,6 +85,12 @@ class Config:
     """Compute r̂'s normalization (zero mean, unit std) on the agent's recent steps and as
     many steps of the labelled segments, not on recent steps alone (which lose the scale of
     failure once the agent stops failing). Experimental: see ``prefrl_nb.session.fitting``."""
+    normalize_on: NormalizeOn = "recent"
+    """The steps r̂'s normalization (zero mean, unit std per member) is computed on.
+    ``recent``: the agent's recent steps (with ``normalize_on_labels``, mixed with labelled
+    ones). ``labels``: the labelled segments' steps only, a reference that changes with the
+    labels and fits but not with what the agent does now. Experimental: see
+    ``prefrl_nb.session.fitting``."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this
@@ -157,6 +164,10 @@ class Config:
         if self.query_selection not in ("disagreement", "random"):
             raise ValueError(
                 f"query_selection must be 'disagreement' or 'random', got {self.query_selection!r}"
+            )
+        if self.normalize_on not in ("recent", "labels"):
+            raise ValueError(
+                f"normalize_on must be 'recent' or 'labels', got {self.normalize_on!r}"
             )
         if self.absorb_steps is not None and self.absorb_steps < 1:
             raise ValueError(f"absorb_steps must be at least 1, got {self.absorb_steps}")

@@ -830,7 +830,9 @@ class RewardEnsemble:
 
     # -- normalization -----------------------------------------------------------------
 
-    def update_normalization(self, obs: np.ndarray, act: np.ndarray) -> None:
+    def update_normalization(
+        self, obs: np.ndarray, act: np.ndarray, *, replace: bool = False,
+    ) -> None:
         """Add recent steps to the normalization window and publish the new statistics.
 
         Each member's output is normalized with the mean and std of its raw outputs on the
@@ -840,12 +842,16 @@ class RewardEnsemble:
         Args:
             obs: Observations, shape ``(N, *obs_shape)``.
             act: Actions, shape ``(N, *act_shape)``.
+            replace: The window holds these steps only (the last ``norm_window`` of them),
+                none of those it held before.
         """
         o, a, _ = self._layout.encode(obs, act)
         if o.shape[0] == 0:
             return
         with self._state_lock:
             snap = self._snapshot
+            if replace:
+                self._win_n = self._win_pos = 0
             self._append_window(o, a, self._raw(snap.net, o, a))
             mean, std = self._window_stats()
             self._snapshot = _Snapshot(snap.net, mean, std, snap.version + 1)

@@ -103,7 +103,8 @@ class RewardFitter:
             False when there were fewer than two trainable labels or ``stop`` came first.
         """
         ensemble = self._ensure_ensemble()
-        normalization = self._normalization_steps(buffer)
+        on_labels = self.config.normalize_on == "labels"
+        normalization = None if on_labels else self._normalization_steps(buffer)
         if self.config.child_processes:
             fitted = self._fit_in_child(ensemble, normalization, stop)
         else:
@@ -113,6 +114,8 @@ class RewardFitter:
         if fitted is None:
             return False
         report, labels = fitted
+        if on_labels:
+            self._normalize_on_labels(ensemble)
         self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
         # Published first: an agent waiting for the initial fit starts on this model.
         self._publish()
@@ -123,6 +126,8 @@ class RewardFitter:
 
     def refresh_normalization(self, buffer: RolloutBuffer | None) -> bool:
         """Keep r̂'s scale tied to what the agent does now (between fits)."""
+        if self.config.normalize_on == "labels":
+            return False  # the labelled steps change only with the labels: set at each fit
         if buffer is not None and buffer.total_steps - self._norm_at < self._norm_every:
             return False
         features = self._normalization_steps(buffer)
@@ -239,6 +244,21 @@ class RewardFitter:
         rng = np.random.default_rng([self.config.seed, len(labelled[0])])
         pick = rng.choice(len(labelled[0]), size=min(len(obs), len(labelled[0])), replace=False)
         return np.concatenate([obs, labelled[0][pick]]), np.concatenate([act, labelled[1][pick]])
+
+    def _normalize_on_labels(self, ensemble: RewardEnsemble) -> None:
+        """Normalize r̂ on the labelled steps alone (``Config.normalize_on="labels"``).
+
+        The window holds every labelled step, or a fixed sample of ``norm_window`` of
+        them when there are more, and nothing else.
+        """
+        labelled = self._labelled_steps()
+        if labelled is None:
+            return
+        n = len(labelled[0])
+        # A fixed draw per label count: normalization must not use the fit's generator.
+        rng = np.random.default_rng([self.config.seed, n])
+        pick = rng.permutation(n)[:ensemble.norm_window]
+        ensemble.update_normalization(labelled[0][pick], labelled[1][pick], replace=True)
 
     def _labelled_steps(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Every step of the trainable labelled segments (cached per label count)."""

@@ -89,8 +89,12 @@ class Config:
     """The steps r̂'s normalization (zero mean, unit std per member) is computed on.
     ``recent``: the agent's recent steps (with ``normalize_on_labels``, mixed with labelled
     ones). ``labels``: the labelled segments' steps only, a reference that changes with the
-    labels and fits but not with what the agent does now. Experimental: see
-    ``prefrl_nb.session.fitting``."""
+    labels and fits but not with what the agent does now (recent steps include the frozen
+    absorbing steps after each failure, so their statistics follow the agent's failure
+    rate). InvertedPendulum-v5, 50k steps, held-out seeds 10–14: 50 labels 0.84 ± 0.37 of
+    PPO against 0.56 ± 0.40 with ``recent``, 100 labels 0.94 ± 0.13 against 0.37 ± 0.36
+    (``docs/benchmarks.md``, grid ``classic``). Experimental until CartPole and the MuJoCo
+    tasks have measured it."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this

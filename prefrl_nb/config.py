@@ -102,8 +102,9 @@ class Config:
     absorbing steps after each failure, so their statistics follow the agent's failure
     rate). InvertedPendulum-v5, 50k steps, held-out seeds 10–14: 50 labels 0.84 ± 0.37 of
     PPO against 0.56 ± 0.40 with ``recent``, 100 labels 0.94 ± 0.13 against 0.37 ± 0.36
-    (``docs/benchmarks.md``, grid ``classic``). Experimental until CartPole and the MuJoCo
-    tasks have measured it."""
+    (``docs/benchmarks.md``, grid ``classic``); but CartPole-v1 at 50 labels 0.86 ± 0.09
+    against 1.00. Experimental: it helps one task and hurts another, and the MuJoCo tasks
+    have not measured it."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this

@@ -285,10 +285,9 @@ def main(argv: list[str] | None = None, report: Callable[[str], None] = print) -
 
     torch.set_num_threads(1)
     p = argparse.ArgumentParser()
-    p.add_argument("env_id", nargs="?", default="Hopper-v5")
-    p.add_argument("--timesteps", type=int, default=30_000)
-    p.add_argument("--labels", type=int, default=200)
-    p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
+    from bench.session_wait import add_session_arguments
+
+    add_session_arguments(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--record", action="store_true",
                    help="append the summary to docs/results/profile.jsonl")

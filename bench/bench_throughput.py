@@ -87,10 +87,9 @@ def main() -> None:
 
     torch.set_num_threads(1)
     p = argparse.ArgumentParser()
-    p.add_argument("env_id", nargs="?", default="Hopper-v5")
-    p.add_argument("--timesteps", type=int, default=30_000)
-    p.add_argument("--labels", type=int, default=200)
-    p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
+    from bench.session_wait import add_session_arguments
+
+    add_session_arguments(p)
     p.add_argument("--viewer", action="store_true", help="a viewer is open: clips rendered")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--record", action="store_true",

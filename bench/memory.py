@@ -16,26 +16,25 @@ from pathlib import Path
 from prefrl_nb.child import running
 
 
-def _peak_mib(pid: int) -> float:
-    """VmHWM (peak resident set) of a live process, MiB; 0 if it is gone."""
+def _status_mib(path: str, field: str) -> float:
+    """A ``field: N kB`` line of a /proc file, in MiB; 0 if the process is gone."""
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
+        for line in Path(path).read_text().splitlines():
+            if line.startswith(field):
                 return int(line.split()[1]) / 1024
     except OSError:
         pass
     return 0.0
+
+
+def _peak_mib(pid: int) -> float:
+    """VmHWM (peak resident set) of a live process, MiB; 0 if it is gone."""
+    return _status_mib(f"/proc/{pid}/status", "VmHWM:")
 
 
 def _pss_mib(pid: int | str) -> float:
     """Proportional set size of a live process, MiB; 0 if it is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
-            if line.startswith("Pss:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
+    return _status_mib(f"/proc/{pid}/smaps_rollup", "Pss:")
 
 
 class PeakMemory:

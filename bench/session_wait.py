@@ -80,3 +80,12 @@ def wait_until_finished(
                 f"labels){_why(s)}")
         if on_poll is not None:
             on_poll(s)
+
+
+def add_session_arguments(parser: Any) -> None:
+    """The arguments every session benchmark shares: the task, its length, the label
+    budget and how often the synthetic teacher answers."""
+    parser.add_argument("env_id", nargs="?", default="Hopper-v5")
+    parser.add_argument("--timesteps", type=int, default=30_000)
+    parser.add_argument("--labels", type=int, default=200)
+    parser.add_argument("--interval", type=float, default=1.0, help="seconds between answers")

@@ -105,6 +105,12 @@ class Config:
     (``docs/benchmarks.md``, grid ``classic``); but CartPole-v1 at 50 labels 0.86 ± 0.09
     against 1.00. Experimental: it helps one task and hurts another, and the MuJoCo tasks
     have not measured it."""
+    scale_agent_reward: bool = False
+    """Divide the agent's reward by the running std of its discounted return, as SB3's
+    ``VecNormalize(norm_reward=True)`` does (the reward model and its plots are unchanged).
+    Normalized r̂ has unit std per step and a failure carries the absorbing state's value
+    γ·r̂_abs/(1−γ), often −50 to −200: on InvertedPendulum PPO's value loss was then
+    ~1,000 against ~30 on the true reward and the critic explained nothing all run."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this

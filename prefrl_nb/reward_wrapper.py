@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3.common.buffers import RolloutBuffer as SB3RolloutBuffer
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
@@ -35,23 +36,34 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     carries no reward of its own (see :mod:`prefrl_nb.envs`). With ``failure_flag`` the
     predictor reads each observation with the absorbing-state flag appended (see
     :mod:`prefrl_nb.reward_features`): 0 on the agent's steps, 1 for the tail.
+
+    With ``scale_returns``, the rollout's rewards (the absorbing state's value included)
+    are divided by the running standard deviation of the agent's discounted return, as
+    SB3's ``VecNormalize(norm_reward=True)`` does for an env's reward: r̂'s own scale
+    (unit std per step, and a failing step's γ·r̂_abs/(1−γ) of up to a few hundred) then
+    never reaches PPO's critic and its clipped gradient (``Config.scale_agent_reward``).
     """
 
     def __init__(
         self, venv: VecEnv, buffer: RolloutBuffer,
         on_episode: Callable[[float], None] | None = None, *, failure_flag: bool = False,
-        absorbing: bool = False,
+        absorbing: bool = False, scale_returns: bool = False,
     ) -> None:
         super().__init__(venv)
         self.buffer = buffer
         self.on_episode = on_episode
         self.failure_flag = failure_flag
         self.absorbing = absorbing
+        self.scale_returns = scale_returns
+        self.return_stats = RunningMeanStd(shape=())
+        """Running mean and variance of the discounted return (``scale_returns``)."""
+        self._returns = np.zeros(self.num_envs)
         self._predictor: Predictor | None = None
         self._rollout_predictor: Predictor | None = None
         self._obs: np.ndarray | None = None
         self._actions: np.ndarray | None = None
         self._inputs: list[tuple[np.ndarray, np.ndarray]] = []
+        self._dones: list[np.ndarray] = []
         # (step index in the rollout, env index, final observation, zero action)
         self._tails: list[tuple[int, int, np.ndarray, np.ndarray]] = []
 
@@ -63,6 +75,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         """Take the newest predictor for the rollout that starts now."""
         self._rollout_predictor = self._predictor
         self._inputs.clear()
+        self._dones.clear()
         self._tails.clear()
 
     def score_rollout(self, n_steps: int, gamma: float) -> np.ndarray:
@@ -74,7 +87,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         first = len(self._inputs) - n_steps
         inputs = self._inputs[first:]
         tails = [t for t in self._tails if t[0] >= first]
+        dones = self._dones[first:]
         self._inputs.clear()
+        self._dones.clear()
         self._tails.clear()
         predictor = self._rollout_predictor
         if predictor is None:
@@ -93,11 +108,35 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         rewards = scored[:n].reshape(n_steps, self.num_envs)
         for (t, i, _, _), value in zip(tails, scored[n:], strict=True):
             rewards[t - first, i] += gamma * value / (1.0 - gamma)
+        if self.scale_returns:
+            rewards = self._scaled(rewards, dones, gamma)
         return rewards
+
+    def scale_state(self) -> dict[str, float]:
+        """The running return statistics (``scale_returns``), to save with the policy."""
+        st = self.return_stats
+        return {"mean": float(st.mean), "var": float(st.var), "count": float(st.count)}
+
+    def load_scale_state(self, saved: dict[str, float]) -> None:
+        """Continue from statistics saved by :meth:`scale_state` (a resumed session)."""
+        st = self.return_stats
+        st.mean, st.var, st.count = (np.float64(saved[k]) for k in ("mean", "var", "count"))
+
+    def _scaled(self, rewards: np.ndarray, dones: list[np.ndarray], gamma: float) -> np.ndarray:
+        """``rewards`` divided by the running std of the discounted return, which they
+        update first (the return restarts after every episode end, as in VecNormalize)."""
+        returns = np.empty(rewards.shape)
+        for t, (r, done) in enumerate(zip(rewards, dones, strict=True)):
+            self._returns = self._returns * gamma + r
+            returns[t] = self._returns
+            self._returns[done] = 0.0
+        self.return_stats.update(returns.reshape(-1))
+        return (rewards / np.sqrt(self.return_stats.var + 1e-8)).astype(np.float32)
 
     def reset(self) -> Any:
         # The episodes in progress end here: no segment may run across a reset.
         self.buffer.cut()
+        self._returns[:] = 0.0
         obs = self.venv.reset()
         self._obs = np.asarray(obs)
         return obs
@@ -122,6 +161,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
                 self._tails.append((len(self._inputs), int(i), final[0],
                                     np.zeros_like(actions[i])))
         self._inputs.append((inputs, actions))
+        self._dones.append(np.asarray(dones, dtype=bool))
         self.buffer.add(prev_obs, actions, np.asarray(obs), dones, infos)
         if self.on_episode is not None:
             for info in infos:

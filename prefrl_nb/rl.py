@@ -68,7 +68,7 @@ def build_vec_env(
     venv.seed(config.seed)
     wrapper = LearnedRewardVecEnv(
         venv, buffer, on_episode, failure_flag=failure_flag,
-        absorbing=config.termination == "absorb",
+        absorbing=config.termination == "absorb", scale_returns=config.scale_agent_reward,
     )
     return venv, wrapper
 

@@ -101,3 +101,29 @@ def test_a_reset_ends_the_episode_in_progress_so_no_segment_crosses_it() -> None
     for seg in buffer.sample(50, 3, np.random.default_rng(0)):
         # Every window lies in one episode: its actions are all right or all left.
         assert len(set(seg.actions.tolist())) == 1
+
+
+def test_scaled_rewards_are_divided_by_the_running_std_of_the_discounted_return() -> None:
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
+    wrapper = LearnedRewardVecEnv(
+        venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"), absorbing=True,
+        scale_returns=True,
+    )
+    wrapper.set_predictor(lambda obs, act: np.full(len(obs), 2.0, dtype=np.float32))
+    model = build_agent(Config(algorithm_kwargs={"n_steps": 256, "batch_size": 64}), wrapper)
+    model.learn(256, callback=BeginRollout(wrapper))
+    rewards = model.rollout_buffer.rewards[:, 0]
+    ends = model.rollout_buffer.episode_starts[1:, 0].astype(bool)
+    gamma = model.gamma
+    # The unscaled rewards, as in the absorbing test above, and their discounted returns.
+    raw = np.where(np.append(ends, False), 2.0 / (1 - gamma), 2.0)
+    returns, g = [], 0.0
+    for r, end in zip(raw, np.append(ends, False), strict=True):
+        g = g * gamma + r
+        returns.append(g)
+        if end:
+            g = 0.0
+    scale = np.sqrt(np.var(returns) + 1e-8)
+    assert scale > 10, "failures make the return vary by far more than one step's reward"
+    np.testing.assert_allclose(rewards[:-1], raw[:-1] / scale, rtol=1e-3)
+    assert wrapper.return_stats.count > 256

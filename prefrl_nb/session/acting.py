@@ -25,6 +25,9 @@ from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints
 from prefrl_nb.session.state import SessionState
 
+RETURN_STATS_KEY = "agent_return_stats"
+"""Meta key of the agent's running return statistics (``Config.scale_agent_reward``)."""
+
 if TYPE_CHECKING:
     from prefrl_nb.session.turns import Turns
 
@@ -126,6 +129,7 @@ class Actor:
         self.flag = flag
         self.turns = turns
         self.hold = hold
+        self._wrapper: LearnedRewardVecEnv | None = None
         self.collected = threading.Event()
         """The untrained policy's steps exist: the initial queries can be cut."""
         self.started = threading.Event()
@@ -138,9 +142,13 @@ class Actor:
         cfg = self.config
         venv, wrapper = build_vec_env(cfg, self.buffer, self.state.add_return,
                                       failure_flag=self.flag)
+        self._wrapper = wrapper
         path = self.checkpoints.policy_path()
+        saved_scale = self.checkpoints.db.get_meta(RETURN_STATS_KEY)
         if path is not None:
             model = load_agent(cfg, path, wrapper)
+            if saved_scale is not None:
+                wrapper.load_scale_state(saved_scale)
             self.state.report_timesteps(int(model.num_timesteps))
         else:
             model = build_agent(cfg, wrapper)
@@ -194,5 +202,7 @@ class Actor:
             obs, _, _, _ = wrapper.step(action)
 
     def _checkpoint(self, model: BaseAlgorithm) -> None:
+        if self._wrapper is not None and self._wrapper.scale_returns:
+            self.checkpoints.db.set_meta(RETURN_STATS_KEY, self._wrapper.scale_state())
         self.checkpoints.save_policy(model)
         self.checkpoints.save_progress(self.state.saved())

@@ -71,7 +71,7 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             overrides={"scale_agent_reward": True}),
     Variant("normalize-labels", "prefrl",
             "r̂ normalized on the agent's recent steps and as many labelled steps",
-            overrides={"normalize_on_labels": True}),
+            overrides={"normalize_on": "recent+labels"}),
     Variant("normalize-labels-only", "prefrl",
             "r̂ normalized on the labelled segments' steps only, not on the agent's",
             overrides={"normalize_on": "labels"}),

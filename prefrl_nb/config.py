@@ -15,7 +15,7 @@ import gymnasium as gym
 Algorithm = Literal["ppo", "a2c", "trpo"]
 Termination = Literal["absorb", "env"]
 QuerySelection = Literal["disagreement", "random"]
-NormalizeOn = Literal["recent", "labels"]
+NormalizeOn = Literal["recent", "recent+labels", "labels"]
 
 ALGORITHMS: tuple[str, ...] = ("ppo", "a2c", "trpo")
 _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?|mps")
@@ -90,21 +90,16 @@ class Config:
     (``bench/bench_profile.py``). Lockstep fits always run in full: their results are the
     ones the benchmarks and notebooks report.
     """
-    normalize_on_labels: bool = False
-    """Compute r̂'s normalization (zero mean, unit std) on the agent's recent steps and as
-    many steps of the labelled segments, not on recent steps alone (which lose the scale of
-    failure once the agent stops failing). Experimental: see ``prefrl_nb.session.fitting``."""
     normalize_on: NormalizeOn = "recent"
     """The steps r̂'s normalization (zero mean, unit std per member) is computed on.
-    ``recent``: the agent's recent steps (with ``normalize_on_labels``, mixed with labelled
-    ones). ``labels``: the labelled segments' steps only, a reference that changes with the
-    labels and fits but not with what the agent does now (recent steps include the frozen
-    absorbing steps after each failure, so their statistics follow the agent's failure
-    rate). InvertedPendulum-v5, 50k steps, held-out seeds 10–14: 50 labels 0.84 ± 0.37 of
-    PPO against 0.56 ± 0.40 with ``recent``, 100 labels 0.94 ± 0.13 against 0.37 ± 0.36
-    (``docs/benchmarks.md``, grid ``classic``); but CartPole-v1 at 50 labels 0.86 ± 0.09
-    against 1.00. Experimental: it helps one task and hurts another, and the MuJoCo tasks
-    have not measured it."""
+    ``recent``: the agent's recent steps. ``recent+labels``: those and as many steps of the
+    labelled segments. ``labels``: the labelled segments' steps only, a reference that
+    changes with the labels and fits but not with what the agent does now (recent steps
+    include the frozen absorbing steps after each failure, so their statistics follow the
+    agent's failure rate). InvertedPendulum-v5, 50k steps, held-out seeds 10–14: 50 labels
+    0.84 ± 0.37 of PPO against 0.56 ± 0.40 with ``recent``, 100 labels 0.94 ± 0.13 against
+    0.37 ± 0.36 (``docs/benchmarks.md``, grid ``classic``); but CartPole-v1 at 50 labels
+    0.86 ± 0.09 against 1.00. Experimental: it helps one task and hurts another."""
     scale_agent_reward: bool = False
     """Divide the agent's reward by the running std of its discounted return, as SB3's
     ``VecNormalize(norm_reward=True)`` does (the reward model and its plots are unchanged).
@@ -190,9 +185,10 @@ class Config:
             raise ValueError(
                 f"query_selection must be 'disagreement' or 'random', got {self.query_selection!r}"
             )
-        if self.normalize_on not in ("recent", "labels"):
+        if self.normalize_on not in ("recent", "recent+labels", "labels"):
             raise ValueError(
-                f"normalize_on must be 'recent' or 'labels', got {self.normalize_on!r}"
+                "normalize_on must be 'recent', 'recent+labels' or 'labels', "
+                f"got {self.normalize_on!r}"
             )
         if self.absorb_steps is not None and self.absorb_steps < 1:
             raise ValueError(f"absorb_steps must be at least 1, got {self.absorb_steps}")
@@ -261,6 +257,7 @@ class Config:
     def from_dict(cls, data: dict[str, Any], **overrides: Any) -> Config:
         """Rebuild a config saved by :meth:`to_dict` (unknown keys are refused)."""
         names = {f.name for f in dataclasses.fields(cls)}
+        data = _migrated(data)
         unknown = set(data) - names
         if unknown:
             raise ValueError(f"unknown config fields {sorted(unknown)}: saved by a newer version?")
@@ -268,3 +265,14 @@ class Config:
         merged["clip_size"] = tuple(merged.get("clip_size", (160, 160)))
         merged["reward_hidden_sizes"] = tuple(merged.get("reward_hidden_sizes", (64, 64)))
         return cls(**merged)
+
+
+def _migrated(data: dict[str, Any]) -> dict[str, Any]:
+    """A saved config in today's fields: ``normalize_on_labels=True`` (before 2026-12-16)
+    is ``normalize_on="recent+labels"``."""
+    if "normalize_on_labels" not in data:
+        return data
+    data = dict(data)
+    if data.pop("normalize_on_labels"):
+        data["normalize_on"] = "recent+labels"
+    return data

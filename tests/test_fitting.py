@@ -23,7 +23,7 @@ def labelled_stats(wb: Workbench) -> tuple[np.ndarray, np.ndarray]:
     return raw.mean(1).numpy(), raw.std(1, correction=0).numpy()
 
 
-@pytest.mark.parametrize("normalize_on", ["recent", "labels"])
+@pytest.mark.parametrize("normalize_on", ["recent", "recent+labels", "labels"])
 def test_normalization_on_labels_ignores_the_agents_recent_steps(
     tmp_path: Path, normalize_on: str,
 ) -> None:
@@ -50,3 +50,9 @@ def test_normalization_on_labels_ignores_the_agents_recent_steps(
 def test_normalize_on_is_checked() -> None:
     with pytest.raises(ValueError, match="normalize_on"):
         Config(normalize_on="everything")  # type: ignore[arg-type]
+
+
+def test_a_config_saved_with_the_old_normalize_on_labels_flag_still_opens() -> None:
+    old = {k: v for k, v in Config().to_dict().items() if k != "normalize_on"}
+    assert Config.from_dict({**old, "normalize_on_labels": True}).normalize_on == "recent+labels"
+    assert Config.from_dict({**old, "normalize_on_labels": False}).normalize_on == "recent"

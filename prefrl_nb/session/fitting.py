@@ -234,7 +234,7 @@ class RewardFitter:
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """The steps r̂'s normalization statistics are computed on, as the model reads them.
 
-        The agent's recent steps, and with ``Config.normalize_on_labels`` as many steps of
+        The agent's recent steps, and with ``normalize_on="recent+labels"`` as many steps of
         the labelled segments. Recent steps alone lose the scale of failure once the agent
         stops failing: then they are all alive and their spread in r̂ is stretched to unit
         std. On InvertedPendulum (50k steps, 100 labels) the agent reaches a balance and
@@ -248,7 +248,7 @@ class RewardFitter:
         assert buffer is not None
         self._norm_at = buffer.total_steps
         obs, act = step_features(steps, self.flag)
-        if not self.config.normalize_on_labels:
+        if self.config.normalize_on != "recent+labels":
             return obs, act
         labelled = self._labelled_steps()
         if labelled is None:

@@ -357,7 +357,7 @@ def _last_progress(log: Path) -> str:
 
 
 # --------------------------------------------------------------------------- command line
-def _parse_set(items: Sequence[str]) -> dict[str, Any]:
+def parse_set(items: Sequence[str]) -> dict[str, Any]:
     """``NAME=VALUE`` pairs; a value is JSON if it parses (numbers, objects), else text."""
     out: dict[str, Any] = {}
     for item in items:
@@ -459,7 +459,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.jobs < 1 or args.eval_episodes < 1:
             raise GridError("--jobs and --eval-episodes must be at least 1")
         name, rows = _grid_rows(args)
-        overrides = _parse_set(args.set)
+        overrides = parse_set(args.set)
         validate(rows, overrides)
         for row in rows:
             try:

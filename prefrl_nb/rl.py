@@ -9,7 +9,7 @@ from typing import Any
 import gymnasium as gym
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb.config import Config
@@ -109,14 +109,26 @@ def load_agent(config: Config, path: Path, env: Any) -> BaseAlgorithm:
     return _attach(cls.load(path, env=env, device=config.torch_device), env)
 
 
+_training_log: list[KVWriter] = []
+
+
+def set_training_log(writer: KVWriter | None) -> None:
+    """Send the SB3 logs of every agent made from now on in this process to ``writer``
+    (None: to nowhere, the default). For diagnostics: ``bench/bench_agent_stats.py``
+    reads PPO's own training statistics (value loss, explained variance, clip fraction)
+    and the rewards of each rollout (``reward/*``, recorded by the session's callback)."""
+    _training_log[:] = [] if writer is None else [writer]
+
+
 def silent_logger(model: BaseAlgorithm) -> BaseAlgorithm:
-    """Give ``model`` a logger with no outputs, and return it.
+    """Give ``model`` a logger with no outputs (but :func:`set_training_log`'s), and
+    return it.
 
     SB3's default logger makes a new, empty folder ``/tmp/SB3-<date>`` at every
     ``learn()`` (hundreds over a day of benchmarks); nothing here reads it: values are
     returned by our own functions, not fished out of a logger.
     """
-    model.set_logger(Logger(folder=None, output_formats=[]))
+    model.set_logger(Logger(folder=None, output_formats=list(_training_log)))
     return model
 
 

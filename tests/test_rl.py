@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -37,3 +38,29 @@ def test_learning_and_resuming_make_no_sb3_folder(
     # (torch keeps a cache folder of its own there: not SB3's.)
     assert [p.name for p in temp.iterdir() if p.name.startswith("SB3")] == []
     assert model.logger.dir is None and resumed.logger.output_formats == []
+
+
+def test_the_training_log_receives_ppos_statistics_and_nothing_by_default() -> None:
+    from stable_baselines3.common.logger import KVWriter
+
+    from prefrl_nb.rl import set_training_log
+
+    class Keep(KVWriter):
+        def __init__(self) -> None:
+            self.keys: list[set[str]] = []
+
+        def write(self, key_values: Any, key_excluded: Any, step: int = 0) -> None:
+            self.keys.append(set(key_values))
+
+    cfg = Config(algorithm_kwargs={"n_steps": 128, "batch_size": 64, "n_epochs": 1})
+    keep = Keep()
+    set_training_log(keep)
+    try:
+        model = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
+    finally:
+        set_training_log(None)
+    quiet = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
+    model.learn(384)
+    quiet.learn(384)
+    assert any("train/value_loss" in k and "train/explained_variance" in k for k in keep.keys)
+    assert quiet.logger.output_formats == []

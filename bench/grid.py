@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -137,6 +138,80 @@ def make_row(env: str, steps: int, labels: int, seed: int, variant: str) -> Row:
     v = variant_named(variant)
     return Row(env=env, steps=v.steps or steps, labels=0 if v.is_baseline else labels,
                seed=seed, variant=variant)
+
+
+# --------------------------------------------------------------------------- the method a row ran
+ABSENT_MEANS: dict[str, Any] = {"scale_agent_reward": False}
+"""What a saved config without one of these fields ran with: the fields whose default
+changed after they were added. A field missing from an older row otherwise ran with
+today's default (a new field's default keeps the behaviour from before it)."""
+
+_NOT_METHOD = frozenset({"checkpoint_every", "clip_fps", "clip_size", "prefetch",
+                         "render_clips", "panel_defaults", "env_factory"})
+"""Config fields that do not change what a row learns."""
+
+_BASELINE_METHOD = ("env_id", "env_kwargs", "algorithm", "algorithm_kwargs",
+                    "total_timesteps", "seed", "device")
+"""The fields a baseline (PPO on the true reward) depends on."""
+
+
+def method_differences(row: dict[str, Any]) -> dict[str, Any]:
+    """The fields in which the method a results row ran differs from what the same row
+    would run today (its variant and ``--set`` overrides on today's ``Config``), with the
+    row's values: ``{}`` when it is today's method.
+
+    Rows are the same run when their key and their method agree: after a default changes,
+    the runner runs the rows again and the report lists the older ones apart, named by
+    what differed (e.g. ``prefrl [scale_agent_reward=False]``).
+    """
+    from prefrl_nb.config import migrated
+
+    name = row["variant"]
+    if name not in VARIANTS or "config" not in row:
+        return {}
+    today, _ = build_row_config(Row(env=row["env"], steps=int(row["steps"]),
+                                    labels=int(row["labels"]), seed=int(row["seed"]),
+                                    variant=name), row.get("overrides", {}))
+    now = today.to_dict()
+    saved = migrated(row["config"])
+    fields = _BASELINE_METHOD if VARIANTS[name].is_baseline else [
+        f for f in now if f not in _NOT_METHOD]
+    out = {}
+    for f in fields:
+        theirs = saved.get(f, ABSENT_MEANS.get(f, now[f]))
+        if _jsonable(theirs) != _jsonable(now[f]):
+            out[f] = theirs
+    return out
+
+
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
+    """The row's training config and the config of the task it is scored on.
+
+    They differ only in the variant's ``env_kwargs``: the final evaluation is always on
+    the standard task (with ``--set env_kwargs`` if given).
+    """
+    from prefrl_nb.config import Config
+
+    v = variant_named(row.variant)
+    base_kwargs = dict(overrides.get("env_kwargs", {}))
+    fields = {**overrides, **v.overrides}
+    fields["env_kwargs"] = {**base_kwargs, **v.env_kwargs}
+    if not v.is_baseline:
+        # Clips are for people; a PerfectTeacher reads the segments' true rewards.
+        fields.setdefault("render_clips", False)
+        fields.update(label_budget=row.labels, lockstep=True)
+    train = Config(env_id=row.env, total_timesteps=row.steps, seed=row.seed, **fields)
+    task = dataclasses.replace(train, env_kwargs=base_kwargs)
+    return train, task
+
+
+def done_keys(rows: Sequence[dict[str, Any]]) -> set[tuple[str, int, int, int, str]]:
+    """The keys of the rows that ran today's method (see :func:`method_differences`)."""
+    return {row_key(r) for r in rows if not method_differences(r)}
 
 
 def row_key(row: dict[str, Any]) -> tuple[str, int, int, int, str]:

@@ -67,6 +67,8 @@ from bench.grid import (
     GridError,
     Row,
     Variant,
+    build_row_config,
+    done_keys,
     expand,
     row_key,
     validate,
@@ -90,27 +92,6 @@ _BUSY, _DONE = 3, 4
 
 
 # --------------------------------------------------------------------------- one row
-def build_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
-    """The row's training config and the config of the task it is scored on.
-
-    They differ only in the variant's ``env_kwargs``: the final evaluation is always on
-    the standard task (with ``--set env_kwargs`` if given).
-    """
-    from prefrl_nb.config import Config
-
-    v = variant_named(row.variant)
-    base_kwargs = dict(overrides.get("env_kwargs", {}))
-    fields = {**overrides, **v.overrides}
-    fields["env_kwargs"] = {**base_kwargs, **v.env_kwargs}
-    if not v.is_baseline:
-        # Clips are for people; a PerfectTeacher reads the segments' true rewards.
-        fields.setdefault("render_clips", False)
-        fields.update(label_budget=row.labels, lockstep=True)
-    train = Config(env_id=row.env, total_timesteps=row.steps, seed=row.seed, **fields)
-    task = dataclasses.replace(train, env_kwargs=base_kwargs)
-    return train, task
-
-
 def run_row(row: Row, *, final_episodes: int, overrides: dict[str, Any], out: Path,
             jobs: int = 1) -> dict[str, Any]:
     """Train one row and measure it; the returned dict is the row's line.
@@ -129,7 +110,7 @@ def run_row(row: Row, *, final_episodes: int, overrides: dict[str, Any], out: Pa
     torch.set_num_threads(1)
     started = datetime.datetime.now(datetime.timezone.utc)
     provenance = {**commit(), "machine": machine(), "versions": package_versions()}
-    train, task = build_config(row, overrides)
+    train, task = build_row_config(row, overrides)
     t0 = time.monotonic()
     memory = PeakMemory()
     v = variant_named(row.variant)
@@ -228,7 +209,7 @@ def row_main(spec_json: str) -> int:
     with row_lock(results, row) as mine:
         if not mine:
             return _BUSY
-        if row.key in {row_key(r) for r in read_rows(results)}:
+        if row.key in done_keys(read_rows(results)):
             return _DONE
         line = run_row(row, final_episodes=spec["final_episodes"],
                        overrides=spec["overrides"], out=Path(spec["out"]), jobs=spec["jobs"])
@@ -265,7 +246,7 @@ def run_grid(
     settings = {"overrides": overrides, "final_episodes": final_episodes}
     existing = read_rows(results)
     check_settings(existing, settings, results)
-    done = {row_key(r) for r in existing}
+    done = done_keys(existing)
     todo = [r for r in rows if r.key not in done]
     print(f"{results}: {len(rows)} rows, {len(rows) - len(todo)} done already, "
           f"{len(todo)} to run, {jobs} at a time", flush=True)
@@ -463,7 +444,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         validate(rows, overrides)
         for row in rows:
             try:
-                build_config(row, overrides)
+                build_row_config(row, overrides)
             except (TypeError, ValueError) as err:
                 raise GridError(f"{row.describe()}: {err}") from None
         results = args.results_dir / f"{name}.jsonl"

@@ -257,7 +257,7 @@ class Config:
     def from_dict(cls, data: dict[str, Any], **overrides: Any) -> Config:
         """Rebuild a config saved by :meth:`to_dict` (unknown keys are refused)."""
         names = {f.name for f in dataclasses.fields(cls)}
-        data = _migrated(data)
+        data = migrated(data)
         unknown = set(data) - names
         if unknown:
             raise ValueError(f"unknown config fields {sorted(unknown)}: saved by a newer version?")
@@ -267,9 +267,9 @@ class Config:
         return cls(**merged)
 
 
-def _migrated(data: dict[str, Any]) -> dict[str, Any]:
-    """A saved config in today's fields: ``normalize_on_labels=True`` (before 2026-12-16)
-    is ``normalize_on="recent+labels"``."""
+def migrated(data: dict[str, Any]) -> dict[str, Any]:
+    """A saved config (:meth:`Config.to_dict`) in today's field names:
+    ``normalize_on_labels=True`` (before 2026-12-16) is ``normalize_on="recent+labels"``."""
     if "normalize_on_labels" not in data:
         return data
     data = dict(data)

@@ -14,10 +14,19 @@ import pytest
 from packaging.requirements import Requirement
 
 from bench import vs_imitation
-from bench.grid import GridError, make_row, variant_named
+from bench.grid import GridError, build_row_config, done_keys, make_row, row_key, variant_named
 from bench.imitation_worker import plan_iterations
-from bench.report import BEGIN, END, summarize, table, versus_imitation, versus_table, write_report
-from bench.reproduce import REPO, build_config, main
+from bench.report import (
+    BEGIN,
+    END,
+    labelled,
+    summarize,
+    table,
+    versus_imitation,
+    versus_table,
+    write_report,
+)
+from bench.reproduce import REPO, main
 from bench.results import row_lock
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 4}
@@ -286,7 +295,7 @@ def test_plan_iterations_hand_worked() -> None:
 
 def _hopper_spec(tmp_path: Path, variant: str = "imitation-ensemble-seals") -> dict[str, Any]:
     row = make_row("Hopper-v5", 300_000, 700, 10, variant)
-    train, _ = build_config(row, {"eval_episodes": 5})
+    train, _ = build_row_config(row, {"eval_episodes": 5})
     return vs_imitation.worker_spec(row, variant_named(variant), train, segment_length=60,
                                     final_episodes=10, out=tmp_path)
 
@@ -385,3 +394,28 @@ def test_the_report_divides_prefrl_by_imitation_at_the_same_seed() -> None:
     settings = {s.variant: s for s in summarize(rows)}
     ppo = settings["imitation-basic"].ratios["ppo-default"]
     assert ppo is not None and ppo.mean == pytest.approx((300 / 500 + 400 / 400) / 2)
+
+
+def test_a_row_run_with_another_method_is_run_again_and_reported_apart() -> None:
+    def saved(variant: str, seed: int, final: float, **config: Any) -> dict[str, Any]:
+        row = make_row("CartPole-v1", 50_000, 100, seed, variant)
+        train, _ = build_row_config(row, {})
+        return {**synthetic(variant, seed, final, labels=row.labels), "overrides": {},
+                "config": {**train.to_dict(), **config}}
+
+    today = saved("prefrl", 0, 450.0)
+    older = saved("prefrl", 1, 300.0, scale_agent_reward=not today["config"]["scale_agent_reward"])
+    # A field an older row lacks ran with what it meant then, not with today's default.
+    absent_row = saved("prefrl", 2, 200.0)
+    del absent_row["config"]["scale_agent_reward"]
+    # A baseline depends on neither: it still serves today's rows.
+    baseline = saved("ppo-default", 1, 400.0, scale_agent_reward=True, n_members=1)
+    rows = [today, older, absent_row, baseline]
+    assert done_keys(rows) == {row_key(r) for r in (today, baseline)} | (
+        {row_key(absent_row)} if not today["config"]["scale_agent_reward"] else set())
+    names = [labelled(r)["variant"] for r in rows]
+    flip = json.dumps(older["config"]["scale_agent_reward"])
+    assert names[:2] == ["prefrl", f"prefrl [scale_agent_reward={flip}]"]
+    assert names[3] == "ppo-default"
+    settings = {s.variant: s for s in summarize([labelled(r) for r in rows])}
+    assert settings[f"prefrl [scale_agent_reward={flip}]"].seeds == (1,)

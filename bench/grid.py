@@ -68,8 +68,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("env-termination", "prefrl", "the env's own termination, no absorbing state",
             overrides={"termination": "env"}),
     Variant("scale-reward", "prefrl",
-            "the agent's reward divided by the running std of its discounted return",
-            overrides={"scale_agent_reward": True}),
+            "the agent's reward divided by the running std of its discounted return "
+            "(the default since 2026-12-15)", overrides={"scale_agent_reward": True}),
+    Variant("unscaled", "prefrl", "the agent trains on r̂ as it is, not scaled by its "
+            "return's running std", overrides={"scale_agent_reward": False}),
     Variant("normalize-labels", "prefrl",
             "r̂ normalized on the agent's recent steps and as many labelled steps",
             overrides={"normalize_on": "recent+labels"}),
@@ -154,6 +156,10 @@ _BASELINE_METHOD = ("env_id", "env_kwargs", "algorithm", "algorithm_kwargs",
                     "total_timesteps", "seed", "device")
 """The fields a baseline (PPO on the true reward) depends on."""
 
+_IMITATION_METHOD = (*_BASELINE_METHOD, "label_budget", "segment_length", "n_members",
+                     "oversampling", "initial_label_fraction")
+"""The fields an imitation row takes from the config (``bench/vs_imitation.py``)."""
+
 
 def method_differences(row: dict[str, Any]) -> dict[str, Any]:
     """The fields in which the method a results row ran differs from what the same row
@@ -174,8 +180,10 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
                                     variant=name), row.get("overrides", {}))
     now = today.to_dict()
     saved = migrated(row["config"])
-    fields = _BASELINE_METHOD if VARIANTS[name].is_baseline else [
-        f for f in now if f not in _NOT_METHOD]
+    kind = VARIANTS[name].kind
+    fields = (_BASELINE_METHOD if VARIANTS[name].is_baseline else
+              _IMITATION_METHOD if kind == "imitation" else
+              [f for f in now if f not in _NOT_METHOD])
     out = {}
     for f in fields:
         theirs = saved.get(f, ABSENT_MEANS.get(f, now[f]))

@@ -36,7 +36,7 @@ BASELINES = ("ppo-default", "ppo-tuned", "ppo-tuned-1M")
 """Baselines a ratio is taken against, in column order."""
 CONVERGED = "ppo-tuned-1M"
 """The converged reference: it ran longer, so it is matched by env and seed alone."""
-_ORDER = ("prefrl", "scale-reward", "normalize-labels", "normalize-labels-only",
+_ORDER = ("prefrl", "scale-reward", "unscaled", "normalize-labels", "normalize-labels-only",
           "random-queries", "ensemble-1", "env-termination", "no-early-termination",
           "imitation-basic", "imitation-ensemble", "imitation-basic-seals",
           "imitation-ensemble-seals", "ppo-default", "ppo-tuned", "ppo-tuned-1M")
@@ -195,12 +195,15 @@ def versus_imitation(rows: Sequence[dict[str, Any]]) -> list[Versus]:
         v = VARIANTS.get(theirs["variant"])
         if v is None or v.kind != "imitation":
             continue
-        for ours_name in v.versus:
-            ours = by_key.get((theirs["env"], int(theirs["steps"]), int(theirs["labels"]),
-                               int(theirs["seed"]), ours_name))
-            if ours is not None:
-                pairs[(theirs["env"], int(theirs["steps"]), int(theirs["labels"]), ours_name,
-                       theirs["variant"])].append((ours, theirs))
+        for name in v.versus:
+            # Today's rows of that variant, and older ones (``labelled``) under their names.
+            for ours_name in sorted({r["variant"] for r in rows
+                                     if r["variant"].partition(" [")[0] == name}):
+                ours = by_key.get((theirs["env"], int(theirs["steps"]), int(theirs["labels"]),
+                                   int(theirs["seed"]), ours_name))
+                if ours is not None:
+                    pairs[(theirs["env"], int(theirs["steps"]), int(theirs["labels"]),
+                           ours_name, theirs["variant"])].append((ours, theirs))
     out = []
     for (env, steps, labels, ours_name, theirs_name), group in pairs.items():
         group.sort(key=lambda p: int(p[0]["seed"]))

@@ -100,12 +100,19 @@ class Config:
     0.84 ± 0.37 of PPO against 0.56 ± 0.40 with ``recent``, 100 labels 0.94 ± 0.13 against
     0.37 ± 0.36 (``docs/benchmarks.md``, grid ``classic``); but CartPole-v1 at 50 labels
     0.86 ± 0.09 against 1.00. Experimental: it helps one task and hurts another."""
-    scale_agent_reward: bool = False
+    scale_agent_reward: bool = True
     """Divide the agent's reward by the running std of its discounted return, as SB3's
-    ``VecNormalize(norm_reward=True)`` does (the reward model and its plots are unchanged).
-    Normalized r̂ has unit std per step and a failure carries the absorbing state's value
-    γ·r̂_abs/(1−γ), often −50 to −200: on InvertedPendulum PPO's value loss was then
-    ~1,000 against ~30 on the true reward and the critic explained nothing all run."""
+    ``VecNormalize(norm_reward=True)`` does (r̂, its plots and the best policy are
+    unchanged: one positive factor per rollout). Unscaled, normalized r̂ has unit std per
+    step and a failure carries the absorbing state's value γ·r̂_abs/(1−γ), often −50 to
+    −200: on InvertedPendulum PPO's value loss was ~1,000 against ~30 on the true reward,
+    its critic explained nothing all run and the agent climbed slowly
+    (``bench/bench_agent_stats.py``). Held-out seeds 10–14, 50k steps, fraction of PPO on
+    the true reward: InvertedPendulum 1.00 on every seed at 50 and 100 labels (0.56 and
+    0.37 unscaled), CartPole 0.98 and 0.97 (1.00 and 0.92); Hopper-v5, 300k steps, 700
+    labels, seeds 10–12: 1,402 / 3,003 / 3,310 against 1,175 / 829 / 2,890 unscaled
+    (``docs/benchmarks.md``, grids ``classic`` and ``hopper``). False: the agent trains
+    on r̂ as it is (the behaviour before 2026-12-15)."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this

@@ -23,6 +23,7 @@ from prefrl_nb.envs import SessionEnv, UnsupportedEnvError
 from prefrl_nb.reward_wrapper import LearnedRewardVecEnv
 from prefrl_nb.rl import build_agent
 from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.session.acting import RETURN_STATS_KEY
 from prefrl_nb.teachers import PerfectTeacher
 from tests.envs_for_tests import LineEnv, make_line_env
 
@@ -260,6 +261,9 @@ def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: P
         assert wb.reward_model is not None
         before = wb.reward_model.predict(np.array([[1.0, 0.0], [-1.0, 0.0]], dtype=np.float32),
                                        np.array([0, 0]))
+        # The agent's return statistics (its reward's scale) are saved with its policy.
+        scale = wb.db.get_meta(RETURN_STATS_KEY)
+        assert scale is not None and scale["count"] > 1_000 and scale["var"] > 0
     wb = Workbench.open(db_path, env_factory=make_line_env, total_timesteps=5_000,
                         label_budget=30)
     assert wb.num_labels() == labels
@@ -275,6 +279,8 @@ def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: P
     assert wb.wait(finished=True, timeout=60), wb.status()
     assert 5_000 <= wb.status().timesteps < 5_000 + 512  # went on from ~3,000, not from 0
     assert wb.num_labels() == 30
+    # ... and the statistics went on from the saved ones, not from scratch.
+    assert wb.db.get_meta(RETURN_STATS_KEY)["count"] > scale["count"] + 1_500
     wb.close()
 
 

@@ -411,11 +411,13 @@ def test_a_row_run_with_another_method_is_run_again_and_reported_apart() -> None
     # A baseline depends on neither: it still serves today's rows.
     baseline = saved("ppo-default", 1, 400.0, scale_agent_reward=True, n_members=1)
     rows = [today, older, absent_row, baseline]
+    # Absent, the field means False (ABSENT_MEANS): an older method once the default is True.
+    absent_is_older = today["config"]["scale_agent_reward"]
     assert done_keys(rows) == {row_key(r) for r in (today, baseline)} | (
-        {row_key(absent_row)} if not today["config"]["scale_agent_reward"] else set())
+        set() if absent_is_older else {row_key(absent_row)})
     names = [labelled(r)["variant"] for r in rows]
-    flip = json.dumps(older["config"]["scale_agent_reward"])
-    assert names[:2] == ["prefrl", f"prefrl [scale_agent_reward={flip}]"]
-    assert names[3] == "ppo-default"
+    older_name = f"prefrl [scale_agent_reward={json.dumps(older['config']['scale_agent_reward'])}]"
+    assert names == ["prefrl", older_name, older_name if absent_is_older else "prefrl",
+                     "ppo-default"]
     settings = {s.variant: s for s in summarize([labelled(r) for r in rows])}
-    assert settings[f"prefrl [scale_agent_reward={flip}]"].seeds == (1,)
+    assert settings[older_name].seeds == ((1, 2) if absent_is_older else (1,))

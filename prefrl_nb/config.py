@@ -111,9 +111,11 @@ class Config:
     the true reward: InvertedPendulum 1.00 on every seed at 50 and 100 labels (0.56 and
     0.37 unscaled), CartPole 0.98 and 0.97 (1.00 and 0.92); Hopper-v5, 300k steps, 700
     labels, seeds 10–12: 1,402 / 3,003 / 3,310 against 1,175 / 829 / 2,890 unscaled; at
-    350 labels and on HalfCheetah (no termination) two seeds split either way
-    (``docs/benchmarks.md``, grids ``classic``, ``hopper``, ``halfcheetah``). False: the
-    agent trains on r̂ as it is (the behaviour before 2026-12-15)."""
+    350 labels two seeds split. On HalfCheetah, which never terminates, it cost return on
+    two seeds of three (980 / 1,058 / 802 against 885 / 1,496 / 1,741): set it False for
+    tasks without early termination (``docs/benchmarks.md``, grids ``classic``,
+    ``hopper``, ``halfcheetah``). False: the agent trains on r̂ as it is (the behaviour
+    before 2026-12-15)."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this

@@ -200,6 +200,10 @@ class Config:
                 "normalize_on must be 'recent', 'recent+labels' or 'labels', "
                 f"got {self.normalize_on!r}"
             )
+        if not isinstance(self.scale_agent_reward, bool):
+            raise ValueError(
+                f"scale_agent_reward must be True or False, got {self.scale_agent_reward!r}"
+            )
         if self.absorb_steps is not None and self.absorb_steps < 1:
             raise ValueError(f"absorb_steps must be at least 1, got {self.absorb_steps}")
         if self.n_members < 1:
@@ -279,7 +283,7 @@ class Config:
 
 def migrated(data: dict[str, Any]) -> dict[str, Any]:
     """A saved config (:meth:`Config.to_dict`) in today's field names:
-    ``normalize_on_labels=True`` (before 2026-12-16) is ``normalize_on="recent+labels"``."""
+    ``normalize_on_labels=True`` (before 2026-12-15) is ``normalize_on="recent+labels"``."""
     if "normalize_on_labels" not in data:
         return data
     data = dict(data)

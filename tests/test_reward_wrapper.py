@@ -127,3 +127,10 @@ def test_scaled_rewards_are_divided_by_the_running_std_of_the_discounted_return(
     assert scale > 10, "failures make the return vary by far more than one step's reward"
     np.testing.assert_allclose(rewards[:-1], raw[:-1] / scale, rtol=1e-3)
     assert wrapper.return_stats.count > 256
+
+
+def test_scale_agent_reward_must_be_a_bool() -> None:
+    import pytest
+
+    with pytest.raises(ValueError, match="scale_agent_reward must be True or False"):
+        Config(scale_agent_reward="no")  # type: ignore[arg-type]

@@ -96,12 +96,12 @@ class SessionCallback(BaseCallback):
         return not self.stop.is_set()
 
     def _on_rollout_end(self) -> None:
-        # The rewards PPO trains on (r̂, scaled, with SB3's time-limit bootstraps), for
-        # rl.set_training_log; a logger with no outputs drops them.
-        rewards = self.model.rollout_buffer.rewards  # type: ignore[attr-defined]
-        for name, value in (("mean", rewards.mean()), ("std", rewards.std()),
-                            ("min", rewards.min()), ("max", rewards.max())):
-            self.logger.record(f"reward/{name}", float(value))
+        if self.logger.output_formats:  # only with rl.set_training_log
+            # The rewards PPO trains on (r̂, scaled, with SB3's time-limit bootstraps).
+            rewards = self.model.rollout_buffer.rewards  # type: ignore[attr-defined]
+            for name, value in (("mean", rewards.mean()), ("std", rewards.std()),
+                                ("min", rewards.min()), ("max", rewards.max())):
+                self.logger.record(f"reward/{name}", float(value))
         if time.monotonic() - self._last_ckpt > self.hooks.checkpoint_every:
             self._last_ckpt = time.monotonic()
             self.hooks.checkpoint(self.model)

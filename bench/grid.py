@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import re
 from collections.abc import Sequence
@@ -68,8 +69,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("env-termination", "prefrl", "the env's own termination, no absorbing state",
             overrides={"termination": "env"}),
     Variant("scale-reward", "prefrl",
-            "the agent's reward divided by the running std of its discounted return "
-            "(the default since 2026-12-15)", overrides={"scale_agent_reward": True}),
+            "the agent's reward divided by the running std of its discounted return on "
+            "every task (the default 'auto' does so on tasks that can fail)",
+            overrides={"scale_agent_reward": True}),
     Variant("unscaled", "prefrl", "the agent trains on r̂ as it is, not scaled by its "
             "return's running std", overrides={"scale_agent_reward": False}),
     Variant("normalize-labels", "prefrl",
@@ -187,9 +189,44 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
     out = {}
     for f in fields:
         theirs = saved.get(f, ABSENT_MEANS.get(f, now[f]))
+        if f == "scale_agent_reward" and now[f] == "auto" and isinstance(theirs, bool):
+            # True or False ran "auto"'s method where it resolves to the same.
+            scaled = row.get("agent_reward_scaled", None)
+            if theirs == (auto_scales(today) if scaled is None else scaled):
+                continue
         if _jsonable(theirs) != _jsonable(now[f]):
             out[f] = theirs
     return out
+
+
+@functools.cache
+def _fails_within(env_id: str, env_kwargs: str, termination: str, steps: int) -> bool:
+    from prefrl_nb.config import Config
+    from prefrl_nb.envs import make_env
+
+    if termination != "absorb":
+        return False
+    env = make_env(Config(env_id=env_id, env_kwargs=json.loads(env_kwargs)))
+    env.action_space.seed(0)
+    env.reset(seed=0)
+    try:
+        for _ in range(steps):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated:
+                return True
+            if truncated:
+                env.reset()
+        return False
+    finally:
+        env.close()
+
+
+def auto_scales(config: Any, steps: int = 2048) -> bool:
+    """Whether ``scale_agent_reward="auto"`` scales the agent's reward on this task: an
+    episode fails within a first rollout of random actions (``Config.scale_agent_reward``).
+    Used to recognise rows that ran True or False as today's method."""
+    return _fails_within(config.env_id, json.dumps(config.env_kwargs, sort_keys=True),
+                         config.termination, steps)
 
 
 def _jsonable(value: Any) -> Any:

@@ -170,6 +170,7 @@ def _run_imitation(row: Row, v: Variant, config: Any, final_episodes: int,
 def _run_session(config: Any, task: Any, final_episodes: int, out: Path) -> dict[str, Any]:
     from bench.session_wait import wait_until_finished
     from prefrl_nb.evaluation import evaluate_saved_policy
+    from prefrl_nb.session.acting import RETURN_STATS_KEY
     from prefrl_nb.teachers import PerfectTeacher
     from prefrl_nb.workbench import Workbench
 
@@ -189,11 +190,15 @@ def _run_session(config: Any, task: Any, final_episodes: int, out: Path) -> dict
         wb.stop()
         train_seconds = time.monotonic() - t0
         history = wb.history()
+        scale = wb.db.get_meta(RETURN_STATS_KEY) or {}
         final = evaluate_saved_policy(config, wb.checkpoints.require_policy(),
                                       episodes=final_episodes, task=task)
     fit = status.fit
     return {
-        "final_return": final, "eval_curve": [list(p) for p in history.eval_returns],
+        "final_return": final,
+        # Whether the agent's reward was scaled at the end (Config.scale_agent_reward).
+        "agent_reward_scaled": bool(scale.get("scaling", False)),
+        "eval_curve": [list(p) for p in history.eval_returns],
         "labels_used": status.labels, "timesteps": status.timesteps,
         "train_seconds": round(train_seconds, 1),
         "reward_model": None if fit is None else {

@@ -100,22 +100,26 @@ class Config:
     0.84 ± 0.37 of PPO against 0.56 ± 0.40 with ``recent``, 100 labels 0.94 ± 0.13 against
     0.37 ± 0.36 (``docs/benchmarks.md``, grid ``classic``); but CartPole-v1 at 50 labels
     0.86 ± 0.09 against 1.00. Experimental: it helps one task and hurts another."""
-    scale_agent_reward: bool = True
+    scale_agent_reward: bool | Literal["auto"] = "auto"
     """Divide the agent's reward by the running std of its discounted return, as SB3's
     ``VecNormalize(norm_reward=True)`` does (r̂, its plots and the best policy are
-    unchanged: one positive factor per rollout). Unscaled, normalized r̂ has unit std per
-    step and a failure carries the absorbing state's value γ·r̂_abs/(1−γ), often −50 to
-    −200: on InvertedPendulum PPO's value loss was ~1,000 against ~30 on the true reward,
-    its critic explained nothing all run and the agent climbed slowly
-    (``bench/bench_agent_stats.py``). Held-out seeds 10–14, 50k steps, fraction of PPO on
-    the true reward: InvertedPendulum 1.00 on every seed at 50 and 100 labels (0.56 and
-    0.37 unscaled), CartPole 0.98 and 0.97 (1.00 and 0.92); Hopper-v5, 300k steps, 700
-    labels, seeds 10–12: 1,402 / 3,003 / 3,310 against 1,175 / 829 / 2,890 unscaled; at
-    350 labels two seeds split. On HalfCheetah, which never terminates, it cost return on
-    two seeds of three (980 / 1,058 / 802 against 885 / 1,496 / 1,741): set it False for
-    tasks without early termination (``docs/benchmarks.md``, grids ``classic``,
-    ``hopper``, ``halfcheetah``). False: the agent trains on r̂ as it is (the behaviour
-    before 2026-12-15)."""
+    unchanged: one positive factor per rollout). ``auto`` (the default): from the first
+    rollout in which an episode failed, so on tasks that can end in failure (CartPole,
+    InvertedPendulum, Hopper, Walker2d: the first rollout) and never on tasks that cannot
+    (HalfCheetah, Reacher), nor with ``termination="env"``.
+
+    Why: unscaled, normalized r̂ has unit std per step and a failure carries the absorbing
+    state's value γ·r̂_abs/(1−γ), often −50 to −200: on InvertedPendulum PPO's value loss
+    was ~1,000 against ~30 on the true reward, its critic explained nothing all run and the
+    agent climbed slowly (``bench/bench_agent_stats.py``). Scaled, on held-out seeds 10–14,
+    50k steps, fraction of PPO on the true reward: InvertedPendulum 1.00 on every seed at
+    50 and 100 labels (0.56 and 0.37 unscaled), CartPole 0.98 and 0.97 (1.00 and 0.92);
+    Hopper-v5, 300k steps, 700 labels, seeds 10–12: 1,402 / 3,003 / 3,310 against 1,175 /
+    829 / 2,890 unscaled. Without failures there is no such value to tame, and on
+    HalfCheetah scaling cost return on two seeds of three (980 / 1,058 / 802 against 885 /
+    1,496 / 1,741; ``docs/benchmarks.md``, grids ``classic``, ``hopper``, ``halfcheetah``).
+    True: scale from the first rollout on every task (the default from 2026-12-15 until
+    ``auto``); False: the agent trains on r̂ as it is (the behaviour before)."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this
@@ -200,9 +204,11 @@ class Config:
                 "normalize_on must be 'recent', 'recent+labels' or 'labels', "
                 f"got {self.normalize_on!r}"
             )
-        if not isinstance(self.scale_agent_reward, bool):
+        if self.scale_agent_reward not in (True, False, "auto") or not isinstance(
+                self.scale_agent_reward, (bool, str)):
             raise ValueError(
-                f"scale_agent_reward must be True or False, got {self.scale_agent_reward!r}"
+                "scale_agent_reward must be 'auto', True or False, "
+                f"got {self.scale_agent_reward!r}"
             )
         if self.absorb_steps is not None and self.absorb_steps < 1:
             raise ValueError(f"absorb_steps must be at least 1, got {self.absorb_steps}")

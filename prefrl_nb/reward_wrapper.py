@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from stable_baselines3.common.buffers import RolloutBuffer as SB3RolloutBuffer
@@ -42,13 +42,19 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     SB3's ``VecNormalize(norm_reward=True)`` does for an env's reward: r̂'s own scale
     (unit std per step, and a failing step's γ·r̂_abs/(1−γ) of up to a few hundred) then
     never reaches PPO's critic and its clipped gradient (``Config.scale_agent_reward``).
+    With ``scale_returns="auto"`` the statistics are kept from the start but the rewards
+    are divided only from the first scored rollout in which a failure brought the
+    absorbing state's value (``scaling`` turns True then and stays so): on a task that
+    never fails, the rewards stay as they are.
     """
 
     def __init__(
         self, venv: VecEnv, buffer: RolloutBuffer,
         on_episode: Callable[[float], None] | None = None, *, failure_flag: bool = False,
-        absorbing: bool = False, scale_returns: bool = False,
+        absorbing: bool = False, scale_returns: bool | Literal["auto"] = False,
     ) -> None:
+        if scale_returns not in (True, False, "auto"):
+            raise ValueError(f"scale_returns must be True, False or 'auto', got {scale_returns!r}")
         super().__init__(venv)
         self.buffer = buffer
         self.on_episode = on_episode
@@ -57,6 +63,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.scale_returns = scale_returns
         self.return_stats = RunningMeanStd(shape=())
         """Running mean and variance of the discounted return (``scale_returns``)."""
+        self.scaling = scale_returns is True
+        """Whether scored rollouts are divided by the return's running std now."""
         self._returns = np.zeros(self.num_envs)
         self._predictor: Predictor | None = None
         self._rollout_predictor: Predictor | None = None
@@ -108,6 +116,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         rewards = scored[:n].reshape(n_steps, self.num_envs)
         for (t, i, _, _), value in zip(tails, scored[n:], strict=True):
             rewards[t - first, i] += gamma * value / (1.0 - gamma)
+        if self.scale_returns == "auto" and tails:
+            self.scaling = True
         if self.scale_returns:
             rewards = self._scaled(rewards, dones, gamma)
         return rewards
@@ -115,22 +125,28 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     def scale_state(self) -> dict[str, float]:
         """The running return statistics (``scale_returns``), to save with the policy."""
         st = self.return_stats
-        return {"mean": float(st.mean), "var": float(st.var), "count": float(st.count)}
+        return {"mean": float(st.mean), "var": float(st.var), "count": float(st.count),
+                "scaling": float(self.scaling)}
 
     def load_scale_state(self, saved: dict[str, float]) -> None:
         """Continue from statistics saved by :meth:`scale_state` (a resumed session)."""
         st = self.return_stats
         st.mean, st.var, st.count = (np.float64(saved[k]) for k in ("mean", "var", "count"))
+        # Statistics saved before "auto" existed were saved only while scaling.
+        self.scaling = self.scale_returns is True or bool(saved.get("scaling", True))
 
     def _scaled(self, rewards: np.ndarray, dones: list[np.ndarray], gamma: float) -> np.ndarray:
         """``rewards`` divided by the running std of the discounted return, which they
-        update first (the return restarts after every episode end, as in VecNormalize)."""
+        update first (the return restarts after every episode end, as in VecNormalize);
+        as they are, with the statistics updated, while ``scaling`` is False."""
         returns = np.empty(rewards.shape)
         for t, (r, done) in enumerate(zip(rewards, dones, strict=True)):
             self._returns = self._returns * gamma + r
             returns[t] = self._returns
             self._returns[done] = 0.0
         self.return_stats.update(returns.reshape(-1))
+        if not self.scaling:
+            return rewards
         return (rewards / np.sqrt(self.return_stats.var + 1e-8)).astype(np.float32)
 
     def reset(self) -> Any:

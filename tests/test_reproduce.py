@@ -14,7 +14,15 @@ import pytest
 from packaging.requirements import Requirement
 
 from bench import vs_imitation
-from bench.grid import GridError, build_row_config, done_keys, make_row, row_key, variant_named
+from bench.grid import (
+    GridError,
+    auto_scales,
+    build_row_config,
+    done_keys,
+    make_row,
+    row_key,
+    variant_named,
+)
 from bench.imitation_worker import plan_iterations
 from bench.report import (
     BEGIN,
@@ -28,6 +36,7 @@ from bench.report import (
 )
 from bench.reproduce import REPO, main
 from bench.results import row_lock
+from prefrl_nb.config import Config
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 4}
 
@@ -421,3 +430,29 @@ def test_a_row_run_with_another_method_is_run_again_and_reported_apart() -> None
                      "ppo-default"]
     settings = {s.variant: s for s in summarize([labelled(r) for r in rows])}
     assert settings[older_name].seeds == ((1, 2) if absent_is_older else (1,))
+
+
+def test_rows_that_ran_true_or_false_are_todays_auto_where_it_resolves_the_same() -> None:
+    def saved(env: str, seed: int, **fields: Any) -> dict[str, Any]:
+        row = make_row(env, 50_000, 100, seed, "prefrl")
+        train, _ = build_row_config(row, {})
+        config = {**train.to_dict(), "scale_agent_reward": fields["scale_agent_reward"]}
+        extra = {k: v for k, v in fields.items() if k == "agent_reward_scaled"}
+        return {**synthetic("prefrl", seed, 100.0, labels=100), "env": env, "overrides": {},
+                "config": config, **extra}
+
+    assert auto_scales(build_row_config(make_row("CartPole-v1", 1, 1, 0, "prefrl"), {})[0])
+    assert not auto_scales(build_row_config(make_row("Pendulum-v1", 1, 1, 0, "prefrl"), {})[0])
+    assert not auto_scales(Config(env_id="CartPole-v1", termination="env"))
+    # CartPole fails within a first rollout, Pendulum never does: "auto" meant True on the
+    # one and False on the other.
+    same = [saved("CartPole-v1", 0, scale_agent_reward=True),
+            saved("Pendulum-v1", 0, scale_agent_reward=False)]
+    other = [saved("CartPole-v1", 2, scale_agent_reward=False),
+             saved("Pendulum-v1", 1, scale_agent_reward=True),
+             # What the row recorded wins over the probe.
+             saved("CartPole-v1", 3, scale_agent_reward=True, agent_reward_scaled=False)]
+    assert done_keys(same + other) == {row_key(r) for r in same}
+    assert [labelled(r)["variant"] for r in other] == [
+        "prefrl [scale_agent_reward=false]", "prefrl [scale_agent_reward=true]",
+        "prefrl [scale_agent_reward=true]"]

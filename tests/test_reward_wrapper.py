@@ -129,8 +129,44 @@ def test_scaled_rewards_are_divided_by_the_running_std_of_the_discounted_return(
     assert wrapper.return_stats.count > 256
 
 
-def test_scale_agent_reward_must_be_a_bool() -> None:
+def _rollout_rewards(env_id: str, scale: bool | str) -> tuple[np.ndarray, LearnedRewardVecEnv]:
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make(env_id))])
+    venv.seed(0)
+    wrapper = LearnedRewardVecEnv(
+        venv, RolloutBuffer(1, max_steps=1000, env_id=env_id), absorbing=True,
+        scale_returns=scale,  # type: ignore[arg-type]
+    )
+    wrapper.set_predictor(lambda obs, act: np.full(len(obs), 2.0, dtype=np.float32))
+    model = build_agent(Config(algorithm_kwargs={"n_steps": 256, "batch_size": 64}, seed=0),
+                        wrapper)
+    model.learn(256, callback=BeginRollout(wrapper))
+    return model.rollout_buffer.rewards[:, 0].copy(), wrapper
+
+
+def test_auto_scales_from_the_first_rollout_with_a_failure_and_never_without_one() -> None:
+    # CartPole fails within the first rollout: "auto" scales it as True does.
+    auto, wrapper = _rollout_rewards("CartPole-v1", "auto")
+    always, _ = _rollout_rewards("CartPole-v1", True)
+    assert wrapper.scaling
+    np.testing.assert_allclose(auto, always)
+    assert np.median(auto) < 0.2, "scaled: a step's reward of 2 is divided by a std > 10"
+    # Pendulum never fails (it only ends at its time limit): the rewards stay as they are,
+    # the statistics are kept all the same, and a resumed session keeps not scaling.
+    raw, wrapper = _rollout_rewards("Pendulum-v1", "auto")
+    assert not wrapper.scaling and wrapper.return_stats.count > 256
+    unscaled, _ = _rollout_rewards("Pendulum-v1", False)
+    np.testing.assert_allclose(raw, unscaled)
+    assert np.median(raw) == 2.0
+    saved = wrapper.scale_state()
+    wrapper.scaling = True
+    wrapper.load_scale_state(saved)
+    assert not wrapper.scaling
+
+
+def test_scale_agent_reward_must_be_auto_or_a_bool() -> None:
     import pytest
 
-    with pytest.raises(ValueError, match="scale_agent_reward must be True or False"):
-        Config(scale_agent_reward="no")  # type: ignore[arg-type]
+    for bad in ("no", 1, None):
+        with pytest.raises(ValueError, match="scale_agent_reward must be 'auto', True or False"):
+            Config(scale_agent_reward=bad)  # type: ignore[arg-type]
+    assert Config().scale_agent_reward == "auto"

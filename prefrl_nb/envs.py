@@ -250,11 +250,14 @@ def episode_limit(env: gym.Env) -> int | None:
 
 
 def default_segment_length(env: gym.Env) -> int:
-    """About 1.5 s of the env's own time, kept within [20, 60] steps; 25 on Atari."""
+    """About 1.5 s of the env's own time, kept within [20, 60] steps and within an
+    episode's time limit (Reacher's episodes are 50 steps, one second); 25 on Atari."""
     if _ale(env) is not None:
         return ATARI_SEGMENT_LENGTH
     fps = env.metadata.get("render_fps") or 30
-    return int(np.clip(round(1.5 * float(fps)), 20, 60))
+    length = int(np.clip(round(1.5 * float(fps)), 20, 60))
+    limit = episode_limit(env)
+    return length if limit is None else min(length, limit)
 
 
 def _physics(env: gym.Env) -> Any | None:

@@ -102,6 +102,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=round(SECONDS * FPS))
     parser.add_argument("--process", action="store_true",
                         help="render in the session's clip process instead of a thread")
+    parser.add_argument("--record", action="store_true",
+                        help="append the summary to docs/results/clips.jsonl")
     args = parser.parse_args()
     k = args.frames
     left, right = record(ENV_ID, k, seed=0), record(ENV_ID, k, seed=1)
@@ -114,10 +116,10 @@ def main() -> None:
         print(f"  start + first pair   {out['first_pair_with_start']:.3f} s")
         print(f"  pair, median of {REPEATS}   {statistics.median(pairs):.3f} s "
               f"(min {min(pairs):.3f}, max {max(pairs):.3f})")
-        print(json.dumps({"env": ENV_ID, "frames": k, "size": SIZE, "where": "process",
-                          "pair_median_s": statistics.median(pairs), "pair_min_s": min(pairs),
-                          "first_pair_with_start_s": out["first_pair_with_start"],
-                          "load": os.getloadavg()[0], "clip_bytes": out["sizes"]}))
+        _finish(args, {"env": ENV_ID, "frames": k, "size": SIZE, "where": "process",
+                       "pair_median_s": statistics.median(pairs), "pair_min_s": min(pairs),
+                       "first_pair_with_start_s": out["first_pair_with_start"],
+                       "load": os.getloadavg()[0], "clip_bytes": out["sizes"]})
         return
     result: dict[str, object] = {}
 
@@ -158,18 +160,26 @@ def main() -> None:
     print(f"  renderer creation           {result['create']:.3f} s")
     print(f"  first pair (cold)           {result['first_pair']:.3f} s")
     print(f"  pair, median of {REPEATS}          {med:.3f} s "
-          f"(min {min(pairs):.3f}, max {max(pairs):.3f})  target <= 0.5 s: "
-          f"{'OK' if med <= 0.5 else 'MISSED'}")
+          f"(min {min(pairs):.3f}, max {max(pairs):.3f})  target <= 0.25 s: "
+          f"{'OK' if med <= 0.25 else 'MISSED'}")
     print(f"  CPU per pair, median        {statistics.median(result['cpus']):.3f} s "  # type: ignore[arg-type]
           "(render + ffmpeg; insensitive to other load)")
     print(f"  one clip render, median     {render_med:.3f} s ({k / render_med:.0f} frames/s)")
     print(f"  one clip encode, median     {statistics.median(result['encodes']):.3f} s")  # type: ignore[arg-type]
     print(f"  MP4 sizes                   {result['sizes']} bytes")
-    print(json.dumps({"env": ENV_ID, "frames": k, "size": SIZE, "where": "thread",
-                      "pair_median_s": med, "pair_min_s": min(pairs),
-                      "first_pair_s": result["first_pair"], "render_median_s": render_med,
-                      "cpu_per_pair_s": statistics.median(result["cpus"]),  # type: ignore[arg-type]
-                      "load": load, "clip_bytes": result["sizes"]}))
+    _finish(args, {"env": ENV_ID, "frames": k, "size": SIZE, "where": "thread",
+                   "pair_median_s": med, "pair_min_s": min(pairs),
+                   "first_pair_s": result["first_pair"], "render_median_s": render_med,
+                   "cpu_per_pair_s": statistics.median(result["cpus"]),  # type: ignore[arg-type]
+                   "load": load, "clip_bytes": result["sizes"]})
+
+
+def _finish(args: argparse.Namespace, summary: dict[str, object]) -> None:
+    if args.record:
+        from bench.results import record as record_row
+
+        record_row("clips", summary)
+    print(json.dumps(summary))
 
 
 if __name__ == "__main__":

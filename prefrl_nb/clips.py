@@ -63,6 +63,8 @@ FAILED_COLOR = np.array([230, 20, 20], dtype=np.uint8)
 """RGB of the border and tint that mark frames of failed steps."""
 ATARI_SCREEN = (160, 210)
 """(width, height) of the Atari screen."""
+MAX_PLANE_QUADS = 16
+"""Grid quads along a MuJoCo plane's side in clips (see ``ClipRenderer``)."""
 
 
 def atari_clip_size(width: int, height: int) -> tuple[int, int]:
@@ -194,6 +196,14 @@ class ClipRenderer:
         # Coarser capsules and spheres: invisible at clip size, ~10 % faster on llvmpipe.
         quality.numslices = min(quality.numslices, 12)
         quality.numstacks = min(quality.numstacks, 6)
+        # A plane is drawn as a grid of quads at its third size's spacing, for lighting
+        # only (the checker is a texture; collisions ignore the size): Hopper's floor,
+        # 40 × 40 at 0.125, is 102,400 quads, two thirds of a frame's time in software.
+        # At most 16 × 16 quads look the same (no pixel off by more than 1 of 255).
+        for g in np.flatnonzero(model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE):
+            size = model.geom_size[g]  # a view: writes go to the model
+            if size[0] > 0 and size[1] > 0:
+                size[2] = max(size[2], 2 * max(size[0], size[1]) / MAX_PLANE_QUADS)
         u.render()  # creates the offscreen viewer with the env's camera
         self._viewer = u.mujoco_renderer.viewer
         flags = self._viewer.scn.flags
@@ -534,43 +544,83 @@ def encode_mp4(frames: np.ndarray, fps: int) -> bytes:
     Returns:
         The MP4 file's bytes.
     """
-    import imageio_ffmpeg
+    frames = _checked_frames(frames)
+    return Mp4Encoder(frames.shape[2], frames.shape[1], fps).finish(frames)
 
+
+def _checked_frames(frames: np.ndarray) -> np.ndarray:
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or not len(frames):
         raise ValueError(
             "encode_mp4 needs uint8 RGB frames of shape (k, H, W, 3) with k >= 1; got "
             f"shape {frames.shape}, dtype {frames.dtype}"
         )
-    if fps <= 0:
-        raise ValueError(f"fps must be > 0, got {fps}")
-    h, w = frames.shape[1:3]
-    pad = ((0, 0), (0, h % 2), (0, w % 2), (0, 0))
-    if h % 2 or w % 2:
-        frames = np.pad(frames, pad, mode="edge")
-    h, w = frames.shape[1:3]
-    with tempfile.TemporaryDirectory(prefix="prefrl-clip-") as tmp:
+    return frames
+
+
+class Mp4Encoder:
+    """One clip's encoder: its ffmpeg process starts at once (~25 ms), so that a caller
+    can start it before the frames exist; :meth:`finish` sends them and returns the MP4.
+
+    Args:
+        width: frame width in pixels.
+        height: frame height in pixels.
+        fps: frames per second, > 0.
+    """
+
+    def __init__(self, width: int, height: int, fps: int) -> None:
+        import imageio_ffmpeg
+
+        if fps <= 0:
+            raise ValueError(f"fps must be > 0, got {fps}")
+        self.size = (int(width), int(height))
+        w, h = width + width % 2, height + height % 2
+        self._tmp = tempfile.TemporaryDirectory(prefix="prefrl-clip-")
         # +faststart rewrites the file to put the index first; ffmpeg needs a seekable
         # output for that, hence a file rather than a pipe.
-        path = str(Path(tmp) / "clip.mp4")
-        writer = imageio_ffmpeg.write_frames(
-            path,
+        self._path = Path(self._tmp.name) / "clip.mp4"
+        self._writer = imageio_ffmpeg.write_frames(
+            str(self._path),
             (w, h),
             fps=fps,
             codec="libx264",
             pix_fmt_out="yuv420p",
-            macro_block_size=1,  # we padded to even sizes; don't let it rescale
+            macro_block_size=1,  # we pad to even sizes; don't let it rescale
             output_params=[
                 "-movflags", "+faststart", "-preset", "veryfast",
                 # Clip-sized frames gain nothing from more threads; the cores are RL's.
                 "-threads", "1",
             ],
         )
-        writer.send(None)
-        for frame in frames:
-            writer.send(np.ascontiguousarray(frame))
-        writer.close()
-        return Path(path).read_bytes()
+        try:
+            self._writer.send(None)  # starts ffmpeg
+        except BaseException:
+            self._tmp.cleanup()
+            raise
+
+    def finish(self, frames: np.ndarray) -> bytes:
+        """Encode ``frames`` (``(k, height, width, 3)`` uint8) and return the MP4's bytes."""
+        try:
+            frames = _checked_frames(frames)
+            if frames.shape[1:3] != self.size[::-1]:
+                raise ValueError(
+                    f"frames of {frames.shape[2]}×{frames.shape[1]} sent to an encoder "
+                    f"started for {self.size[0]}×{self.size[1]}"
+                )
+            h, w = frames.shape[1:3]
+            if h % 2 or w % 2:
+                frames = np.pad(frames, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+            for frame in frames:
+                self._writer.send(np.ascontiguousarray(frame))
+            self._writer.close()
+            return self._path.read_bytes()
+        finally:
+            self.abandon()
+
+    def abandon(self) -> None:
+        """End ffmpeg and remove the file (done by :meth:`finish`; safe to repeat)."""
+        self._writer.close()
+        self._tmp.cleanup()
 
 
 def decode_mp4(data: bytes) -> np.ndarray:
@@ -595,13 +645,24 @@ def render_pair(
         (left MP4 bytes, right MP4 bytes).
     """
     k = max(len(left), len(right))
-    a = pad_frames(renderer.render(left), k)
-    # ffmpeg encodes the left clip in its own process while this thread renders the right
-    # one; the encoder thread touches no GL state, so the renderer's thread rule holds.
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="prefrl-encode") as pool:
-        left_mp4 = pool.submit(encode_mp4, a, fps)
-        b = pad_frames(renderer.render(right), k)
-        if a.shape != b.shape:
-            raise ValueError(f"clips of a pair differ in shape: {a.shape} vs {b.shape}")
-        right_mp4 = encode_mp4(b, fps)
-        return left_mp4.result(), right_mp4
+    size = (renderer.width, renderer.height)
+    # Both ffmpeg processes start while this thread renders; ffmpeg encodes the left clip
+    # while the right one renders. The pool's threads touch no GL state, so the
+    # renderer's thread rule holds.
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="prefrl-encode") as pool:
+        encoders = [pool.submit(Mp4Encoder, *size, fps) for _ in range(2)]
+        unfed = list(encoders)  # encoders no finish() was given: they wait for frames
+        try:
+            a = pad_frames(renderer.render(left), k)
+            left_mp4 = pool.submit(lambda: encoders[0].result().finish(a))
+            unfed.remove(encoders[0])
+            b = pad_frames(renderer.render(right), k)
+            if a.shape != b.shape:
+                raise ValueError(f"clips of a pair differ in shape: {a.shape} vs {b.shape}")
+            unfed.clear()
+            return left_mp4.result(), encoders[1].result().finish(b)
+        except BaseException:
+            for e in unfed:  # end their ffmpeg processes
+                if e.exception() is None:
+                    e.result().abandon()
+            raise

@@ -436,3 +436,49 @@ def test_the_renderer_leaves_no_mujoco_log_beside_the_notebook(tmp_path: Any) ->
     subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, check=True,
                    timeout=120)
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_hopper_floor_is_drawn_with_few_quads_and_looks_the_same(
+    hopper_segs: tuple[Segment, Segment],
+) -> None:
+    import mujoco
+
+    seg = hopper_segs[0]
+
+    def work() -> tuple[np.ndarray, np.ndarray, float]:
+        with ClipRenderer("Hopper-v5", width=96, height=96) as r:
+            model = r.env.unwrapped.model
+            floor = int(np.flatnonzero(model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE)[0])
+            spacing = float(model.geom_size[floor, 2])
+            fast = r.render(seg)
+            model.geom_size[floor, 2] = 0.125  # the env's own grid: 102,400 quads
+            return fast, r.render(seg), spacing
+
+    fast, fine, spacing = in_thread(work)
+    assert spacing >= 2 * 20 / 16
+    assert fast.mean() > 40
+    assert np.abs(fast.astype(int) - fine).max() <= 2
+
+
+def test_a_pair_that_fails_to_render_leaves_no_encoder_running(
+    hopper_segs: tuple[Segment, Segment],
+) -> None:
+    import dataclasses
+
+    left = hopper_segs[0]
+    stateless = dataclasses.replace(hopper_segs[1], qpos=None, qvel=None)
+
+    def children() -> set[int]:
+        path = f"/proc/{os.getpid()}/task/{os.getpid()}/children"
+        with open(path) as f:
+            return {int(p) for p in f.read().split()}
+
+    before = children()
+
+    def work() -> None:
+        with ClipRenderer("Hopper-v5", width=32, height=32) as r:
+            render_pair(r, left, stateless, fps=30)
+
+    with pytest.raises(ClipsUnavailable, match="no recorded MuJoCo state"):
+        in_thread(work)
+    assert children() <= before, "an ffmpeg started for the pair is still running"

@@ -38,6 +38,7 @@ STALL_TIMEOUT = 300.0
 
 
 def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
+    from bench.cpu import CpuByThread
     from bench.memory import PeakMemory
     from bench.session_wait import wait_for_phase, wait_until_finished
     from prefrl_nb import Config, Workbench
@@ -47,7 +48,10 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
                  initial_label_fraction=0.05, labels_done_at=1.0, seed=seed, lockstep=False,
                  child_processes=not args.threads)
     db = Path(tempfile.mkdtemp()) / "throughput.sqlite"
-    memory = PeakMemory(every=0.5)
+    # Each sample reads /proc/PID/smaps_rollup of three processes, in this process: at 0.5 s
+    # that took 0.28 CPU-s per 10,000 steps, charged to the session alone. Peak RSS is the
+    # kernel's high-water mark, so only the summed Pss depends on how often it is read.
+    memory = PeakMemory(every=2.0)
     t_start = time.monotonic()
     with Workbench(cfg, db) as wb:
         wb.start()
@@ -56,6 +60,8 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         wb.teach(PerfectTeacher(), interval=args.interval)
         wait_for_phase(wb, {"training"}, timeout=START_TIMEOUT)
         t0, n0, labels0 = time.monotonic(), wb.status().timesteps, wb.num_labels()
+        cpu = CpuByThread()
+        cpu.begin()
         empty_polls = polls = 0
 
         def poll(s: Any) -> None:
@@ -67,7 +73,10 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         seconds = time.monotonic() - t0
         whole = time.monotonic() - t_start
         steps = wb.status().timesteps - n0
+        used = cpu.end()
         out = {"fps": steps / seconds, "whole_seconds": whole,
+               # CPU seconds per 10,000 agent steps of the training phase, by thread/process.
+               "cpu_per_10k_steps": {k: round(v * 10_000 / steps, 2) for k, v in used.items()},
                "labels": wb.num_labels() - labels0, "fits": len(wb.history().fits),
                "queue_empty_share": empty_polls / max(polls, 1)}
     out.update(memory.stop())
@@ -80,6 +89,11 @@ def plain_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
 
     cfg = Config(env_id=args.env_id, total_timesteps=args.timesteps, seed=seed)
     return dict(run(cfg, args.timesteps))
+
+
+def _mean_by_key(dicts: list[dict[str, float]]) -> dict[str, float]:
+    keys = sorted({k for d in dicts for k in d}, key=lambda k: -sum(d.get(k, 0) for d in dicts))
+    return {k: round(statistics.mean(d.get(k, 0.0) for d in dicts), 2) for k in keys}
 
 
 def main() -> None:
@@ -122,12 +136,18 @@ def main() -> None:
             for key in ("", "fit_process_", "clip_process_")
         },
         "fits": [s["fits"] for s in sessions],
+        "cpu_per_10k_steps": _mean_by_key([s["cpu_per_10k_steps"] for s in sessions]),
+        "plain_cpu_per_10k_steps": statistics.mean(q["cpu_per_10k_steps"] for q in plains),
         "labels": [s["labels"] for s in sessions],
     }
     if args.record:
         from bench.results import record
 
         record("throughput", summary)
+    print("CPU seconds per 10,000 steps of training (mean over repeats): plain PPO "
+          f"{summary['plain_cpu_per_10k_steps']:.2f}; session:")
+    for name, value in summary["cpu_per_10k_steps"].items():
+        print(f"  {name:28s} {value:6.2f}")
     print(json.dumps(summary))
 
 

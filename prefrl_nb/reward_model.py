@@ -1153,6 +1153,8 @@ class RewardEnsemble:
                 "norm_std": snap.std.clone(),
                 "window_obs": None if self._win_obs is None else self._win_obs[order].clone(),
                 "window_act": None if self._win_act is None else self._win_act[order].clone(),
+                # r̂ of the window by this net: loading need not compute it again.
+                "window_raw": None if self._win_obs is None else self._win_raw[:, order].clone(),
                 "version": snap.version,
             }
 
@@ -1181,7 +1183,10 @@ class RewardEnsemble:
             self._win_n = self._win_pos = 0
             if state["window_obs"] is not None and len(state["window_obs"]):
                 o, a = state["window_obs"], state["window_act"]
-                self._append_window(o, a, self._raw(net, o, a))
+                raw = state.get("window_raw")  # absent in states saved before 2026-12-15
+                if raw is None or tuple(raw.shape) != (self.n_members, len(o)):
+                    raw = self._raw(net, o, a)
+                self._append_window(o, a, raw)
             self._snapshot = _Snapshot(
                 net, state["norm_mean"].clone(), state["norm_std"].clone(), int(state["version"])
             )

@@ -541,6 +541,27 @@ def test_state_dict_round_trip(tmp_path: object) -> None:
         RewardEnsemble(VEC, ACT, hidden_sizes=(32,)).load_state_dict(ens.state_dict())
 
 
+def test_a_state_carries_the_windows_reward_so_loading_computes_no_pass() -> None:
+    rng = np.random.default_rng(0)
+    ens = RewardEnsemble(VEC, ACT, seed=1, norm_window=32)
+    ens.update_normalization(rng.normal(size=(40, 4)), np.zeros((40, 2)))
+    state = ens.state_dict()
+    # Computed again from the window, r̂ is the same to the bit.
+    old = dict(state, window_raw=None)  # a state saved before it carried r̂
+    recomputed, carried = RewardEnsemble(VEC, ACT, norm_window=32), RewardEnsemble(
+        VEC, ACT, norm_window=32)
+    recomputed.load_state_dict(old)
+    passes = []
+    carried._raw = lambda *a: passes.append(a)  # type: ignore[method-assign]
+    carried.load_state_dict(state)
+    assert passes == []
+    obs, act = rng.normal(size=(16, 4)), np.zeros((16, 2))
+    recomputed.update_normalization(obs, act)
+    del carried._raw
+    carried.update_normalization(obs, act)
+    assert np.array_equal(carried.member_predict(obs, act), recomputed.member_predict(obs, act))
+
+
 def test_predict_during_fit_sees_old_or_new_model_only() -> None:
     rng = np.random.default_rng(0)
     w = rng.normal(size=6)

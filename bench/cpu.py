@@ -1,0 +1,80 @@
+"""CPU time by thread of this process and by child process, over a stretch of a run.
+
+Where a session's CPU goes apart from the agent's own thread: the fit thread (which hands
+fits to its child and publishes each new ensemble), the query thread, the teacher, the
+parent's waits, and the fit and clip processes. CPU seconds do not depend on what else
+the machine runs, unlike wall time. Threads are named by :mod:`threading`; a thread that
+ended keeps its last sample.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+from prefrl_nb.child import running
+
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_seconds(stat_path: str, *, waited_children: bool = False) -> float | None:
+    """utime + stime of a /proc stat file, seconds (with ``waited_children``, plus those
+    of its children that ended: the clip process's ffmpeg runs); None if it is gone."""
+    try:
+        text = Path(stat_path).read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2:].split()  # after "pid (comm) "
+    ticks = int(fields[11]) + int(fields[12])
+    if waited_children:
+        ticks += int(fields[13]) + int(fields[14])
+    return ticks / _TICK
+
+
+class CpuByThread:
+    """Samples every thread of this process and every session child between
+    :meth:`begin` and :meth:`end`; :meth:`end` returns CPU seconds by name."""
+
+    def __init__(self, every: float = 0.5) -> None:
+        self._every = every
+        self._start: dict[str, float] = {}
+        self._last: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _sample(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        pid = os.getpid()
+        for t in threading.enumerate():
+            if t.native_id is None:
+                continue
+            cpu = _cpu_seconds(f"/proc/{pid}/task/{t.native_id}/stat")
+            if cpu is not None:
+                out[t.name] = out.get(t.name, 0.0) + cpu
+        for name, child in running():
+            cpu = _cpu_seconds(f"/proc/{child}/stat", waited_children=True)
+            if cpu is not None:
+                out[f"process {name}"] = cpu
+        return out
+
+    def begin(self) -> None:
+        self._start = self._sample()
+        self._last = dict(self._start)
+        self._thread = threading.Thread(target=self._watch, daemon=True, name="bench-cpu")
+        self._thread.start()
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self._every):
+            self._last.update(self._sample())
+
+    def end(self) -> dict[str, float]:
+        """CPU seconds each thread and child used since :meth:`begin`, largest first."""
+        self._last.update(self._sample())
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        used = {k: v - self._start.get(k, 0.0) for k, v in self._last.items()
+                if k != "bench-cpu"}
+        return dict(sorted(((k, round(v, 2)) for k, v in used.items() if v > 0),
+                           key=lambda kv: -kv[1]))

@@ -32,10 +32,15 @@ from typing import Any
 import numpy as np
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "atari.jsonl"
+START_TIMEOUT = 900.0
+"""Seconds a session may take to start training (initial labels and the first fit)."""
+STALL_TIMEOUT = 300.0
+"""Seconds without a new step or label before a run is given up."""
 
 
 def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     from bench.memory import PeakMemory
+    from bench.session_wait import wait_for_phase, wait_until_finished
     from prefrl_nb import Config, Workbench
     from prefrl_nb.teachers import PerfectTeacher
 
@@ -50,19 +55,18 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         if args.viewer:
             wb.add_viewer()
         wb.teach(PerfectTeacher(), interval=args.interval)
-        while wb.status().phase != "training":
-            if wb.status().error:
-                raise RuntimeError(wb.status().error)
-            time.sleep(0.05)
+        # Both waits give up with the session's error, or after a bound (bench.session_wait).
+        wait_for_phase(wb, {"training"}, timeout=START_TIMEOUT)
         t0, n0, labels0 = time.monotonic(), wb.status().timesteps, wb.num_labels()
         empty_polls = polls = 0
-        while not wb.wait(finished=True, timeout=0.5):
+
+        def poll(s: Any) -> None:
+            nonlocal polls, empty_polls
             polls += 1
-            empty_polls += wb.status().queue_depth == 0
+            empty_polls += s.queue_depth == 0
+
+        status = wait_until_finished(wb, stall_timeout=STALL_TIMEOUT, poll=0.5, on_poll=poll)
         seconds = time.monotonic() - t0
-        status = wb.status()
-        if status.error:
-            raise RuntimeError(status.error)
         out = {"fps": (status.timesteps - n0) / seconds,
                "whole_seconds": time.monotonic() - t_start,
                "labels": wb.num_labels(), "labels_in_training": wb.num_labels() - labels0,

@@ -194,9 +194,33 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
             scaled = row.get("agent_reward_scaled", None)
             if theirs == (auto_scales(today) if scaled is None else scaled):
                 continue
+        if f == "segment_length" and theirs is None and now[f] is None:
+            # Both the env's default: the length that default gave then (rows record it
+            # from 2026-12-15; older ones ran today's rule, which was the same for them).
+            used = row.get("segment_length_used")
+            if used is not None and used != default_segment_length_of(today):
+                out[f] = used
+            continue
         if _jsonable(theirs) != _jsonable(now[f]):
             out[f] = theirs
     return out
+
+
+@functools.cache
+def _default_segment_length(env_id: str, env_kwargs: str) -> int:
+    from prefrl_nb.config import Config
+    from prefrl_nb.envs import default_segment_length, make_env
+
+    env = make_env(Config(env_id=env_id, env_kwargs=json.loads(env_kwargs)))
+    try:
+        return default_segment_length(env)
+    finally:
+        env.close()
+
+
+def default_segment_length_of(config: Any) -> int:
+    """The segment length a session of ``config`` gets without ``segment_length``."""
+    return _default_segment_length(config.env_id, json.dumps(config.env_kwargs, sort_keys=True))
 
 
 @functools.cache

@@ -191,6 +191,7 @@ def _run_session(config: Any, task: Any, final_episodes: int, out: Path) -> dict
         train_seconds = time.monotonic() - t0
         history = wb.history()
         scale = wb.db.get_meta(RETURN_STATS_KEY) or {}
+        segment_length = wb.segment_length
         final = evaluate_saved_policy(config, wb.checkpoints.require_policy(),
                                       episodes=final_episodes, task=task)
     fit = status.fit
@@ -198,6 +199,7 @@ def _run_session(config: Any, task: Any, final_episodes: int, out: Path) -> dict
         "final_return": final,
         # Whether the agent's reward was scaled at the end (Config.scale_agent_reward).
         "agent_reward_scaled": bool(scale.get("scaling", False)),
+        "segment_length_used": segment_length,
         "eval_curve": [list(p) for p in history.eval_returns],
         "labels_used": status.labels, "timesteps": status.timesteps,
         "train_seconds": round(train_seconds, 1),

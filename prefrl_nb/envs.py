@@ -250,14 +250,21 @@ def episode_limit(env: gym.Env) -> int | None:
 
 
 def default_segment_length(env: gym.Env) -> int:
-    """About 1.5 s of the env's own time, kept within [20, 60] steps and within an
-    episode's time limit (Reacher's episodes are 50 steps, one second); 25 on Atari."""
+    """About 1.5 s of the env's own time, kept within [20, 60] steps and at most half an
+    episode's time limit; 25 on Atari.
+
+    Half an episode at most: a segment as long as the episode is the whole episode, whose
+    return the task's random start decides as much as the agent. On Reacher (50-step
+    episodes) a reward fitted to 600 labels of whole-episode segments correlated 0.41 with
+    the true reward after 30 epochs and 0.85 after 100; of 25-step windows of the same
+    episodes, 0.76 and 0.93 (of 10-step windows 0.51 and 0.93).
+    """
     if _ale(env) is not None:
         return ATARI_SEGMENT_LENGTH
     fps = env.metadata.get("render_fps") or 30
     length = int(np.clip(round(1.5 * float(fps)), 20, 60))
     limit = episode_limit(env)
-    return length if limit is None else min(length, limit)
+    return length if limit is None else max(2, min(length, limit // 2))
 
 
 def _physics(env: gym.Env) -> Any | None:

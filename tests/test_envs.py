@@ -117,9 +117,9 @@ def test_unsupported_spaces_and_unknown_ids_are_refused_clearly() -> None:
 def test_segment_length_follows_the_env_clock() -> None:
     assert default_segment_length(gym.make("CartPole-v1")) == 60  # 50 fps x 1.5 s = 75 -> 60
     assert default_segment_length(gym.make("InvertedPendulum-v5")) == 38  # 25 fps x 1.5 s
-    # Reacher: 50 fps x 1.5 s = 75, but its episodes end after 50 steps.
-    assert default_segment_length(gym.make("Reacher-v5")) == 50
-    assert default_segment_length(gym.make("Reacher-v5", max_episode_steps=30)) == 30
+    # Reacher: 50 fps x 1.5 s = 75, but its episodes end after 50 steps: half of them.
+    assert default_segment_length(gym.make("Reacher-v5")) == 25
+    assert default_segment_length(gym.make("Reacher-v5", max_episode_steps=30)) == 15
 
 
 def _fill(buffer: RolloutBuffer, episode_lengths: list[int]) -> None:

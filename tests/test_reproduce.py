@@ -456,3 +456,16 @@ def test_rows_that_ran_true_or_false_are_todays_auto_where_it_resolves_the_same(
     assert [labelled(r)["variant"] for r in other] == [
         "prefrl [scale_agent_reward=false]", "prefrl [scale_agent_reward=true]",
         "prefrl [scale_agent_reward=true]"]
+
+
+def test_a_row_whose_default_segment_length_differs_from_todays_is_an_older_method() -> None:
+    def saved(seed: int, **extra: Any) -> dict[str, Any]:
+        train, _ = build_row_config(make_row("Reacher-v5", 50_000, 100, seed, "prefrl"), {})
+        return {**synthetic("prefrl", seed, -20.0, labels=100), "env": "Reacher-v5",
+                "overrides": {}, "config": train.to_dict(), **extra}
+
+    today = saved(10, segment_length_used=25)
+    older = saved(11, segment_length_used=50)
+    unrecorded = saved(12)  # before rows recorded it: today's rule
+    assert done_keys([today, older, unrecorded]) == {row_key(today), row_key(unrecorded)}
+    assert labelled(older)["variant"] == "prefrl [segment_length=50]"

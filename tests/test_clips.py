@@ -283,6 +283,13 @@ def test_mark_failed_hand_worked() -> None:
     np.testing.assert_array_equal(out[1, 0, 0], FAILED_COLOR)
     np.testing.assert_array_equal(out[1, 2, 2], [139, 76, 76])  # 0.7·100 + 0.3·(230, 20, 20)
     assert frames[1, 0, 0, 1] == 100  # input untouched
+    # Every value of every channel tints as 0.7·v + 0.3·red, rounded (to within float32's
+    # rounding of the halves).
+    every = np.broadcast_to(np.arange(256, dtype=np.uint8)[None, :, None, None],
+                            (1, 256, 16, 3)).copy()
+    tinted = mark_failed(every, np.array([True]))[0, :, 8].astype(int)
+    expected = np.rint(0.7 * np.arange(256)[:, None] + 0.3 * FAILED_COLOR).astype(int)
+    assert np.abs(tinted[8:-8] - expected[8:-8]).max() <= 1
     with pytest.raises(ValueError, match="failed has shape"):
         mark_failed(frames, np.array([True]))
 

@@ -56,7 +56,8 @@ class Config:
     max_labels_behind: int | None = None
     """Pause RL while more than this many asked queries wait for an answer (None: never)."""
     segment_length: int | None = None
-    """Steps per segment; None: about 1.5 s of the env's own time, within [20, 60]."""
+    """Steps per segment; None: about 1.5 s of the env's own time, within [20, 60] and at
+    most half an episode's time limit (Reacher: 25 of its 50 steps)."""
     clip_fps: float | None = None
     """Playback rate of clips; None: the segment plays in about 1.5 s."""
     clip_size: tuple[int, int] = (160, 160)

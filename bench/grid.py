@@ -74,6 +74,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             overrides={"scale_agent_reward": True}),
     Variant("unscaled", "prefrl", "the agent trains on r̂ as it is, not scaled by its "
             "return's running std", overrides={"scale_agent_reward": False}),
+    Variant("input-norm", "prefrl",
+            "the reward model's observations standardized by the first fit's labelled steps",
+            overrides={"reward_input_norm": True}),
     Variant("normalize-labels", "prefrl",
             "r̂ normalized on the agent's recent steps and as many labelled steps",
             overrides={"normalize_on": "recent+labels"}),

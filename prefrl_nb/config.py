@@ -73,6 +73,10 @@ class Config:
     """Hidden layers of each reward-model member (MLP on vector observations)."""
     reward_lr: float = 3e-4
     """Reward-model learning rate."""
+    reward_input_norm: bool = False
+    """Standardize the reward model's (vector) observations by the first fit's labelled
+    steps (``RewardEnsemble(input_norm=True)``). Off by default until measured beyond
+    Reacher (``docs/benchmarks.md``, variant ``input-norm``)."""
     reward_dropout: float = 0.0
     """Dropout inside each reward-model member."""
     reward_l2: float = 1e-4
@@ -211,6 +215,9 @@ class Config:
                 "scale_agent_reward must be 'auto', True or False, "
                 f"got {self.scale_agent_reward!r}"
             )
+        if not isinstance(self.reward_input_norm, bool):
+            raise ValueError(
+                f"reward_input_norm must be True or False, got {self.reward_input_norm!r}")
         if self.absorb_steps is not None and self.absorb_steps < 1:
             raise ValueError(f"absorb_steps must be at least 1, got {self.absorb_steps}")
         if self.n_members < 1:

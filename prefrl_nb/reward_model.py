@@ -444,13 +444,18 @@ def _conv_out(size: int, kernel: int, stride: int, padding: int) -> int:
 class _EnsembleNet(nn.Module):
     """r̂_m(o, a) for all M members in one forward pass."""
 
+    in_shift: Tensor
+    in_scale: Tensor
+    in_set: Tensor
+
     def __init__(
         self, m: int, layout: _Layout, hidden_sizes: Sequence[int], dropout: float,
-        gen: torch.Generator, *, absorbing_flag: bool = False,
+        gen: torch.Generator, *, absorbing_flag: bool = False, input_norm: bool = False,
     ) -> None:
         super().__init__()
         self.m, self.dropout = m, dropout
         self.absorbing_flag = absorbing_flag
+        self.input_norm = input_norm and layout.image is None
         # One reward per member for the absorbing state (see RewardEnsemble).
         self.absorbing = nn.Parameter(torch.zeros(m, 1)) if absorbing_flag else None
         self.convs = nn.ModuleList()
@@ -466,7 +471,13 @@ class _EnsembleNet(nn.Module):
                 c = CONV_FILTERS
             n_in = c * h * w + layout.act_dim
         else:
-            n_in = layout.obs_dim - int(absorbing_flag) + layout.act_dim
+            n_obs = layout.obs_dim - int(absorbing_flag)
+            n_in = n_obs + layout.act_dim
+            if self.input_norm:
+                # Observations standardized by the first fit's labelled steps, then fixed.
+                self.register_buffer("in_shift", torch.zeros(n_obs))
+                self.register_buffer("in_scale", torch.ones(n_obs))
+                self.register_buffer("in_set", torch.zeros((), dtype=torch.bool))
         self.fcs = nn.ModuleList()
         for size in hidden_sizes:
             self.fcs.append(_MemberLinear(m, n_in, int(size), gen))
@@ -514,10 +525,11 @@ class _EnsembleNet(nn.Module):
             h = x.reshape(x.shape[0], m, -1).transpose(0, 1)  # (M, N, F)
             a = act.expand(m, *act.shape) if shared else act
             h = torch.cat([h, a], dim=-1)
-        elif self.absorbing is not None:
-            h = torch.cat([obs[..., :-1], act], dim=-1)
         else:
-            h = torch.cat([obs, act], dim=-1)  # (N, D) shared or (M, N, D)
+            o = obs[..., :-1] if self.absorbing is not None else obs
+            if self.input_norm:
+                o = (o - self.in_shift) * self.in_scale
+            h = torch.cat([o, act], dim=-1)  # (N, D) shared or (M, N, D)
         for fc in self.fcs:
             h = self._act(fc(h), dropout_gen)
         raw = self.out(h).squeeze(-1)  # (M, N, 1) → (M, N)
@@ -525,6 +537,22 @@ class _EnsembleNet(nn.Module):
             flagged = obs[..., -1] > 0.5  # (N,) shared or (M, N)
             raw = torch.where(flagged, self.absorbing, raw)
         return raw
+
+    def set_input_norm(self, obs: Tensor) -> None:
+        """Standardize observations by these encoded steps (live ones only), once."""
+        if not self.input_norm or bool(self.in_set):
+            return
+        if self.absorbing is not None:
+            obs = obs[obs[:, -1] < 0.5, :-1]
+        if len(obs) < 2:
+            return
+        obs = obs.to(torch.float64)
+        std = obs.std(0, correction=0)
+        # A constant entry (a fixed target, padding) is left as it is.
+        scale = torch.where(std > 1e-6, 1.0 / std, torch.ones_like(std))
+        self.in_shift.copy_(obs.mean(0).to(torch.float32))
+        self.in_scale.copy_(scale.to(torch.float32))
+        self.in_set.fill_(True)
 
     def weight_sq_norms(self) -> Tensor:
         """Σ w² per member over all weights (not biases), shape ``(M,)``."""
@@ -644,6 +672,10 @@ class RewardEnsemble:
             normalization window and saved states stay on the CPU; each forward pass moves
             its (chunk of) steps to the device. Random draws (initial weights, dropout)
             come from CPU generators, so a seed gives the same initial net everywhere.
+        input_norm: Standardize each entry of (vector) observations by the mean and std of
+            the labelled steps of the first fit, then keep that scale: an entry that matters
+            but spans little (Reacher's fingertip-to-target vector, ±0.2, beside joint
+            velocities of ±15) then weighs as much as any other at the network's input.
         absorbing_flag: The last entry of each (vector) observation says "this step is in
             the absorbing state" (see :mod:`prefrl_nb.reward_features`). Flagged steps get
             one learned reward per member instead of the net's output: the absorbing state
@@ -658,7 +690,7 @@ class RewardEnsemble:
         hidden_sizes: Sequence[int] = (64, 64), dropout: float = 0.0, lr: float = 3e-4,
         batch_size: int = 64, l2_init: float = 1e-4, l2_max: float = 1.0, noise: float = 0.1,
         norm_window: int | None = None, seed: int = 0, absorbing_flag: bool = False,
-        device: str | torch.device = "cpu",
+        input_norm: bool = False, device: str | torch.device = "cpu",
     ) -> None:
         if n_members < 1:
             raise ValueError(f"n_members must be at least 1, got {n_members}")
@@ -695,6 +727,10 @@ class RewardEnsemble:
                 f"got an observation space {observation_space}"
             )
         self.absorbing_flag = bool(absorbing_flag)
+        if input_norm and lay.image is not None:
+            raise ValueError("input_norm is for vector observations; image observations are "
+                             "already scaled to [0, 1]")
+        self.input_norm = bool(input_norm)
         image = self._layout.image is not None
         self.norm_window = int(norm_window or (2_000 if image else 10_000))
         # Bounds the steps in one forward pass, and with it the activations' memory: each
@@ -723,7 +759,7 @@ class RewardEnsemble:
     def _new_net(self, gen: torch.Generator) -> _EnsembleNet:
         net = _EnsembleNet(
             self.n_members, self._layout, self.hidden_sizes, self.dropout, gen,
-            absorbing_flag=self.absorbing_flag,
+            absorbing_flag=self.absorbing_flag, input_norm=self.input_norm,
         )
         return net.to(self.device).requires_grad_(False)
 
@@ -926,6 +962,8 @@ class RewardEnsemble:
                 net = copy.deepcopy(self._snapshot.net)
             else:
                 net = self._new_net(torch.Generator().manual_seed(int(rng.integers(2**62))))
+            net.set_input_norm(torch.cat([pairs.obs_l, pairs.obs_r]).reshape(
+                -1, *pairs.obs_l.shape[2:]))
             l2, (train_loss, _), (val_loss, val_acc), ran = self._train(
                 net, pairs, train, val, epochs, rng, patience
             )
@@ -1133,6 +1171,7 @@ class RewardEnsemble:
             "act_dim": lay.act_dim,
             "norm_window": self.norm_window,
             "absorbing_flag": self.absorbing_flag,
+            "input_norm": self.input_norm,
         }
 
     def state_dict(self) -> dict[str, Any]:
@@ -1168,6 +1207,7 @@ class RewardEnsemble:
             raise ValueError(f"unknown reward-model state format {state.get('format')!r}")
         saved, mine = dict(state["config"]), self._config()
         saved.setdefault("absorbing_flag", False)  # saved before the option existed
+        saved.setdefault("input_norm", False)
         if saved != mine:
             diff = {k: (saved.get(k), mine[k]) for k in mine if saved.get(k) != mine[k]}
             raise ValueError(

@@ -471,7 +471,8 @@ class Workbench:
             "hidden_sizes": cfg.reward_hidden_sizes, "dropout": cfg.reward_dropout,
             "lr": cfg.reward_lr, "l2_init": cfg.reward_l2,
             "l2_max": cfg.reward_l2_max, "seed": cfg.seed,
-            "absorbing_flag": self._flag, "device": cfg.torch_device,
+            "absorbing_flag": self._flag, "input_norm": cfg.reward_input_norm,
+            "device": cfg.torch_device,
         }
 
     def evaluate(self, episodes: int = 5) -> float | None:

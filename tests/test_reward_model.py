@@ -658,3 +658,47 @@ def test_absorbing_flag_needs_vector_observations_and_round_trips() -> None:
     assert np.array_equal(other.predict(obs, act), ens.predict(obs, act))
     with pytest.raises(ValueError, match="absorbing_flag"):
         RewardEnsemble(FLAGGED, gym.spaces.Discrete(2)).load_state_dict(ens.state_dict())
+
+
+def test_input_norm_standardizes_by_the_first_fits_steps_and_keeps_that_scale() -> None:
+    rng = np.random.default_rng(0)
+
+    def segments(n: int) -> list[Segment]:
+        # Entry 0 matters but spans ±0.01; entry 1 is noise spanning ±30.
+        out = []
+        for _ in range(n):
+            obs = rng.normal(size=(10, 4)) * np.array([0.01, 30.0, 1.0, 1.0])
+            act = np.zeros((10, 2), dtype=np.float32)
+            out.append(Segment(obs=obs, actions=act, next_obs=obs, true_rewards=-np.abs(
+                obs[:, 0]) * 100))
+        return out
+
+    left, right = segments(300), segments(300)
+    mu = true_labels(left, right)
+    test_l, test_r = segments(200), segments(200)
+    test_mu = true_labels(test_l, test_r)
+
+    def accuracy(ens: RewardEnsemble) -> float:
+        d = [ens.predict(a.obs, a.actions).sum() - ens.predict(b.obs, b.actions).sum()
+             for a, b in zip(test_l, test_r, strict=True)]
+        return float(np.mean((np.array(d) > 0) == (test_mu > 0.5)))
+
+    plain, scaled = (RewardEnsemble(VEC, ACT, seed=0, input_norm=flag) for flag in (False, True))
+    for ens in (plain, scaled):
+        ens.fit(left, right, mu, epochs=20, rng=np.random.default_rng(1))
+    net = scaled._snapshot.net
+    obs = np.concatenate([s.obs for s in left + right])
+    np.testing.assert_allclose(net.in_shift.numpy(), obs.mean(0), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(net.in_scale.numpy(), 1 / obs.std(0), rtol=1e-4)
+    assert accuracy(scaled) > accuracy(plain) + 0.1
+    # A refit keeps the scale (a changing input scale would move what was learned).
+    before = net.in_scale.clone()
+    scaled.fit(test_l, test_r, test_mu, epochs=1, rng=np.random.default_rng(2))
+    assert torch.equal(scaled._snapshot.net.in_scale, before)
+    # Saved and loaded with its scale; an ensemble without the option refuses the state.
+    other = RewardEnsemble(VEC, ACT, input_norm=True)
+    other.load_state_dict(scaled.state_dict())
+    assert np.array_equal(other.predict(obs[:5], np.zeros((5, 2))),
+                          scaled.predict(obs[:5], np.zeros((5, 2))))
+    with pytest.raises(ValueError, match="does not fit"):
+        RewardEnsemble(VEC, ACT).load_state_dict(scaled.state_dict())

@@ -255,9 +255,9 @@ def default_segment_length(env: gym.Env) -> int:
 
     Half an episode at most: a segment as long as the episode is the whole episode, whose
     return the task's random start decides as much as the agent. On Reacher (50-step
-    episodes) a reward fitted to 600 labels of whole-episode segments correlated 0.41 with
-    the true reward after 30 epochs and 0.85 after 100; of 25-step windows of the same
-    episodes, 0.76 and 0.93 (of 10-step windows 0.51 and 0.93).
+    episodes) a Bradley–Terry MLP fitted to 600 labels of whole-episode segments correlated
+    0.41 with the true reward after 30 epochs and 0.85 after 100; on 25-step windows of the
+    same episodes, 0.76 and 0.93 (on 10-step windows 0.51 and 0.93).
     """
     if _ale(env) is not None:
         return ATARI_SEGMENT_LENGTH

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -209,16 +210,25 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-@functools.cache
-def _default_segment_length(env_id: str, env_kwargs: str) -> int:
+@contextlib.contextmanager
+def _task_env(env_id: str, env_kwargs: str) -> Iterator[Any]:
+    """The task's env as a session makes it (``env_kwargs`` as sorted JSON), closed after."""
     from prefrl_nb.config import Config
-    from prefrl_nb.envs import default_segment_length, make_env
+    from prefrl_nb.envs import make_env
 
     env = make_env(Config(env_id=env_id, env_kwargs=json.loads(env_kwargs)))
     try:
-        return default_segment_length(env)
+        yield env
     finally:
         env.close()
+
+
+@functools.cache
+def _default_segment_length(env_id: str, env_kwargs: str) -> int:
+    from prefrl_nb.envs import default_segment_length
+
+    with _task_env(env_id, env_kwargs) as env:
+        return default_segment_length(env)
 
 
 def default_segment_length_of(config: Any) -> int:
@@ -228,15 +238,11 @@ def default_segment_length_of(config: Any) -> int:
 
 @functools.cache
 def _fails_within(env_id: str, env_kwargs: str, termination: str, steps: int) -> bool:
-    from prefrl_nb.config import Config
-    from prefrl_nb.envs import make_env
-
     if termination != "absorb":
         return False
-    env = make_env(Config(env_id=env_id, env_kwargs=json.loads(env_kwargs)))
-    env.action_space.seed(0)
-    env.reset(seed=0)
-    try:
+    with _task_env(env_id, env_kwargs) as env:
+        env.action_space.seed(0)
+        env.reset(seed=0)
         for _ in range(steps):
             _, _, terminated, truncated, _ = env.step(env.action_space.sample())
             if terminated:
@@ -244,8 +250,6 @@ def _fails_within(env_id: str, env_kwargs: str, termination: str, steps: int) ->
             if truncated:
                 env.reset()
         return False
-    finally:
-        env.close()
 
 
 def auto_scales(config: Any, steps: int = 2048) -> bool:

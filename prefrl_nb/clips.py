@@ -666,7 +666,8 @@ def render_pair(
             if a.shape != b.shape:
                 raise ValueError(f"clips of a pair differ in shape: {a.shape} vs {b.shape}")
             unfed.clear()
-            return left_mp4.result(), encoders[1].result().finish(b)
+            right_mp4 = encoders[1].result().finish(b)  # finish() ends its ffmpeg either way
+            return left_mp4.result(), right_mp4
         except BaseException:
             for e in unfed:  # end their ffmpeg processes
                 if e.exception() is None:

@@ -209,8 +209,7 @@ class Config:
                 "normalize_on must be 'recent', 'recent+labels' or 'labels', "
                 f"got {self.normalize_on!r}"
             )
-        if self.scale_agent_reward not in (True, False, "auto") or not isinstance(
-                self.scale_agent_reward, (bool, str)):
+        if not (isinstance(self.scale_agent_reward, bool) or self.scale_agent_reward == "auto"):
             raise ValueError(
                 "scale_agent_reward must be 'auto', True or False, "
                 f"got {self.scale_agent_reward!r}"

@@ -962,8 +962,9 @@ class RewardEnsemble:
                 net = copy.deepcopy(self._snapshot.net)
             else:
                 net = self._new_net(torch.Generator().manual_seed(int(rng.integers(2**62))))
-            net.set_input_norm(torch.cat([pairs.obs_l, pairs.obs_r]).reshape(
-                -1, *pairs.obs_l.shape[2:]))
+            if net.input_norm and not bool(net.in_set):
+                net.set_input_norm(torch.cat([pairs.obs_l, pairs.obs_r]).reshape(
+                    -1, *pairs.obs_l.shape[2:]))
             l2, (train_loss, _), (val_loss, val_acc), ran = self._train(
                 net, pairs, train, val, epochs, rng, patience
             )

@@ -133,7 +133,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         st = self.return_stats
         st.mean, st.var, st.count = (np.float64(saved[k]) for k in ("mean", "var", "count"))
         # Statistics saved before "auto" existed were saved only while scaling.
-        self.scaling = self.scale_returns is True or bool(saved.get("scaling", True))
+        self.scaling = self.scale_returns is True or (
+            self.scale_returns == "auto" and bool(saved.get("scaling", True)))
 
     def _scaled(self, rewards: np.ndarray, dones: list[np.ndarray], gamma: float) -> np.ndarray:
         """``rewards`` divided by the running std of the discounted return, which they

@@ -42,6 +42,9 @@ class Variant:
     ``ensemble`` (a RewardEnsemble, pairs chosen by its disagreement)."""
     fixed_horizon: bool = False
     """``imitation`` only: train on seals' fixed-horizon version of the task."""
+    ppo_settings: Literal["zoo", "paper"] = "zoo"
+    """``ppo-tuned`` only: rl-baselines3-zoo's per-task entry (``TUNED_PPO``) or the PPO
+    paper's MuJoCo settings (``PAPER_MUJOCO_PPO``)."""
     versus: tuple[str, ...] = ()
     """``imitation`` only: the prefrl-nb variants its rows are compared with, same env,
     steps, labels and seed (``bench.report.versus_imitation``)."""
@@ -51,6 +54,20 @@ class Variant:
         """Trained on the true reward: uses no labels."""
         return self.kind in ("ppo-default", "ppo-tuned")
 
+    def ppo_hyperparameters(self, env_id: str) -> dict[str, Any] | None:
+        """A ``ppo-tuned`` variant's PPO settings for ``env_id``; None for other kinds.
+
+        Raises:
+            ValueError: the zoo publishes none for that task.
+        """
+        from prefrl_nb.evaluation import paper_ppo_hyperparameters, tuned_ppo_hyperparameters
+
+        if self.kind != "ppo-tuned":
+            return None
+        lookup = tuned_ppo_hyperparameters if self.ppo_settings == "zoo" else (
+            paper_ppo_hyperparameters)
+        return lookup(env_id)
+
     @property
     def is_session(self) -> bool:
         """A prefrl-nb session."""
@@ -58,6 +75,9 @@ class Variant:
 
 
 _UNHEALTHY = ("Hopper", "Walker2d", "Ant", "Humanoid")  # envs with terminate_when_unhealthy
+_MUJOCO = ("Hopper", "HalfCheetah", "Walker2d", "Ant", "Humanoid", "Swimmer", "Reacher",
+           "InvertedPendulum", "InvertedDoublePendulum", "Pusher")
+"""Tasks the PPO paper's MuJoCo settings are published for (continuous actions)."""
 _SEALS = ("CartPole", "Hopper", "HalfCheetah", "Walker2d", "Ant", "Humanoid", "Swimmer")
 """Tasks seals 0.2 has a fixed-horizon version of."""
 
@@ -92,6 +112,11 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "hyperparameters (VecNormalize on MuJoCo)"),
     Variant("ppo-tuned-1M", "ppo-tuned", "ppo-tuned for 1M steps: the converged reference",
             steps=CONVERGED_STEPS),
+    Variant("ppo-paper", "ppo-tuned", "PPO on the true reward, the PPO paper's MuJoCo "
+            "settings (VecNormalize, step size annealed)", ppo_settings="paper",
+            families=_MUJOCO),
+    Variant("ppo-paper-1M", "ppo-tuned", "ppo-paper for 1M steps: the converged reference",
+            ppo_settings="paper", families=_MUJOCO, steps=CONVERGED_STEPS),
     Variant("imitation-basic", "imitation", "imitation's PreferenceComparisons: one reward "
             "net, random fragment pairs", imitation_setting="basic", versus=("prefrl",)),
     Variant("imitation-ensemble", "imitation", "imitation's PreferenceComparisons: "
@@ -365,8 +390,6 @@ def validate(rows: Sequence[Row], overrides: dict[str, Any]) -> None:
     import gymnasium as gym
 
     from prefrl_nb.config import Config
-    from prefrl_nb.evaluation import tuned_ppo_hyperparameters
-
     if not rows:
         raise GridError("the grid has no rows: give at least one env, seed and variant")
     names = {f.name for f in dataclasses.fields(Config)}
@@ -396,7 +419,7 @@ def validate(rows: Sequence[Row], overrides: dict[str, Any]) -> None:
                             f"not {row.env}")
         if v.kind == "ppo-tuned":
             try:
-                tuned_ppo_hyperparameters(row.env)
+                v.ppo_hyperparameters(row.env)
             except ValueError as err:
                 raise GridError(f"variant {v.name!r}: {err}") from None
         if row.steps < 1:

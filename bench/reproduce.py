@@ -136,9 +136,9 @@ def run_row(row: Row, *, final_episodes: int, overrides: dict[str, Any], out: Pa
 
 
 def _run_baseline(v: Variant, config: Any, final_episodes: int) -> dict[str, Any]:
-    from prefrl_nb.evaluation import train_baseline, tuned_ppo_hyperparameters
+    from prefrl_nb.evaluation import train_baseline
 
-    hp = tuned_ppo_hyperparameters(config.env_id) if v.kind == "ppo-tuned" else None
+    hp = v.ppo_hyperparameters(config.env_id)
     print(f"progress: training {v.name} on the true reward", flush=True)
     t0 = time.monotonic()
     run = train_baseline(config, hyperparameters=hp, final_episodes=final_episodes)

@@ -284,6 +284,18 @@ TUNED_PPO: dict[str, dict[str, Any]] = {
         "n_epochs": 5, "gae_lambda": 1.0, "max_grad_norm": 0.9, "vf_coef": 0.950368,
     },
 }
+PAPER_MUJOCO_PPO: dict[str, Any] = {
+    "n_envs": 1, "normalize": True, "n_steps": 2048, "batch_size": 64, "n_epochs": 10,
+    "learning_rate": "lin_0.0003", "gamma": 0.99, "gae_lambda": 0.95, "clip_range": 0.2,
+    "ent_coef": 0.0,
+}
+"""PPO's published MuJoCo settings, the same for every task: the PPO paper's Table 3
+(Schulman et al. 2017: horizon 2048, Adam 3e-4, 10 epochs, minibatches of 64, gamma 0.99,
+lambda 0.95, clip 0.2) as openai/baselines' ``ppo2`` ``mujoco()`` defaults and CleanRL's
+``ppo_continuous_action`` run them: the step size annealed linearly to 0 and VecNormalize
+on observations and rewards. The policy is SB3's default (64×64 tanh, separate value net),
+as in those. Used on tasks where the zoo's per-task entry does not learn (its Hopper entry
+stands still at a return of about 1,000: rl-baselines3-zoo issue #376, and our own runs)."""
 _ACTIVATIONS: dict[str, type[torch.nn.Module]] = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}
 
 
@@ -300,6 +312,13 @@ def tuned_ppo_hyperparameters(env_id: str) -> dict[str, Any]:
             f"{', '.join(sorted(TUNED_PPO))} (add an entry to TUNED_PPO)"
         )
     return copy.deepcopy(TUNED_PPO[family])
+
+
+def paper_ppo_hyperparameters(env_id: str) -> dict[str, Any]:
+    """``PAPER_MUJOCO_PPO``, for any task with a continuous action space (it does not
+    depend on ``env_id``; the argument keeps the signature of the zoo's lookup)."""
+    del env_id
+    return copy.deepcopy(PAPER_MUJOCO_PPO)
 
 
 def linear_schedule(start: float) -> Callable[[float], float]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 import pytest
 import torch
@@ -14,6 +16,7 @@ from prefrl_nb.envs import make_env
 from prefrl_nb.evaluation import (
     TUNED_PPO,
     evaluate_model,
+    paper_ppo_hyperparameters,
     ppo_kwargs,
     train_baseline,
     train_on_true_reward,
@@ -34,6 +37,19 @@ def test_tuned_hyperparameters_are_the_published_ones_by_task_family() -> None:
     assert tuned_ppo_hyperparameters("CartPole-v1")["normalize"] is False
     with pytest.raises(ValueError, match="no tuned PPO hyperparameters for 'Pong-v5'.*Hopper"):
         tuned_ppo_hyperparameters("Pong-v5")
+
+
+def test_the_papers_mujoco_settings_are_sb3s_defaults_annealed_behind_vecnormalize() -> None:
+    paper = paper_ppo_hyperparameters("Hopper-v5")
+    assert paper == paper_ppo_hyperparameters("HalfCheetah-v5") and paper["normalize"] is True
+    kwargs = ppo_kwargs(paper)
+    # Schulman et al. 2017, Table 3: what SB3's PPO defaults to, bar the annealed step size.
+    defaults = {name: p.default for name, p in inspect.signature(PPO).parameters.items()}
+    for name in ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range",
+                 "ent_coef"):
+        assert kwargs[name] == defaults[name], name
+    assert kwargs["learning_rate"](1.0) == pytest.approx(3e-4)
+    assert kwargs["learning_rate"](0.25) == pytest.approx(7.5e-5)
 
 
 def test_ppo_kwargs_turn_the_zoo_notation_into_sb3_arguments() -> None:

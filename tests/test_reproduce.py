@@ -27,6 +27,7 @@ from bench.imitation_worker import plan_iterations
 from bench.report import (
     BEGIN,
     END,
+    denominators,
     labelled,
     summarize,
     table,
@@ -192,6 +193,31 @@ def test_the_report_takes_ratios_against_same_seed_baselines() -> None:
     assert "| CartPole-v1 | 50k | 100 | prefrl | 3 | 323 ± 125 | 200 | 0.85 ± 0.07 (n=2) " \
            "| 0.75 (n=1) | 0.90 (n=1) | 60 s | 700 MiB |" in text
     assert "| CartPole-v1 | 20k | — | ppo-default | 1 | 10.0 | 10.0 | — | — | — |" in text
+
+
+def test_a_ratio_column_takes_the_stronger_of_its_baselines_by_mean_over_seeds() -> None:
+    rows = [
+        synthetic("prefrl", 0, 450.0, labels=100), synthetic("prefrl", 1, 300.0, labels=100),
+        # The zoo's settings: mean 550; the paper's: mean 700 (stronger, though lower on
+        # seed 1): every seed of prefrl is divided by the paper's run of that seed.
+        synthetic("ppo-tuned", 0, 600.0), synthetic("ppo-tuned", 1, 500.0),
+        synthetic("ppo-paper", 0, 900.0), synthetic("ppo-paper", 1, 500.0),
+        # Converged: only the zoo's has a run here, so it is the one.
+        synthetic("ppo-tuned-1M", 0, 1000.0, steps=1_000_000),
+    ]
+    settings = {(s.variant, s.steps): s for s in summarize(rows)}
+    ours = settings[("prefrl", 50_000)]
+    assert ours.against == {"ppo-default": None, "ppo-tuned": "ppo-paper",
+                            "ppo-tuned-1M": "ppo-tuned-1M"}
+    tuned = ours.ratios["ppo-tuned"]
+    assert tuned is not None and tuned.mean == pytest.approx((0.5 + 0.6) / 2)
+    # The weaker baseline is compared with the stronger; the stronger with none.
+    zoo = settings[("ppo-tuned", 50_000)].ratios["ppo-tuned"]
+    assert zoo is not None and zoo.mean == pytest.approx((600 / 900 + 1.0) / 2)
+    assert settings[("ppo-paper", 50_000)].ratios["ppo-tuned"] is None
+    assert denominators(summarize(rows)) == [
+        "- ÷ PPO tuned on CartPole-v1: against **ppo-paper**, the stronger of "
+        "ppo-tuned 550 (n=2), ppo-paper 700 (n=2)."]
 
 
 def test_the_report_replaces_only_its_own_section(tmp_path: Path) -> None:

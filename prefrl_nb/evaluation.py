@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import io
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -58,6 +59,35 @@ def _evaluate(
     mean, _ = evaluate_policy(model, target, n_eval_episodes=episodes, deterministic=True)
     env.close()
     return float(np.asarray(mean))
+
+
+def policy_bytes(model: Any) -> bytes:
+    """``model``'s policy as SB3 saves one (its class's arguments and weights): what
+    :class:`PolicyEvaluator` evaluates in another process. A millisecond for an MLP."""
+    policy = model.policy
+    out = io.BytesIO()
+    # What BasePolicy.save writes, and the class, so that the receiver need not know it.
+    torch.save({"cls": type(policy), "data": policy._get_constructor_parameters(),
+                "state_dict": policy.state_dict()}, out)
+    return out.getvalue()
+
+
+class PolicyEvaluator:
+    """Evaluates policies sent as :func:`policy_bytes`, as :func:`evaluate_model` would
+    the model they came from (the same actions, so the same returns, to the bit on CPU).
+
+    The policy object is built once and then only given new weights.
+    """
+
+    def __init__(self) -> None:
+        self._policy: Any = None
+
+    def __call__(self, data: bytes, config: Config, episodes: int, seed: int) -> float:
+        saved = torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
+        if self._policy is None or type(self._policy) is not saved["cls"]:
+            self._policy = saved["cls"](**saved["data"])
+        self._policy.load_state_dict(saved["state_dict"])
+        return _evaluate(self._policy, config, episodes, seed, None)
 
 
 def evaluate_saved_policy(

@@ -1,4 +1,5 @@
-"""Reward fitting in a process of its own, so that it never holds the agent's interpreter.
+"""Reward fitting in a process of its own, so that it never holds the agent's interpreter;
+the agent's evaluations run there too, between fits.
 
 A fit is thousands of small torch calls driven from Python; in a thread it would share the
 interpreter lock with SB3's loop (see :mod:`prefrl_nb.child`).
@@ -95,6 +96,7 @@ class FitProcess:
     def __init__(self, db_path: str, ensemble_kwargs: dict[str, Any], flag: bool) -> None:
         self._child = Child("prefrl-fit", "reward fitting", _Fitter,
                             (db_path, ensemble_kwargs, flag))
+        self._lock = threading.Lock()  # one request at a time: fits and evaluations
 
     def fit(
         self, state: dict[str, Any], rng_state: Mapping[str, Any],
@@ -110,13 +112,29 @@ class FitProcess:
             prefrl_nb.child.ChildError: the fit raised (with the child's traceback), or
                 the child died.
         """
-        done, payload = self._child.call(
-            (state_to_bytes(state), dict(rng_state), normalization, patience), stop
-        )
+        with self._lock:
+            done, payload = self._child.call(
+                ("fit", state_to_bytes(state), dict(rng_state), normalization, patience), stop
+            )
         if not done or payload is None:
             return None
         report, data, labels, new_rng_state = payload
         return FitResult(report, state_from_bytes(data), labels, new_rng_state)
+
+    def evaluate(
+        self, policy: bytes, config: dict[str, Any], episodes: int, seed: int,
+        stop: threading.Event,
+    ) -> float | None:
+        """Mean true return of ``policy`` (:func:`prefrl_nb.evaluation.policy_bytes`) on
+        the task of ``config`` (``Config.to_dict``), as ``evaluate_model`` gives it.
+        Waits for a fit in progress. None when ``stop`` was set first.
+
+        Raises:
+            prefrl_nb.child.ChildError: the evaluation raised, or the child died.
+        """
+        with self._lock:
+            done, payload = self._child.call(("evaluate", policy, config, episodes, seed), stop)
+        return float(payload) if done else None
 
     def close(self) -> None:
         self._child.close()
@@ -129,9 +147,12 @@ class _Fitter:
         self.db = PreferenceDB(db_path, verify=False)
         self.ensemble = RewardEnsemble(**ensemble_kwargs)
         self.flag = flag
+        self._evaluator: Any = None
 
-    def __call__(self, request: tuple[bytes, dict[str, Any], Any, int | None]) -> Any:
-        data, rng_state, normalization, patience = request
+    def __call__(self, request: tuple[Any, ...]) -> Any:
+        if request[0] == "evaluate":
+            return self._evaluate(*request[1:])
+        _, data, rng_state, normalization, patience = request
         self.ensemble.load_state_dict(state_from_bytes(data))
         rng = np.random.default_rng()
         rng.bit_generator.state = rng_state
@@ -140,6 +161,15 @@ class _Fitter:
             return None
         report, labels = out
         return report, state_to_bytes(self.ensemble.state_dict()), labels, rng.bit_generator.state
+
+    def _evaluate(self, policy: bytes, config: dict[str, Any], episodes: int, seed: int) -> float:
+        # Imported at the first evaluation: a session that makes none starts no simulator.
+        from prefrl_nb.config import Config
+        from prefrl_nb.evaluation import PolicyEvaluator
+
+        if self._evaluator is None:
+            self._evaluator = PolicyEvaluator()
+        return self._evaluator(policy, Config.from_dict(config), episodes, seed)
 
     def close(self) -> None:
         self.db.close()

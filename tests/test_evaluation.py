@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import inspect
+import threading
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,16 +15,21 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from prefrl_nb.config import Config
+from prefrl_nb.database import PreferenceDB
 from prefrl_nb.envs import make_env
 from prefrl_nb.evaluation import (
     TUNED_PPO,
+    PolicyEvaluator,
     evaluate_model,
     paper_ppo_hyperparameters,
+    policy_bytes,
     ppo_kwargs,
     train_baseline,
     train_on_true_reward,
     tuned_ppo_hyperparameters,
 )
+from prefrl_nb.fit_process import FitProcess
+from prefrl_nb.session.acting import Evaluations
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 4}
 
@@ -123,3 +131,75 @@ def test_the_tuned_baseline_steps_its_envs_together_behind_vecnormalize() -> Non
     assert run.hyperparameters["normalize"] is True
     assert [t for t, _ in run.eval_returns] == list(range(32, 321, 32))
     assert 1 <= run.final_return <= 1000
+
+
+def trained_cartpole(seed: int = 2) -> tuple[Config, Any]:
+    cfg = Config(env_id="CartPole-v1", seed=seed, eval_episodes=2)
+    model = PPO("MlpPolicy", DummyVecEnv([lambda: make_env(cfg)]), seed=seed, device="cpu",
+                **SMALL_PPO)
+    model.learn(512)
+    return cfg, model
+
+
+def test_a_policy_sent_as_bytes_scores_as_the_model_it_came_from(tmp_path: Path) -> None:
+    cfg, model = trained_cartpole()
+    expected = evaluate_model(model, cfg, episodes=3, seed=7)
+    evaluator = PolicyEvaluator()
+    assert evaluator(policy_bytes(model), cfg, 3, 7) == expected
+    # The second policy reuses the first's object: only the weights change.
+    model.learn(512)
+    assert evaluator(policy_bytes(model), cfg, 3, 7) == evaluate_model(model, cfg, episodes=3,
+                                                                       seed=7)
+    # And in the fit process, between fits, to the bit.
+    db = PreferenceDB(tmp_path / "s.sqlite")
+    space = model.observation_space
+    process = FitProcess(str(db.path), {"observation_space": space,
+                                        "action_space": model.action_space}, False)
+    try:
+        there = process.evaluate(policy_bytes(model), cfg.to_dict(), 3, 7, threading.Event())
+    finally:
+        process.close()
+        db.close()
+    assert there == evaluate_model(model, cfg, episodes=3, seed=7)
+
+
+def test_evaluations_run_off_the_agents_thread_and_are_reported_in_order() -> None:
+    cfg, model = trained_cartpole()
+    reported: list[tuple[int, float]] = []
+    threads: list[str] = []
+    release = threading.Event()
+
+    def remote(policy: bytes, episodes: int, seed: int, stop: threading.Event) -> float | None:
+        threads.append(threading.current_thread().name)
+        release.wait(10)
+        return None if len(threads) == 2 else float(len(threads))  # 2nd: no process now
+
+    errors: list[str] = []
+    evals = Evaluations(cfg, lambda t, r: reported.append((t, r)), remote,
+                        lambda name, text: errors.append(name))
+    evals.submit(100, model)
+    evals.submit(200, model)
+    evals.submit(300, model)
+    assert reported == [], "submit returns before the evaluation is made"
+    release.set()
+    evals.finish(threading.Event())
+    assert threads == ["prefrl-eval"] * 3
+    # The second was made in the eval thread itself, from the same bytes.
+    here = evaluate_model(model, cfg, episodes=cfg.eval_episodes, seed=cfg.seed + 10_000)
+    assert reported == [(100, 1.0), (200, here), (300, 3.0)] and not errors
+
+
+def test_a_failing_evaluation_is_the_sessions_error_and_stops_the_agent() -> None:
+    cfg, model = trained_cartpole()
+    errors: list[tuple[str, str]] = []
+
+    def remote(policy: bytes, episodes: int, seed: int, stop: threading.Event) -> float | None:
+        raise RuntimeError("the simulator broke")
+
+    evals = Evaluations(cfg, lambda t, r: None, remote,
+                        lambda name, text: errors.append((name, text)))
+    evals.submit(100, model)
+    evals.finish(threading.Event())
+    assert errors and errors[0][0] == "eval" and "the simulator broke" in errors[0][1]
+    with pytest.raises(RuntimeError, match="evaluation of the policy failed"):
+        evals.submit(200, model)

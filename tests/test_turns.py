@@ -14,11 +14,11 @@ from prefrl_nb.teachers import PerfectTeacher, make_teacher
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 4}
 
 
-def run_lockstep(path: Path, seed: int, teacher: Any) -> dict[str, Any]:
+def run_lockstep(path: Path, seed: int, teacher: Any, **kw: Any) -> dict[str, Any]:
     """A lockstep CartPole session; returns what must be equal between same-seed runs."""
     cfg = Config(env_id="CartPole-v1", total_timesteps=3_000, label_budget=16, seed=seed,
                  render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=True,
-                 lockstep_rounds=3, eval_episodes=1)
+                 lockstep_rounds=3, eval_episodes=1, **kw)
     with Workbench(cfg, path) as wb:
         assert wb.lockstep
         wb.start()
@@ -37,6 +37,7 @@ def run_lockstep(path: Path, seed: int, teacher: Any) -> dict[str, Any]:
         policy = digest(*(p.detach().numpy() for p in wb.agent().policy.parameters()))
         return {"comparisons": comparisons, "reward": reward_params, "policy": policy,
                 "fit_labels": [n for n, _ in wb.history().fits],
+                "evals": wb.history().eval_returns,
                 "labels": wb.num_labels()}
 
 
@@ -58,8 +59,22 @@ def test_two_lockstep_runs_with_one_seed_are_identical_and_another_seed_differs(
     assert a["reward"] == b["reward"]
     assert a["policy"] == b["policy"]
     assert a["fit_labels"] == b["fit_labels"]
+    assert a["evals"] == b["evals"] and len(a["evals"]) == 10
     assert a["comparisons"] != c["comparisons"]
     assert a["reward"] != c["reward"] and a["policy"] != c["policy"]
+
+
+def test_evaluations_in_the_fit_process_equal_those_in_the_agents_thread(
+    tmp_path: Path,
+) -> None:
+    # With child processes the agent's evaluations run in the fit process, between fits;
+    # without, in the agent's thread. The same policies, so the same returns, in order.
+    there = run_lockstep(tmp_path / "a.sqlite", 5, PerfectTeacher())
+    here = run_lockstep(tmp_path / "b.sqlite", 5, PerfectTeacher(), child_processes=False)
+    assert there["policy"] == here["policy"]
+    assert [t for t, _ in there["evals"]] == list(range(300, 3_001, 300))
+    assert there["evals"] == here["evals"]
+    assert len({r for _, r in there["evals"]}) > 1, "the policy changed while it trained"
 
 
 def test_lockstep_fits_once_per_round_on_every_label_asked(tmp_path: Path) -> None:

@@ -9,8 +9,10 @@ lockstep, when it must wait for a round of labels and its fit.
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -44,9 +46,9 @@ class TrainingHooks:
     """Whether RL must wait now (paused, or the labeller too far behind)."""
     report: Callable[[int, float | None], None]
     """(timesteps, steps per second or None) after every step."""
-    evaluate: Callable[[BaseAlgorithm], float]
-    """Mean true return of the model's deterministic policy."""
-    on_eval: Callable[[int, float], None]
+    evaluate: Callable[[int, BaseAlgorithm], None]
+    """Evaluate the model's deterministic policy as it is at that timestep (the return is
+    reported when known, see :class:`Evaluations`)."""
     checkpoint: Callable[[BaseAlgorithm], None]
     eval_every: int
     checkpoint_every: float
@@ -92,7 +94,7 @@ class SessionCallback(BaseCallback):
             self.stop.wait(0.05)
         if self.num_timesteps >= self._next_eval:
             self._next_eval += self.hooks.eval_every
-            self.hooks.on_eval(self.num_timesteps, self.hooks.evaluate(self.model))
+            self.hooks.evaluate(self.num_timesteps, self.model)
         return not self.stop.is_set()
 
     def _on_rollout_end(self) -> None:
@@ -105,6 +107,94 @@ class SessionCallback(BaseCallback):
         if time.monotonic() - self._last_ckpt > self.hooks.checkpoint_every:
             self._last_ckpt = time.monotonic()
             self.hooks.checkpoint(self.model)
+
+
+Remote = Callable[[bytes, int, int, threading.Event], "float | None"]
+"""Evaluates a policy (:func:`prefrl_nb.evaluation.policy_bytes`, episodes, seed) in
+another process; None where it cannot (or was stopped)."""
+
+
+class Evaluations:
+    """The agent's deterministic evaluations, off its thread where another process can
+    make them.
+
+    The agent's thread only copies the policy (a millisecond for an MLP); a thread of its
+    own, ``prefrl-eval``, sends the copy to ``remote`` (the fit process, between fits) and
+    reports the return at the timestep the copy was taken, in order. Without ``remote``
+    the agent's thread evaluates, as before. The returns are the same either way.
+
+    Args:
+        config: The task, ``eval_episodes`` and the seed (evaluations start from
+            ``seed + 10_000``).
+        report: Called with (timestep, mean return) of each evaluation.
+        remote: Evaluates in another process, or None.
+        on_error: Called with (name, traceback) if an evaluation fails.
+    """
+
+    def __init__(self, config: Config, report: Callable[[int, float], None],
+                 remote: Remote | None, on_error: Callable[[str, str], object]) -> None:
+        self.config = config
+        self.report = report
+        self.remote = remote
+        self.on_error = on_error
+        self._queue: queue.Queue[tuple[int, bytes] | None] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._failed = False
+
+    def submit(self, timesteps: int, model: BaseAlgorithm) -> None:
+        """Evaluate ``model``'s policy as it is now, at ``timesteps``."""
+        from prefrl_nb.evaluation import evaluate_model, policy_bytes
+
+        cfg = self.config
+        if self._failed:
+            raise RuntimeError("an evaluation of the policy failed: the session's error has "
+                               "its traceback")
+        if self.remote is None:
+            self.report(timesteps, evaluate_model(model, cfg, episodes=cfg.eval_episodes,
+                                                  seed=cfg.seed + 10_000))
+            return
+        self._queue.put((timesteps, policy_bytes(model)))
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="prefrl-eval", daemon=True)
+            self._thread.start()
+
+    def finish(self, stop: threading.Event) -> None:
+        """Wait until every evaluation asked for is reported (those still waiting when
+        ``stop`` is set are dropped), then end the thread."""
+        while self._queue.unfinished_tasks and not stop.is_set():
+            stop.wait(0.02)
+        self._stop.set()
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join(5.0)
+
+    def _run(self) -> None:
+        from prefrl_nb.evaluation import PolicyEvaluator
+
+        cfg = self.config
+        here = None
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self._stop.is_set():
+                    continue
+                timesteps, policy = item
+                assert self.remote is not None
+                value = self.remote(policy, cfg.eval_episodes, cfg.seed + 10_000, self._stop)
+                if value is None and not self._stop.is_set():
+                    here = here or PolicyEvaluator()  # no process now: this thread
+                    value = here(policy, cfg, cfg.eval_episodes, cfg.seed + 10_000)
+                if value is not None:
+                    self.report(timesteps, value)
+            except BaseException:  # noqa: BLE001 - reaches the person as the session's error
+                self.on_error("eval", traceback.format_exc())
+                self._failed = True  # the agent's next submit raises: the session stops
+                self._stop.set()
+            finally:
+                self._queue.task_done()
 
 
 class Actor:
@@ -120,12 +210,14 @@ class Actor:
         flag: Whether the reward model reads the absorbing-state flag.
         turns: When the agent may train (concurrently or in lockstep).
         hold: Whether RL must wait now (paused, or the labeller too far behind).
+        remote_eval: Evaluates the policy in another process (see :class:`Evaluations`);
+            None: in the agent's thread.
     """
 
     def __init__(
         self, config: Config, state: SessionState, checkpoints: Checkpoints,
         buffer: RolloutBuffer, *, segment_length: int, flag: bool, turns: Turns,
-        hold: Callable[[], bool],
+        hold: Callable[[], bool], remote_eval: Remote | None = None,
     ) -> None:
         self.config = config
         self.state = state
@@ -135,6 +227,7 @@ class Actor:
         self.flag = flag
         self.turns = turns
         self.hold = hold
+        self.remote_eval = remote_eval
         self._wrapper: LearnedRewardVecEnv | None = None
         self.collected = threading.Event()
         """The untrained policy's steps exist: the initial queries can be cut."""
@@ -159,6 +252,7 @@ class Actor:
         else:
             model = build_agent(cfg, wrapper)
         self.turns.open()
+        evaluations = Evaluations(cfg, self.state.add_eval, self.remote_eval, self.state.fail)
         try:
             if self.state.labels < cfg.initial_labels or path is None:
                 self._collect_initial(model, wrapper, stop)
@@ -171,9 +265,11 @@ class Actor:
             self.started.set()
             remaining = cfg.total_timesteps - int(model.num_timesteps)
             if remaining > 0:
-                model.learn(remaining, callback=SessionCallback(wrapper, stop, self._hooks()),
-                            reset_num_timesteps=path is None, progress_bar=False)
+                callback = SessionCallback(wrapper, stop, self._hooks(evaluations))
+                model.learn(remaining, callback=callback, reset_num_timesteps=path is None,
+                            progress_bar=False)
         finally:
+            evaluations.finish(stop)  # before the fit process may close
             self.turns.close()
             self._checkpoint(model)
             venv.close()
@@ -181,16 +277,12 @@ class Actor:
             # Only now: whoever waits for "finished" finds the final policy saved.
             self.state.set_phase("finished")
 
-    def _hooks(self) -> TrainingHooks:
-        from prefrl_nb.evaluation import evaluate_model
-
+    def _hooks(self, evaluations: Evaluations) -> TrainingHooks:
         cfg = self.config
         return TrainingHooks(
             predictor=self.turns.predictor, before_rollout=self.turns.before_rollout,
             hold=self.hold, report=self.state.report_timesteps,
-            evaluate=lambda model: evaluate_model(model, cfg, episodes=cfg.eval_episodes,
-                                                  seed=cfg.seed + 10_000),
-            on_eval=self.state.add_eval, checkpoint=self._checkpoint,
+            evaluate=evaluations.submit, checkpoint=self._checkpoint,
             eval_every=cfg.eval_every or max(1, cfg.total_timesteps // 10),
             checkpoint_every=cfg.checkpoint_every,
         )

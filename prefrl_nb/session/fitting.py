@@ -191,6 +191,24 @@ class RewardFitter:
 
             self._process = FitProcess(str(self.db.path), self.ensemble_kwargs, self.flag)
 
+    def evaluate(self, policy: bytes, episodes: int, seed: int,
+                 stop: threading.Event) -> float | None:
+        """Mean true return of ``policy`` (:func:`prefrl_nb.evaluation.policy_bytes`),
+        evaluated in the fit process between fits; None where this run has no fit process
+        (it is not open, the session uses threads, or its env cannot cross to another
+        process: ``env_factory``) or ``stop`` was set."""
+        from prefrl_nb.child import ChildError
+
+        process = self._process
+        if process is None or self.config.env_factory is not None:
+            return None
+        try:
+            return process.evaluate(policy, self.config.to_dict(), episodes, seed, stop)
+        except ChildError:
+            if stop.is_set() or self._process is None:
+                return None  # closed under it: the run is ending
+            raise
+
     def close(self) -> None:
         """End the fit process of this run (a later run starts a new one)."""
         if self._process is not None:

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env.util import dict_to_obs
 
 from prefrl_nb.config import Config
 from prefrl_nb.envs import hold_steps, is_image_space, make_session_env
@@ -59,12 +62,25 @@ def make_rollout_buffer(
     )
 
 
+class SessionVecEnv(DummyVecEnv):
+    """SB3's ``DummyVecEnv``, returning each step's observations by copying its buffers.
+
+    ``DummyVecEnv`` deep-copies its dict of observation buffers at every step; on Hopper
+    that costs ~17 µs a step, a fifth of the simulator's own step. Copying each buffer
+    array gives the same arrays at a tenth of the cost.
+    """
+
+    def _obs_from_buf(self) -> Any:
+        return dict_to_obs(self.observation_space,
+                           OrderedDict((k, np.copy(v)) for k, v in self.buf_obs.items()))
+
+
 def build_vec_env(
     config: Config, buffer: RolloutBuffer, on_episode: Callable[[float], None] | None = None,
     *, failure_flag: bool = False,
-) -> tuple[DummyVecEnv, LearnedRewardVecEnv]:
+) -> tuple[SessionVecEnv, LearnedRewardVecEnv]:
     """The agent's VecEnv: one session env, scored by r̂, every step recorded in ``buffer``."""
-    venv = DummyVecEnv([lambda: make_session_env(config)] * N_ENVS)
+    venv = SessionVecEnv([lambda: make_session_env(config)] * N_ENVS)
     venv.seed(config.seed)
     wrapper = LearnedRewardVecEnv(
         venv, buffer, on_episode, failure_flag=failure_flag,

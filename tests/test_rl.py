@@ -6,13 +6,14 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb import Config
 from prefrl_nb.envs import make_env
 from prefrl_nb.evaluation import train_baseline
-from prefrl_nb.rl import build_agent, load_agent
+from prefrl_nb.rl import SessionVecEnv, build_agent, load_agent
 
 TINY_PPO = {"n_steps": 64, "batch_size": 32, "n_epochs": 1}
 
@@ -64,3 +65,31 @@ def test_the_training_log_receives_ppos_statistics_and_nothing_by_default() -> N
     quiet.learn(384)
     assert any("train/value_loss" in k and "train/explained_variance" in k for k in keep.keys)
     assert quiet.logger.output_formats == []
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "CartPole-v1"])
+def test_the_session_vecenv_returns_what_sb3s_returns_as_arrays_of_its_own(env_id: str) -> None:
+    cfg = Config(env_id=env_id, seed=4)
+    theirs = DummyVecEnv([lambda: make_env(cfg)])
+    ours = SessionVecEnv([lambda: make_env(cfg)])
+    theirs.seed(4)
+    ours.seed(4)
+    a, b = theirs.reset(), ours.reset()
+    rng = np.random.default_rng(0)
+    previous = []
+    for _ in range(300):  # through episode ends and auto-resets
+        np.testing.assert_array_equal(a, b)
+        assert a.dtype == b.dtype and a.shape == b.shape
+        previous.append((b, b.copy()))
+        action = np.array([theirs.action_space.sample() for _ in range(1)])
+        if env_id == "Hopper-v5":
+            action = rng.uniform(-1, 1, size=(1, 3)).astype(np.float32)
+        a, _, done_a, info_a = theirs.step(action)
+        b, _, done_b, info_b = ours.step(action)
+        assert (done_a == done_b).all()
+        if done_b[0]:
+            np.testing.assert_array_equal(info_a[0]["terminal_observation"],
+                                          info_b[0]["terminal_observation"])
+    # Every observation handed out is a copy: later steps left them as they were.
+    assert all(np.array_equal(seen, kept) for seen, kept in previous)
+    assert len({id(seen) for seen, _ in previous}) == len(previous)

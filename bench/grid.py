@@ -87,6 +87,11 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             overrides={"query_selection": "random"}),
     Variant("ensemble-1", "prefrl", "one reward model instead of an ensemble of three",
             overrides={"n_members": 1}),
+    Variant("offline-labels", "prefrl", "every label asked before training starts, none "
+            "online (initial_label_fraction=1)", overrides={"initial_label_fraction": 1.0}),
+    Variant("segments-2", "prefrl", "segments of two steps (the shortest a session takes; "
+            "the paper's ablation used one) instead of the task's default length",
+            overrides={"segment_length": 2}),
     Variant("env-termination", "prefrl", "the env's own termination, no absorbing state",
             overrides={"termination": "env"}),
     Variant("scale-reward", "prefrl",
@@ -364,8 +369,8 @@ GRIDS: dict[str, Grid] = {g.name: g for g in (
          (("Hopper-v5", 300_000, (175, 350, 700, 1400)),), _SEEDS, ("prefrl", *_BASELINES)),
     Grid("ablations", "Hopper, 300k steps, 700 labels: one change to the method at a time",
          (("Hopper-v5", 300_000, (700,)),), _SEEDS,
-         ("prefrl", "random-queries", "ensemble-1", "env-termination", "no-early-termination",
-          *_BASELINES)),
+         ("prefrl", "random-queries", "ensemble-1", "offline-labels", "segments-2",
+          "env-termination", "no-early-termination", *_BASELINES)),
 )}
 
 

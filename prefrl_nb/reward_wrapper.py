@@ -104,6 +104,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             return np.zeros((n_steps, self.num_envs), dtype=np.float32)
         obs = np.concatenate([o for o, _ in inputs])
         act = np.concatenate([a for _, a in inputs])
+        if self.failure_flag:  # the agent only acts in live states: flag 0
+            obs = with_flag(obs, np.zeros(len(obs), dtype=bool))
         if tails:
             obs = np.concatenate([obs, np.stack([o for _, _, o, _ in tails])])
             act = np.concatenate([act, np.stack([a for _, _, _, a in tails])])
@@ -166,18 +168,18 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         obs, _true_reward, dones, infos = self.venv.step_wait()
         assert self._obs is not None and self._actions is not None, "step before reset"
         prev_obs, actions = self._obs, self._actions
-        failed = np.array([bool(i.get(INFO_FAILED, False)) for i in infos])
-        # The agent only acts in live states; the absorbing state comes in the tail.
-        live = np.zeros(len(infos), dtype=bool)
-        inputs = with_flag(prev_obs, live) if self.failure_flag else prev_obs
-        if self.absorbing:
-            for i in np.flatnonzero(failed & dones):
-                final = np.asarray(infos[i]["terminal_observation"])[None]
+        # The agent only acts in live states (flagged when scored); the absorbing state
+        # comes in the tail of a failed episode.
+        if self.absorbing and dones.any():
+            for i, (done, info) in enumerate(zip(dones, infos, strict=True)):
+                if not (done and info.get(INFO_FAILED, False)):
+                    continue
+                final = np.asarray(info["terminal_observation"])[None]
                 if self.failure_flag:
                     final = with_flag(final, np.ones(1, dtype=bool))
-                self._tails.append((len(self._inputs), int(i), final[0],
+                self._tails.append((len(self._inputs), i, final[0],
                                     np.zeros_like(actions[i])))
-        self._inputs.append((inputs, actions))
+        self._inputs.append((prev_obs, actions))
         self._dones.append(np.asarray(dones, dtype=bool))
         self.buffer.add(prev_obs, actions, np.asarray(obs), dones, infos)
         if self.on_episode is not None:

@@ -62,15 +62,30 @@ def make_rollout_buffer(
     )
 
 
-class SessionVecEnv(DummyVecEnv):
-    """SB3's ``DummyVecEnv``, returning each step's observations by copying its buffers.
+class _FreshInfos(list[dict[str, Any]]):
+    """A VecEnv's list of the last step's infos, copied shallowly: the session env makes
+    new info dicts, with new arrays, every step (:class:`prefrl_nb.envs.StepInfo`)."""
 
-    ``DummyVecEnv`` deep-copies its dict of observation buffers at every step; on Hopper
-    that costs ~17 µs a step, a fifth of the simulator's own step. Copying each buffer
-    array gives the same arrays at a tenth of the cost.
+    def __deepcopy__(self, memo: dict[int, Any]) -> list[dict[str, Any]]:
+        return list(self)
+
+
+class SessionVecEnv(DummyVecEnv):
+    """SB3's ``DummyVecEnv`` for the session env, without its deep copies.
+
+    ``DummyVecEnv`` deep-copies its dict of observation buffers and its list of infos at
+    every step (for envs that reuse theirs); on Hopper that cost ~10 µs a step, a tenth of
+    the simulator's own step. A copy of each observation buffer gives the same arrays, and
+    the session env's infos are new at every step.
     """
 
+    def __init__(self, env_fns: list[Callable[[], gym.Env]]) -> None:
+        super().__init__(env_fns)
+        self.buf_infos = _FreshInfos(self.buf_infos)
+
     def _obs_from_buf(self) -> Any:
+        if self.keys == [None]:  # one array: what dict_to_obs would return
+            return np.copy(self.buf_obs[None])  # type: ignore[index]
         return dict_to_obs(self.observation_space,
                            OrderedDict((k, np.copy(v)) for k, v in self.buf_obs.items()))
 

@@ -77,6 +77,7 @@ def test_the_session_vecenv_returns_what_sb3s_returns_as_arrays_of_its_own(env_i
     a, b = theirs.reset(), ours.reset()
     rng = np.random.default_rng(0)
     previous = []
+    previous_infos: list[dict[str, Any]] | None = None
     for _ in range(300):  # through episode ends and auto-resets
         np.testing.assert_array_equal(a, b)
         assert a.dtype == b.dtype and a.shape == b.shape
@@ -87,6 +88,9 @@ def test_the_session_vecenv_returns_what_sb3s_returns_as_arrays_of_its_own(env_i
         a, _, done_a, info_a = theirs.step(action)
         b, _, done_b, info_b = ours.step(action)
         assert (done_a == done_b).all()
+        assert info_a[0].keys() == info_b[0].keys() and type(info_b) is list
+        assert previous_infos is None or previous_infos[0] is not info_b[0]
+        previous_infos = info_b
         if done_b[0]:
             np.testing.assert_array_equal(info_a[0]["terminal_observation"],
                                           info_b[0]["terminal_observation"])

@@ -180,7 +180,8 @@ def _stronger(baseline: dict[str, dict[tuple[Any, ...], float]], names: Sequence
 
 
 def denominators(settings: Sequence[Setting]) -> list[str]:
-    """One line per task where a ratio column had a choice of baselines: which it took."""
+    """One line per task and ratio column that may be taken against several baselines:
+    which it took, and their returns."""
     lines = []
     seen = set()
     finals = {(s.env, s.steps, s.variant): s.final for s in settings if not s.labels}
@@ -196,12 +197,25 @@ def denominators(settings: Sequence[Setting]) -> list[str]:
                              and (name in CONVERGED or st == s.steps)), None)
                 if stat is not None:
                     scores.append(f"{name} {_num(stat.mean)} (n={stat.n})")
-            if len(scores) < 2:
-                continue
             seen.add((s.env, column))
+            which = "the stronger of" if len(scores) > 1 else "the only one run:"
             lines.append(f"- ÷ {column.replace('ppo-', 'PPO ')} on {s.env}: against "
-                         f"**{base}**, the stronger of {', '.join(scores)}.")
+                         f"**{base}**, {which} {', '.join(scores)}.")
     return lines
+
+
+def aliases(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per setting with rows counted as ``prefrl`` that ran as another variant
+    of the same method (see :func:`labelled`)."""
+    seeds: dict[tuple[str, int, int, str], list[int]] = defaultdict(list)
+    for r in rows:
+        if r.get("ran_as"):
+            seeds[(r["env"], int(r["steps"]), int(r["labels"]), r["ran_as"])].append(
+                int(r["seed"]))
+    return [f"- prefrl on {env} {steps_text(steps)}, {labels} labels: seed"
+            f"{'s' if len(s) > 1 else ''} {', '.join(map(str, sorted(s)))} ran as `{name}`, "
+            "today's default method there." for (env, steps, labels, name), s in
+            sorted(seeds.items())]
 
 
 @dataclass(frozen=True)
@@ -428,9 +442,18 @@ def read_results(path: Path) -> list[dict[str, Any]]:
 def labelled(row: dict[str, Any]) -> dict[str, Any]:
     """``row``, its variant named by what its method differs in from today's, if anything
     (``prefrl [scale_agent_reward=False]``: run before that default changed), so that
-    such rows form settings of their own and no ratio mixes the two."""
+    such rows form settings of their own and no ratio mixes the two.
+
+    A session row of another variant that ran today's default method is a ``prefrl`` row
+    (``ran_as`` keeps its variant): ``scale-reward`` on a task where the default ``auto``
+    scales, ``unscaled`` on one where it does not.
+    """
     differences = method_differences(row)
     if not differences:
+        v = VARIANTS.get(row["variant"])
+        if (v is not None and v.is_session and row["variant"] != "prefrl"
+                and "config" in row and not method_differences({**row, "variant": "prefrl"})):
+            return {**row, "variant": "prefrl", "ran_as": row["variant"]}
         return row
     what = ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(differences.items()))
     return {**row, "variant": f"{row['variant']} [{what}]"}
@@ -461,9 +484,9 @@ def section(results_dir: Path, docs: Path) -> tuple[str, list[str]]:
         settings = summarize(rows)
         parts += [f"#### {path.stem}", "", textwrap.fill(provenance(rows), 92), "",
                   table(settings), ""]
-        chosen = denominators(settings)
-        if chosen:
-            parts += [*chosen, ""]
+        notes = denominators(settings) + aliases(rows)
+        if notes:
+            parts += [*notes, ""]
         versus = versus_imitation(rows)
         if versus:
             parts += [textwrap.fill(

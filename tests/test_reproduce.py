@@ -217,7 +217,9 @@ def test_a_ratio_column_takes_the_stronger_of_its_baselines_by_mean_over_seeds()
     assert settings[("ppo-paper", 50_000)].ratios["ppo-tuned"] is None
     assert denominators(summarize(rows)) == [
         "- ÷ PPO tuned on CartPole-v1: against **ppo-paper**, the stronger of "
-        "ppo-tuned 550 (n=2), ppo-paper 700 (n=2)."]
+        "ppo-tuned 550 (n=2), ppo-paper 700 (n=2).",
+        "- ÷ PPO tuned-1M on CartPole-v1: against **ppo-tuned-1M**, the only one run: "
+        "ppo-tuned-1M 1,000 (n=1)."]
 
 
 def test_the_report_replaces_only_its_own_section(tmp_path: Path) -> None:
@@ -479,6 +481,13 @@ def test_rows_that_ran_true_or_false_are_todays_auto_where_it_resolves_the_same(
              # What the row recorded wins over the probe.
              saved("CartPole-v1", 3, scale_agent_reward=True, agent_reward_scaled=False)]
     assert done_keys(same + other) == {row_key(r) for r in same}
+    # The variants that set the field ran today's default where "auto" resolves the same:
+    # they are reported as prefrl rows.
+    scaled = {**saved("CartPole-v1", 4, scale_agent_reward=True), "variant": "scale-reward"}
+    unscaled = {**saved("Pendulum-v1", 4, scale_agent_reward=False), "variant": "unscaled"}
+    apart = {**saved("Pendulum-v1", 5, scale_agent_reward=True), "variant": "scale-reward"}
+    assert [(labelled(r)["variant"], labelled(r).get("ran_as")) for r in (scaled, unscaled, apart)
+            ] == [("prefrl", "scale-reward"), ("prefrl", "unscaled"), ("scale-reward", None)]
     assert [labelled(r)["variant"] for r in other] == [
         "prefrl [scale_agent_reward=false]", "prefrl [scale_agent_reward=true]",
         "prefrl [scale_agent_reward=true]"]

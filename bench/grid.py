@@ -87,6 +87,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             overrides={"query_selection": "random"}),
     Variant("ensemble-1", "prefrl", "one reward model instead of an ensemble of three",
             overrides={"n_members": 1}),
+    Variant("no-l2-adapt", "prefrl", "the reward model's L2 coefficient fixed at its "
+            "initial value, not adapted to the validation loss",
+            overrides={"reward_l2_adapt": False}),
     Variant("offline-labels", "prefrl", "every label asked before training starts, none "
             "online (initial_label_fraction=1)", overrides={"initial_label_fraction": 1.0}),
     Variant("segments-2", "prefrl", "segments of two steps (the shortest a session takes; "
@@ -369,8 +372,8 @@ GRIDS: dict[str, Grid] = {g.name: g for g in (
          (("Hopper-v5", 300_000, (175, 350, 700, 1400)),), _SEEDS, ("prefrl", *_BASELINES)),
     Grid("ablations", "Hopper, 300k steps, 700 labels: one change to the method at a time",
          (("Hopper-v5", 300_000, (700,)),), _SEEDS,
-         ("prefrl", "random-queries", "ensemble-1", "offline-labels", "segments-2",
-          "env-termination", "no-early-termination", *_BASELINES)),
+         ("prefrl", "random-queries", "ensemble-1", "no-l2-adapt", "offline-labels",
+          "segments-2", "env-termination", "no-early-termination", *_BASELINES)),
 )}
 
 

@@ -86,6 +86,9 @@ class Config:
     """Upper bound of that coefficient. On a few hundred labels the adaptation meets the
     bound of 1 in every fit and flattens r̂ (``bench/bench_small_data_fit.py``); a lower one
     (e.g. 1e-3) is an experiment for small budgets, not yet the default."""
+    reward_l2_adapt: bool = True
+    """Adapt that coefficient at every epoch (the paper's refinement); False: it stays
+    ``reward_l2`` (the ablation ``no-l2-adapt``)."""
     fit_patience: int | None = 5
     """Beside a running agent (the concurrent schedule), a refit stops once the reward
     model's held-out loss has not improved for this many epochs; None: every refit runs

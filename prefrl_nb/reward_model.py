@@ -664,6 +664,8 @@ class RewardEnsemble:
         l2_max: Upper bound of λ. On a few hundred labels the controller meets the default
             bound of 1 within a few dozen epochs, which flattens r̂ (see
             ``bench/bench_small_data_fit.py``); a lower bound keeps it fitting.
+        l2_adaptive: Adapt λ after every epoch to keep the validation loss at 1.1–1.5×
+            the training loss (the paper's refinement); False: λ stays ``l2_init``.
         noise: Probability that a labeller answers at random (the paper's 10 %).
         norm_window: Most recent steps kept for the normalization statistics; ``None``:
             10,000 for vector observations, 2,000 for images.
@@ -690,7 +692,7 @@ class RewardEnsemble:
         hidden_sizes: Sequence[int] = (64, 64), dropout: float = 0.0, lr: float = 3e-4,
         batch_size: int = 64, l2_init: float = 1e-4, l2_max: float = 1.0, noise: float = 0.1,
         norm_window: int | None = None, seed: int = 0, absorbing_flag: bool = False,
-        input_norm: bool = False, device: str | torch.device = "cpu",
+        input_norm: bool = False, device: str | torch.device = "cpu", l2_adaptive: bool = True,
     ) -> None:
         if n_members < 1:
             raise ValueError(f"n_members must be at least 1, got {n_members}")
@@ -740,6 +742,7 @@ class RewardEnsemble:
         self._chunk_steps = 512 if image else 8_192
         self._rng = np.random.default_rng(seed)
         self.l2_max = float(l2_max)
+        self.l2_adaptive = bool(l2_adaptive)
         self._l2 = np.full(self.n_members, min(float(l2_init), self.l2_max))
         self._fit_lock = threading.Lock()
         self._state_lock = threading.Lock()
@@ -1087,7 +1090,8 @@ class RewardEnsemble:
             on_train = self._evaluate(net, pairs, train)
             on_val = self._evaluate(net, pairs, val)
             if val.shape[1] > 0:
-                l2 = adapt_l2(l2, on_train[0], on_val[0], bounds=(1e-6, self.l2_max))
+                if self.l2_adaptive:
+                    l2 = adapt_l2(l2, on_train[0], on_val[0], bounds=(1e-6, self.l2_max))
                 if patience is not None:
                     loss_now = float(np.nanmean(on_val[0]))
                     if loss_now < best * (1 - 1e-4):  # losses are >= 0

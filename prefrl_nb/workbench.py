@@ -472,7 +472,7 @@ class Workbench:
             "action_space": self.action_space, "n_members": cfg.n_members,
             "hidden_sizes": cfg.reward_hidden_sizes, "dropout": cfg.reward_dropout,
             "lr": cfg.reward_lr, "l2_init": cfg.reward_l2,
-            "l2_max": cfg.reward_l2_max, "seed": cfg.seed,
+            "l2_max": cfg.reward_l2_max, "l2_adaptive": cfg.reward_l2_adapt, "seed": cfg.seed,
             "absorbing_flag": self._flag, "input_norm": cfg.reward_input_norm,
             "device": cfg.torch_device,
         }

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -24,6 +25,7 @@ from prefrl_nb.reward_model import (
     validation_size,
 )
 from prefrl_nb.segments import Segment
+from prefrl_nb.workbench import Workbench
 
 VEC = gym.spaces.Box(-np.inf, np.inf, (4,), np.float64)
 ACT = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -203,6 +205,22 @@ def test_l2_max_caps_the_controller() -> None:
         RewardEnsemble(VEC, ACT, l2_max=0.0)
     with pytest.raises(ValueError, match="reward_l2_max"):
         Config(reward_l2_max=math.inf)
+
+
+def test_without_adaptation_l2_stays_where_it_started(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    left, right = make_segments(40, 10, rng), make_segments(40, 10, rng)
+    mu = rng.integers(0, 2, 40).astype(float)  # random labels: the adaptive λ would climb
+    kwargs = dict(hidden_sizes=(128, 128), lr=3e-3, l2_init=1e-4, batch_size=16)
+    fixed = RewardEnsemble(VEC, ACT, **kwargs, l2_adaptive=False).fit(  # type: ignore[arg-type]
+        left, right, mu, epochs=25)
+    assert fixed.l2 == (1e-4,) * 3
+    assert all(v / t > 1.5 for v, t in zip(fixed.val_losses, fixed.train_losses, strict=True))
+    # A session passes the Config field on to its reward model (and the fit process).
+    with Workbench(Config(env_id="CartPole-v1", reward_l2_adapt=False),
+                   tmp_path / "s.sqlite") as wb:
+        assert wb.reward_model_kwargs()["l2_adaptive"] is False
+        assert RewardEnsemble(**wb.reward_model_kwargs()).l2_adaptive is False
 
 
 def test_patience_stops_a_refit_that_no_longer_improves() -> None:

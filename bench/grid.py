@@ -42,6 +42,9 @@ class Variant:
     ``ensemble`` (a RewardEnsemble, pairs chosen by its disagreement)."""
     fixed_horizon: bool = False
     """``imitation`` only: train on seals' fixed-horizon version of the task."""
+    agent_settings: Literal["zoo"] | None = None
+    """``prefrl`` only: the session's agent takes the zoo's PPO hyperparameters for the task
+    (``TUNED_PPO`` without its VecNormalize) instead of SB3's defaults."""
     ppo_settings: Literal["zoo", "paper"] = "zoo"
     """``ppo-tuned`` only: rl-baselines3-zoo's per-task entry (``TUNED_PPO``) or the PPO
     paper's MuJoCo settings (``PAPER_MUJOCO_PPO``)."""
@@ -87,6 +90,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             overrides={"query_selection": "random"}),
     Variant("ensemble-1", "prefrl", "one reward model instead of an ensemble of three",
             overrides={"n_members": 1}),
+    Variant("agent-zoo", "prefrl", "the agent with rl-baselines3-zoo's tuned PPO "
+            "hyperparameters for the task (as ppo-tuned, without VecNormalize)",
+            agent_settings="zoo"),
     Variant("no-l2-adapt", "prefrl", "the reward model's L2 coefficient fixed at its "
             "initial value, not adapted to the validation loss",
             overrides={"reward_l2_adapt": False}),
@@ -309,6 +315,13 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
     base_kwargs = dict(overrides.get("env_kwargs", {}))
     fields = {**overrides, **v.overrides}
     fields["env_kwargs"] = {**base_kwargs, **v.env_kwargs}
+    if v.agent_settings == "zoo":
+        from prefrl_nb.evaluation import tuned_ppo_hyperparameters
+
+        zoo = tuned_ppo_hyperparameters(row.env)
+        fields["algorithm_kwargs"] = {**{k: val for k, val in zoo.items()
+                                         if k not in ("n_envs", "normalize")},
+                                      **fields.get("algorithm_kwargs", {})}
     if not v.is_baseline:
         # Clips are for people; a PerfectTeacher reads the segments' true rewards.
         fields.setdefault("render_clips", False)
@@ -398,6 +411,8 @@ def validate(rows: Sequence[Row], overrides: dict[str, Any]) -> None:
     import gymnasium as gym
 
     from prefrl_nb.config import Config
+    from prefrl_nb.evaluation import tuned_ppo_hyperparameters
+
     if not rows:
         raise GridError("the grid has no rows: give at least one env, seed and variant")
     names = {f.name for f in dataclasses.fields(Config)}
@@ -425,9 +440,10 @@ def validate(rows: Sequence[Row], overrides: dict[str, Any]) -> None:
         if v.families is not None and family(row.env) not in v.families:
             raise GridError(f"variant {v.name!r} applies to {', '.join(v.families)} only, "
                             f"not {row.env}")
-        if v.kind == "ppo-tuned":
+        if v.kind == "ppo-tuned" or v.agent_settings == "zoo":
             try:
-                v.ppo_hyperparameters(row.env)
+                tuned_ppo_hyperparameters(row.env) if v.agent_settings else (
+                    v.ppo_hyperparameters(row.env))
             except ValueError as err:
                 raise GridError(f"variant {v.name!r}: {err}") from None
         if row.steps < 1:

@@ -41,7 +41,9 @@ class Config:
     algorithm: Algorithm = "ppo"
     """RL algorithm trained on the learned reward: ``ppo``, ``a2c`` or ``trpo`` (sb3-contrib)."""
     algorithm_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Overrides of the algorithm's usual hyperparameters (SB3 constructor arguments)."""
+    """Overrides of the algorithm's usual hyperparameters (SB3 constructor arguments), JSON
+    values: a schedule as ``"lin_<x>"`` (x linearly down to 0) and an activation as
+    ``"relu"``/``"tanh"``, as rl-baselines3-zoo writes them (``prefrl_nb.rl.agent_kwargs``)."""
     total_timesteps: int = 50_000
     """Environment steps the agent trains for."""
     label_budget: int = 100

@@ -361,7 +361,7 @@ def linear_schedule(start: float) -> Callable[[float], float]:
 
 
 def ppo_kwargs(hyperparameters: dict[str, Any]) -> dict[str, Any]:
-    """PPO constructor arguments from a ``TUNED_PPO``-style dict (which stays JSON-ready).
+    """SB3 constructor arguments from a ``TUNED_PPO``-style dict (which stays JSON-ready).
 
     ``n_envs`` and ``normalize`` describe the env, not the agent, and are left out.
     """

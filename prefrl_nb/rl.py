@@ -114,8 +114,30 @@ def build_agent(config: Config, env: Any) -> BaseAlgorithm:
     kwargs: dict[str, Any] = {"seed": config.seed, "verbose": 0, "device": config.torch_device}
     if isinstance(env, LearnedRewardVecEnv):
         kwargs["rollout_buffer_class"] = LearnedRewardBuffer
-    kwargs.update(config.algorithm_kwargs)
+    kwargs.update(agent_kwargs(config.algorithm_kwargs))
     return _attach(cls(policy_name(env.observation_space), env, **kwargs), env)
+
+
+def agent_kwargs(algorithm_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``Config.algorithm_kwargs`` as SB3 arguments. They may be written as
+    rl-baselines3-zoo writes its hyperparameters, so that they stay JSON-ready:
+    ``"lin_<x>"`` for a step size or clip range going linearly from x to 0, and
+    ``policy_kwargs.activation_fn`` as ``"relu"`` or ``"tanh"``.
+
+    Raises:
+        ValueError: a zoo setting of the env rather than the agent (``n_envs``,
+            ``normalize``), which a session does not apply.
+    """
+    from prefrl_nb.evaluation import ppo_kwargs
+
+    env_settings = sorted({"n_envs", "normalize"} & set(algorithm_kwargs))
+    if env_settings:
+        raise ValueError(
+            f"algorithm_kwargs {env_settings}: these set up the env, not the agent; a session's "
+            "agent steps one env and reads its observations as they are (r̂'s scale is "
+            "Config.scale_agent_reward's): leave them out"
+        )
+    return ppo_kwargs(algorithm_kwargs)
 
 
 def policy_name(observation_space: gym.Space) -> str:

@@ -504,3 +504,20 @@ def test_a_row_whose_default_segment_length_differs_from_todays_is_an_older_meth
     unrecorded = saved(12)  # before rows recorded it: today's rule
     assert done_keys([today, older, unrecorded]) == {row_key(today), row_key(unrecorded)}
     assert labelled(older)["variant"] == "prefrl [segment_length=50]"
+
+
+def test_agent_zoo_gives_the_session_the_zoos_agent_without_its_vecnormalize() -> None:
+    from bench.grid import validate
+    from prefrl_nb.evaluation import TUNED_PPO
+
+    train, _ = build_row_config(make_row("HalfCheetah-v5", 300_000, 700, 10, "agent-zoo"), {})
+    zoo = TUNED_PPO["HalfCheetah"]
+    assert train.algorithm_kwargs == {k: v for k, v in zoo.items()
+                                      if k not in ("n_envs", "normalize")}
+    assert train.lockstep and train.label_budget == 700
+    # --set algorithm_kwargs adds to the zoo's (and wins where both set one).
+    train, _ = build_row_config(make_row("HalfCheetah-v5", 300_000, 700, 10, "agent-zoo"),
+                                {"algorithm_kwargs": {"n_epochs": 3}})
+    assert train.algorithm_kwargs["n_epochs"] == 3 and train.algorithm_kwargs["gamma"] == 0.98
+    with pytest.raises(GridError, match="agent-zoo.*no tuned PPO hyperparameters"):
+        validate([make_row("Pendulum-v1", 1_000, 10, 0, "agent-zoo")], {})

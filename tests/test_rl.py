@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb import Config
@@ -97,3 +98,20 @@ def test_the_session_vecenv_returns_what_sb3s_returns_as_arrays_of_its_own(env_i
     # Every observation handed out is a copy: later steps left them as they were.
     assert all(np.array_equal(seen, kept) for seen, kept in previous)
     assert len({id(seen) for seen, _ in previous}) == len(previous)
+
+
+def test_the_agent_takes_hyperparameters_in_the_zoos_notation() -> None:
+    from prefrl_nb.evaluation import TUNED_PPO
+
+    zoo = {k: v for k, v in TUNED_PPO["Hopper"].items() if k not in ("n_envs", "normalize")}
+    cfg = Config(env_id="Hopper-v5", algorithm_kwargs={**zoo, "clip_range": "lin_0.2"})
+    model = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
+    assert (model.n_steps, model.batch_size, model.gamma) == (512, 32, 0.999)
+    assert model.clip_range(1.0) == pytest.approx(0.2) and model.clip_range(0.5) == 0.1
+    policy = model.policy
+    assert policy.activation_fn is torch.nn.ReLU and not policy.ortho_init
+    assert float(policy.log_std.mean()) == pytest.approx(-2.0)
+    assert cfg.to_dict()["algorithm_kwargs"]["policy_kwargs"]["activation_fn"] == "relu"
+    with pytest.raises(ValueError, match=r"\['n_envs', 'normalize'\].*leave them out"):
+        build_agent(Config(env_id="Hopper-v5", algorithm_kwargs=TUNED_PPO["Hopper"]),
+                    DummyVecEnv([lambda: make_env(cfg)]))

@@ -110,7 +110,7 @@ def test_the_agent_takes_hyperparameters_in_the_zoos_notation() -> None:
     assert model.clip_range(1.0) == pytest.approx(0.2) and model.clip_range(0.5) == 0.1
     policy = model.policy
     assert policy.activation_fn is torch.nn.ReLU and not policy.ortho_init
-    assert float(policy.log_std.mean()) == pytest.approx(-2.0)
+    assert float(policy.log_std.detach().mean()) == pytest.approx(-2.0)
     assert cfg.to_dict()["algorithm_kwargs"]["policy_kwargs"]["activation_fn"] == "relu"
     with pytest.raises(ValueError, match=r"\['n_envs', 'normalize'\].*leave them out"):
         build_agent(Config(env_id="Hopper-v5", algorithm_kwargs=TUNED_PPO["Hopper"]),

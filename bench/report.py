@@ -409,7 +409,7 @@ def plot(settings: Sequence[Setting], path: Path, title: str) -> bool:
         ax.set_xlabel("timesteps")
         ax.set_ylabel("true return (deterministic eval)")
         # Below the panel: curves fill the whole height early in training.
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16))
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.26))
     for ax in list(axes.flat)[len(panels):]:
         ax.set_visible(False)
     fig.suptitle(title)

@@ -316,11 +316,11 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
     fields = {**overrides, **v.overrides}
     fields["env_kwargs"] = {**base_kwargs, **v.env_kwargs}
     if v.agent_settings == "zoo":
-        from prefrl_nb.evaluation import tuned_ppo_hyperparameters
+        from prefrl_nb.evaluation import ENV_SETTINGS, tuned_ppo_hyperparameters
 
         zoo = tuned_ppo_hyperparameters(row.env)
         fields["algorithm_kwargs"] = {**{k: val for k, val in zoo.items()
-                                         if k not in ("n_envs", "normalize")},
+                                         if k not in ENV_SETTINGS},
                                       **fields.get("algorithm_kwargs", {})}
     if not v.is_baseline:
         # Clips are for people; a PerfectTeacher reads the segments' true rewards.
@@ -441,9 +441,9 @@ def validate(rows: Sequence[Row], overrides: dict[str, Any]) -> None:
             raise GridError(f"variant {v.name!r} applies to {', '.join(v.families)} only, "
                             f"not {row.env}")
         if v.kind == "ppo-tuned" or v.agent_settings == "zoo":
+            lookup = tuned_ppo_hyperparameters if v.agent_settings else v.ppo_hyperparameters
             try:
-                tuned_ppo_hyperparameters(row.env) if v.agent_settings else (
-                    v.ppo_hyperparameters(row.env))
+                lookup(row.env)
             except ValueError as err:
                 raise GridError(f"variant {v.name!r}: {err}") from None
         if row.steps < 1:

@@ -360,21 +360,36 @@ def linear_schedule(start: float) -> Callable[[float], float]:
     return schedule
 
 
+ENV_SETTINGS = ("n_envs", "normalize")
+"""Keys of a ``TUNED_PPO``-style dict that set up the env, not the agent."""
+
+
 def ppo_kwargs(hyperparameters: dict[str, Any]) -> dict[str, Any]:
     """SB3 constructor arguments from a ``TUNED_PPO``-style dict (which stays JSON-ready).
 
-    ``n_envs`` and ``normalize`` describe the env, not the agent, and are left out.
+    ``ENV_SETTINGS`` describe the env, not the agent, and are left out. Values already in
+    SB3's form (a schedule function, an activation class) pass through.
+
+    Raises:
+        ValueError: a ``lin_<x>`` whose x is not a number, or an unknown activation name.
     """
     kwargs: dict[str, Any] = {}
     for name, value in hyperparameters.items():
-        if name in ("n_envs", "normalize"):
+        if name in ENV_SETTINGS:
             continue
         if isinstance(value, str) and value.startswith("lin_"):
-            value = linear_schedule(float(value[4:]))
-        elif name == "policy_kwargs":
+            try:
+                value = linear_schedule(float(value[4:]))
+            except ValueError:
+                raise ValueError(f"{name}={value!r}: a linear schedule is written 'lin_<start>' "
+                                 "with a number, e.g. 'lin_0.0003'") from None
+        elif name == "policy_kwargs" and isinstance(value.get("activation_fn"), str):
             value = dict(value)
-            if "activation_fn" in value:
-                value["activation_fn"] = _ACTIVATIONS[value["activation_fn"]]
+            if value["activation_fn"] not in _ACTIVATIONS:
+                raise ValueError(f"policy_kwargs activation_fn={value['activation_fn']!r}: use "
+                                 f"one of {', '.join(map(repr, _ACTIVATIONS))} or a torch "
+                                 "module class")
+            value["activation_fn"] = _ACTIVATIONS[value["activation_fn"]]
         kwargs[name] = value
     return kwargs
 

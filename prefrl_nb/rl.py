@@ -82,9 +82,10 @@ class SessionVecEnv(DummyVecEnv):
     def __init__(self, env_fns: list[Callable[[], gym.Env]]) -> None:
         super().__init__(env_fns)
         self.buf_infos = _FreshInfos(self.buf_infos)
+        self._one_array = self.keys == [None]  # not a Dict or Tuple space
 
     def _obs_from_buf(self) -> Any:
-        if self.keys == [None]:  # one array: what dict_to_obs would return
+        if self._one_array:  # what dict_to_obs would return
             return np.copy(self.buf_obs[None])  # type: ignore[index]
         return dict_to_obs(self.observation_space,
                            OrderedDict((k, np.copy(v)) for k, v in self.buf_obs.items()))
@@ -128,9 +129,9 @@ def agent_kwargs(algorithm_kwargs: dict[str, Any]) -> dict[str, Any]:
         ValueError: a zoo setting of the env rather than the agent (``n_envs``,
             ``normalize``), which a session does not apply.
     """
-    from prefrl_nb.evaluation import ppo_kwargs
+    from prefrl_nb.evaluation import ENV_SETTINGS, ppo_kwargs
 
-    env_settings = sorted({"n_envs", "normalize"} & set(algorithm_kwargs))
+    env_settings = sorted(set(ENV_SETTINGS) & set(algorithm_kwargs))
     if env_settings:
         raise ValueError(
             f"algorithm_kwargs {env_settings}: these set up the env, not the agent; a session's "

@@ -234,8 +234,7 @@ class Workbench:
         actor = Actor(cfg, self._state, self.checkpoints, buffer,
                       segment_length=self.segment_length, flag=self._flag, turns=turns,
                       hold=self._hold_rl,
-                      remote_eval=(self._fitter.evaluate if cfg.child_processes
-                                   and cfg.env_factory is None else None))
+                      remote_eval=self._fitter.evaluate if self._fitter.evaluates else None)
         self._actor = actor
         workers = Workers(self._state.fail)
         self._workers = workers

@@ -115,3 +115,15 @@ def test_the_agent_takes_hyperparameters_in_the_zoos_notation() -> None:
     with pytest.raises(ValueError, match=r"\['n_envs', 'normalize'\].*leave them out"):
         build_agent(Config(env_id="Hopper-v5", algorithm_kwargs=TUNED_PPO["Hopper"]),
                     DummyVecEnv([lambda: make_env(cfg)]))
+
+
+def test_algorithm_kwargs_in_sb3s_own_form_pass_and_bad_notation_is_named() -> None:
+    cfg = Config(env_id="CartPole-v1", algorithm_kwargs={
+        "n_steps": 64, "batch_size": 32, "policy_kwargs": {"activation_fn": torch.nn.ReLU}})
+    model = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
+    assert model.policy.activation_fn is torch.nn.ReLU
+    for bad, match in (({"learning_rate": "lin_fast"}, r"learning_rate='lin_fast'.*lin_<start>"),
+                       ({"policy_kwargs": {"activation_fn": "gelu"}}, r"'gelu'.*'relu', 'tanh'")):
+        with pytest.raises(ValueError, match=match):
+            build_agent(Config(env_id="CartPole-v1", algorithm_kwargs=bad),
+                        DummyVecEnv([lambda: make_env(cfg)]))

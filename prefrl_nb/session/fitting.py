@@ -191,16 +191,21 @@ class RewardFitter:
 
             self._process = FitProcess(str(self.db.path), self.ensemble_kwargs, self.flag)
 
+    @property
+    def evaluates(self) -> bool:
+        """Whether :meth:`evaluate` can evaluate policies in the fit process: the session
+        uses child processes and its env can cross to one (no ``env_factory``)."""
+        return self.config.child_processes and self.config.env_factory is None
+
     def evaluate(self, policy: bytes, episodes: int, seed: int,
                  stop: threading.Event) -> float | None:
         """Mean true return of ``policy`` (:func:`prefrl_nb.evaluation.policy_bytes`),
-        evaluated in the fit process between fits; None where this run has no fit process
-        (it is not open, the session uses threads, or its env cannot cross to another
-        process: ``env_factory``) or ``stop`` was set."""
+        evaluated in the fit process between fits; None where it cannot be (not
+        :attr:`evaluates`, or this run's fit process is not open) or ``stop`` was set."""
         from prefrl_nb.child import ChildError
 
         process = self._process
-        if process is None or self.config.env_factory is not None:
+        if process is None or not self.evaluates:
             return None
         try:
             return process.evaluate(policy, self.config.to_dict(), episodes, seed, stop)

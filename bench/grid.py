@@ -93,6 +93,13 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("agent-zoo", "prefrl", "the agent with rl-baselines3-zoo's tuned PPO "
             "hyperparameters for the task (as ppo-tuned, without VecNormalize)",
             agent_settings="zoo"),
+    Variant("agent-zoo-norm", "prefrl", "agent-zoo with the agent's observations "
+            "standardized by running statistics, as the zoo's VecNormalize does "
+            "(normalize_observations; r̂ scaled as the session scales it)",
+            agent_settings="zoo", overrides={"normalize_observations": True}),
+    Variant("obs-norm", "prefrl", "SB3's defaults with the agent's observations "
+            "standardized by running statistics (normalize_observations)",
+            overrides={"normalize_observations": True}),
     Variant("no-l2-adapt", "prefrl", "the reward model's L2 coefficient fixed at its "
             "initial value, not adapted to the validation loss",
             overrides={"reward_l2_adapt": False}),

@@ -130,6 +130,14 @@ class Config:
     1,496 / 1,741; ``docs/benchmarks.md``, grids ``classic``, ``hopper``, ``halfcheetah``).
     True: scale from the first rollout on every task (the default from 2026-12-15 until
     ``auto``); False: the agent trains on r̂ as it is (the behaviour before)."""
+    normalize_observations: bool = False
+    """The agent reads its observations standardized by running statistics of the steps it
+    collected, clipped to ±10, as SB3's ``VecNormalize(norm_obs=True)`` does for the zoo's
+    tuned MuJoCo agents. The statistics live in the policy
+    (:class:`prefrl_nb.rl.ObservationNormalizer`), so a saved or evaluated policy reads raw
+    observations; they are updated between rollouts, after each update of the policy, from
+    the rollout just trained on (first from the untrained policy's steps). r̂ always reads
+    the raw observations. Vector observations only."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this
@@ -219,6 +227,9 @@ class Config:
                 "scale_agent_reward must be 'auto', True or False, "
                 f"got {self.scale_agent_reward!r}"
             )
+        if not isinstance(self.normalize_observations, bool):
+            raise ValueError("normalize_observations must be True or False, "
+                             f"got {self.normalize_observations!r}")
         if not isinstance(self.reward_input_norm, bool):
             raise ValueError(
                 f"reward_input_norm must be True or False, got {self.reward_input_norm!r}")

@@ -9,11 +9,14 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import DummyVecEnv
 from stable_baselines3.common.vec_env.util import dict_to_obs
+from torch import nn
 
 from prefrl_nb.config import Config
 from prefrl_nb.envs import hold_steps, is_image_space, make_session_env
@@ -116,7 +119,106 @@ def build_agent(config: Config, env: Any) -> BaseAlgorithm:
     if isinstance(env, LearnedRewardVecEnv):
         kwargs["rollout_buffer_class"] = LearnedRewardBuffer
     kwargs.update(agent_kwargs(config.algorithm_kwargs))
+    if config.normalize_observations:
+        kwargs["policy_kwargs"] = _normalizing(env.observation_space,
+                                               kwargs.get("policy_kwargs"))
     return _attach(cls(policy_name(env.observation_space), env, **kwargs), env)
+
+
+class ObservationNormalizer(BaseFeaturesExtractor):
+    """The policy's features: observations flattened, standardized by running statistics
+    and clipped (``Config.normalize_observations``), what ``VecNormalize(norm_obs=True)``
+    does outside the agent.
+
+    The statistics are buffers of the policy, so they are saved, loaded and copied with
+    it, and a policy evaluated anywhere reads raw observations. They change only through
+    :meth:`update`, which the session calls between rollouts, never while PPO trains on a
+    rollout: its probabilities were computed with the statistics they are trained with.
+    """
+
+    mean: torch.Tensor
+    var: torch.Tensor
+    count: torch.Tensor
+    shift: torch.Tensor
+    scale: torch.Tensor
+
+    def __init__(self, observation_space: gym.Space, clip: float = 10.0,
+                 epsilon: float = 1e-8) -> None:
+        from stable_baselines3.common.preprocessing import get_flattened_obs_dim
+
+        n = get_flattened_obs_dim(observation_space)
+        super().__init__(observation_space, n)
+        self.clip, self.epsilon = float(clip), float(epsilon)
+        self.flatten = nn.Flatten()
+        # Welford's running moments in float64 (as SB3's RunningMeanStd, count starting at
+        # epsilon), and the float32 shift and scale the forward pass uses.
+        self.register_buffer("mean", torch.zeros(n, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(n, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+        self.register_buffer("shift", torch.zeros(n))
+        self.register_buffer("scale", torch.ones(n))
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        x = (self.flatten(observations) - self.shift) * self.scale
+        return torch.clamp(x, -self.clip, self.clip)
+
+    @torch.no_grad()
+    def update(self, observations: np.ndarray) -> None:
+        """Add a batch of raw observations (any leading shape) to the statistics."""
+        batch = torch.as_tensor(np.asarray(observations, dtype=np.float64)).reshape(
+            -1, self.features_dim)
+        if len(batch) == 0:
+            return
+        b_mean, b_var, b_count = batch.mean(0), batch.var(0, unbiased=False), len(batch)
+        delta, total = b_mean - self.mean, self.count + b_count
+        m2 = self.var * self.count + b_var * b_count + delta**2 * self.count * b_count / total
+        self.mean += delta * b_count / total
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+        self.shift.copy_(self.mean)
+        self.scale.copy_(1.0 / torch.sqrt(self.var + self.epsilon))
+
+
+def observation_normalizers(model: BaseAlgorithm) -> list[ObservationNormalizer]:
+    """The :class:`ObservationNormalizer` modules of ``model``'s policy (none without
+    ``Config.normalize_observations``; one when actor and critic share features)."""
+    found: dict[int, ObservationNormalizer] = {}
+    for module in model.policy.modules():
+        if isinstance(module, ObservationNormalizer):
+            found.setdefault(id(module), module)
+    return list(found.values())
+
+
+def update_observation_stats(model: BaseAlgorithm, observations: np.ndarray) -> bool:
+    """Add ``observations`` to the statistics of ``model``'s normalizers; False where it
+    has none."""
+    normalizers = observation_normalizers(model)
+    for normalizer in normalizers:
+        normalizer.update(observations)
+    return bool(normalizers)
+
+
+def _normalizing(space: gym.Space, policy_kwargs: dict[str, Any] | None) -> dict[str, Any]:
+    """``policy_kwargs`` with :class:`ObservationNormalizer` as the features extractor.
+
+    Raises:
+        ValueError: image observations (their CNN scales pixels itself), or
+            ``policy_kwargs`` that name a features extractor of their own.
+    """
+    if not isinstance(space, gym.spaces.Box) or is_image_space(space):
+        raise ValueError(
+            f"normalize_observations standardizes vector observations; this env's are "
+            f"{space}: set normalize_observations=False"
+        )
+    out = dict(policy_kwargs or {})
+    if out.get("features_extractor_class") not in (None, ObservationNormalizer):
+        raise ValueError(
+            "normalize_observations puts its own features extractor in the policy; "
+            "algorithm_kwargs['policy_kwargs'] names another "
+            f"({out['features_extractor_class']!r}): leave one of them out"
+        )
+    out["features_extractor_class"] = ObservationNormalizer
+    return out
 
 
 def agent_kwargs(algorithm_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -135,8 +237,9 @@ def agent_kwargs(algorithm_kwargs: dict[str, Any]) -> dict[str, Any]:
     if env_settings:
         raise ValueError(
             f"algorithm_kwargs {env_settings}: these set up the env, not the agent; a session's "
-            "agent steps one env and reads its observations as they are (r̂'s scale is "
-            "Config.scale_agent_reward's): leave them out"
+            "agent steps one env, its observations are standardized with "
+            "Config.normalize_observations=True and r̂'s scale is "
+            "Config.scale_agent_reward's: leave them out"
         )
     return ppo_kwargs(algorithm_kwargs)
 

@@ -127,3 +127,42 @@ def test_algorithm_kwargs_in_sb3s_own_form_pass_and_bad_notation_is_named() -> N
         with pytest.raises(ValueError, match=match):
             build_agent(Config(env_id="CartPole-v1", algorithm_kwargs=bad),
                         DummyVecEnv([lambda: make_env(cfg)]))
+
+
+def test_the_observation_normalizer_keeps_running_moments_as_sb3s_and_reads_raw_inputs() -> None:
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    from prefrl_nb.rl import ObservationNormalizer, observation_normalizers
+
+    cfg = Config(env_id="Hopper-v5", normalize_observations=True, algorithm_kwargs=TINY_PPO)
+    model = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
+    (normalizer,) = observation_normalizers(model)
+    assert isinstance(normalizer, ObservationNormalizer)
+    rng = np.random.default_rng(0)
+    reference = RunningMeanStd(shape=(11,))
+    for n in (2048, 7, 500):
+        batch = rng.normal(3.0, [0.1 * (i + 1) for i in range(11)], size=(n, 11))
+        normalizer.update(batch)
+        reference.update(batch)
+    np.testing.assert_allclose(normalizer.mean.numpy(), reference.mean, rtol=1e-12)
+    np.testing.assert_allclose(normalizer.var.numpy(), reference.var, rtol=1e-10)
+    obs = rng.normal(3.0, 1.0, size=(4, 11)).astype(np.float32)
+    expected = np.clip((obs - reference.mean) / np.sqrt(reference.var + 1e-8), -10, 10)
+    features = normalizer(torch.as_tensor(obs)).numpy()
+    np.testing.assert_allclose(features, expected, rtol=1e-4, atol=1e-5)
+    # The statistics travel with the policy: saved and loaded with it.
+    with tempfile.TemporaryDirectory() as tmp:
+        model.save(Path(tmp) / "agent.zip")
+        loaded = load_agent(cfg, Path(tmp) / "agent.zip", DummyVecEnv([lambda: make_env(cfg)]))
+    (again,) = observation_normalizers(loaded)
+    np.testing.assert_array_equal(again.mean.numpy(), normalizer.mean.numpy())
+    np.testing.assert_array_equal(again(torch.as_tensor(obs)).numpy(), features)
+    # Without the setting there is none, and image observations are refused by name.
+    assert observation_normalizers(build_agent(
+        Config(env_id="Hopper-v5", algorithm_kwargs=TINY_PPO),
+        DummyVecEnv([lambda: make_env(cfg)]))) == []
+    from tests.envs_for_tests import make_square_env
+
+    image = Config(env_id="Square-v0", env_factory=make_square_env, normalize_observations=True)
+    with pytest.raises(ValueError, match="normalize_observations.*vector observations"):
+        build_agent(image, DummyVecEnv([make_square_env]))

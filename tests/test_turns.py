@@ -7,8 +7,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from prefrl_nb import Config, Workbench
+from prefrl_nb.rl import observation_normalizers
 from prefrl_nb.teachers import PerfectTeacher, make_teacher
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 4}
@@ -34,8 +36,11 @@ def run_lockstep(path: Path, seed: int, teacher: Any, **kw: Any) -> dict[str, An
         assert reward is not None
         reward_params = digest(*(v.numpy() for _, v in sorted(reward.state_dict().items())
                                  if hasattr(v, "numpy")))
-        policy = digest(*(p.detach().numpy() for p in wb.agent().policy.parameters()))
+        agent = wb.agent()
+        policy = digest(*(p.detach().numpy() for p in agent.policy.parameters()))
+        counts = [float(n.count) for n in observation_normalizers(agent)]
         return {"comparisons": comparisons, "reward": reward_params, "policy": policy,
+                "normalizer_counts": counts,
                 "fit_labels": [n for n, _ in wb.history().fits],
                 "evals": wb.history().eval_returns,
                 "labels": wb.num_labels()}
@@ -64,14 +69,24 @@ def test_two_lockstep_runs_with_one_seed_are_identical_and_another_seed_differs(
     assert a["reward"] != c["reward"] and a["policy"] != c["policy"]
 
 
+@pytest.mark.parametrize("normalize", [False, True], ids=["raw", "normalized-observations"])
 def test_evaluations_in_the_fit_process_equal_those_in_the_agents_thread(
-    tmp_path: Path,
+    tmp_path: Path, normalize: bool,
 ) -> None:
     # With child processes the agent's evaluations run in the fit process, between fits;
-    # without, in the agent's thread. The same policies, so the same returns, in order.
-    there = run_lockstep(tmp_path / "a.sqlite", 5, PerfectTeacher())
-    here = run_lockstep(tmp_path / "b.sqlite", 5, PerfectTeacher(), child_processes=False)
+    # without, in the agent's thread. The same policies, so the same returns, in order;
+    # with observation statistics in the policy, the copy sent away carries them.
+    there = run_lockstep(tmp_path / "a.sqlite", 5, PerfectTeacher(),
+                         normalize_observations=normalize)
+    here = run_lockstep(tmp_path / "b.sqlite", 5, PerfectTeacher(), child_processes=False,
+                        normalize_observations=normalize)
     assert there["policy"] == here["policy"]
+    if normalize:
+        # The untrained policy's 2,048 steps and first observation, then each rollout of
+        # 256 once PPO has trained on it: 12 rollouts, the last not added after its update.
+        assert there["normalizer_counts"] == [pytest.approx(2_049 + 11 * 256, abs=1e-3)]
+    else:
+        assert there["normalizer_counts"] == []
     assert [t for t, _ in there["evals"]] == list(range(300, 3_001, 300))
     assert there["evals"] == here["evals"]
     assert len({r for _, r in there["evals"]}) > 1, "the policy changed while it trained"

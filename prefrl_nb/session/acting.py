@@ -17,12 +17,19 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
 from prefrl_nb.config import Config
 from prefrl_nb.reward_wrapper import LearnedRewardVecEnv, Predictor
-from prefrl_nb.rl import build_agent, build_vec_env, load_agent
+from prefrl_nb.rl import (
+    build_agent,
+    build_vec_env,
+    load_agent,
+    observation_normalizers,
+    update_observation_stats,
+)
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints
 from prefrl_nb.session.state import SessionState
@@ -69,6 +76,7 @@ class SessionCallback(BaseCallback):
         self._last_ckpt = time.monotonic()
         self._t0 = time.monotonic()
         self._n0 = 0
+        self._trained_on: Any = None  # the last rollout's observations, for normalizers
 
     def _on_training_start(self) -> None:
         self._n0 = self.num_timesteps
@@ -77,6 +85,11 @@ class SessionCallback(BaseCallback):
         self._next_eval = (self.num_timesteps // every + 1) * every
 
     def _on_rollout_start(self) -> None:
+        if self._trained_on is not None:
+            # After PPO trained on the last rollout with the statistics it was collected
+            # with: only now may they change (Config.normalize_observations).
+            update_observation_stats(self.model, self._trained_on)
+            self._trained_on = None
         self.hooks.before_rollout(self.num_timesteps, self.stop)
         # Between rollouts: the newest reward model scores the whole next rollout.
         self.wrapper.set_predictor(self.hooks.predictor())
@@ -98,6 +111,9 @@ class SessionCallback(BaseCallback):
         return not self.stop.is_set()
 
     def _on_rollout_end(self) -> None:
+        if observation_normalizers(self.model):
+            # SB3 gives the next rollout new arrays: this one stays as it is.
+            self._trained_on = self.model.rollout_buffer.observations  # type: ignore[attr-defined]
         if self.logger.output_formats:  # only with rl.set_training_log
             # The rewards PPO trains on (r̂, scaled, with SB3's time-limit bootstraps).
             rewards = self.model.rollout_buffer.rewards  # type: ignore[attr-defined]
@@ -293,11 +309,15 @@ class Actor:
         cfg = self.config
         steps = min(cfg.buffer_steps, max(2048, cfg.initial_labels * self.segment_length))
         obs = wrapper.reset()
+        seen = [obs]
         for _ in range(steps):
             if stop.is_set():
                 return
             action, _ = model.predict(obs, deterministic=False)
             obs, _, _, _ = wrapper.step(action)
+            seen.append(obs)
+        # The first statistics of Config.normalize_observations: the untrained policy's.
+        update_observation_stats(model, np.concatenate(seen))
 
     def _checkpoint(self, model: BaseAlgorithm) -> None:
         if self._wrapper is not None and self._wrapper.scale_returns:

@@ -13,8 +13,8 @@ The parent stays the one owner of the model: it publishes, normalizes and checkp
 
 from __future__ import annotations
 
-import io
 import math
+import pickle
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -70,18 +70,30 @@ def fit_from_db(
 
 
 def state_to_bytes(state: dict[str, Any]) -> bytes:
-    import torch
-
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    return buf.getvalue()
+    """A reward model's state dict as bytes for the other process: its tensors as NumPy
+    arrays in a pickle, which both ends read in C (``torch.load`` with
+    ``weights_only=True`` unpickles in Python: ~1 ms a fit on Hopper, in the agent's
+    interpreter)."""
+    return pickle.dumps(_map_tensors(state, lambda t: t.detach().cpu().numpy()), protocol=5)
 
 
 def state_from_bytes(data: bytes) -> dict[str, Any]:
+    """What :func:`state_to_bytes` sent: only ever bytes from this session's own process."""
     import torch
 
-    state: dict[str, Any] = torch.load(io.BytesIO(data), weights_only=True)
+    state: dict[str, Any] = _map_tensors(pickle.loads(data), torch.from_numpy,
+                                         kind=np.ndarray)
     return state
+
+
+def _map_tensors(value: Any, fn: Any, kind: Any = None) -> Any:
+    if kind is None:
+        import torch
+
+        kind = torch.Tensor
+    if isinstance(value, dict):
+        return {k: _map_tensors(v, fn, kind) for k, v in value.items()}
+    return fn(value) if isinstance(value, kind) else value
 
 
 class FitProcess:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -171,27 +171,22 @@ class Segment:
         has_reward = [s.true_reward is not None for s in steps]
         if any(has_reward) and not all(has_reward):
             raise ValueError("either every step has a true reward or none does")
-        keys = set(steps[0].info)
-        infos = {
-            key: np.asarray([s.info[key] for s in steps])
-            for key in sorted(keys)
-            if all(key in s.info for s in steps)
-        }
+        # The keys every step has; np.array stacks same-shaped arrays as np.stack does, at
+        # a third of the cost (the query process cuts ~20 candidates per pair it asks).
+        keys = set(steps[0].info).intersection(*(s.info.keys() for s in steps[1:]))
+        infos = {key: np.array([s.info[key] for s in steps]) for key in sorted(keys)}
         return cls(
-            obs=np.stack([np.asarray(s.obs) for s in steps]),
-            actions=np.stack([np.asarray(s.action) for s in steps]),
-            next_obs=np.stack([np.asarray(s.next_obs) for s in steps]),
+            obs=_stacked([s.obs for s in steps]),
+            actions=_stacked([s.action for s in steps]),
+            next_obs=_stacked([s.next_obs for s in steps]),
             true_rewards=(
                 np.asarray([s.true_reward for s in steps], dtype=np.float64)
                 if all(has_reward) else None
             ),
             infos=infos,
-            qpos=None if steps[0].qpos is None else np.stack([np.asarray(s.qpos) for s in steps]),
-            qvel=None if steps[0].qvel is None else np.stack([np.asarray(s.qvel) for s in steps]),
-            state=(
-                None if steps[0].state is None
-                else np.stack([np.asarray(s.state) for s in steps])
-            ),
+            qpos=None if steps[0].qpos is None else _stacked([s.qpos for s in steps]),
+            qvel=None if steps[0].qvel is None else _stacked([s.qvel for s in steps]),
+            state=None if steps[0].state is None else _stacked([s.state for s in steps]),
             failed=np.asarray([s.failed for s in steps], dtype=bool),
             env_id=env_id,
             timestep=timestep,
@@ -252,3 +247,11 @@ class Query:
     """Policy timestep the segments came from."""
     created_at: float
     """Unix time the query was made."""
+
+
+def _stacked(arrays: list[Any]) -> np.ndarray:
+    """``np.stack(arrays)``, by ``np.array``, which is faster on a list of small arrays."""
+    try:
+        return np.array(arrays)
+    except ValueError:  # not all of one shape: np.stack's error names the shapes
+        return np.stack([np.asarray(a) for a in arrays])

@@ -9,11 +9,13 @@ lockstep, when it must wait for a round of labels and its fit.
 
 from __future__ import annotations
 
+import gc
 import queue
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -213,6 +215,21 @@ class Evaluations:
                 self._queue.task_done()
 
 
+@contextmanager
+def _frozen_heap() -> Iterator[None]:
+    """While the agent trains, the objects that existed before it started (torch, SB3, the
+    notebook's own: ~200,000 with a session open) are left out of the interpreter's full
+    collections, which otherwise scan them all every few thousand steps (~9 ms per Hopper
+    rollout in the agent's thread, ``bench/bench_profile.py``). Garbage is collected first,
+    so none is kept, and everything is handed back to the collector afterwards."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 class Actor:
     """Runs the agent for one start of a session.
 
@@ -282,8 +299,9 @@ class Actor:
             remaining = cfg.total_timesteps - int(model.num_timesteps)
             if remaining > 0:
                 callback = SessionCallback(wrapper, stop, self._hooks(evaluations))
-                model.learn(remaining, callback=callback, reset_num_timesteps=path is None,
-                            progress_bar=False)
+                with _frozen_heap():
+                    model.learn(remaining, callback=callback,
+                                reset_num_timesteps=path is None, progress_bar=False)
         finally:
             evaluations.finish(stop)  # before the fit process may close
             self.turns.close()

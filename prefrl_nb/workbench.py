@@ -240,7 +240,8 @@ class Workbench:
         self._workers = workers
         if not self.lockstep:
             workers.spawn("fit", lambda stop: self._fitter.run(
-                stop, actor.buffer, actor.started.is_set))
+                stop, actor.buffer, actor.started.is_set,
+                lambda: None if self._hold_rl() else actor.rollouts))
             workers.spawn("queries", lambda stop: self._asker.run(
                 stop, actor.buffer, lambda: queries_allowed(
                     cfg, self._state.timesteps, rl_started=actor.started.is_set(),

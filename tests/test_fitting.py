@@ -56,3 +56,23 @@ def test_a_config_saved_with_the_old_normalize_on_labels_flag_still_opens() -> N
     old = {k: v for k, v in Config().to_dict().items() if k != "normalize_on"}
     assert Config.from_dict({**old, "normalize_on_labels": True}).normalize_on == "recent+labels"
     assert Config.from_dict({**old, "normalize_on_labels": False}).normalize_on == "recent"
+
+
+def test_beside_the_agent_a_refit_waits_until_the_agent_took_the_last_one_up(
+    tmp_path: Path,
+) -> None:
+    # Labels come far faster than rollouts end (CartPole, 2,048-step rollouts, an answer
+    # every 20 ms): each rollout takes up one model, so there is one refit per rollout at
+    # most (without the wait, 7 fits in 4 rollouts).
+    cfg = Config(env_id="CartPole-v1", total_timesteps=8_192, label_budget=80, seed=0,
+                 render_clips=False, lockstep=False, initial_label_fraction=0.05,
+                 labels_done_at=0.5, eval_episodes=1)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher(), interval=0.02)
+        assert wb.wait(finished=True, timeout=300), wb.status()
+        fits, rollouts = len(wb.history().fits), wb._actor.rollouts  # type: ignore[union-attr]
+        assert rollouts == 4
+        # The initial fit, then at most one per rollout.
+        assert 2 <= fits <= 1 + rollouts, (fits, rollouts)
+        assert wb.num_labels() > 3 * fits, "labels came faster than fits"

@@ -262,6 +262,8 @@ class Actor:
         self.hold = hold
         self.remote_eval = remote_eval
         self._wrapper: LearnedRewardVecEnv | None = None
+        self.rollouts = 0
+        """Rollouts started on r̂ in this run (each takes the newest published model)."""
         self.collected = threading.Event()
         """The untrained policy's steps exist: the initial queries can be cut."""
         self.started = threading.Event()
@@ -314,12 +316,16 @@ class Actor:
     def _hooks(self, evaluations: Evaluations) -> TrainingHooks:
         cfg = self.config
         return TrainingHooks(
-            predictor=self.turns.predictor, before_rollout=self.turns.before_rollout,
+            predictor=self.turns.predictor, before_rollout=self._before_rollout,
             hold=self.hold, report=self.state.report_timesteps,
             evaluate=evaluations.submit, checkpoint=self._checkpoint,
             eval_every=cfg.eval_every or max(1, cfg.total_timesteps // 10),
             checkpoint_every=cfg.checkpoint_every,
         )
+
+    def _before_rollout(self, timesteps: int, stop: threading.Event) -> None:
+        self.turns.before_rollout(timesteps, stop)
+        self.rollouts += 1
 
     def _collect_initial(self, model: Any, wrapper: LearnedRewardVecEnv,
                          stop: threading.Event) -> None:

@@ -41,6 +41,9 @@ IMAGE_NORMALIZATION_STEPS = 512
 agent steps: a CNN pass over 4,096 frames per rollout held A2C on Pong (5-step rollouts,
 lockstep) at ~3 steps/s on a CPU core where it runs ~80 alone."""
 IMAGE_NORMALIZE_EVERY = 2048
+REFIT_WAIT_S = 5.0
+"""Longest wait, after a fit beside the agent, for the agent to take that model up (its
+next rollout) before the next fit (see :meth:`RewardFitter.run`)."""
 IDLE_WAIT_S = 0.5
 """How often the fit thread looks for new labels when idle (each look is a wake-up that
 takes the interpreter lock from the agent, and a database query)."""
@@ -150,17 +153,38 @@ class RewardFitter:
     # ------------------------------------------------------------------ concurrently
     def run(
         self, stop: threading.Event, buffer: RolloutBuffer, beside_rl: Callable[[], bool],
+        rollouts: Callable[[], int | None] | None = None,
     ) -> None:
-        """Refit whenever new labels arrive, until ``stop``."""
+        """Refit whenever new labels arrive, until ``stop``.
+
+        Args:
+            beside_rl: Whether the agent trains now (its refits stop early, see below).
+            rollouts: How many rollouts the agent has started, or None while it is held
+                (paused). A training agent takes up a model only at the start of its next
+                rollout: after a fit beside it, the next one waits for that, or at most
+                :data:`REFIT_WAIT_S`. More fits would be thrown away unseen, and each costs
+                the agent's interpreter a little; labels that arrive meanwhile are all in
+                the next. A held agent takes nothing, but the person labelling sees r̂.
+        """
         import torch
 
         torch.set_num_threads(1)
         self.open()
         last_norm = 0.0
+        # The agent's rollout count at the last refit beside it, and when that was.
+        published_at: tuple[int, float] | None = None
+
+        def taken() -> bool:
+            if published_at is None or rollouts is None or not beside_rl():
+                return True
+            now = rollouts()
+            return (now is None or now > published_at[0]
+                    or time.monotonic() - published_at[1] > REFIT_WAIT_S)
+
         try:
             while not stop.is_set():
                 n = self.db.num_comparisons(trainable_only=True)
-                if n >= 2 and n != self.fitted_labels:
+                if n >= 2 and n != self.fitted_labels and taken():
                     alongside = beside_rl()
                     t0 = time.monotonic()
                     # A refit beside the agent stops when it stops improving; the fit the
@@ -169,6 +193,8 @@ class RewardFitter:
                     if not self.fit_now(buffer, stop, patience=patience):
                         stop.wait(IDLE_WAIT_S)
                         continue
+                    count = rollouts() if alongside and rollouts is not None else None
+                    published_at = None if count is None else (count, time.monotonic())
                     if alongside and (not self.config.child_processes or _cores() <= 2):
                         # Fitting beside the agent takes at most half a core where the agent
                         # and the clip renderer need the rest (two cores), or where it

@@ -501,10 +501,20 @@ class Workbench:
         path = self.checkpoints.require_policy()
         return load_agent(self.config, path, DummyVecEnv([lambda: make_env(self.config)]))
 
-    def video(self, path: str | os.PathLike[str], *, episodes: int = 1) -> Path:
+    def video(
+        self, path: str | os.PathLike[str], *, episodes: int = 1,
+        size: tuple[int, int] = (320, 320), fps: float | None = None, seed: int | None = None,
+    ) -> Path:
         """Write an MP4 of the latest saved policy acting on the true task.
 
         In a notebook, show it with ``IPython.display.Video(path, embed=True)``.
+
+        Args:
+            path: The file to write (folders are created).
+            episodes: Episodes, one after the other.
+            size: (width, height) in pixels.
+            fps: Frames per second; default the env's own.
+            seed: Seed of the first reset (default the session's seed + 30,000).
 
         Raises:
             NoPolicyError: the session has not saved a policy yet.
@@ -514,7 +524,8 @@ class Workbench:
 
         model = self.agent()
         try:
-            return record_video(model, self.config, Path(path), episodes=episodes)
+            return record_video(model, self.config, Path(path), episodes=episodes,
+                                size=(int(size[0]), int(size[1])), fps=fps, seed=seed)
         finally:
             env = model.get_env()
             if env is not None:

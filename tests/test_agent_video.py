@@ -34,8 +34,11 @@ def test_agent_and_video_of_the_latest_policy(tmp_path: Path) -> None:
         action, _ = model.predict(obs, deterministic=True)
         assert action.shape == (1,)
         out = wb.video(tmp_path / "videos" / "agent.mp4")
+        small = wb.video(tmp_path / "small.mp4", size=(160, 96))
     frames = decode_mp4(out.read_bytes())
     assert frames.ndim == 4 and len(frames) >= 8  # one whole episode
+    assert frames.shape[1:3] == (320, 320)
+    assert decode_mp4(small.read_bytes()).shape[1:3] == (96, 160)  # (height, width)
     assert frames.mean() > 20 and frames.std() > 5  # a picture, not a black screen
     assert not np.all(frames[0] == frames[-1])  # the cart and pole moved
 

@@ -323,11 +323,10 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
     fields = {**overrides, **v.overrides}
     fields["env_kwargs"] = {**base_kwargs, **v.env_kwargs}
     if v.agent_settings == "zoo":
-        from prefrl_nb.evaluation import ENV_SETTINGS, tuned_ppo_hyperparameters
+        from prefrl_nb.rl import zoo_agent
 
-        zoo = tuned_ppo_hyperparameters(row.env)
-        fields["algorithm_kwargs"] = {**{k: val for k, val in zoo.items()
-                                         if k not in ENV_SETTINGS},
+        # The zoo's hyperparameters; whether observations are normalized is the variant's.
+        fields["algorithm_kwargs"] = {**zoo_agent(row.env)["algorithm_kwargs"],
                                       **fields.get("algorithm_kwargs", {})}
     if not v.is_baseline:
         # Clips are for people; a PerfectTeacher reads the segments' true rewards.

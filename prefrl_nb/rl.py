@@ -244,6 +244,28 @@ def agent_kwargs(algorithm_kwargs: dict[str, Any]) -> dict[str, Any]:
     return ppo_kwargs(algorithm_kwargs)
 
 
+def zoo_agent(env_id: str) -> dict[str, Any]:
+    """``Config`` fields that give a session's agent rl-baselines3-zoo's tuned PPO for the
+    task: its hyperparameters as ``algorithm_kwargs``, and ``normalize_observations`` where
+    the zoo trains behind ``VecNormalize`` (its ``n_envs`` is left out: a session steps one
+    env; r̂'s scale stays ``Config.scale_agent_reward``'s). Use as
+    ``Config(env_id="HalfCheetah-v5", **zoo_agent("HalfCheetah-v5"))``.
+
+    On HalfCheetah-v5 (300k steps, 700 labels, seeds 10 and 11) a session's agent reached
+    4,260 and 4,414 this way, against 885 and 1,496 with SB3's defaults and 733 and 1,073 with
+    the zoo's hyperparameters on raw observations (``docs/benchmarks.md``). On Hopper the
+    zoo's entry is weak on the true reward too (~1,000 at 1M steps).
+
+    Raises:
+        ValueError: the zoo publishes no PPO settings for that task.
+    """
+    from prefrl_nb.evaluation import ENV_SETTINGS, tuned_ppo_hyperparameters
+
+    zoo = tuned_ppo_hyperparameters(env_id)
+    return {"algorithm_kwargs": {k: v for k, v in zoo.items() if k not in ENV_SETTINGS},
+            "normalize_observations": bool(zoo.get("normalize", False))}
+
+
 def policy_name(observation_space: gym.Space) -> str:
     """SB3's ``CnnPolicy`` for images its Nature CNN can read, else ``MlpPolicy``.
 

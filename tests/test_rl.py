@@ -166,3 +166,20 @@ def test_the_observation_normalizer_keeps_running_moments_as_sb3s_and_reads_raw_
     image = Config(env_id="Square-v0", env_factory=make_square_env, normalize_observations=True)
     with pytest.raises(ValueError, match="normalize_observations.*vector observations"):
         build_agent(image, DummyVecEnv([make_square_env]))
+
+
+def test_zoo_agent_gives_the_zoos_ppo_with_its_observation_normalization() -> None:
+    from prefrl_nb.evaluation import TUNED_PPO
+    from prefrl_nb.rl import observation_normalizers, zoo_agent
+
+    fields = zoo_agent("HalfCheetah-v5")
+    assert fields["normalize_observations"] is True
+    assert "n_envs" not in fields["algorithm_kwargs"]
+    assert "normalize" not in fields["algorithm_kwargs"]
+    assert fields["algorithm_kwargs"]["n_steps"] == TUNED_PPO["HalfCheetah"]["n_steps"]
+    cfg = Config(env_id="HalfCheetah-v5", **fields)
+    model = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
+    assert (model.n_steps, model.n_epochs, model.gamma) == (512, 20, 0.98)
+    assert len(observation_normalizers(model)) == 1
+    with pytest.raises(ValueError, match="no tuned PPO hyperparameters for 'Pong"):
+        zoo_agent("Pong-v5")

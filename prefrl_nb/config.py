@@ -137,7 +137,10 @@ class Config:
     (:class:`prefrl_nb.rl.ObservationNormalizer`), so a saved or evaluated policy reads raw
     observations; they are updated between rollouts, after each update of the policy, from
     the rollout just trained on (first from the untrained policy's steps). r̂ always reads
-    the raw observations. Vector observations only."""
+    the raw observations. Vector observations only. With the zoo's hyperparameters
+    (``prefrl_nb.rl.zoo_agent``) it took HalfCheetah-v5 (300k steps, 700 labels, seeds
+    10–12) from 0.28 to 0.86 of the zoo's tuned PPO on the true reward; with SB3's defaults
+    it gave 0.31 against 0.29 (``docs/benchmarks.md``)."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
     than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this

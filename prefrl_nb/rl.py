@@ -221,6 +221,29 @@ def _normalizing(space: gym.Space, policy_kwargs: dict[str, Any] | None) -> dict
     return out
 
 
+def check_agent_settings(config: Config, observation_space: gym.Space) -> None:
+    """Raise now, naming the setting, what :func:`build_agent` would raise later in the
+    agent's thread: ``algorithm_kwargs`` the algorithm does not take or cannot read, and
+    ``normalize_observations`` on observations it cannot standardize.
+
+    Raises:
+        ValueError: which setting is wrong and what to do.
+    """
+    import inspect
+
+    kwargs = agent_kwargs(config.algorithm_kwargs)
+    cls = algorithm_class(config.algorithm)
+    known = set(inspect.signature(cls.__init__).parameters) - {"self", "policy", "env"}
+    unknown = sorted(set(kwargs) - known)
+    if unknown:
+        raise ValueError(
+            f"algorithm_kwargs {unknown}: {cls.__name__} takes no such arguments; it takes "
+            f"{', '.join(sorted(known))}"
+        )
+    if config.normalize_observations:
+        _normalizing(observation_space, kwargs.get("policy_kwargs"))
+
+
 def agent_kwargs(algorithm_kwargs: dict[str, Any]) -> dict[str, Any]:
     """``Config.algorithm_kwargs`` as SB3 arguments. They may be written as
     rl-baselines3-zoo writes its hyperparameters, so that they stay JSON-ready:

@@ -42,7 +42,7 @@ from prefrl_nb.reward_features import (
     step_features,
     uses_failure_flag,
 )
-from prefrl_nb.rl import make_rollout_buffer
+from prefrl_nb.rl import check_agent_settings, make_rollout_buffer
 from prefrl_nb.segments import Comparison, check_labeller, label_to_mu
 from prefrl_nb.session.acting import Actor
 from prefrl_nb.session.asking import QueryMaker
@@ -105,6 +105,7 @@ class Workbench:
                 )
             self.observation_space = probe.observation_space
             self.action_space = probe.action_space
+            check_agent_settings(config, probe.observation_space)  # not later, in a thread
             flag = uses_failure_flag(config.termination, probe.observation_space)
             can_render = "rgb_array" in probe.metadata.get("render_modes", [])
             probe.reset(seed=config.seed)

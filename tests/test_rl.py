@@ -183,3 +183,24 @@ def test_zoo_agent_gives_the_zoos_ppo_with_its_observation_normalization() -> No
     assert len(observation_normalizers(model)) == 1
     with pytest.raises(ValueError, match="no tuned PPO hyperparameters for 'Pong"):
         zoo_agent("Pong-v5")
+
+
+def test_a_workbench_refuses_bad_agent_settings_when_made_not_later_in_a_thread(
+    tmp_path: Path,
+) -> None:
+    from prefrl_nb import Workbench
+    from tests.envs_for_tests import make_square_env
+
+    with pytest.raises(ValueError, match=r"\['n_step'\]: PPO takes no such.*n_steps"):
+        Workbench(Config(env_id="CartPole-v1", algorithm_kwargs={"n_step": 64}),
+                  tmp_path / "a.sqlite")
+    with pytest.raises(ValueError, match=r"\['normalize'\].*normalize_observations"):
+        Workbench(Config(env_id="CartPole-v1", algorithm_kwargs={"normalize": True}),
+                  tmp_path / "b.sqlite")
+    with pytest.raises(ValueError, match="normalize_observations standardizes vector"):
+        Workbench(Config(env_id="Square-v0", env_factory=make_square_env,
+                         normalize_observations=True), tmp_path / "c.sqlite")
+    assert not (tmp_path / "a.sqlite").exists()
+    with Workbench(Config(env_id="CartPole-v1", normalize_observations=True,
+                          algorithm_kwargs={"n_steps": 64}), tmp_path / "d.sqlite") as wb:
+        assert wb.config.normalize_observations

@@ -1141,7 +1141,9 @@ class PreferenceDB:
             lines.append(json.dumps(record) + "\n")
         manifest = {
             "format": EXPORT_FORMAT, "version": EXPORT_VERSION, "exported_at": time.time(),
-            "source": str(self.path), "num_comparisons": len(rows),
+            # The database's file name only: an export is made to be shared, and the folder
+            # it came from says where on someone's disk it lived.
+            "source": self.path.name, "num_comparisons": len(rows),
             "num_segments": len(seg_ids),
             "config": None if config_row is None else json.loads(config_row[0]),
             "groups": group_meta,

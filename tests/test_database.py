@@ -584,6 +584,7 @@ def test_export_import_round_trip(tmp_path: Path) -> None:
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["num_segments"] == 4  # the pending query's segment 4 is not used
     assert manifest["config"] == {"env_id": "Hopper-v5"}
+    assert manifest["source"] == src_path.name  # no folder of the exporter's disk
     # Three different layouts (fields, dtypes, shapes): three groups of stacked arrays.
     assert [[m["id"] for m in g["segments"]] for g in manifest["groups"]] == [[1], [2], [3, 5]]
     assert manifest["groups"][0]["infos"] == ["x_velocity", "contact", "flag", "count"]

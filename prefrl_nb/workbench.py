@@ -241,7 +241,10 @@ class Workbench:
         self._workers = workers
         if not self.lockstep:
             workers.spawn("fit", lambda stop: self._fitter.run(
-                stop, actor.buffer, actor.started.is_set,
+                stop, actor.buffer,
+                # Beside the agent while it trains; once it has finished, labels that still
+                # come are fitted in full, at once.
+                lambda: actor.started.is_set() and self._state.phase != "finished",
                 lambda: None if self._hold_rl() else actor.rollouts))
             workers.spawn("queries", lambda stop: self._asker.run(
                 stop, actor.buffer, lambda: queries_allowed(

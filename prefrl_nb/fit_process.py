@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import pickle
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,26 +74,26 @@ def state_to_bytes(state: dict[str, Any]) -> bytes:
     arrays in a pickle, which both ends read in C (``torch.load`` with
     ``weights_only=True`` unpickles in Python: ~1 ms a fit on Hopper, in the agent's
     interpreter)."""
-    return pickle.dumps(_map_tensors(state, lambda t: t.detach().cpu().numpy()), protocol=5)
+    import torch
+
+    return pickle.dumps(_map_leaves(state, lambda v: v.detach().cpu().numpy()
+                                    if isinstance(v, torch.Tensor) else v), protocol=5)
 
 
 def state_from_bytes(data: bytes) -> dict[str, Any]:
     """What :func:`state_to_bytes` sent: only ever bytes from this session's own process."""
     import torch
 
-    state: dict[str, Any] = _map_tensors(pickle.loads(data), torch.from_numpy,
-                                         kind=np.ndarray)
+    state: dict[str, Any] = _map_leaves(pickle.loads(data), lambda v: torch.from_numpy(v)
+                                        if isinstance(v, np.ndarray) else v)
     return state
 
 
-def _map_tensors(value: Any, fn: Any, kind: Any = None) -> Any:
-    if kind is None:
-        import torch
-
-        kind = torch.Tensor
+def _map_leaves(value: Any, fn: Callable[[Any], Any]) -> Any:
+    """``value`` with ``fn`` applied to everything that is not a dict, nested dicts kept."""
     if isinstance(value, dict):
-        return {k: _map_tensors(v, fn, kind) for k, v in value.items()}
-    return fn(value) if isinstance(value, kind) else value
+        return {k: _map_leaves(v, fn) for k, v in value.items()}
+    return fn(value)
 
 
 class FitProcess:

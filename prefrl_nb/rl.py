@@ -182,20 +182,14 @@ class ObservationNormalizer(BaseFeaturesExtractor):
 def observation_normalizers(model: BaseAlgorithm) -> list[ObservationNormalizer]:
     """The :class:`ObservationNormalizer` modules of ``model``'s policy (none without
     ``Config.normalize_observations``; one when actor and critic share features)."""
-    found: dict[int, ObservationNormalizer] = {}
-    for module in model.policy.modules():
-        if isinstance(module, ObservationNormalizer):
-            found.setdefault(id(module), module)
-    return list(found.values())
+    # modules() yields a shared extractor once.
+    return [m for m in model.policy.modules() if isinstance(m, ObservationNormalizer)]
 
 
-def update_observation_stats(model: BaseAlgorithm, observations: np.ndarray) -> bool:
-    """Add ``observations`` to the statistics of ``model``'s normalizers; False where it
-    has none."""
-    normalizers = observation_normalizers(model)
-    for normalizer in normalizers:
+def update_observation_stats(model: BaseAlgorithm, observations: np.ndarray) -> None:
+    """Add ``observations`` to the statistics of ``model``'s normalizers (if any)."""
+    for normalizer in observation_normalizers(model):
         normalizer.update(observations)
-    return bool(normalizers)
 
 
 def _normalizing(space: gym.Space, policy_kwargs: dict[str, Any] | None) -> dict[str, Any]:

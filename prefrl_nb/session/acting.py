@@ -79,8 +79,10 @@ class SessionCallback(BaseCallback):
         self._t0 = time.monotonic()
         self._n0 = 0
         self._trained_on: Any = None  # the last rollout's observations, for normalizers
+        self._normalizes = False  # the policy standardizes its observations
 
     def _on_training_start(self) -> None:
+        self._normalizes = bool(observation_normalizers(self.model))
         self._n0 = self.num_timesteps
         self._t0 = time.monotonic()
         every = self.hooks.eval_every
@@ -113,7 +115,7 @@ class SessionCallback(BaseCallback):
         return not self.stop.is_set()
 
     def _on_rollout_end(self) -> None:
-        if observation_normalizers(self.model):
+        if self._normalizes:
             # SB3 gives the next rollout new arrays: this one stays as it is.
             self._trained_on = self.model.rollout_buffer.observations  # type: ignore[attr-defined]
         if self.logger.output_formats:  # only with rl.set_training_log
@@ -333,15 +335,17 @@ class Actor:
         cfg = self.config
         steps = min(cfg.buffer_steps, max(2048, cfg.initial_labels * self.segment_length))
         obs = wrapper.reset()
-        seen = [obs]
+        # The first statistics of Config.normalize_observations: the untrained policy's.
+        seen: list[Any] | None = [obs] if observation_normalizers(model) else None
         for _ in range(steps):
             if stop.is_set():
                 return
             action, _ = model.predict(obs, deterministic=False)
             obs, _, _, _ = wrapper.step(action)
-            seen.append(obs)
-        # The first statistics of Config.normalize_observations: the untrained policy's.
-        update_observation_stats(model, np.concatenate(seen))
+            if seen is not None:
+                seen.append(obs)
+        if seen is not None:
+            update_observation_stats(model, np.concatenate(seen))
 
     def _checkpoint(self, model: BaseAlgorithm) -> None:
         if self._wrapper is not None and self._wrapper.scale_returns:

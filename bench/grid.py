@@ -97,6 +97,11 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "standardized by running statistics, as the zoo's VecNormalize does "
             "(normalize_observations; r̂ scaled as the session scales it)",
             agent_settings="zoo", overrides={"normalize_observations": True}),
+    Variant("agent-zoo-vecnorm", "prefrl", "agent-zoo-norm with the agent's reward also "
+            "divided by its return's running std on every task (scale_agent_reward=True): "
+            "what the zoo's VecNormalize, which normalizes rewards too, gives its agent",
+            agent_settings="zoo",
+            overrides={"normalize_observations": True, "scale_agent_reward": True}),
     Variant("obs-norm", "prefrl", "SB3's defaults with the agent's observations "
             "standardized by running statistics (normalize_observations)",
             overrides={"normalize_observations": True}),

@@ -342,9 +342,27 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
     return train, task
 
 
+def runs_default(row: dict[str, Any]) -> bool:
+    """Whether a session row of another variant than ``prefrl`` ran today's default
+    method: ``scale-reward`` on a task where the default ``auto`` scales, ``unscaled`` on
+    one where it does not. Such a row counts as a ``prefrl`` row too."""
+    v = VARIANTS.get(row["variant"])
+    return (v is not None and v.is_session and row["variant"] != "prefrl"
+            and "config" in row and not method_differences(row)
+            and not method_differences({**row, "variant": "prefrl"}))
+
+
 def done_keys(rows: Sequence[dict[str, Any]]) -> set[tuple[str, int, int, int, str]]:
-    """The keys of the rows that ran today's method (see :func:`method_differences`)."""
-    return {row_key(r) for r in rows if not method_differences(r)}
+    """The keys of the rows that ran today's method (see :func:`method_differences`),
+    and the ``prefrl`` key of every row that ran today's default (:func:`runs_default`),
+    as the report counts them."""
+    keys = set()
+    for r in rows:
+        if not method_differences(r):
+            keys.add(row_key(r))
+            if runs_default(r):
+                keys.add(row_key({**r, "variant": "prefrl"}))
+    return keys
 
 
 def row_key(row: dict[str, Any]) -> tuple[str, int, int, int, str]:

@@ -488,6 +488,10 @@ def test_rows_that_ran_true_or_false_are_todays_auto_where_it_resolves_the_same(
     apart = {**saved("Pendulum-v1", 5, scale_agent_reward=True), "variant": "scale-reward"}
     assert [(labelled(r)["variant"], labelled(r).get("ran_as")) for r in (scaled, unscaled, apart)
             ] == [("prefrl", "scale-reward"), ("prefrl", "unscaled"), ("scale-reward", None)]
+    # So the runner counts them as done for prefrl too, and does not run those seeds again.
+    as_prefrl = {row_key({**r, "variant": "prefrl"}) for r in (scaled, unscaled)}
+    assert done_keys([scaled, unscaled, apart]) == (
+        {row_key(r) for r in (scaled, unscaled, apart)} | as_prefrl)
     assert [labelled(r)["variant"] for r in other] == [
         "prefrl [scale_agent_reward=false]", "prefrl [scale_agent_reward=true]",
         "prefrl [scale_agent_reward=true]"]

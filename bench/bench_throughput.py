@@ -59,6 +59,10 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
             wb.add_viewer()
         wb.teach(PerfectTeacher(), interval=args.interval)
         wait_for_phase(wb, {"training"}, timeout=START_TIMEOUT)
+        if args.pin:
+            from bench.cpu import pin_agent
+
+            cores = pin_agent("prefrl-rl")
         t0, n0, labels0 = time.monotonic(), wb.status().timesteps, wb.num_labels()
         cpu = CpuByThread()
         cpu.begin()
@@ -71,6 +75,10 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
 
         wait_until_finished(wb, stall_timeout=STALL_TIMEOUT, poll=0.5, on_poll=poll)
         seconds = time.monotonic() - t0
+        if args.pin:
+            from bench.cpu import unpin
+
+            unpin(cores)
         whole = time.monotonic() - t_start
         steps = wb.status().timesteps - n0
         used = cpu.end()
@@ -88,7 +96,15 @@ def plain_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     from prefrl_nb import Config
 
     cfg = Config(env_id=args.env_id, total_timesteps=args.timesteps, seed=seed)
-    return dict(run(cfg, args.timesteps))
+    if not args.pin:
+        return dict(run(cfg, args.timesteps))
+    # The same core the session's agent had, alone.
+    cores = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(cores)})
+    try:
+        return dict(run(cfg, args.timesteps))
+    finally:
+        os.sched_setaffinity(0, cores)
 
 
 def _mean_by_key(dicts: list[dict[str, float]]) -> dict[str, float]:
@@ -110,6 +126,9 @@ def main() -> None:
                    help="append the summary to docs/results/throughput.jsonl")
     p.add_argument("--threads", action="store_true",
                    help="fit and render in threads, not child processes")
+    p.add_argument("--pin", action="store_true",
+                   help="the agent's thread alone on core 0 while it trains, the session's "
+                        "other threads and processes on the other cores (plain PPO on core 0)")
     args = p.parse_args()
     sessions, plains = [], []
     for rep in range(args.repeats):
@@ -122,6 +141,7 @@ def main() -> None:
                                                                       strict=True)]
     summary = {
         "env": args.env_id, "timesteps": args.timesteps, "viewer": args.viewer,
+        "pin": args.pin,
         "interval": args.interval, "repeats": args.repeats, "cores": os.cpu_count(),
         "session_fps": [round(s["fps"]) for s in sessions],
         "plain_fps": [round(q["fps"]) for q in plains],

@@ -78,3 +78,34 @@ class CpuByThread:
                 if k != "bench-cpu"}
         return dict(sorted(((k, round(v, 2)) for k, v in used.items() if v > 0),
                            key=lambda kv: -kv[1]))
+
+
+def pin_agent(agent_thread: str) -> set[int]:
+    """Give the thread named ``agent_thread`` core 0 alone, and this process's other
+    threads and its child processes the other cores (Linux; a machine of ≥ 2 cores).
+    Threads started later take the affinity of the thread that starts them. Returns the
+    cores this process had, for :func:`unpin`."""
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        raise RuntimeError(f"pinning needs 2 cores or more; this process may use {cores}")
+    agent, rest = {cores[0]}, set(cores[1:])
+    found = False
+    for t in threading.enumerate():
+        if t.native_id is None:
+            continue
+        found |= t.name == agent_thread
+        os.sched_setaffinity(t.native_id, agent if t.name == agent_thread else rest)
+    if not found:
+        raise RuntimeError(f"no thread named {agent_thread!r} is running")
+    for _, pid in running():
+        os.sched_setaffinity(pid, rest)
+    return set(cores)
+
+
+def unpin(every: set[int]) -> None:
+    """Every thread of this process and its children back on the cores ``every``."""
+    for t in threading.enumerate():
+        if t.native_id is not None:
+            os.sched_setaffinity(t.native_id, every)
+    for _, pid in running():
+        os.sched_setaffinity(pid, every)

@@ -392,14 +392,21 @@ def plot(settings: Sequence[Setting], path: Path, title: str) -> bool:
         return False
     cols = min(3, len(panels))
     rows = math.ceil(len(panels) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 5 * rows), squeeze=False)
+    # Room for the legend under each panel: a line of it per setting.
+    entries = max(len(g) for g in panels.values()) + 1
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, (3.8 + 0.17 * entries) * rows),
+                             squeeze=False)
+    colors = plt.get_cmap("tab10").colors
     for ax, ((env, steps), group) in zip(axes.flat, sorted(panels.items()), strict=False):
-        for s in group:
+        for i, s in enumerate(group):
             t, mean, lo, hi = _band(s.curves)
             label = s.variant + (f", {s.labels} labels" if s.labels else "")
             if s.curve_on_training_env:
                 label += ", on its training env"
-            line = ax.plot(t, mean, label=f"{label} (n={s.final.n})")[0]
+            # Ten colours, then the same colours dashed, then dotted: no two lines alike.
+            line = ax.plot(t, mean, label=f"{label} (n={s.final.n})",
+                           color=colors[i % len(colors)],
+                           linestyle=("-", "--", ":")[min(i // len(colors), 2)])[0]
             ax.fill_between(t, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
         if env in converged:
             level, name = converged[env]
@@ -409,13 +416,13 @@ def plot(settings: Sequence[Setting], path: Path, title: str) -> bool:
         ax.set_xlabel("timesteps")
         ax.set_ylabel("true return (deterministic eval)")
         # Below the panel: curves fill the whole height early in training.
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.26))
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.17))
     for ax in list(axes.flat)[len(panels):]:
         ax.set_visible(False)
     fig.suptitle(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=90, bbox_inches="tight")
     plt.close(fig)
     return True
 

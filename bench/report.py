@@ -396,7 +396,7 @@ def plot(settings: Sequence[Setting], path: Path, title: str) -> bool:
     entries = max(len(g) for g in panels.values()) + 1
     fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, (3.8 + 0.17 * entries) * rows),
                              squeeze=False)
-    colors = plt.get_cmap("tab10").colors
+    colors = [plt.get_cmap("tab10")(i) for i in range(10)]
     for ax, ((env, steps), group) in zip(axes.flat, sorted(panels.items()), strict=False):
         for i, s in enumerate(group):
             t, mean, lo, hi = _band(s.curves)

@@ -105,6 +105,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("obs-norm", "prefrl", "SB3's defaults with the agent's observations "
             "standardized by running statistics (normalize_observations)",
             overrides={"normalize_observations": True}),
+    Variant("absorbing-floor", "prefrl", "the agent's r̂_abs taken as at least −5 (five "
+            "standard deviations of r̂ below its mean) where a failure brings the absorbing "
+            "state's value", overrides={"agent_absorbing_floor": 5.0}),
     Variant("no-l2-adapt", "prefrl", "the reward model's L2 coefficient fixed at its "
             "initial value, not adapted to the validation loss",
             overrides={"reward_l2_adapt": False}),

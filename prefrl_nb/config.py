@@ -110,6 +110,13 @@ class Config:
     0.84 ± 0.37 of PPO against 0.56 ± 0.40 with ``recent``, 100 labels 0.94 ± 0.13 against
     0.37 ± 0.36 (``docs/benchmarks.md``, grid ``classic``); but CartPole-v1 at 50 labels
     0.86 ± 0.09 against 1.00. Experimental: it helps one task and hurts another."""
+    agent_absorbing_floor: float | None = None
+    """Where the agent's reward takes the absorbing state's value γ·r̂_abs/(1−γ) after a
+    failure, r̂_abs is taken as at least −B with B this (normalized r̂: B standard deviations
+    of recent steps below their mean). r̂ and its plots are unchanged. Labels say only that
+    failing is worse than living, not by how much; unbounded, r̂_abs reached −932 in a
+    50k-step CartPole session, against live steps' −2 … +2. None: as fitted. Experimental
+    (variant ``absorbing-floor``, ``docs/benchmarks.md``)."""
     scale_agent_reward: bool | Literal["auto"] = "auto"
     """Divide the agent's reward by the running std of its discounted return, as SB3's
     ``VecNormalize(norm_reward=True)`` does (r̂, its plots and the best policy are
@@ -225,6 +232,11 @@ class Config:
                 "normalize_on must be 'recent', 'recent+labels' or 'labels', "
                 f"got {self.normalize_on!r}"
             )
+        floor = self.agent_absorbing_floor
+        if floor is not None and (isinstance(floor, bool) or not isinstance(floor, int | float)
+                                  or not 0 < floor < math.inf):
+            raise ValueError("agent_absorbing_floor must be a positive number (standard "
+                             f"deviations of r̂) or None, got {floor!r}")
         if not (isinstance(self.scale_agent_reward, bool) or self.scale_agent_reward == "auto"):
             raise ValueError(
                 "scale_agent_reward must be 'auto', True or False, "

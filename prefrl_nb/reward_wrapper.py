@@ -46,15 +46,24 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     are divided only from the first scored rollout in which a failure brought the
     absorbing state's value (``scaling`` turns True then and stays so): on a task that
     never fails, the rewards stay as they are.
+
+    With ``absorbing_floor`` B, the agent's r̂_abs is taken as at least −B (r̂ is
+    normalized, so B standard deviations of r̂ on recent steps below their mean) before
+    γ·r̂_abs/(1−γ) is added (``Config.agent_absorbing_floor``).
     """
 
     def __init__(
         self, venv: VecEnv, buffer: RolloutBuffer,
         on_episode: Callable[[float], None] | None = None, *, failure_flag: bool = False,
         absorbing: bool = False, scale_returns: bool | Literal["auto"] = False,
+        absorbing_floor: float | None = None,
     ) -> None:
         if scale_returns not in (True, False, "auto"):
             raise ValueError(f"scale_returns must be True, False or 'auto', got {scale_returns!r}")
+        if absorbing_floor is not None and not absorbing_floor > 0:
+            raise ValueError(f"absorbing_floor must be a positive number or None, "
+                             f"got {absorbing_floor!r}")
+        self.absorbing_floor = absorbing_floor
         super().__init__(venv)
         self.buffer = buffer
         self.on_episode = on_episode
@@ -116,7 +125,10 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             )
         n = n_steps * self.num_envs
         rewards = scored[:n].reshape(n_steps, self.num_envs)
-        for (t, i, _, _), value in zip(tails, scored[n:], strict=True):
+        values = scored[n:]
+        if self.absorbing_floor is not None:
+            values = np.maximum(values, -self.absorbing_floor)
+        for (t, i, _, _), value in zip(tails, values, strict=True):
             rewards[t - first, i] += gamma * value / (1.0 - gamma)
         if self.scale_returns == "auto" and tails:
             self.scaling = True

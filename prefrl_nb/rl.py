@@ -104,6 +104,7 @@ def build_vec_env(
     wrapper = LearnedRewardVecEnv(
         venv, buffer, on_episode, failure_flag=failure_flag,
         absorbing=config.termination == "absorb", scale_returns=config.scale_agent_reward,
+        absorbing_floor=config.agent_absorbing_floor,
     )
     return venv, wrapper
 

@@ -44,6 +44,39 @@ def test_a_failure_is_followed_by_the_absorbing_value_forever() -> None:
     np.testing.assert_allclose(rewards[:-1][~ends], 2.0, rtol=1e-6)
 
 
+def test_the_absorbing_floor_bounds_what_a_failure_costs_the_agent() -> None:
+
+    def run(floor: float | None) -> tuple[np.ndarray, np.ndarray, float]:
+        venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
+        wrapper = LearnedRewardVecEnv(
+            venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"), absorbing=True,
+            failure_flag=True, absorbing_floor=floor,
+        )
+        # Live steps 2, the absorbing state (flag 1) −50.
+        wrapper.set_predictor(lambda obs, act: np.where(obs[:, -1] > 0.5, -50.0, 2.0))
+        model = build_agent(Config(algorithm_kwargs={"n_steps": 256, "batch_size": 64}),
+                            wrapper)
+        model.learn(256, callback=BeginRollout(wrapper))
+        ends = model.rollout_buffer.episode_starts[1:, 0].astype(bool)
+        assert ends.sum() >= 3, "a random CartPole policy fails every ~20 steps"
+        return model.rollout_buffer.rewards[:-1, 0], ends, model.gamma
+
+    for floor, r_abs in ((None, -50.0), (5.0, -5.0), (100.0, -50.0)):
+        rewards, ends, gamma = run(floor)
+        np.testing.assert_allclose(rewards[ends], 2.0 + gamma * r_abs / (1 - gamma), rtol=1e-5)
+        np.testing.assert_allclose(rewards[~ends], 2.0, rtol=1e-6)
+    import pytest
+
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="absorbing_floor must be a positive number"):
+            LearnedRewardVecEnv(DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))]),
+                                RolloutBuffer(1, max_steps=10, env_id="CartPole-v1"),
+                                absorbing_floor=bad)
+    for bad_config in (0, -2.0, True, "5"):
+        with pytest.raises(ValueError, match="agent_absorbing_floor must be a positive"):
+            Config(agent_absorbing_floor=bad_config)  # type: ignore[arg-type]
+
+
 def test_no_model_means_zero_reward_and_the_env_reward_never_leaks() -> None:
     venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
     wrapper = LearnedRewardVecEnv(venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"))

@@ -346,13 +346,13 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
 
 
 def runs_default(row: dict[str, Any]) -> bool:
-    """Whether a session row of another variant than ``prefrl`` ran today's default
-    method: ``scale-reward`` on a task where the default ``auto`` scales, ``unscaled`` on
-    one where it does not. Such a row counts as a ``prefrl`` row too."""
+    """Whether a session row of another variant than ``prefrl``, which ran today's method
+    of its own variant (callers check ``not method_differences(row)`` first), is also
+    today's default method: ``scale-reward`` on a task where the default ``auto`` scales,
+    ``unscaled`` on one where it does not. Such a row counts as a ``prefrl`` row too."""
     v = VARIANTS.get(row["variant"])
     return (v is not None and v.is_session and row["variant"] != "prefrl"
-            and "config" in row and not method_differences(row)
-            and not method_differences({**row, "variant": "prefrl"}))
+            and "config" in row and not method_differences({**row, "variant": "prefrl"}))
 
 
 def done_keys(rows: Sequence[dict[str, Any]]) -> set[tuple[str, int, int, int, str]]:

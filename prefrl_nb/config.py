@@ -112,8 +112,9 @@ class Config:
     0.86 ± 0.09 against 1.00. Experimental: it helps one task and hurts another."""
     agent_absorbing_floor: float | None = None
     """Where the agent's reward takes the absorbing state's value γ·r̂_abs/(1−γ) after a
-    failure, r̂_abs is taken as at least −B with B this (normalized r̂: B standard deviations
-    of recent steps below their mean). r̂ and its plots are unchanged. Labels say only that
+    failure, r̂_abs is taken as at least −B with B this (r̂ is normalized: B standard
+    deviations below the mean of the steps it is normalized on, ``normalize_on``). r̂ and
+    its plots are unchanged. Labels say only that
     failing is worse than living, not by how much; unbounded, r̂_abs reached −932 in a
     50k-step CartPole session, against live steps' −2 … +2. None: as fitted. Experimental
     (variant ``absorbing-floor``, ``docs/benchmarks.md``)."""

@@ -48,7 +48,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     never fails, the rewards stay as they are.
 
     With ``absorbing_floor`` B, the agent's r̂_abs is taken as at least −B (r̂ is
-    normalized, so B standard deviations of r̂ on recent steps below their mean) before
+    normalized, so B standard deviations below the mean of its normalization steps) before
     γ·r̂_abs/(1−γ) is added (``Config.agent_absorbing_floor``).
     """
 

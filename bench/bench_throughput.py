@@ -85,6 +85,8 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         out = {"fps": steps / seconds, "whole_seconds": whole,
                # CPU seconds per 10,000 agent steps of the training phase, by thread/process.
                "cpu_per_10k_steps": {k: round(v * 10_000 / steps, 2) for k, v in used.items()},
+               "waits_per_10k_steps": {k: round(v * 10_000 / steps)
+                                       for k, v in cpu.waits().items()},
                "labels": wb.num_labels() - labels0, "fits": len(wb.history().fits),
                "queue_empty_share": empty_polls / max(polls, 1)}
     out.update(memory.stop())
@@ -158,6 +160,10 @@ def main() -> None:
         "fits": [s["fits"] for s in sessions],
         "cpu_per_10k_steps": _mean_by_key([s["cpu_per_10k_steps"] for s in sessions]),
         "plain_cpu_per_10k_steps": statistics.mean(q["cpu_per_10k_steps"] for q in plains),
+        # How often each thread blocked: the agent's thread blocks when another takes the
+        # interpreter lock from it (bench.cpu); plain PPO's hardly ever does.
+        "waits_per_10k_steps": _mean_by_key([s["waits_per_10k_steps"] for s in sessions]),
+        "plain_waits_per_10k_steps": statistics.mean(q["waits_per_10k_steps"] for q in plains),
         "labels": [s["labels"] for s in sessions],
     }
     if args.record:
@@ -168,6 +174,10 @@ def main() -> None:
           f"{summary['plain_cpu_per_10k_steps']:.2f}; session:")
     for name, value in summary["cpu_per_10k_steps"].items():
         print(f"  {name:28s} {value:6.2f}")
+    print("Waits (voluntary context switches) per 10,000 steps: plain PPO "
+          f"{summary['plain_waits_per_10k_steps']:.0f}; session:")
+    for name, value in summary["waits_per_10k_steps"].items():
+        print(f"  {name:28s} {value:6.0f}")
     print(json.dumps(summary))
 
 

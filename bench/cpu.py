@@ -1,10 +1,16 @@
-"""CPU time by thread of this process and by child process, over a stretch of a run.
+"""CPU time by thread of this process and by child process over a stretch of a run, and
+how often each thread of this process blocked (its voluntary context switches).
 
 Where a session's CPU goes apart from the agent's own thread: the fit thread (which hands
 fits to its child and publishes each new ensemble), the query thread, the teacher, the
 parent's waits, and the fit and clip processes. CPU seconds do not depend on what else
 the machine runs, unlike wall time. Threads are named by :mod:`threading`; a thread that
 ended keeps its last sample.
+
+Waits: torch's Python bindings release the interpreter lock around every op, so another
+thread that wakes (a reply from a child, a SQLite write done, a timer) takes the lock at
+the agent's next op, and the agent blocks until it is handed back. Plain PPO's thread,
+alone, does not block at all; each of the agent's waits in a session is such a handoff.
 """
 
 from __future__ import annotations
@@ -32,30 +38,53 @@ def _cpu_seconds(stat_path: str, *, waited_children: bool = False) -> float | No
     return ticks / _TICK
 
 
+def waits(tid: int | None = None) -> int | None:
+    """Voluntary context switches of thread ``tid`` of this process so far (the calling
+    thread's by default): how often it blocked, on I/O, a lock, or the interpreter lock
+    while another thread held it. None if the thread is gone."""
+    tid = threading.get_native_id() if tid is None else tid
+    try:
+        text = Path(f"/proc/{os.getpid()}/task/{tid}/status").read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("voluntary_ctxt_switches:"):
+            return int(line.split()[1])
+    return None
+
+
 class CpuByThread:
     """Samples every thread of this process and every session child between
-    :meth:`begin` and :meth:`end`; :meth:`end` returns CPU seconds by name."""
+    :meth:`begin` and :meth:`end`; :meth:`end` returns CPU seconds by name, and then
+    :meth:`waits` the voluntary context switches of this process's threads.
 
-    def __init__(self, every: float = 0.5) -> None:
+    Reading ``/proc`` releases the interpreter lock, and each release may hand it to
+    another thread: the sampler looks every ``every`` seconds only. A thread that ends
+    between two looks keeps what the last look saw."""
+
+    def __init__(self, every: float = 2.0) -> None:
         self._every = every
-        self._start: dict[str, float] = {}
-        self._last: dict[str, float] = {}
+        self._start: dict[str, tuple[float, int]] = {}
+        self._last: dict[str, tuple[float, int]] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    def _sample(self) -> dict[str, float]:
-        out: dict[str, float] = {}
+    def _sample(self) -> dict[str, tuple[float, int]]:
+        """(CPU seconds, voluntary switches) by thread name and by child (0 switches)."""
+        out: dict[str, tuple[float, int]] = {}
         pid = os.getpid()
         for t in threading.enumerate():
             if t.native_id is None:
                 continue
             cpu = _cpu_seconds(f"/proc/{pid}/task/{t.native_id}/stat")
-            if cpu is not None:
-                out[t.name] = out.get(t.name, 0.0) + cpu
+            n = waits(t.native_id)
+            if cpu is not None and n is not None:
+                had = out.get(t.name, (0.0, 0))
+                out[t.name] = (had[0] + cpu, had[1] + n)
         for name, child in running():
             cpu = _cpu_seconds(f"/proc/{child}/stat", waited_children=True)
             if cpu is not None:
-                out[f"process {name}"] = cpu
+                out[f"process {name}"] = (cpu, 0)
         return out
 
     def begin(self) -> None:
@@ -68,15 +97,24 @@ class CpuByThread:
         while not self._stop.wait(self._every):
             self._last.update(self._sample())
 
+    def _used(self, i: int) -> dict[str, float]:
+        return {k: v[i] - self._start.get(k, (0.0, 0))[i] for k, v in self._last.items()
+                if k != "bench-cpu"}
+
     def end(self) -> dict[str, float]:
         """CPU seconds each thread and child used since :meth:`begin`, largest first."""
         self._last.update(self._sample())
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        used = {k: v - self._start.get(k, 0.0) for k, v in self._last.items()
-                if k != "bench-cpu"}
-        return dict(sorted(((k, round(v, 2)) for k, v in used.items() if v > 0),
+        return dict(sorted(((k, round(v, 2)) for k, v in self._used(0).items() if v > 0),
+                           key=lambda kv: -kv[1]))
+
+    def waits(self) -> dict[str, int]:
+        """Voluntary context switches of each thread of this process between
+        :meth:`begin` and :meth:`end`, most first."""
+        return dict(sorted(((k, int(v)) for k, v in self._used(1).items()
+                            if v > 0 and not k.startswith("process ")),
                            key=lambda kv: -kv[1]))
 
 

@@ -1,0 +1,47 @@
+"""The benchmarks' per-thread CPU and wait counters read what the kernel counts."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from bench.cpu import CpuByThread, waits
+
+
+def test_waits_counts_a_threads_blocking() -> None:
+    before = waits()
+    assert before is not None
+    for _ in range(20):
+        time.sleep(0.001)  # each sleep blocks this thread once
+    after = waits()
+    assert after is not None and after - before >= 20
+
+
+def test_cpu_by_thread_tells_a_busy_thread_from_a_waiting_one() -> None:
+    stop = threading.Event()
+
+    def spin() -> None:
+        end = time.thread_time() + 0.3
+        while time.thread_time() < end:
+            pass
+
+    def nap() -> None:
+        while not stop.wait(0.002):
+            pass
+
+    sampler = CpuByThread(every=0.05)
+    sampler.begin()
+    napper = threading.Thread(target=nap, name="test-nap")
+    spinner = threading.Thread(target=spin, name="test-spin")
+    napper.start()
+    spinner.start()
+    spinner.join()
+    time.sleep(0.1)
+    used = sampler.end()
+    stop.set()
+    napper.join()
+    blocked = sampler.waits()
+    assert used.get("test-spin", 0.0) >= 0.2
+    assert used.get("test-nap", 0.0) < used["test-spin"]
+    assert blocked.get("test-nap", 0) >= 20
+    assert "bench-cpu" not in used and "bench-cpu" not in blocked

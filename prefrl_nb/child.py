@@ -32,7 +32,22 @@ _POLL_S = 0.25
 """How often a waiting parent looks at its stop flag. Every wake-up takes the interpreter
 lock from the agent's thread for a moment; at 20 a second, these wake-ups across the
 session's threads cost the agent ~15 % of its speed (``bench/bench_profile.py``)."""
+_PIPE_BYTES = 1 << 20
+"""Pipe capacity asked for (Linux's default is 64 KiB). A fit's request and reply are
+~0.5–1.2 MB; through 64 KiB each took a dozen or more reads and writes, every one of them
+a moment when the interpreter lock could pass from the agent's thread and back."""
 _LIVE: weakref.WeakSet[Child] = weakref.WeakSet()
+
+
+def _widen(fd: int, size: int = _PIPE_BYTES) -> None:
+    """Make the pipe of ``fd`` hold ``size`` bytes where the system lets it (Linux; no
+    change elsewhere, or over ``/proc/sys/fs/pipe-max-size``)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
+    except (ImportError, OSError):
+        pass
 
 
 def running() -> list[tuple[str, int]]:
@@ -63,6 +78,8 @@ class Child:
         self.name, self.what = name, what
         to_child_r, to_child_w = os.pipe()
         from_child_r, from_child_w = os.pipe()
+        _widen(to_child_w)
+        _widen(from_child_w)
         paths = [p or os.getcwd() for p in sys.path]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths),
                "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}

@@ -700,9 +700,44 @@ class PreferenceDB:
 
     def add_segments(self, segs: Sequence[Segment]) -> list[int]:
         """Store segments in one transaction; returns their ids in order."""
+        rows = self._segment_rows(segs)  # encoded before taking the write lock
+        with self._write() as con:
+            ids = self._insert_segments(con, rows)
+        self._cache.put_many(zip(ids, segs, strict=True))
+        return ids
+
+    def add_pairs(
+        self, pairs: Sequence[tuple[Segment, Segment, float | None, int]],
+        meta: Mapping[str, Any] | None = None,
+    ) -> list[Query]:
+        """Store each pair's two segments and its query, ``(left, right, disagreement,
+        timestep)``, and the ``meta`` values, all in one transaction: the chosen pairs and
+        the state of what chose them (e.g. its random generator) are saved together or
+        not at all. Returns the queries in order."""
+        segs = [seg for left, right, _, _ in pairs for seg in (left, right)]
+        rows = self._segment_rows(segs)
+        texts = {}
+        for key, value in (meta or {}).items():
+            if not isinstance(key, str):
+                raise TypeError(f"meta keys are strings, got {key!r}")
+            texts[key] = _to_json(value, f"meta value for {key!r}")
+        now = time.time()
+        with self._write() as con:
+            ids = self._insert_segments(con, rows)
+            queries = self._insert_queries(con, [
+                (ids[2 * i], ids[2 * i + 1], _opt_float(dis, "disagreement"),
+                 _index(ts, "timestep"), now)
+                for i, (_, _, dis, ts) in enumerate(pairs)
+            ])
+            for key, text in texts.items():
+                self._put_meta(con, key, text)
+        self._cache.put_many(zip(ids, segs, strict=True))
+        return queries
+
+    def _segment_rows(self, segs: Sequence[Segment]) -> list[tuple[Any, ...]]:
         now = time.time()
         rows = []
-        for seg in segs:  # encoded before taking the write lock
+        for seg in segs:
             if not isinstance(seg, Segment):
                 raise TypeError(f"add_segments takes Segment objects, got {type(seg).__name__}")
             blob = encode_segment(seg)
@@ -711,16 +746,17 @@ class PreferenceDB:
                 _index(seg.episode, "segment episode"), _index(seg.start, "segment start"),
                 len(seg), now, zlib.crc32(blob), blob,
             ))
-        with self._write() as con:
-            ids = [
-                cast(int, con.execute(
-                    "INSERT INTO segments (env_id, timestep, episode, start, length, "
-                    "created_at, checksum, data) VALUES (?, ?, ?, ?, ?, ?, ?, ?)", row,
-                ).lastrowid)
-                for row in rows
-            ]
-        self._cache.put_many(zip(ids, segs, strict=True))
-        return ids
+        return rows
+
+    @staticmethod
+    def _insert_segments(con: sqlite3.Connection, rows: Sequence[tuple[Any, ...]]) -> list[int]:
+        return [
+            cast(int, con.execute(
+                "INSERT INTO segments (env_id, timestep, episode, start, length, "
+                "created_at, checksum, data) VALUES (?, ?, ?, ?, ?, ?, ?, ?)", row,
+            ).lastrowid)
+            for row in rows
+        ]
 
     def get_segment(self, segment_id: int) -> Segment:
         """One stored segment (read-only arrays; the same object while it stays cached).
@@ -812,13 +848,17 @@ class PreferenceDB:
         with self._write() as con:
             if rows:
                 self._require_segments(con, [r[0] for r in rows] + [r[1] for r in rows])
-            out = []
-            for row in rows:
-                qid = con.execute(
-                    "INSERT INTO queries (left_id, right_id, disagreement, timestep, created_at) "
-                    "VALUES (?, ?, ?, ?, ?)", row,
-                ).lastrowid
-                out.append(_query_from_row((qid, *row)))
+            return self._insert_queries(con, rows)
+
+    @staticmethod
+    def _insert_queries(con: sqlite3.Connection, rows: Sequence[tuple[Any, ...]]) -> list[Query]:
+        out = []
+        for row in rows:
+            qid = con.execute(
+                "INSERT INTO queries (left_id, right_id, disagreement, timestep, created_at) "
+                "VALUES (?, ?, ?, ?, ?)", row,
+            ).lastrowid
+            out.append(_query_from_row((qid, *row)))
         return out
 
     def get_query(self, query_id: int) -> Query:
@@ -1036,10 +1076,14 @@ class PreferenceDB:
             raise TypeError(f"meta keys are strings, got {key!r}")
         text = _to_json(value, f"meta value for {key!r}")
         with self._write() as con:
-            con.execute(
-                "INSERT INTO meta (key, value) VALUES (?, ?) "
-                "ON CONFLICT(key) DO UPDATE SET value = excluded.value", (key, text),
-            )
+            self._put_meta(con, key, text)
+
+    @staticmethod
+    def _put_meta(con: sqlite3.Connection, key: str, text: str) -> None:
+        con.execute(
+            "INSERT INTO meta (key, value) VALUES (?, ?) "
+            "ON CONFLICT(key) DO UPDATE SET value = excluded.value", (key, text),
+        )
 
     def get_meta(self, key: str, default: Any = None) -> Any:
         with self._read() as con:

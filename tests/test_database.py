@@ -697,3 +697,28 @@ def test_importing_an_export_twice_keeps_one_copy_of_each_label(tmp_path: Path) 
         assert merged.already_here[cid(first)] == once.comparison_ids[cid(first)]
         assert dst.num_comparisons() == 3
         assert [x.label for x in dst.comparisons()] == ["left", "equal", "right"]
+
+
+def test_add_pairs_stores_segments_queries_and_meta_together(tmp_path: Path) -> None:
+    with PreferenceDB(tmp_path / "p.sqlite") as db:
+        pairs = [(tiny_segment(1.0), tiny_segment(2.0), 0.5, 10),
+                 (tiny_segment(3.0), tiny_segment(4.0), None, 20)]
+        queries = db.add_pairs(pairs, meta={"rng": {"state": 7}})
+        assert [q.disagreement for q in queries] == [0.5, None]
+        assert [q.timestep for q in queries] == [10, 20]
+        for query, (left, right, _, _) in zip(queries, pairs, strict=True):
+            assert db.get_query(query.id) == query
+            got_left, got_right = db.get_segments([query.left_id, query.right_id])
+            assert_same_segment(got_left, left)
+            assert_same_segment(got_right, right)
+        assert db.get_meta("rng") == {"state": 7}
+        # A value that cannot be stored stores nothing of the call.
+        with pytest.raises(TypeError, match="meta value"):
+            db.add_pairs([(tiny_segment(5.0), tiny_segment(6.0), 0.1, 30)],
+                         meta={"rng": object()})
+        assert db.num_queries() == 2 and db.num_segments() == 4
+        # A pair refused half way through the transaction takes its segments back with it.
+        with pytest.raises(ValueError, match="disagreement"):
+            db.add_pairs([(tiny_segment(5.0), tiny_segment(6.0), float("nan"), 30)])
+        assert db.num_queries() == 2 and db.num_segments() == 4
+        assert db.add_pairs([], meta={"rng": 1}) == [] and db.get_meta("rng") == 1

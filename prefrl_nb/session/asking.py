@@ -98,14 +98,14 @@ class QueryMaker:
             segment_features(pool, self.flag), want, ensemble=ensemble,
             method=cfg.query_selection, oversampling=cfg.oversampling, rng=self._rng,
         )
-        self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
-        for choice in choices:
-            left, right = pool[choice.left], pool[choice.right]
-            left_id, right_id = self.db.add_segments([left, right])
-            query = self.db.add_query(left_id, right_id, choice.disagreement,
-                                      max(left.timestep, right.timestep))
+        # One transaction for the pairs and the generator that chose them: each write
+        # beside a training agent takes the interpreter lock from it a few times.
+        pairs = [(pool[c.left], pool[c.right], c.disagreement,
+                  max(pool[c.left].timestep, pool[c.right].timestep)) for c in choices]
+        queries = self.db.add_pairs(pairs, meta={RNG_KEY: self._rng.bit_generator.state})
+        for query, (left, right, dis, _) in zip(queries, pairs, strict=True):
             self.state.query_asked()
-            self._queue(query.id, left, right, choice.disagreement)
+            self._queue(query.id, left, right, dis)
         return len(choices)
 
     def render_pending(self, stop: threading.Event) -> None:

@@ -107,7 +107,11 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             overrides={"normalize_observations": True}),
     Variant("absorbing-floor", "prefrl", "the agent's r̂_abs taken as at least −5 (five "
             "standard deviations of r̂ below its mean) where a failure brings the absorbing "
-            "state's value", overrides={"agent_absorbing_floor": 5.0}),
+            "state's value: today's default, kept so that its rows count as prefrl",
+            overrides={"agent_absorbing_floor": 5.0}),
+    Variant("no-absorbing-floor", "prefrl", "the agent's r̂_abs as fitted, however low "
+            "(agent_absorbing_floor=None, the default before 2026-12-17)",
+            overrides={"agent_absorbing_floor": None}),
     Variant("no-l2-adapt", "prefrl", "the reward model's L2 coefficient fixed at its "
             "initial value, not adapted to the validation loss",
             overrides={"reward_l2_adapt": False}),
@@ -203,7 +207,7 @@ def make_row(env: str, steps: int, labels: int, seed: int, variant: str) -> Row:
 
 
 # --------------------------------------------------------------------------- the method a row ran
-ABSENT_MEANS: dict[str, Any] = {"scale_agent_reward": False}
+ABSENT_MEANS: dict[str, Any] = {"scale_agent_reward": False, "agent_absorbing_floor": None}
 """What a saved config without one of these fields ran with: the fields whose default
 changed after they were added. A field missing from an older row otherwise ran with
 today's default (a new field's default keeps the behaviour from before it)."""
@@ -252,6 +256,8 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
             scaled = row.get("agent_reward_scaled", None)
             if theirs == (auto_scales(today) if scaled is None else scaled):
                 continue
+        if f == "agent_absorbing_floor" and not _floor_bound(row, saved, theirs, now[f]):
+            continue  # no failure brought r̂_abs below either floor: the same run
         if f == "segment_length" and theirs is None and now[f] is None:
             # Both the env's default: the length that default gave then (rows record it
             # from 2026-12-15; older ones ran today's rule, which was the same for them).
@@ -262,6 +268,23 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
         if _jsonable(theirs) != _jsonable(now[f]):
             out[f] = theirs
     return out
+
+
+def _floor_bound(row: dict[str, Any], saved: dict[str, Any], theirs: Any, ours: Any) -> bool:
+    """Whether the row's ``agent_absorbing_floor`` and today's could have given its agent
+    different rewards: some r̂_abs it was given lay below the higher of the two floors.
+    Rows record the lowest (from 2026-12-17); before, a row under ``"auto"`` scaling that
+    never scaled had no failure reach its agent at all."""
+    floors = [float(f) for f in (theirs, ours) if f is not None]
+    if theirs == ours or not floors:
+        return theirs != ours
+    if "lowest_absorbing_value" in row:
+        lowest = row["lowest_absorbing_value"]
+        return lowest is not None and lowest < -min(floors)
+    if saved.get("termination", "absorb") != "absorb":
+        return False
+    return not (saved.get("scale_agent_reward") == "auto"
+                and row.get("agent_reward_scaled") is False)
 
 
 @contextlib.contextmanager

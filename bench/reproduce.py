@@ -199,6 +199,9 @@ def _run_session(config: Any, task: Any, final_episodes: int, out: Path) -> dict
         "final_return": final,
         # Whether the agent's reward was scaled at the end (Config.scale_agent_reward).
         "agent_reward_scaled": bool(scale.get("scaling", False)),
+        # The lowest r̂_abs the agent's reward was given, before any floor (None: no
+        # failure reached it): whether a floor of B bound (Config.agent_absorbing_floor).
+        "lowest_absorbing_value": scale.get("lowest_absorbing"),
         "segment_length_used": segment_length,
         "eval_curve": [list(p) for p in history.eval_returns],
         "labels_used": status.labels, "timesteps": status.timesteps,

@@ -110,14 +110,19 @@ class Config:
     0.84 ± 0.37 of PPO against 0.56 ± 0.40 with ``recent``, 100 labels 0.94 ± 0.13 against
     0.37 ± 0.36 (``docs/benchmarks.md``, grid ``classic``); but CartPole-v1 at 50 labels
     0.86 ± 0.09 against 1.00. Experimental: it helps one task and hurts another."""
-    agent_absorbing_floor: float | None = None
+    agent_absorbing_floor: float | None = 5.0
     """Where the agent's reward takes the absorbing state's value γ·r̂_abs/(1−γ) after a
     failure, r̂_abs is taken as at least −B with B this (r̂ is normalized: B standard
     deviations below the mean of the steps it is normalized on, ``normalize_on``). r̂ and
-    its plots are unchanged. Labels say only that
-    failing is worse than living, not by how much; unbounded, r̂_abs reached −932 in a
-    50k-step CartPole session, against live steps' −2 … +2. None: as fitted. Experimental
-    (variant ``absorbing-floor``, ``docs/benchmarks.md``)."""
+    its plots are unchanged. Labels say only that failing is worse than living, not by
+    how much; unbounded, r̂_abs reached −932 in a 50k-step CartPole session, against live
+    steps' −2 … +2, and the agent learned to end episodes late rather than to balance.
+    With B = 5, on held-out seeds 10–14 (``docs/benchmarks.md``, grids ``classic``,
+    ``hopper``, ``walker``): CartPole-v1 and InvertedPendulum-v5 at 50 and 100 labels
+    reach the task's maximum on all 20 rows (CartPole 444 and 432 on one seed each
+    without); Walker2d-v5 at 700 labels 709 ± 60 against 571 ± 115 (seeds 10–12); Hopper-v5
+    at 700 labels 2,640 ± 995 against 2,572 ± 1,025. Tasks that never fail (HalfCheetah,
+    Reacher) are unchanged. None: r̂_abs as fitted (variant ``no-absorbing-floor``)."""
     scale_agent_reward: bool | Literal["auto"] = "auto"
     """Divide the agent's reward by the running std of its discounted return, as SB3's
     ``VecNormalize(norm_reward=True)`` does (r̂, its plots and the best policy are

@@ -64,6 +64,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             raise ValueError(f"absorbing_floor must be a positive number or None, "
                              f"got {absorbing_floor!r}")
         self.absorbing_floor = absorbing_floor
+        self.lowest_absorbing: float | None = None
+        """The lowest r̂_abs scored so far, before the floor (None: no failure yet). With
+        it a run tells whether a floor of B ever bound: only if this is below −B."""
         super().__init__(venv)
         self.buffer = buffer
         self.on_episode = on_episode
@@ -126,6 +129,10 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         n = n_steps * self.num_envs
         rewards = scored[:n].reshape(n_steps, self.num_envs)
         values = scored[n:]
+        if len(values):
+            low = float(values.min())
+            self.lowest_absorbing = low if self.lowest_absorbing is None else min(
+                low, self.lowest_absorbing)
         if self.absorbing_floor is not None:
             values = np.maximum(values, -self.absorbing_floor)
         for (t, i, _, _), value in zip(tails, values, strict=True):
@@ -136,16 +143,19 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             rewards = self._scaled(rewards, dones, gamma)
         return rewards
 
-    def scale_state(self) -> dict[str, float]:
-        """The running return statistics (``scale_returns``), to save with the policy."""
+    def scale_state(self) -> dict[str, float | None]:
+        """The running return statistics (``scale_returns``) and :attr:`lowest_absorbing`,
+        to save with the policy."""
         st = self.return_stats
         return {"mean": float(st.mean), "var": float(st.var), "count": float(st.count),
-                "scaling": float(self.scaling)}
+                "scaling": float(self.scaling), "lowest_absorbing": self.lowest_absorbing}
 
-    def load_scale_state(self, saved: dict[str, float]) -> None:
+    def load_scale_state(self, saved: dict[str, Any]) -> None:
         """Continue from statistics saved by :meth:`scale_state` (a resumed session)."""
         st = self.return_stats
         st.mean, st.var, st.count = (np.float64(saved[k]) for k in ("mean", "var", "count"))
+        low = saved.get("lowest_absorbing")
+        self.lowest_absorbing = None if low is None else float(low)
         # Statistics saved before "auto" existed were saved only while scaling.
         self.scaling = self.scale_returns is True or (
             self.scale_returns == "auto" and bool(saved.get("scaling", True)))

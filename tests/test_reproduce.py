@@ -497,6 +497,39 @@ def test_rows_that_ran_true_or_false_are_todays_auto_where_it_resolves_the_same(
         "prefrl [scale_agent_reward=true]"]
 
 
+def test_a_row_without_todays_absorbing_floor_is_todays_method_where_the_floor_never_bound(
+) -> None:
+    def saved(seed: int, floor: float | None, variant: str = "prefrl", **extra: Any
+              ) -> dict[str, Any]:
+        train, _ = build_row_config(make_row("CartPole-v1", 50_000, 100, seed, "prefrl"), {})
+        config = {**train.to_dict(), "agent_absorbing_floor": floor}
+        return {**synthetic(variant, seed, 100.0, labels=100), "overrides": {},
+                "config": config, **extra}
+
+    floor = Config().agent_absorbing_floor
+    assert floor is not None
+    today = saved(0, floor, lowest_absorbing_value=-40.0)
+    bound = saved(1, None, lowest_absorbing_value=-floor - 1)   # the floor would have bound
+    above = saved(2, None, lowest_absorbing_value=-floor + 1)   # never below it
+    no_failure = saved(3, None, lowest_absorbing_value=None)
+    # Before rows recorded the lowest value: "auto" that never scaled saw no failure.
+    old_failed = saved(4, None, agent_reward_scaled=True)
+    old_never = saved(5, None, agent_reward_scaled=False)
+    absent = saved(6, floor, agent_reward_scaled=True)
+    del absent["config"]["agent_absorbing_floor"]  # before the field existed: None
+    rows = [today, bound, above, no_failure, old_failed, old_never, absent]
+    assert done_keys(rows) == {row_key(r) for r in (today, above, no_failure, old_never)}
+    assert labelled(bound)["variant"] == "prefrl [agent_absorbing_floor=null]"
+    # The variant that sets today's floor runs today's default: its rows count as prefrl;
+    # the variant without a floor is today's method of its own where the floor bound.
+    floored = saved(7, floor, variant="absorbing-floor", lowest_absorbing_value=-50.0)
+    unfloored = saved(8, None, variant="no-absorbing-floor", lowest_absorbing_value=-50.0)
+    assert [labelled(r)["variant"] for r in (floored, unfloored)] == [
+        "prefrl", "no-absorbing-floor"]
+    assert done_keys([floored, unfloored]) == {
+        row_key(floored), row_key({**floored, "variant": "prefrl"}), row_key(unfloored)}
+
+
 def test_a_row_whose_default_segment_length_differs_from_todays_is_an_older_method() -> None:
     def saved(seed: int, **extra: Any) -> dict[str, Any]:
         train, _ = build_row_config(make_row("Reacher-v5", 50_000, 100, seed, "prefrl"), {})

@@ -47,6 +47,7 @@ def test_a_failure_is_followed_by_the_absorbing_value_forever() -> None:
 def test_the_absorbing_floor_bounds_what_a_failure_costs_the_agent() -> None:
 
     def run(floor: float | None) -> tuple[np.ndarray, np.ndarray, float]:
+        nonlocal lowest
         venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
         wrapper = LearnedRewardVecEnv(
             venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"), absorbing=True,
@@ -56,15 +57,24 @@ def test_the_absorbing_floor_bounds_what_a_failure_costs_the_agent() -> None:
         wrapper.set_predictor(lambda obs, act: np.where(obs[:, -1] > 0.5, -50.0, 2.0))
         model = build_agent(Config(algorithm_kwargs={"n_steps": 256, "batch_size": 64}),
                             wrapper)
+        assert wrapper.lowest_absorbing is None  # no failure scored yet
         model.learn(256, callback=BeginRollout(wrapper))
         ends = model.rollout_buffer.episode_starts[1:, 0].astype(bool)
         assert ends.sum() >= 3, "a random CartPole policy fails every ~20 steps"
+        lowest = wrapper.lowest_absorbing
+        # Saved and restored with the return statistics (a resumed session).
+        again = LearnedRewardVecEnv(DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))]),
+                                    RolloutBuffer(1, max_steps=10, env_id="CartPole-v1"))
+        again.load_scale_state(wrapper.scale_state())
+        assert again.lowest_absorbing == lowest
         return model.rollout_buffer.rewards[:-1, 0], ends, model.gamma
 
+    lowest: float | None = None
     for floor, r_abs in ((None, -50.0), (5.0, -5.0), (100.0, -50.0)):
         rewards, ends, gamma = run(floor)
         np.testing.assert_allclose(rewards[ends], 2.0 + gamma * r_abs / (1 - gamma), rtol=1e-5)
         np.testing.assert_allclose(rewards[~ends], 2.0, rtol=1e-6)
+        assert lowest == -50.0  # what was fitted, whatever the floor made of it
     import pytest
 
     for bad in (0.0, -1.0):

@@ -256,7 +256,7 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
             scaled = row.get("agent_reward_scaled", None)
             if theirs == (auto_scales(today) if scaled is None else scaled):
                 continue
-        if f == "agent_absorbing_floor" and not _floor_bound(row, saved, theirs, now[f]):
+        if f == "agent_absorbing_floor" and not _floor_bound(row, saved, theirs, now[f], today):
             continue  # no failure brought r̂_abs below either floor: the same run
         if f == "segment_length" and theirs is None and now[f] is None:
             # Both the env's default: the length that default gave then (rows record it
@@ -270,11 +270,12 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _floor_bound(row: dict[str, Any], saved: dict[str, Any], theirs: Any, ours: Any) -> bool:
+def _floor_bound(row: dict[str, Any], saved: dict[str, Any], theirs: Any, ours: Any,
+                 today: Any) -> bool:
     """Whether the row's ``agent_absorbing_floor`` and today's could have given its agent
     different rewards: some r̂_abs it was given lay below the higher of the two floors.
     Rows record the lowest (from 2026-12-17); before, a row under ``"auto"`` scaling that
-    never scaled had no failure reach its agent at all."""
+    never scaled had no failure reach its agent at all. ``today``: the row's config today."""
     floors = [float(f) for f in (theirs, ours) if f is not None]
     if theirs == ours or not floors:
         return theirs != ours
@@ -283,8 +284,11 @@ def _floor_bound(row: dict[str, Any], saved: dict[str, Any], theirs: Any, ours: 
         return lowest is not None and lowest < -min(floors)
     if saved.get("termination", "absorb") != "absorb":
         return False
-    return not (saved.get("scale_agent_reward") == "auto"
-                and row.get("agent_reward_scaled") is False)
+    if saved.get("scale_agent_reward") == "auto" and "agent_reward_scaled" in row:
+        return bool(row["agent_reward_scaled"])
+    # Nothing recorded: by whether the task fails within a first rollout of random actions
+    # (HalfCheetah and Reacher never do; a task that fails only later would be missed).
+    return auto_scales(today)
 
 
 @contextlib.contextmanager

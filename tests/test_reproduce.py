@@ -27,6 +27,7 @@ from bench.imitation_worker import plan_iterations
 from bench.report import (
     BEGIN,
     END,
+    aliases,
     denominators,
     labelled,
     summarize,
@@ -528,6 +529,20 @@ def test_a_row_without_todays_absorbing_floor_is_todays_method_where_the_floor_n
         "prefrl", "no-absorbing-floor"]
     assert done_keys([floored, unfloored]) == {
         row_key(floored), row_key({**floored, "variant": "prefrl"}), row_key(unfloored)}
+    # An older row of a variant whose own change is the default's on its task (scale-reward
+    # where "auto" scales) is an older prefrl row, beside the prefrl rows of then.
+    scaled = saved(9, None, variant="scale-reward", agent_reward_scaled=True)
+    scaled["config"]["scale_agent_reward"] = True
+    assert labelled(scaled)["variant"] == "prefrl [agent_absorbing_floor=null]"
+    assert aliases([labelled(scaled)]) == [
+        "- prefrl [agent_absorbing_floor=null] on CartPole-v1 50k, 100 labels: seed 9 ran as "
+        "`scale-reward`, the default method there then."]
+    # With nothing recorded, a task that never fails in a first random rollout (Pendulum)
+    # had no failure for a floor to bound.
+    pendulum = {**saved(10, None), "env": "Pendulum-v1"}
+    pendulum["config"] = {**pendulum["config"], "env_id": "Pendulum-v1",
+                          "scale_agent_reward": False}
+    assert done_keys([pendulum]) == {row_key(pendulum)}
 
 
 def test_a_row_whose_default_segment_length_differs_from_todays_is_an_older_method() -> None:

@@ -207,7 +207,7 @@ def denominators(settings: Sequence[Setting]) -> list[str]:
 def aliases(rows: Sequence[dict[str, Any]]) -> list[str]:
     """One line per setting with rows counted as ``prefrl`` that ran as another variant
     of the same method (see :func:`labelled`)."""
-    seeds: dict[tuple[str, int, int, str, str], list[int]] = defaultdict(list)
+    seeds: dict[tuple[str, str, int, int, str], list[int]] = defaultdict(list)
     for r in rows:
         for key, shown in (("ran_as", "prefrl"), ("older_ran_as", r["variant"])):
             if r.get(key):

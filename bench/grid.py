@@ -57,6 +57,12 @@ class Variant:
         """Trained on the true reward: uses no labels."""
         return self.kind in ("ppo-default", "ppo-tuned")
 
+    @property
+    def own_fields(self) -> set[str]:
+        """The ``Config`` fields this variant sets itself."""
+        return (set(self.overrides) | ({"algorithm_kwargs"} if self.agent_settings else set())
+                | ({"env_kwargs"} if self.env_kwargs else set()))
+
     def ppo_hyperparameters(self, env_id: str) -> dict[str, Any] | None:
         """A ``ppo-tuned`` variant's PPO settings for ``env_id``; None for other kinds.
 
@@ -276,9 +282,9 @@ def _floor_bound(row: dict[str, Any], saved: dict[str, Any], theirs: Any, ours: 
     different rewards: some r̂_abs it was given lay below the higher of the two floors.
     Rows record the lowest (from 2026-12-17); before, a row under ``"auto"`` scaling that
     never scaled had no failure reach its agent at all. ``today``: the row's config today."""
+    if theirs == ours:
+        return False
     floors = [float(f) for f in (theirs, ours) if f is not None]
-    if theirs == ours or not floors:
-        return theirs != ours
     if "lowest_absorbing_value" in row:
         lowest = row["lowest_absorbing_value"]
         return lowest is not None and lowest < -min(floors)

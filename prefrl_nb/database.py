@@ -419,6 +419,13 @@ def _to_json(value: Any, what: str) -> str:
         ) from None
 
 
+def _meta_text(key: Any, value: Any) -> str:
+    """The stored text of a meta value; its key must be a string."""
+    if not isinstance(key, str):
+        raise TypeError(f"meta keys are strings, got {key!r}")
+    return _to_json(value, f"meta value for {key!r}")
+
+
 def _opt_float(value: float | None, what: str) -> float | None:
     if value is None:
         return None
@@ -716,11 +723,7 @@ class PreferenceDB:
         not at all. Returns the queries in order."""
         segs = [seg for left, right, _, _ in pairs for seg in (left, right)]
         rows = self._segment_rows(segs)
-        texts = {}
-        for key, value in (meta or {}).items():
-            if not isinstance(key, str):
-                raise TypeError(f"meta keys are strings, got {key!r}")
-            texts[key] = _to_json(value, f"meta value for {key!r}")
+        texts = {key: _meta_text(key, value) for key, value in (meta or {}).items()}
         now = time.time()
         with self._write() as con:
             ids = self._insert_segments(con, rows)
@@ -1072,9 +1075,7 @@ class PreferenceDB:
 
     def set_meta(self, key: str, value: Any) -> None:
         """Store a JSON value under ``key`` (counters, UI state)."""
-        if not isinstance(key, str):
-            raise TypeError(f"meta keys are strings, got {key!r}")
-        text = _to_json(value, f"meta value for {key!r}")
+        text = _meta_text(key, value)
         with self._write() as con:
             self._put_meta(con, key, text)
 

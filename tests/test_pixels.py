@@ -48,8 +48,8 @@ def test_atari_envs_get_the_papers_preprocessing_and_keep_the_score() -> None:
     obs, _ = env.reset(seed=0)
     assert env.observation_space.shape == (4, 84, 84) and obs.dtype == np.uint8
     scores = []
-    for _ in range(200):
-        obs, reward, terminated, _, info = env.step(env.action_space.sample())
+    for _ in range(200):  # standing still (NOOP): the opponent scores within ~60 steps
+        obs, reward, terminated, _, info = env.step(0)
         scores.append(info["true_reward"])
         assert float(reward) == info["true_reward"]
         assert not terminated

@@ -118,6 +118,13 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("no-absorbing-floor", "prefrl", "the agent's r̂_abs as fitted, however low "
             "(agent_absorbing_floor=None, the default before 2026-12-17)",
             overrides={"agent_absorbing_floor": None}),
+    Variant("absorbing-zero", "prefrl", "the agent's r̂_abs fixed at 0 (an average step) "
+            "whatever the labels made of it; segments still show the failure "
+            "(agent_absorbing_value=0)", overrides={"agent_absorbing_value": 0.0}),
+    Variant("lockstep-early-stopping", "prefrl", "every fit after the first stops once "
+            "the held-out loss has not improved for fit_patience epochs, as refits beside "
+            "a running agent do (lockstep_early_stopping)",
+            overrides={"lockstep_early_stopping": True}),
     Variant("no-l2-adapt", "prefrl", "the reward model's L2 coefficient fixed at its "
             "initial value, not adapted to the validation loss",
             overrides={"reward_l2_adapt": False}),

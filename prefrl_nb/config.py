@@ -97,8 +97,9 @@ class Config:
     all its epochs. Each new label starts a refit from the last model, which is near its
     optimum already: on Hopper with a teacher answering once a second, full refits kept the
     spare core busy 42 % of the time and slowed the agent's own core by ~15 %
-    (``bench/bench_profile.py``). Lockstep fits always run in full: their results are the
-    ones the benchmarks and notebooks report.
+    (``bench/bench_profile.py``). Lockstep fits run in full unless
+    ``lockstep_early_stopping``: their results are the ones the benchmarks and notebooks
+    report.
     """
     normalize_on: NormalizeOn = "recent"
     """The steps r̂'s normalization (zero mean, unit std per member) is computed on.
@@ -123,6 +124,12 @@ class Config:
     without); Walker2d-v5 at 700 labels 709 ± 60 against 571 ± 115 (seeds 10–12); Hopper-v5
     at 700 labels 2,640 ± 995 against 2,572 ± 1,025. Tasks that never fail (HalfCheetah,
     Reacher) are unchanged. None: r̂_abs as fitted (variant ``no-absorbing-floor``)."""
+    agent_absorbing_value: float | None = None
+    """An ablation: the agent's r̂_abs fixed at this value (normalized units; the floor
+    then does not apply), whatever the labels made of it. 0 makes a failure worth an
+    average step forever after, as a plain termination of normalized r̂ does, while the
+    reward model still learns from segments that show the failure (variant
+    ``absorbing-zero``). None: r̂_abs as fitted."""
     scale_agent_reward: bool | Literal["auto"] = "auto"
     """Divide the agent's reward by the running std of its discounted return, as SB3's
     ``VecNormalize(norm_reward=True)`` does (r̂, its plots and the best policy are
@@ -193,6 +200,11 @@ class Config:
     lockstep_rounds: int = 20
     """Lockstep only: rounds in which the labels after the initial batch are asked; each
     round's labels are answered and fitted before RL goes on."""
+    lockstep_early_stopping: bool = False
+    """Lockstep only: every fit after the first stops early as refits beside the agent do
+    (``fit_patience``), starting from the last model. Still reproducible (the held-out loss
+    decides, and it depends only on the seed), and the agent waits for shorter fits; but
+    the fits, and so the run, differ from full ones (variant ``lockstep-early-stopping``)."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 
@@ -243,6 +255,11 @@ class Config:
                                   or not 0 < floor < math.inf):
             raise ValueError("agent_absorbing_floor must be a positive number (standard "
                              f"deviations of r̂) or None, got {floor!r}")
+        value = self.agent_absorbing_value
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
+                                  or not math.isfinite(value)):
+            raise ValueError("agent_absorbing_value must be a finite number (standard "
+                             f"deviations of r̂) or None, got {value!r}")
         if not (isinstance(self.scale_agent_reward, bool) or self.scale_agent_reward == "auto"):
             raise ValueError(
                 "scale_agent_reward must be 'auto', True or False, "

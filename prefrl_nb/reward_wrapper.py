@@ -49,21 +49,27 @@ class LearnedRewardVecEnv(VecEnvWrapper):
 
     With ``absorbing_floor`` B, the agent's r̂_abs is taken as at least −B (r̂ is
     normalized, so B standard deviations below the mean of its normalization steps) before
-    γ·r̂_abs/(1−γ) is added (``Config.agent_absorbing_floor``).
+    γ·r̂_abs/(1−γ) is added (``Config.agent_absorbing_floor``). With ``absorbing_value``
+    it is that value instead, whatever was scored (``Config.agent_absorbing_value``, an
+    ablation).
     """
 
     def __init__(
         self, venv: VecEnv, buffer: RolloutBuffer,
         on_episode: Callable[[float], None] | None = None, *, failure_flag: bool = False,
         absorbing: bool = False, scale_returns: bool | Literal["auto"] = False,
-        absorbing_floor: float | None = None,
+        absorbing_floor: float | None = None, absorbing_value: float | None = None,
     ) -> None:
         if scale_returns not in (True, False, "auto"):
             raise ValueError(f"scale_returns must be True, False or 'auto', got {scale_returns!r}")
         if absorbing_floor is not None and not absorbing_floor > 0:
             raise ValueError(f"absorbing_floor must be a positive number or None, "
                              f"got {absorbing_floor!r}")
+        if absorbing_value is not None and not np.isfinite(absorbing_value):
+            raise ValueError(f"absorbing_value must be a finite number or None, "
+                             f"got {absorbing_value!r}")
         self.absorbing_floor = absorbing_floor
+        self.absorbing_value = absorbing_value
         self.lowest_absorbing: float | None = None
         """The lowest r̂_abs scored so far, before the floor (None: no failure yet). With
         it a run tells whether a floor of B ever bound: only if this is below −B."""
@@ -133,7 +139,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             low = float(values.min())
             self.lowest_absorbing = low if self.lowest_absorbing is None else min(
                 low, self.lowest_absorbing)
-        if self.absorbing_floor is not None:
+        if self.absorbing_value is not None:
+            values = np.full_like(values, self.absorbing_value)
+        elif self.absorbing_floor is not None:
             values = np.maximum(values, -self.absorbing_floor)
         for (t, i, _, _), value in zip(tails, values, strict=True):
             rewards[t - first, i] += gamma * value / (1.0 - gamma)

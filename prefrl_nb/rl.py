@@ -105,6 +105,7 @@ def build_vec_env(
         venv, buffer, on_episode, failure_flag=failure_flag,
         absorbing=config.termination == "absorb", scale_returns=config.scale_agent_reward,
         absorbing_floor=config.agent_absorbing_floor,
+        absorbing_value=config.agent_absorbing_value,
     )
     return venv, wrapper
 

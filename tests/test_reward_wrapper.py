@@ -46,12 +46,13 @@ def test_a_failure_is_followed_by_the_absorbing_value_forever() -> None:
 
 def test_the_absorbing_floor_bounds_what_a_failure_costs_the_agent() -> None:
 
-    def run(floor: float | None) -> tuple[np.ndarray, np.ndarray, float]:
+    def run(floor: float | None, value: float | None = None,
+            ) -> tuple[np.ndarray, np.ndarray, float]:
         nonlocal lowest
         venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
         wrapper = LearnedRewardVecEnv(
             venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"), absorbing=True,
-            failure_flag=True, absorbing_floor=floor,
+            failure_flag=True, absorbing_floor=floor, absorbing_value=value,
         )
         # Live steps 2, the absorbing state (flag 1) −50.
         wrapper.set_predictor(lambda obs, act: np.where(obs[:, -1] > 0.5, -50.0, 2.0))
@@ -70,8 +71,10 @@ def test_the_absorbing_floor_bounds_what_a_failure_costs_the_agent() -> None:
         return model.rollout_buffer.rewards[:-1, 0], ends, model.gamma
 
     lowest: float | None = None
-    for floor, r_abs in ((None, -50.0), (5.0, -5.0), (100.0, -50.0)):
-        rewards, ends, gamma = run(floor)
+    # A fixed value (the ablation) replaces what was fitted, floored or not.
+    for floor, value, r_abs in ((None, None, -50.0), (5.0, None, -5.0), (100.0, None, -50.0),
+                                (5.0, 0.0, 0.0), (None, -8.0, -8.0)):
+        rewards, ends, gamma = run(floor, value)
         np.testing.assert_allclose(rewards[ends], 2.0 + gamma * r_abs / (1 - gamma), rtol=1e-5)
         np.testing.assert_allclose(rewards[~ends], 2.0, rtol=1e-6)
         assert lowest == -50.0  # what was fitted, whatever the floor made of it
@@ -85,6 +88,9 @@ def test_the_absorbing_floor_bounds_what_a_failure_costs_the_agent() -> None:
     for bad_config in (0, -2.0, True, "5"):
         with pytest.raises(ValueError, match="agent_absorbing_floor must be a positive"):
             Config(agent_absorbing_floor=bad_config)  # type: ignore[arg-type]
+    for bad_value in (float("nan"), float("inf"), True, "0"):
+        with pytest.raises(ValueError, match="agent_absorbing_value must be a finite number"):
+            Config(agent_absorbing_value=bad_value)  # type: ignore[arg-type]
 
 
 def test_no_model_means_zero_reward_and_the_env_reward_never_leaks() -> None:

@@ -42,6 +42,7 @@ def run_lockstep(path: Path, seed: int, teacher: Any, **kw: Any) -> dict[str, An
         return {"comparisons": comparisons, "reward": reward_params, "policy": policy,
                 "normalizer_counts": counts,
                 "fit_labels": [n for n, _ in wb.history().fits],
+                "fit_epochs": [r.epochs for _, r in wb.history().fits],
                 "evals": wb.history().eval_returns,
                 "labels": wb.num_labels()}
 
@@ -114,3 +115,21 @@ def test_lockstep_is_the_default_while_a_teacher_answers_panels(monkeypatch: Any
     monkeypatch.setenv("PREFRL_AUTO_TEACHER", "perfect")
     assert Config().uses_lockstep
     assert not Config(lockstep=False).uses_lockstep
+
+
+def test_lockstep_fits_can_stop_early_and_stay_reproducible(tmp_path: Path) -> None:
+    from prefrl_nb.fit_process import fit_epochs
+
+    teacher = PerfectTeacher
+    full = run_lockstep(tmp_path / "a.sqlite", 6, teacher())
+    early = run_lockstep(tmp_path / "b.sqlite", 6, teacher(), lockstep_early_stopping=True)
+    again = run_lockstep(tmp_path / "c.sqlite", 6, teacher(), lockstep_early_stopping=True)
+    assert full["fit_labels"] == early["fit_labels"] == [4, 8, 12, 16]
+    assert full["fit_epochs"] == [fit_epochs(n) for n in full["fit_labels"]]
+    # The first fit (from scratch) in full; the later ones stop once the held-out loss
+    # has not improved for fit_patience epochs.
+    assert early["fit_epochs"][0] == full["fit_epochs"][0]
+    pairs = list(zip(early["fit_epochs"][1:], full["fit_epochs"][1:], strict=True))
+    assert all(e <= f for e, f in pairs) and any(e < f for e, f in pairs)
+    assert early == again
+    assert early["reward"] != full["reward"]

@@ -116,4 +116,8 @@ class Lockstep(_Shared):
             self.asker.render_ahead(stop)  # clips for the pairs a viewer shows next
             stop.wait(0.02)
         if not stop.is_set() and self._fit_due():
-            self.fitter.fit_now(self.buffer, stop)
+            # The first fit runs in full; later ones start from the last model, and with
+            # lockstep_early_stopping stop once the held-out loss stops improving.
+            early = self.config.lockstep_early_stopping and self.fitter.fitted_labels > 0
+            patience = self.config.fit_patience if early else None
+            self.fitter.fit_now(self.buffer, stop, patience=patience)

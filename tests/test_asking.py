@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from prefrl_nb import Config, Workbench
 from prefrl_nb.child import running
@@ -48,3 +49,30 @@ def test_clips_turned_off_say_so_instead_of_keeping_a_viewer_waiting(tmp_path: P
         q = wb.next_query(timeout=60, with_clips=True)
         assert q is not None and q.left_clip is None
         assert q.clips_unavailable is not None and "render_clips=False" in q.clips_unavailable
+
+
+def test_without_a_true_reward_the_live_plot_shows_what_the_reward_model_predicts(
+    tmp_path: Path,
+) -> None:
+    import numpy as np
+
+    from prefrl_nb.plots import plot_figure
+    from prefrl_nb.teachers import SimulatedTeacher
+
+    def upright(obs: Any, action: Any, next_obs: Any, info: Any) -> float:
+        return -abs(float(next_obs[2]))  # the pole's angle: a task the env does not pay for
+
+    cfg = Config(env_id="CartPole-v1", true_reward=False, total_timesteps=1_536,
+                 label_budget=8, lockstep=True, lockstep_rounds=2, render_clips=False,
+                 algorithm_kwargs=SMALL_PPO, eval_episodes=1, seed=0)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        wb.teach(SimulatedTeacher(reward_fn=upright, name="upright"))
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        history = wb.history()
+        assert wb.status().true_pred_correlation is None
+    seg = history.segment_returns
+    # The candidates of the rounds after the first fit: r̂'s returns, and no true ones.
+    assert len(seg) > 0 and np.isfinite(seg[:, 0]).all() and np.isnan(seg[:, 1]).all()
+    histogram = plot_figure(history).axes[0]
+    assert "no true reward" in histogram.get_title() and len(histogram.patches) == 20

@@ -11,6 +11,7 @@ same stream.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -187,13 +188,17 @@ class QueryMaker:
 
     # ------------------------------------------------------------------ internals
     def _record_segment_returns(self, pool: list[Segment], ens: RewardEnsemble | None) -> None:
-        if ens is None or pool[0].true_rewards is None or not self.config.true_reward:
+        """What r̂ makes of the candidates, beside their true returns (NaN where the task
+        has none: the live plot then shows the predicted returns alone)."""
+        if ens is None:
             return
         features = segment_features(pool, self.flag)
         obs = np.concatenate([s.obs for s in features])
         act = np.concatenate([s.actions for s in features])
         pred = ens.predict(obs, act).reshape(len(pool), -1).sum(axis=1)
-        self.state.add_segment_returns(pred, np.array([s.true_return or 0.0 for s in pool]))
+        truth = self.config.true_reward and pool[0].true_rewards is not None
+        true = [(s.true_return or 0.0) if truth else math.nan for s in pool]
+        self.state.add_segment_returns(pred, np.array(true))
 
     def _queue(
         self, query_id: int, left: Segment, right: Segment, disagreement: float | None,

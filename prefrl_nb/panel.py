@@ -129,6 +129,10 @@ class ClipPair(anywidget.AnyWidget):
     """Shown in place of the clips while no pair is open."""
     can_undo = traitlets.Bool(False).tag(sync=True)
     """Whether the Undo button is active."""
+    labelling = traitlets.Bool(True).tag(sync=True)
+    """Whether the session still wants answers. While it does, the panel takes the
+    keyboard's focus back when the page moves it without the person's doing (JupyterLab's
+    Run All focuses each cell it reaches), so the next key still answers."""
     keymap = traitlets.Dict(KEYMAP).tag(sync=True)
     """Key → action; the browser and :meth:`Panel.handle_message` both read it."""
     min_dwell_ms = traitlets.Int(250).tag(sync=True)
@@ -477,6 +481,7 @@ class Panel(ipywidgets.VBox):
         waiting = _waiting_text(status)
         if waiting != self.clips.waiting_text:
             self.clips.waiting_text = waiting
+            self.clips.labelling = waiting == WAITING
         running = status.running and status.phase not in _DONE_PHASES
         self.pause_button.disabled = not running or status.paused
         self.resume_button.disabled = not running or not status.paused

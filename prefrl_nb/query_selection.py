@@ -104,6 +104,7 @@ def candidate_pairs(
 def select_pairs(
     segments: Sequence[Segment], n: int, *, ensemble: RewardEnsemble | None,
     method: Method = "disagreement", oversampling: int = 10, rng: np.random.Generator,
+    member_returns: np.ndarray | None = None,
 ) -> list[PairChoice]:
     """Choose ``n`` pairs of segments to ask about.
 
@@ -119,6 +120,9 @@ def select_pairs(
         method: ``"disagreement"`` or ``"random"``.
         oversampling: Candidate pairs considered per pair wanted.
         rng: Source of randomness.
+        member_returns: Each member's raw return of every segment ``(M, S)``, where the
+            caller has them already (:meth:`RewardEnsemble.segment_scores`); None: the
+            ensemble scores the segments here.
 
     Returns:
         Chosen pairs, highest disagreement first for ``disagreement``.
@@ -138,8 +142,13 @@ def select_pairs(
     left, right = candidate_pairs(len(segments), want, rng)
     scores: np.ndarray | None = None
     if ensemble is not None:
-        obs, act = stack_segments(segments, what="candidate segments")
-        scores = _variance_of_probs(ensemble.segment_returns(obs, act), left, right)
+        if member_returns is None:
+            obs, act = stack_segments(segments, what="candidate segments")
+            member_returns = ensemble.segment_returns(obs, act)
+        elif member_returns.shape != (ensemble.n_members, len(segments)):
+            raise ValueError(f"member_returns has shape {member_returns.shape}, expected "
+                             f"({ensemble.n_members}, {len(segments)})")
+        scores = _variance_of_probs(member_returns, left, right)
         if method == "disagreement":
             # Stable sort on the negated score: ties keep the (random) candidate order.
             top = np.argsort(-scores, kind="stable")[:n]

@@ -852,6 +852,31 @@ class RewardEnsemble:
             )
         return raw.sum(-1).double().numpy()
 
+    def segment_scores(self, obs: np.ndarray, act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Both views of segments from one pass of one published model: each member's raw
+        return (as :meth:`segment_returns`) and r̂'s return Σ_t r̂(o_t, a_t) (as the sum of
+        :meth:`predict` over each segment's steps, up to float rounding).
+
+        Args:
+            obs: Observations, shape ``(S, k, *obs_shape)``.
+            act: Actions, shape ``(S, k, *act_shape)``.
+
+        Returns:
+            Raw member returns ``(M, S)`` float64 and predicted returns ``(S,)`` float64.
+        """
+        snap = self._snapshot  # one model for both: a fit may publish meanwhile
+        o, a, batch = self._layout.encode(obs, act)
+        if len(batch) != 2:
+            raise ValueError(
+                f"segments must have shape (S, k, *obs_shape); got observations {np.shape(obs)}"
+            )
+        raw = self._raw(snap.net, o, a).reshape(self.n_members, *batch)
+        member = raw.sum(-1).double()  # (M, S), as segment_returns sums them
+        # Σ_t (raw_t · scale + shift) = R_raw · scale + k · shift, per member; then the mean.
+        k = batch[1]
+        predicted = (member * snap.scale.double() + k * snap.shift.double()).mean(0)
+        return member.numpy(), predicted.numpy()
+
     def preference_probs(
         self, left_obs: np.ndarray, left_act: np.ndarray, right_obs: np.ndarray,
         right_act: np.ndarray,

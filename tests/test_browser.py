@@ -37,6 +37,10 @@ panel = wb.panel()
 panel"""
 
 
+PANEL_HAS_FOCUS = ("() => Boolean(document.querySelector('.prefrl-panel')"
+                   "?.contains(document.activeElement))")
+
+
 def require_chromium() -> None:
     if chromium_path() is not None:
         return
@@ -91,6 +95,11 @@ def test_a_person_labels_in_jupyterlab(lab: LabSession) -> None:
             st = person.wait_ready(other_than=token)
             token = st["token"]
             page.wait_for_timeout(350)  # a person looks before answering
+            if i == 5:
+                # The page moves focus on its own, as Run All does at each cell it reaches:
+                # the panel takes it back, and the next key answers.
+                page.evaluate("() => document.querySelectorAll('.jp-Cell')[1].focus()")
+                page.wait_for_function(PANEL_HAS_FOCUS, timeout=5_000)
             if i == 2:
                 # A held key repeats: it must answer this pair once, not the next ones too.
                 for _ in range(4):
@@ -149,6 +158,10 @@ def test_a_person_labels_in_jupyterlab(lab: LabSession) -> None:
         assert "steps/s" in page.inner_text(".prefrl-status")
         # Arrow keys went to the panel, not to JupyterLab's cell navigation.
         assert "import torch" in page.inner_text(".jp-Cell.jp-mod-selected .jp-InputArea")
+        # A person who clicks elsewhere keeps the focus they chose.
+        page.click(".jp-Cell:nth-child(2) .jp-InputPrompt")
+        page.wait_for_timeout(300)
+        assert not page.evaluate(PANEL_HAS_FOCUS)
         assert not [m for m in lab.console if m.startswith("pageerror")], lab.console
     except Exception:
         ARTIFACTS.mkdir(exist_ok=True)

@@ -83,6 +83,17 @@ def test_selects_the_highest_variance_pairs() -> None:
         frozenset((c.left, c.right)) for c in chosen
     }
     assert all(c.disagreement is not None for c in rand)
+    # Returns scored beforehand (the query thread's one pass) choose the same pairs; the
+    # wrong number of them is named.
+    from prefrl_nb.reward_model import stack_segments
+
+    member, _ = ens.segment_scores(*stack_segments(segs))
+    again = select_pairs(segs, 4, ensemble=ens, oversampling=10, rng=np.random.default_rng(0),
+                         member_returns=member)
+    assert again == chosen
+    with pytest.raises(ValueError, match=r"member_returns has shape \(3, 5\), expected"):
+        select_pairs(segs, 4, ensemble=ens, rng=np.random.default_rng(0),
+                     member_returns=member[:, :5])
 
 
 def test_without_a_model_selection_is_random_and_unscored() -> None:

@@ -290,6 +290,25 @@ def test_dropout_fits_are_reproducible_and_predict_is_deterministic() -> None:
 # ---------------------------------------------------------------------------------------
 
 
+def test_segment_scores_give_both_views_of_segments_from_one_pass() -> None:
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=6)
+    left, right = make_segments(40, 7, rng, reward=w), make_segments(40, 7, rng, reward=w)
+    ens = RewardEnsemble(VEC, ACT, seed=2)
+    ens.fit(left, right, true_labels(left, right), epochs=3, rng=np.random.default_rng(3))
+    ens.update_normalization(rng.normal(size=(300, 4)) * 2 + 1, rng.uniform(-1, 1, (300, 2)))
+    obs, act = stack_segments(left)
+    member, predicted = ens.segment_scores(obs, act)
+    # The members' raw returns exactly as segment_returns gives them (query selection's
+    # scores, so seeded runs choose the same pairs), and r̂'s return as predict sums it.
+    assert member.shape == (3, 40) and np.array_equal(member, ens.segment_returns(obs, act))
+    summed = ens.predict(obs.reshape(-1, 4), act.reshape(-1, 2)).reshape(40, 7).sum(1)
+    np.testing.assert_allclose(predicted, summed, rtol=1e-5, atol=1e-4)
+    assert np.std(predicted) > 0.1
+    with pytest.raises(ValueError, match=r"segments must have shape \(S, k"):
+        ens.segment_scores(obs[0], act[0])
+
+
 def test_members_are_normalized_on_the_statistics_data() -> None:
     rng = np.random.default_rng(0)
     ens = RewardEnsemble(VEC, ACT, norm_window=500)

@@ -478,8 +478,32 @@ function renderPlayer({ model, el }) {
   function updateFocusHint() {
     focusHint.classList.toggle("prefrl-visible", !keyTarget.contains(document.activeElement));
   }
-  // Focus moves after focusout: look once it has landed.
-  const onFocusOut = () => setTimeout(updateFocusHint, 0);
+  // Focus moves after focusout: look once it has landed. A move the person made (a click
+  // or a key just before) stands; one the page made on its own, such as JupyterLab's Run
+  // All focusing each cell it reaches, is undone while answers are wanted, so the next key
+  // still answers. Another panel or a text field keeps a focus it was given.
+  let lastInput = -Infinity;
+  const noteInput = (event) => {
+    if (!keyTarget.contains(event.target)) lastInput = performance.now();
+  };
+  const onFocusOut = (event) => {
+    const to = event.relatedTarget;
+    const byPerson = performance.now() - lastInput < 500;
+    const toOther = to && (isTypingTarget(to) || (to.closest && to.closest(".prefrl-pair")));
+    if (!byPerson && !toOther && model.get("labelling") && !keyTarget.contains(to)) {
+      setTimeout(() => {
+        const now = document.activeElement;
+        const kept = now && now !== document.body && (isTypingTarget(now)
+          || (now.closest && now.closest(".prefrl-pair")));
+        if (root.isConnected && !keyTarget.contains(now) && !kept) {
+          root.focus({ preventScroll: true });
+        }
+        updateFocusHint();
+      }, 0);
+      return;
+    }
+    setTimeout(updateFocusHint, 0);
+  };
   function attachKeys() {
     const panel = el.closest(".prefrl-panel");
     keyTarget = panel || root;
@@ -488,6 +512,8 @@ function renderPlayer({ model, el }) {
     keyTarget.addEventListener("keydown", onKeydown);
     keyTarget.addEventListener("focusin", updateFocusHint);
     keyTarget.addEventListener("focusout", onFocusOut);
+    document.addEventListener("pointerdown", noteInput, true);
+    document.addEventListener("keydown", noteInput, true);
     updateFocusHint();
   }
   // The view is attached to the page after render() returns.
@@ -513,6 +539,8 @@ function renderPlayer({ model, el }) {
     keyTarget.removeEventListener("keydown", onKeydown);
     keyTarget.removeEventListener("focusin", updateFocusHint);
     keyTarget.removeEventListener("focusout", onFocusOut);
+    document.removeEventListener("pointerdown", noteInput, true);
+    document.removeEventListener("keydown", noteInput, true);
     model.off("change:pairs", refresh);
     model.off("change:screen_size", applySize);
     model.off("change:waiting_text", refresh);

@@ -92,12 +92,19 @@ class QueryMaker:
         if len(pool) < 2:
             return 0
         from prefrl_nb.query_selection import select_pairs
+        from prefrl_nb.reward_model import stack_segments
 
         ensemble = self.published()
-        self._record_segment_returns(pool, ensemble)
+        features = segment_features(pool, self.flag)
+        member_returns = None
+        if ensemble is not None:
+            # One pass of the model serves the live plot and the choice of pairs.
+            obs, act = stack_segments(features, what="candidate segments")
+            member_returns, predicted = ensemble.segment_scores(obs, act)
+            self._record_segment_returns(pool, predicted)
         choices = select_pairs(
-            segment_features(pool, self.flag), want, ensemble=ensemble,
-            method=cfg.query_selection, oversampling=cfg.oversampling, rng=self._rng,
+            features, want, ensemble=ensemble, method=cfg.query_selection,
+            oversampling=cfg.oversampling, rng=self._rng, member_returns=member_returns,
         )
         # One transaction for the pairs and the generator that chose them: each write
         # beside a training agent takes the interpreter lock from it a few times.
@@ -187,18 +194,12 @@ class QueryMaker:
             self._renderer = None
 
     # ------------------------------------------------------------------ internals
-    def _record_segment_returns(self, pool: list[Segment], ens: RewardEnsemble | None) -> None:
+    def _record_segment_returns(self, pool: list[Segment], predicted: np.ndarray) -> None:
         """What r̂ makes of the candidates, beside their true returns (NaN where the task
         has none: the live plot then shows the predicted returns alone)."""
-        if ens is None:
-            return
-        features = segment_features(pool, self.flag)
-        obs = np.concatenate([s.obs for s in features])
-        act = np.concatenate([s.actions for s in features])
-        pred = ens.predict(obs, act).reshape(len(pool), -1).sum(axis=1)
         truth = self.config.true_reward and pool[0].true_rewards is not None
         true = [(s.true_return or 0.0) if truth else math.nan for s in pool]
-        self.state.add_segment_returns(pred, np.array(true))
+        self.state.add_segment_returns(predicted, np.array(true))
 
     def _queue(
         self, query_id: int, left: Segment, right: Segment, disagreement: float | None,

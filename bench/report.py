@@ -87,6 +87,10 @@ class Setting:
     """Mean peak memory of a run, all its processes."""
     curves: tuple[tuple[tuple[int, float], ...], ...]
     """Each seed's evaluation curve, (timestep, mean true return)."""
+    kept: Stat | None = None
+    """Per seed: the final return ÷ the best evaluation of its own curve (where the curve
+    is on the standard task and that best is positive): how much of its best a run kept
+    at the end."""
     curve_on_training_env: bool = False
     """The curves were measured on the variant's training env, not the standard task."""
     against: dict[str, str | None] = field(default_factory=dict)
@@ -100,6 +104,7 @@ class Setting:
             "sd": None if self.final.sd is None else round(self.final.sd, 2),
             "min": round(self.final.min, 2),
         }
+        out["kept"] = None if self.kept is None else round(self.kept.mean, 3)
         for base, stat in self.ratios.items():
             out[f"ratio_{base}"] = None if stat is None else round(stat.mean, 3)
         return out
@@ -152,8 +157,10 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[Setting]:
         peaks = [sum(float(r.get(k) or 0) for k in (
             "peak_rss_mib", "fit_process_peak_rss_mib", "clip_process_peak_rss_mib"))
             for r in group if "peak_rss_mib" in r]
+        kept = [float(r["final_return"]) / best for r in group
+                if r.get("curve_on") != "training env" and (best := _best(r)) is not None]
         settings.append(Setting(
-            env=env, steps=steps, labels=labels, variant=variant,
+            env=env, steps=steps, labels=labels, variant=variant, kept=Stat.of(kept),
             seeds=tuple(int(r["seed"]) for r in group),
             final=Stat.of([float(r["final_return"]) for r in group]),  # type: ignore[arg-type]
             ratios=ratios, wall_seconds=float(np.mean([r["wall_seconds"] for r in group])),
@@ -165,6 +172,12 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[Setting]:
         ))
     settings.sort(key=lambda s: (s.env, s.steps, _rank(s.variant), s.variant, s.labels))
     return settings
+
+
+def _best(row: dict[str, Any]) -> float | None:
+    """The best evaluation of a row's curve, where it is positive."""
+    values = [float(v) for _, v in row.get("eval_curve", [])]
+    return max(values) if values and max(values) > 0 else None
 
 
 def _stronger(baseline: dict[str, dict[tuple[Any, ...], float]], names: Sequence[str],
@@ -345,16 +358,17 @@ def _duration(seconds: float) -> str:
 def table(settings: Sequence[Setting]) -> str:
     """A markdown table of the settings."""
     lines = [
-        "| task | steps | labels | variant | n | final return | min | ÷ PPO default "
-        "| ÷ PPO tuned | ÷ tuned 1M | wall time | peak memory |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | steps | labels | variant | n | final return | min | ÷ own best "
+        "| ÷ PPO default | ÷ PPO tuned | ÷ tuned 1M | wall time | peak memory |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in settings:
         ratios = [_stat(s.ratios[column], decimals=2, of=s.final.n) for column in BASELINES]
         memory = "—" if s.peak_mib is None else f"{s.peak_mib:,.0f} MiB"
         lines.append(
             f"| {s.env} | {steps_text(s.steps)} | {s.labels or '—'} | {s.variant} | {s.final.n} "
-            f"| {_stat(s.final)} | {_num(s.final.min)} | {' | '.join(ratios)} "
+            f"| {_stat(s.final)} | {_num(s.final.min)} "
+            f"| {_stat(s.kept, decimals=2, of=s.final.n)} | {' | '.join(ratios)} "
             f"| {_duration(s.wall_seconds)} | {memory} |"
         )
     return "\n".join(lines)
@@ -488,7 +502,10 @@ def section(results_dir: Path, docs: Path) -> tuple[str, list[str]]:
              "Final return: deterministic evaluation on the standard task, mean ± sd over "
              "seeds. Ratios: per seed against the baseline of the same task, steps and seed "
              "in the same file, then mean ± sd over the seeds that have one (n shown when "
-             "fewer than all); — where none has (or its return is not positive).")
+             "fewer than all); — where none has (or its return is not positive). ÷ own "
+             "best: the final return ÷ the best evaluation on the run's own curve (3 "
+             "episodes each, so the best is a lucky draw as often as not), what a run kept "
+             "of its best at the end.")
     parts = ["### Results", "", textwrap.fill(intro, 92), ""]
     written: list[str] = []
     files = sorted(results_dir.glob("*.jsonl"))

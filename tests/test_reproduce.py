@@ -191,9 +191,23 @@ def test_the_report_takes_ratios_against_same_seed_baselines() -> None:
     assert settings[("ppo-default", 50_000)].ratios["ppo-default"] is None
     assert settings[("ppo-tuned", 50_000)].ratios["ppo-default"] is not None
     text = table(summarize(ROWS))
-    assert "| CartPole-v1 | 50k | 100 | prefrl | 3 | 323 ± 125 | 200 | 0.85 ± 0.07 (n=2) " \
-           "| 0.75 (n=1) | 0.90 (n=1) | 60 s | 700 MiB |" in text
-    assert "| CartPole-v1 | 20k | — | ppo-default | 1 | 10.0 | 10.0 | — | — | — |" in text
+    assert "| CartPole-v1 | 50k | 100 | prefrl | 3 | 323 ± 125 | 200 | 1.00 ± 0.00 " \
+           "| 0.85 ± 0.07 (n=2) | 0.75 (n=1) | 0.90 (n=1) | 60 s | 700 MiB |" in text
+    assert "| CartPole-v1 | 20k | — | ppo-default | 1 | 10.0 | 10.0 | 1.00 | — | — | — |" in text
+
+
+def test_the_report_says_how_much_of_its_best_a_run_kept() -> None:
+    fell = synthetic("prefrl", 0, 200.0, labels=50)
+    fell["eval_curve"] = [[10_000, 100.0], [30_000, 500.0], [50_000, 250.0]]
+    kept = synthetic("prefrl", 1, 300.0, labels=50)  # its curve ends at its best
+    never = synthetic("prefrl", 2, 5.0, labels=50)
+    never["eval_curve"] = [[50_000, -3.0]]  # no positive best: no ratio
+    elsewhere = synthetic("prefrl", 3, 10.0, labels=50)
+    elsewhere["curve_on"] = "training env"  # not the task the final return is on
+    s = summarize([fell, kept, never, elsewhere])[0]
+    assert s.kept is not None and s.kept.n == 2
+    assert s.kept.mean == pytest.approx((200 / 500 + 1.0) / 2) and s.kept.min == 0.4
+    assert s.figures()["kept"] == pytest.approx(0.7)
 
 
 def test_a_ratio_column_takes_the_stronger_of_its_baselines_by_mean_over_seeds() -> None:

@@ -29,7 +29,8 @@ A row (``SCHEMA`` 1) holds:
 - ``peak_rss_mib``, ``fit_process_peak_rss_mib``, ``clip_process_peak_rss_mib``
   (``bench/memory.py``);
 - for sessions ``reward_model`` (the last fit's validation accuracy and segment-return
-  correlation) and ``true_pred_correlation``; for baselines ``hyperparameters``;
+  correlation), ``true_pred_correlation`` and ``fits`` (``count``, and the ``epochs``
+  and ``seconds`` of all of them); for baselines ``hyperparameters``;
 - ``overrides`` (``--set``), ``config`` (the whole ``Config``), ``commit`` and ``dirty``
   (code outside ``docs/`` differs from it), ``machine`` (cores, CPU model, memory, load),
   ``versions``, ``jobs`` (rows running at once), ``started_at`` (UTC).
@@ -209,6 +210,11 @@ def _run_session(config: Any, task: Any, final_episodes: int, out: Path) -> dict
         "reward_model": None if fit is None else {
             "val_accuracy": fit.val_accuracy, "return_correlation": fit.return_correlation},
         "true_pred_correlation": status.true_pred_correlation,
+        # Every fit of the run: how many, their epochs and seconds summed (what the
+        # agent waits for in lockstep; Config.lockstep_early_stopping).
+        "fits": {"count": len(history.fits),
+                 "epochs": sum(r.epochs for _, r in history.fits),
+                 "seconds": round(sum(r.seconds for _, r in history.fits), 1)},
     }
 
 

@@ -81,6 +81,10 @@ def test_a_row_is_recorded_in_full_and_a_second_invocation_skips_it(
     assert len(steps) >= 9 and steps == sorted(steps) and steps[-1] >= 1800
     assert all(8 <= r <= 500 for _, r in row["eval_curve"])
     assert 0 < row["train_seconds"] <= row["wall_seconds"]
+    # The initial labels' fit and one per lockstep round that added labels.
+    fits = row["fits"]
+    assert 2 <= fits["count"] <= 21 and fits["epochs"] >= 10 * fits["count"]
+    assert 0 < fits["seconds"] < row["train_seconds"]
     assert row["peak_rss_mib"] > 100 and row["fit_process_peak_rss_mib"] > 100
     head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
                           text=True, check=True).stdout.strip()

@@ -121,6 +121,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("absorbing-zero", "prefrl", "the agent's r̂_abs fixed at 0 (an average step) "
             "whatever the labels made of it; segments still show the failure "
             "(agent_absorbing_value=0)", overrides={"agent_absorbing_value": 0.0}),
+    Variant("temporal-crop", "prefrl", "SURF's temporal cropping of the labelled segments "
+            "while fitting: each pair cut to a random length of at least half its segments, "
+            "at random starts (reward_temporal_crop=0.5)",
+            overrides={"reward_temporal_crop": 0.5}),
     Variant("lockstep-early-stopping", "prefrl", "every fit after the first stops once "
             "the held-out loss has not improved for fit_patience epochs, as refits beside "
             "a running agent do (lockstep_early_stopping)",

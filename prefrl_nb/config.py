@@ -81,6 +81,11 @@ class Config:
     Reacher (``docs/benchmarks.md``, variant ``input-norm``)."""
     reward_dropout: float = 0.0
     """Dropout inside each reward-model member."""
+    reward_temporal_crop: float | None = None
+    """SURF's temporal cropping, an augmentation for few labels: while fitting, each pair's
+    two segments are cut to one random length of at least this fraction of them, each at
+    its own random start (``RewardEnsemble(temporal_crop=...)``; variant
+    ``temporal-crop``: 0.5). None: whole segments. Not yet measured enough to be a default."""
     reward_l2: float = 1e-4
     """Initial L2 coefficient of each reward-model member, adapted at every fit to keep the
     validation loss at 1.1–1.5× the training loss; 0 turns L2 regularization off."""
@@ -255,6 +260,11 @@ class Config:
                                   or not 0 < floor < math.inf):
             raise ValueError("agent_absorbing_floor must be a positive number (standard "
                              f"deviations of r̂) or None, got {floor!r}")
+        crop = self.reward_temporal_crop
+        if crop is not None and (isinstance(crop, bool) or not isinstance(crop, int | float)
+                                 or not 0 < crop <= 1):
+            raise ValueError("reward_temporal_crop must be a fraction in (0, 1] (the shortest "
+                             f"crop of a segment) or None, got {crop!r}")
         value = self.agent_absorbing_value
         if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
                                   or not math.isfinite(value)):

@@ -678,6 +678,11 @@ class RewardEnsemble:
             the labelled steps of the first fit, then keep that scale: an entry that matters
             but spans little (Reacher's fingertip-to-target vector, ±0.2, beside joint
             velocities of ±15) then weighs as much as any other at the network's input.
+        temporal_crop: SURF's temporal cropping (Park et al., 2022), an augmentation for
+            few labels: in every gradient step each member sees each pair's two segments
+            cut to one random length of at least this fraction of them, each at its own
+            random start, under the pair's own label. None: whole segments. The held-out
+            loss is always on whole segments.
         absorbing_flag: The last entry of each (vector) observation says "this step is in
             the absorbing state" (see :mod:`prefrl_nb.reward_features`). Flagged steps get
             one learned reward per member instead of the net's output: the absorbing state
@@ -693,6 +698,7 @@ class RewardEnsemble:
         batch_size: int = 64, l2_init: float = 1e-4, l2_max: float = 1.0, noise: float = 0.1,
         norm_window: int | None = None, seed: int = 0, absorbing_flag: bool = False,
         input_norm: bool = False, device: str | torch.device = "cpu", l2_adaptive: bool = True,
+        temporal_crop: float | None = None,
     ) -> None:
         if n_members < 1:
             raise ValueError(f"n_members must be at least 1, got {n_members}")
@@ -704,6 +710,11 @@ class RewardEnsemble:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         if not 0.0 <= noise < 1.0:
             raise ValueError(f"noise must be in [0, 1), got {noise}")
+        if temporal_crop is not None and (isinstance(temporal_crop, bool)
+                                          or not 0.0 < temporal_crop <= 1.0):
+            raise ValueError("temporal_crop must be a fraction of the segment in (0, 1] "
+                             f"(the shortest crop) or None, got {temporal_crop!r}")
+        self.temporal_crop = None if temporal_crop is None else float(temporal_crop)
         if not 1e-6 <= l2_max < math.inf:
             raise ValueError(f"l2_max must be a number >= 1e-6 (λ's lower bound), got {l2_max}")
         if any(int(h) < 1 for h in hidden_sizes):
@@ -1081,6 +1092,9 @@ class RewardEnsemble:
         """
         net.requires_grad_(True)
         dropout_gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        # Drawn only when cropping, so that fits without it take the same draws as before.
+        crop_gen = (None if self.temporal_crop is None
+                    else torch.Generator().manual_seed(int(rng.integers(2**62))))
         # The absorbing reward is one number per member; at the net's step size it would
         # take thousands of steps to move by one unit.
         layers = [p for name, p in net.named_parameters() if name != "absorbing"]
@@ -1096,7 +1110,9 @@ class RewardEnsemble:
             l2_t = torch.as_tensor(l2, dtype=torch.float32, device=self.device)
             for s in range(0, order.shape[1], self.batch_size):
                 idx = torch.from_numpy(order[:, s:s + self.batch_size])  # (M, B)
-                r_left, r_right = self._pair_returns(net, pairs, idx, dropout_gen)
+                crop = None if crop_gen is None else self._crop_masks(
+                    idx.shape, pairs.obs_l.shape[1], crop_gen)
+                r_left, r_right = self._pair_returns(net, pairs, idx, dropout_gen, crop)
                 data_loss = preference_loss(
                     r_left, r_right, pairs.mu[idx].to(self.device), noise=self.noise,
                     reduction="none",
@@ -1128,18 +1144,35 @@ class RewardEnsemble:
         net.requires_grad_(False)
         return l2, on_train, on_val, ran
 
+    def _crop_masks(self, shape: tuple[int, ...], k: int, gen: torch.Generator) -> Tensor:
+        """Which steps of each pair's left and right segment a member sees, ``(M, 2B, k)``:
+        one random length per member and pair (at least ``temporal_crop`` of ``k``), a
+        random start for each segment."""
+        m, b = shape
+        assert self.temporal_crop is not None
+        shortest = min(k, max(1, math.ceil(self.temporal_crop * k)))
+        length = torch.randint(shortest, k + 1, (m, b), generator=gen).repeat(1, 2)  # (M, 2B)
+        start = (torch.rand((m, 2 * b), generator=gen) * (k - length + 1)).long()
+        t = torch.arange(k)
+        return (t >= start[..., None]) & (t < (start + length)[..., None])
+
     @staticmethod
     def _pair_returns(
         net: _EnsembleNet, pairs: _Pairs, idx: Tensor, dropout_gen: torch.Generator | None,
+        crop: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """Each member's predicted returns of its own pairs ``idx`` ``(M, B)``: two ``(M, B)``."""
+        """Each member's predicted returns of its own pairs ``idx`` ``(M, B)``: two ``(M, B)``.
+        With ``crop`` ``(M, 2B, k)``, only the steps it marks count (left segments first)."""
         m, b = idx.shape
         k = pairs.obs_l.shape[1]
         dev = net.out.weight.device
         obs = torch.cat([pairs.obs_l[idx], pairs.obs_r[idx]], dim=1).to(dev)  # (M, 2B, k, ...)
         act = torch.cat([pairs.act_l[idx], pairs.act_r[idx]], dim=1).to(dev)  # (M, 2B, k, A)
         raw = net(obs.flatten(1, 2), act.flatten(1, 2), shared=False, dropout_gen=dropout_gen)
-        returns = raw.reshape(m, 2 * b, k).sum(-1)  # (M, 2B)
+        raw = raw.reshape(m, 2 * b, k)
+        if crop is not None:
+            raw = raw * crop.to(dev)
+        returns = raw.sum(-1)  # (M, 2B)
         return returns[:, :b], returns[:, b:]
 
     def _evaluate(

@@ -478,7 +478,7 @@ class Workbench:
             "lr": cfg.reward_lr, "l2_init": cfg.reward_l2,
             "l2_max": cfg.reward_l2_max, "l2_adaptive": cfg.reward_l2_adapt, "seed": cfg.seed,
             "absorbing_flag": self._flag, "input_norm": cfg.reward_input_norm,
-            "device": cfg.torch_device,
+            "device": cfg.torch_device, "temporal_crop": cfg.reward_temporal_crop,
         }
 
     def evaluate(self, episodes: int = 5) -> float | None:

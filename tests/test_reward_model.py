@@ -285,6 +285,47 @@ def test_dropout_fits_are_reproducible_and_predict_is_deterministic() -> None:
     assert not np.array_equal(plain.predict(obs, act), out[0])  # dropout did act in training
 
 
+def test_temporal_crops_are_one_random_length_per_pair_at_random_starts() -> None:
+    ens = RewardEnsemble(VEC, ACT, temporal_crop=0.5)
+    masks = ens._crop_masks((3, 200), 9, torch.Generator().manual_seed(0))  # (M, 2B, k)
+    assert masks.shape == (3, 400, 9) and masks.dtype == torch.bool
+    lengths = masks.sum(-1)
+    assert int(lengths.min()) == 5 and int(lengths.max()) == 9  # ceil(0.5 · 9) … 9
+    assert torch.equal(lengths[:, :200], lengths[:, 200:])  # a pair's two crops match
+    # Each crop is one run of steps; the left and right starts are drawn apart.
+    runs = (masks[..., 1:] & ~masks[..., :-1]).sum(-1) + masks[..., 0].long()
+    assert bool((runs == 1).all())
+    starts = masks.float().argmax(-1)
+    assert bool((starts[:, :200] != starts[:, 200:]).any())
+    assert set(starts.flatten().tolist()) == set(range(5))
+    for bad in (0.0, 1.5, True):
+        with pytest.raises(ValueError, match="temporal_crop must be a fraction"):
+            RewardEnsemble(VEC, ACT, temporal_crop=bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match="reward_temporal_crop must be a fraction"):
+            Config(reward_temporal_crop=bad)  # type: ignore[arg-type]
+
+
+def test_a_fit_on_cropped_segments_is_reproducible_and_still_learns() -> None:
+    rng = np.random.default_rng(5)
+    w = rng.normal(size=6)
+    left, right = make_segments(120, 10, rng, reward=w), make_segments(120, 10, rng, reward=w)
+    mu = true_labels(left, right)
+    obs, act = rng.normal(size=(64, 4)), rng.uniform(-1, 1, size=(64, 2))
+
+    def fit(crop: float | None) -> tuple[np.ndarray, FitReport]:
+        ens = RewardEnsemble(VEC, ACT, seed=1, temporal_crop=crop)
+        report = ens.fit(left, right, mu, epochs=30, rng=np.random.default_rng(2))
+        return ens.predict(obs, act), report
+
+    cropped, report = fit(0.5)
+    again, _ = fit(0.5)
+    whole, whole_report = fit(None)
+    assert np.array_equal(cropped, again) and not np.array_equal(cropped, whole)
+    # Held out on whole segments: as good as whole-segment training on this task.
+    assert report.val_accuracy > whole_report.val_accuracy - 0.05
+    assert report.return_correlation is not None and report.return_correlation > 0.9
+
+
 # ---------------------------------------------------------------------------------------
 # Normalization and vectorization
 # ---------------------------------------------------------------------------------------

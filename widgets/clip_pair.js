@@ -486,23 +486,18 @@ function renderPlayer({ model, el }) {
   const noteInput = (event) => {
     if (!keyTarget.contains(event.target)) lastInput = performance.now();
   };
+  const keepsFocus = (node) => Boolean(node) && node !== document.body
+    && (keyTarget.contains(node) || isTypingTarget(node)
+        || Boolean(node.closest && node.closest(".prefrl-pair")));
   const onFocusOut = (event) => {
-    const to = event.relatedTarget;
     const byPerson = performance.now() - lastInput < 500;
-    const toOther = to && (isTypingTarget(to) || (to.closest && to.closest(".prefrl-pair")));
-    if (!byPerson && !toOther && model.get("labelling") && !keyTarget.contains(to)) {
-      setTimeout(() => {
-        const now = document.activeElement;
-        const kept = now && now !== document.body && (isTypingTarget(now)
-          || (now.closest && now.closest(".prefrl-pair")));
-        if (root.isConnected && !keyTarget.contains(now) && !kept) {
-          root.focus({ preventScroll: true });
-        }
-        updateFocusHint();
-      }, 0);
-      return;
-    }
-    setTimeout(updateFocusHint, 0);
+    const takeBack = !byPerson && model.get("labelling") && !keepsFocus(event.relatedTarget);
+    setTimeout(() => {
+      if (takeBack && root.isConnected && !keepsFocus(document.activeElement)) {
+        root.focus({ preventScroll: true });
+      }
+      updateFocusHint();
+    }, 0);
   };
   function attachKeys() {
     const panel = el.closest(".prefrl-panel");

@@ -85,7 +85,9 @@ class Config:
     """SURF's temporal cropping, an augmentation for few labels: while fitting, each pair's
     two segments are cut to one random length of at least this fraction of them, each at
     its own random start (``RewardEnsemble(temporal_crop=...)``; variant
-    ``temporal-crop``: 0.5). None: whole segments. Not yet measured enough to be a default."""
+    ``temporal-crop``: 0.5). None: whole segments. Hopper-v5, seeds 10–12: 1,818 ± 963 at
+    100 labels and 2,060 ± 1,064 at 350, against the default's 1,723 ± 964 and
+    1,927 ± 1,186 (``docs/benchmarks.md``): within the seeds' spread, so not the default."""
     reward_l2: float = 1e-4
     """Initial L2 coefficient of each reward-model member, adapted at every fit to keep the
     validation loss at 1.1–1.5× the training loss; 0 turns L2 regularization off."""
@@ -134,7 +136,8 @@ class Config:
     then does not apply), whatever the labels made of it. 0 makes a failure worth an
     average step forever after, as a plain termination of normalized r̂ does, while the
     reward model still learns from segments that show the failure (variant
-    ``absorbing-zero``). None: r̂_abs as fitted."""
+    ``absorbing-zero``). None: r̂_abs as fitted. Hopper-v5 at 700 labels, seeds 10–12:
+    583 ± 146 with 0, against 2,640 ± 995 as fitted (``docs/benchmarks.md``)."""
     scale_agent_reward: bool | Literal["auto"] = "auto"
     """Divide the agent's reward by the running std of its discounted return, as SB3's
     ``VecNormalize(norm_reward=True)`` does (r̂, its plots and the best policy are
@@ -209,7 +212,9 @@ class Config:
     """Lockstep only: every fit after the first stops early as refits beside the agent do
     (``fit_patience``), starting from the last model. Still reproducible (the held-out loss
     decides, and it depends only on the seed), and the agent waits for shorter fits; but
-    the fits, and so the run, differ from full ones (variant ``lockstep-early-stopping``)."""
+    the fits, and so the run, differ from full ones (variant ``lockstep-early-stopping``).
+    Hopper-v5, 300k steps, 700 labels, seeds 10–12: 2,266 ± 1,091 against 2,640 ± 995, and
+    no wall time saved that shows (a lockstep row is mostly RL; ``docs/benchmarks.md``)."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 

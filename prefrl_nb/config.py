@@ -260,21 +260,15 @@ class Config:
                 "normalize_on must be 'recent', 'recent+labels' or 'labels', "
                 f"got {self.normalize_on!r}"
             )
-        floor = self.agent_absorbing_floor
-        if floor is not None and (isinstance(floor, bool) or not isinstance(floor, int | float)
-                                  or not 0 < floor < math.inf):
+        if not _optional_number(self.agent_absorbing_floor, lambda x: 0 < x < math.inf):
             raise ValueError("agent_absorbing_floor must be a positive number (standard "
-                             f"deviations of r̂) or None, got {floor!r}")
-        crop = self.reward_temporal_crop
-        if crop is not None and (isinstance(crop, bool) or not isinstance(crop, int | float)
-                                 or not 0 < crop <= 1):
+                             f"deviations of r̂) or None, got {self.agent_absorbing_floor!r}")
+        if not _optional_number(self.reward_temporal_crop, lambda x: 0 < x <= 1):
             raise ValueError("reward_temporal_crop must be a fraction in (0, 1] (the shortest "
-                             f"crop of a segment) or None, got {crop!r}")
-        value = self.agent_absorbing_value
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
-                                  or not math.isfinite(value)):
+                             f"crop of a segment) or None, got {self.reward_temporal_crop!r}")
+        if not _optional_number(self.agent_absorbing_value, math.isfinite):
             raise ValueError("agent_absorbing_value must be a finite number (standard "
-                             f"deviations of r̂) or None, got {value!r}")
+                             f"deviations of r̂) or None, got {self.agent_absorbing_value!r}")
         if not (isinstance(self.scale_agent_reward, bool) or self.scale_agent_reward == "auto"):
             raise ValueError(
                 "scale_agent_reward must be 'auto', True or False, "
@@ -372,3 +366,10 @@ def migrated(data: dict[str, Any]) -> dict[str, Any]:
     if data.pop("normalize_on_labels"):
         data["normalize_on"] = "recent+labels"
     return data
+
+
+def _optional_number(value: Any, ok: Callable[[float], bool]) -> bool:
+    """Whether ``value`` is None, or a real number (not a bool) for which ``ok`` holds."""
+    if value is None:
+        return True
+    return not isinstance(value, bool) and isinstance(value, int | float) and bool(ok(value))

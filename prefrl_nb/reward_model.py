@@ -856,17 +856,13 @@ class RewardEnsemble:
         Returns:
             Returns, shape ``(M, S)``, float64.
         """
-        raw = self.raw_rewards(obs, act)
-        if raw.dim() != 3:
-            raise ValueError(
-                f"segments must have shape (S, k, *obs_shape); got observations {np.shape(obs)}"
-            )
-        return raw.sum(-1).double().numpy()
+        return self.segment_scores(obs, act)[0]
 
     def segment_scores(self, obs: np.ndarray, act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Both views of segments from one pass of one published model: each member's raw
-        return (as :meth:`segment_returns`) and r̂'s return Σ_t r̂(o_t, a_t) (as the sum of
-        :meth:`predict` over each segment's steps, up to float rounding).
+        return R̂_m = Σ_t r̂_m(o_t, a_t) (:meth:`segment_returns`) and r̂'s return
+        Σ_t r̂(o_t, a_t) (the sum of :meth:`predict` over each segment's steps, up to float
+        rounding).
 
         Args:
             obs: Observations, shape ``(S, k, *obs_shape)``.
@@ -882,7 +878,7 @@ class RewardEnsemble:
                 f"segments must have shape (S, k, *obs_shape); got observations {np.shape(obs)}"
             )
         raw = self._raw(snap.net, o, a).reshape(self.n_members, *batch)
-        member = raw.sum(-1).double()  # (M, S), as segment_returns sums them
+        member = raw.sum(-1).double()  # (M, S)
         # Σ_t (raw_t · scale + shift) = R_raw · scale + k · shift, per member; then the mean.
         k = batch[1]
         predicted = (member * snap.scale.double() + k * snap.shift.double()).mean(0)

@@ -24,10 +24,11 @@ consistent model, old or new, never a half-trained or half-normalized one.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -395,8 +396,10 @@ def _tensor(x: np.ndarray, dtype: type) -> Tensor:
 # ---------------------------------------------------------------------------------------
 
 
-def _uniform(gen: torch.Generator, shape: tuple[int, ...], fan_in: int) -> nn.Parameter:
+def _uniform(gen: torch.Generator | None, shape: tuple[int, ...], fan_in: int) -> nn.Parameter:
     # torch's default init for Linear/Conv2d: U(-1/√fan_in, 1/√fan_in), drawn per member.
+    if gen is None:  # every weight is loaded next: nothing to draw
+        return nn.Parameter(torch.empty(shape))
     bound = 1.0 / math.sqrt(fan_in)
     return nn.Parameter((torch.rand(shape, generator=gen) * 2 - 1) * bound)
 
@@ -404,7 +407,7 @@ def _uniform(gen: torch.Generator, shape: tuple[int, ...], fan_in: int) -> nn.Pa
 class _MemberLinear(nn.Module):
     """M independent linear layers, weight ``(M, in, out)``, bias ``(M, 1, out)``."""
 
-    def __init__(self, m: int, n_in: int, n_out: int, gen: torch.Generator) -> None:
+    def __init__(self, m: int, n_in: int, n_out: int, gen: torch.Generator | None) -> None:
         super().__init__()
         self.weight = _uniform(gen, (m, n_in, n_out), n_in)
         self.bias = _uniform(gen, (m, 1, n_out), n_in)
@@ -421,7 +424,7 @@ class _MemberConv(nn.Module):
 
     def __init__(
         self, m: int, c_in: int, c_out: int, kernel: int, stride: int, padding: int,
-        gen: torch.Generator,
+        gen: torch.Generator | None,
     ) -> None:
         super().__init__()
         self.m, self.stride, self.padding = m, stride, padding
@@ -450,7 +453,8 @@ class _EnsembleNet(nn.Module):
 
     def __init__(
         self, m: int, layout: _Layout, hidden_sizes: Sequence[int], dropout: float,
-        gen: torch.Generator, *, absorbing_flag: bool = False, input_norm: bool = False,
+        gen: torch.Generator | None, *, absorbing_flag: bool = False,
+        input_norm: bool = False,
     ) -> None:
         super().__init__()
         self.m, self.dropout = m, dropout
@@ -770,7 +774,9 @@ class RewardEnsemble:
 
     # -- the published model -----------------------------------------------------------
 
-    def _new_net(self, gen: torch.Generator) -> _EnsembleNet:
+    def _new_net(self, gen: torch.Generator | None) -> _EnsembleNet:
+        """A net of this ensemble's shape, its weights drawn with ``gen`` (None: left
+        undrawn, for a state about to be loaded)."""
         net = _EnsembleNet(
             self.n_members, self._layout, self.hidden_sizes, self.dropout, gen,
             absorbing_flag=self.absorbing_flag, input_norm=self.input_norm,
@@ -841,7 +847,15 @@ class RewardEnsemble:
         Returns:
             Rewards, shape ``(N,)``, float32.
         """
-        snap = self._snapshot
+        return self._predict(self._snapshot, obs, act)
+
+    def predictor(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """:meth:`predict` of the model published now, whatever is published later: what
+        scores one rollout of the agent (a fit or a normalization refresh meanwhile shows
+        only in the next predictor)."""
+        return functools.partial(self._predict, self._snapshot)
+
+    def _predict(self, snap: _Snapshot, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         o, a, batch = self._layout.encode(obs, act)
         z = snap.normalized(self._raw(snap.net, o, a)).mean(0)
         return z.reshape(batch).numpy()
@@ -1273,8 +1287,8 @@ class RewardEnsemble:
                 "the saved reward model does not fit this ensemble (saved, here): "
                 f"{diff}; build the ensemble with the same spaces and sizes"
             )
-        net = self._new_net(torch.Generator().manual_seed(self.seed))
-        net.load_state_dict(dict(state["params"]))
+        net = self._new_net(None)
+        net.load_state_dict(dict(state["params"]))  # every parameter and buffer
         # Wait for a running fit, so that its result cannot overwrite what is loaded here.
         with self._fit_lock, self._state_lock:
             self._l2 = np.asarray(state["l2"], dtype=np.float64).copy()

@@ -667,6 +667,24 @@ def test_predict_during_fit_sees_old_or_new_model_only() -> None:
     assert all(np.array_equal(s, old) or np.array_equal(s, new) for s in seen)
 
 
+def test_a_predictor_keeps_the_model_published_when_it_was_taken() -> None:
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=6)
+    left, right = make_segments(40, 5, rng, reward=w), make_segments(40, 5, rng, reward=w)
+    ens = RewardEnsemble(VEC, ACT, lr=1e-2)
+    obs, act = rng.normal(size=(32, 4)), rng.uniform(-1, 1, size=(32, 2))
+    first = ens.predictor()
+    before = ens.predict(obs, act)
+    assert np.array_equal(first(obs, act), before)
+    ens.update_normalization(rng.normal(loc=2.0, size=(64, 4)), act[:1].repeat(64, 0))
+    ens.fit(left, right, true_labels(left, right), epochs=2)
+    ens.load_state_dict(ens.state_dict())
+    # The ensemble moved on (a new scale, a fit, a load); the predictor did not.
+    assert not np.array_equal(ens.predict(obs, act), before)
+    assert np.array_equal(first(obs, act), before)
+    assert np.array_equal(ens.predictor()(obs, act), ens.predict(obs, act))
+
+
 def test_stack_segments_checks_shapes() -> None:
     rng = np.random.default_rng(0)
     obs, act = stack_segments(make_segments(3, 5, rng))

@@ -3,10 +3,15 @@
 The fit itself runs in a child process beside the agent (see
 :mod:`prefrl_nb.fit_process`), or in the calling thread with
 ``Config(child_processes=False)``. This object is the one owner of the ensemble: it
-publishes a separate copy for the agent and the query process (replaced by one
-assignment, so a fit in progress never changes the model they score with), keeps r̂'s
+publishes it for the agent and the query process once the first fit is done, keeps r̂'s
 normalization tied to what the agent does now, checkpoints, and saves its generator's
-state after every fit so a resumed session continues the same stream.
+state after every fit so a resumed session continues the same stream. A fit, a loaded
+state or a new normalization replaces the ensemble's published model in one assignment
+(:class:`~prefrl_nb.reward_model.RewardEnsemble` is made to be read while it changes), so
+whoever scores with it never sees a model half changed, and the agent's rollouts are each
+scored by the model published when they began (``RewardEnsemble.predictor``). No copy is
+made: a copy per fit and per normalization refresh cost the agent's interpreter ~110
+torch calls each, every one a moment its lock could pass to this thread.
 """
 
 from __future__ import annotations
@@ -260,9 +265,7 @@ class RewardFitter:
 
     def _publish(self) -> None:
         assert self._ensemble is not None
-        copy = self.new_ensemble()
-        copy.load_state_dict(self._ensemble.state_dict())
-        self._published = copy
+        self._published = self._ensemble
 
     def _fit_in_child(
         self, ensemble: RewardEnsemble, normalization: tuple[np.ndarray, np.ndarray] | None,

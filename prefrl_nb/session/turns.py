@@ -49,7 +49,7 @@ class _Shared:
 
     def predictor(self) -> Predictor | None:
         published = self.fitter.published
-        return None if published is None else published.predict
+        return None if published is None else published.predictor()
 
     def _fit_due(self) -> bool:
         trainable = self.db.num_comparisons(trainable_only=True)

@@ -336,12 +336,17 @@ def _num(x: float, decimals: int | None = None) -> str:
     return f"{x:,.{_decimals(x) if decimals is None else decimals}f}"
 
 
-def _stat(s: Stat | None, decimals: int | None = None, of: int | None = None) -> str:
-    """``mean ± sd`` (sd with the mean's decimals), ``(n=k)`` when fewer than ``of``."""
+def _stat(s: Stat | None, decimals: int | None = None, of: int | None = None,
+          lowest: bool = False) -> str:
+    """``mean ± sd`` (sd with the mean's decimals), with ``lowest`` the smallest value
+    after it (a ratio's weakest seed, what "no seed below" targets read), ``(n=k)`` when
+    fewer than ``of``."""
     if s is None:
         return "—"
     d = _decimals(s.mean) if decimals is None else decimals
     text = _num(s.mean, d) if s.sd is None else f"{_num(s.mean, d)} ± {_num(s.sd, d)}"
+    if lowest and s.n > 1:
+        text += f", lowest {_num(s.min, d)}"
     if of is not None and s.n < of:
         text += f" (n={s.n})"
     return text
@@ -363,7 +368,8 @@ def table(settings: Sequence[Setting]) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in settings:
-        ratios = [_stat(s.ratios[column], decimals=2, of=s.final.n) for column in BASELINES]
+        ratios = [_stat(s.ratios[column], decimals=2, of=s.final.n, lowest=True)
+                  for column in BASELINES]
         memory = "—" if s.peak_mib is None else f"{s.peak_mib:,.0f} MiB"
         lines.append(
             f"| {s.env} | {steps_text(s.steps)} | {s.labels or '—'} | {s.variant} | {s.final.n} "
@@ -501,8 +507,9 @@ def section(results_dir: Path, docs: Path) -> tuple[str, list[str]]:
     intro = ("Written by `python -m bench.reproduce report` from `docs/results/*.jsonl`. "
              "Final return: deterministic evaluation on the standard task, mean ± sd over "
              "seeds. Ratios: per seed against the baseline of the same task, steps and seed "
-             "in the same file, then mean ± sd over the seeds that have one (n shown when "
-             "fewer than all); — where none has (or its return is not positive). ÷ own "
+             "in the same file, then mean ± sd over the seeds that have one and the lowest "
+             "seed's ratio (n shown when fewer than all); — where none has (or its return "
+             "is not positive). ÷ own "
              "best: the final return ÷ the best evaluation on the run's own curve (3 "
              "episodes each, so the best is a lucky draw as often as not), what a run kept "
              "of its best at the end.")

@@ -196,7 +196,7 @@ def test_the_report_takes_ratios_against_same_seed_baselines() -> None:
     assert settings[("ppo-tuned", 50_000)].ratios["ppo-default"] is not None
     text = table(summarize(ROWS))
     assert "| CartPole-v1 | 50k | 100 | prefrl | 3 | 323 ± 125 | 200 | 1.00 ± 0.00 " \
-           "| 0.85 ± 0.07 (n=2) | 0.75 (n=1) | 0.90 (n=1) | 60 s | 700 MiB |" in text
+           "| 0.85 ± 0.07, lowest 0.80 (n=2) | 0.75 (n=1) | 0.90 (n=1) | 60 s | 700 MiB |" in text
     assert "| CartPole-v1 | 20k | — | ppo-default | 1 | 10.0 | 10.0 | 1.00 | — | — | — |" in text
 
 
@@ -251,7 +251,7 @@ def test_the_report_replaces_only_its_own_section(tmp_path: Path) -> None:
     text = docs.read_text()
     assert text.startswith("# Benchmarks\n\nHand-written.\n\n")
     assert text.endswith("## Later\n") and "old table" not in text
-    assert text.count(BEGIN) == 1 and "| 0.85 ± 0.07 (n=2) |" in text
+    assert text.count(BEGIN) == 1 and "| 0.85 ± 0.07, lowest 0.80 (n=2) |" in text
     assert "![quick](results/quick.png)" in text
     png = results / "quick.png"
     assert str(png) in written and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

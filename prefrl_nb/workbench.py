@@ -464,7 +464,10 @@ class Workbench:
 
     @property
     def reward_model(self) -> RewardEnsemble | None:
-        """The published reward ensemble (what the agent trains on now), or None."""
+        """The published reward ensemble (what the agent trains on now), or None.
+
+        It is the session's own ensemble, not a copy: the session's later fits show in it.
+        ``RewardEnsemble.predictor()`` keeps the model of one moment."""
         return self._fitter.published
 
     def reward_model_kwargs(self) -> dict[str, Any]:

@@ -269,9 +269,15 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
     for f in fields:
         theirs = saved.get(f, ABSENT_MEANS.get(f, now[f]))
         if f == "scale_agent_reward" and now[f] == "auto" and isinstance(theirs, bool):
-            # True or False ran "auto"'s method where it resolves to the same.
-            scaled = row.get("agent_reward_scaled", None)
-            if theirs == (auto_scales(today) if scaled is None else scaled):
+            # True or False ran "auto"'s method where it resolves to the same: "auto"
+            # scales once a failure brings the absorbing state's value. What the row
+            # recorded of its own failures says so (its lowest r̂_abs, from 2026-12-16;
+            # its own "scaled" only repeats True or False); older rows: the probe.
+            if "lowest_absorbing_value" in row:
+                would_scale = row["lowest_absorbing_value"] is not None
+            else:
+                would_scale = auto_scales(today)
+            if theirs == would_scale:
                 continue
         if f == "agent_absorbing_floor" and not _floor_bound(row, saved, theirs, now[f], today):
             continue  # no failure brought r̂_abs below either floor: the same run

@@ -484,7 +484,8 @@ def test_rows_that_ran_true_or_false_are_todays_auto_where_it_resolves_the_same(
         row = make_row(env, 50_000, 100, seed, "prefrl")
         train, _ = build_row_config(row, {})
         config = {**train.to_dict(), "scale_agent_reward": fields["scale_agent_reward"]}
-        extra = {k: v for k, v in fields.items() if k == "agent_reward_scaled"}
+        extra = {k: v for k, v in fields.items()
+                 if k in ("agent_reward_scaled", "lowest_absorbing_value")}
         return {**synthetic("prefrl", seed, 100.0, labels=100), "env": env, "overrides": {},
                 "config": config, **extra}
 
@@ -497,8 +498,11 @@ def test_rows_that_ran_true_or_false_are_todays_auto_where_it_resolves_the_same(
             saved("Pendulum-v1", 0, scale_agent_reward=False)]
     other = [saved("CartPole-v1", 2, scale_agent_reward=False),
              saved("Pendulum-v1", 1, scale_agent_reward=True),
-             # What the row recorded wins over the probe.
-             saved("CartPole-v1", 3, scale_agent_reward=True, agent_reward_scaled=False)]
+             # What the row recorded of its failures wins over the probe: no failure
+             # brought the absorbing value, so "auto" would not have scaled; the row's own
+             # "scaled" only repeats what True or False did.
+             saved("CartPole-v1", 3, scale_agent_reward=True, lowest_absorbing_value=None),
+             saved("Pendulum-v1", 2, scale_agent_reward=True, agent_reward_scaled=True)]
     assert done_keys(same + other) == {row_key(r) for r in same}
     # The variants that set the field ran today's default where "auto" resolves the same:
     # they are reported as prefrl rows.
@@ -513,7 +517,7 @@ def test_rows_that_ran_true_or_false_are_todays_auto_where_it_resolves_the_same(
         {row_key(r) for r in (scaled, unscaled, apart)} | as_prefrl)
     assert [labelled(r)["variant"] for r in other] == [
         "prefrl [scale_agent_reward=false]", "prefrl [scale_agent_reward=true]",
-        "prefrl [scale_agent_reward=true]"]
+        "prefrl [scale_agent_reward=true]", "prefrl [scale_agent_reward=true]"]
 
 
 def test_a_row_without_todays_absorbing_floor_is_todays_method_where_the_floor_never_bound(

@@ -24,6 +24,7 @@ from prefrl_nb.reward_features import segment_features
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.segments import Segment
 from prefrl_nb.session.checkpoints import session_rng
+from prefrl_nb.session.floor import Floor, anytime
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.state import SessionState
 
@@ -136,6 +137,10 @@ class QueryMaker:
         with self._viewers_lock:
             self._viewers = max(0, self._viewers - 1)
 
+    def has_viewer(self) -> bool:
+        """Whether a view that shows clips is open now."""
+        return self._viewers > 0
+
     def _ahead(self) -> int | None:
         """How many of the next pairs need clips now (None: all of them)."""
         if not self.render_clips or self.clips_unavailable is not None:
@@ -168,18 +173,31 @@ class QueryMaker:
     # ------------------------------------------------------------------ concurrently
     def run(
         self, stop: threading.Event, buffer: RolloutBuffer, allowed: Callable[[], int],
+        floor: Floor | None = None,
     ) -> None:
-        """Keep ``prefetch`` pairs ready, within what the label schedule ``allowed``."""
+        """Keep ``prefetch`` pairs ready, within what the label schedule ``allowed``.
+
+        With a ``floor``, pairs are chosen and stored between the agent's rollouts
+        (:meth:`Floor.turn`), and while the agent trains as many more are asked ahead as
+        were taken during its last rollout, so that the labeller has pairs until the next.
+        """
         import torch
 
         torch.set_num_threads(1)
+        turn = anytime if floor is None else floor.turn
+        last_taken = self.pairs.taken
         try:
             while not stop.is_set():
-                self.render_pending(stop)
+                with turn(stop):
+                    self.render_pending(stop)
+                    taken = self.pairs.taken
+                    ahead = taken - last_taken if floor is not None and floor.held else 0
+                    last_taken = taken
+                    want = min(self.config.prefetch + ahead - self.pairs.depth(),
+                               allowed() - self.state.queries_made)
+                    asked = self.ask(buffer, want, stop)
                 self.render_ahead(stop)
-                want = min(self.config.prefetch - self.pairs.depth(),
-                           allowed() - self.state.queries_made)
-                if self.ask(buffer, want, stop) == 0 and not stop.is_set():
+                if asked == 0 and not stop.is_set():
                     # Until a pair is taken (or a while: the schedule allows more queries
                     # as the agent trains, and a viewer may open). Not a fast poll: each
                     # wake-up takes the interpreter lock from the agent.

@@ -29,6 +29,7 @@ from prefrl_nb.database import PreferenceDB
 from prefrl_nb.reward_features import step_features
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints, session_rng
+from prefrl_nb.session.floor import Floor, Turn, anytime
 from prefrl_nb.session.state import SessionState
 
 if TYPE_CHECKING:
@@ -83,6 +84,9 @@ class RewardFitter:
         self._labelled: tuple[int, np.ndarray, np.ndarray] | None = None
         self.fitted_labels = -1
         """Trainable labels the latest fit used (-1 before any fit in this run)."""
+        self.fit_seconds = 0.0
+        """How long the latest fit took, from its request to its reply (its turns, the
+        waits for the agent's rollout boundaries, left out)."""
         from prefrl_nb.envs import is_image_space
 
         image = is_image_space(ensemble_kwargs["observation_space"])
@@ -109,30 +113,56 @@ class RewardFitter:
     # ------------------------------------------------------------------ one fit
     def fit_now(
         self, buffer: RolloutBuffer | None, stop: threading.Event, *,
-        patience: int | None = None,
+        patience: int | None = None, turn: Turn = anytime,
     ) -> bool:
         """Fit to every trainable label, then publish and checkpoint.
 
         Args:
             patience: Early stopping of this fit (see :meth:`RewardEnsemble.fit`).
+            turn: Where this thread's own work runs (:meth:`Floor.turn`: between the
+                agent's rollouts); the fit process fits meanwhile.
 
         Returns:
             False when there were fewer than two trainable labels or ``stop`` came first.
         """
         ensemble = self._ensure_ensemble()
         on_labels = self.config.normalize_on == "labels"
-        normalization = None if on_labels else self._normalization_steps(buffer)
         if self.config.child_processes:
-            fitted = self._fit_in_child(ensemble, normalization, stop, patience)
-        else:
-            from prefrl_nb.fit_process import fit_from_db
+            from prefrl_nb.fit_process import fit_request, fit_result
 
+            self.open()
+            assert self._process is not None
+            with turn(stop):
+                normalization = None if on_labels else self._normalization_steps(buffer)
+                request = fit_request(ensemble.state_dict(), self._rng.bit_generator.state,
+                                      normalization, patience)
+            t0 = time.monotonic()
+            reply = self._process.send_fit(request, stop)
+            self.fit_seconds = time.monotonic() - t0
+            if reply is None:
+                return False
+            with turn(stop):
+                result = fit_result(reply)
+                ensemble.load_state_dict(result.state)
+                self._rng.bit_generator.state = result.rng_state
+                self._fitted(ensemble, result.report, result.labels)
+            return True
+        from prefrl_nb.fit_process import fit_from_db
+
+        with turn(stop):  # in this thread, the fit shares the agent's interpreter anyway
+            normalization = None if on_labels else self._normalization_steps(buffer)
+            t0 = time.monotonic()
             fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization,
                                  patience)
-        if fitted is None:
-            return False
-        report, labels = fitted
-        if on_labels:
+            self.fit_seconds = time.monotonic() - t0
+            if fitted is None:
+                return False
+            self._fitted(ensemble, *fitted)
+        return True
+
+    def _fitted(self, ensemble: RewardEnsemble, report: FitReport, labels: int) -> None:
+        """Normalize (on labels), publish, report and checkpoint a fit's model."""
+        if self.config.normalize_on == "labels":
             self._normalize_on_labels(ensemble)
         self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
         # Published first: an agent waiting for the initial fit starts on this model.
@@ -140,7 +170,6 @@ class RewardFitter:
         self.fitted_labels = labels
         self.state.add_fit(labels, report)
         self.checkpoints.save_reward(ensemble, labels, self.state.timesteps)
-        return True
 
     def refresh_normalization(self, buffer: RolloutBuffer | None) -> bool:
         """Keep r̂'s scale tied to what the agent does now (between fits)."""
@@ -158,7 +187,7 @@ class RewardFitter:
     # ------------------------------------------------------------------ concurrently
     def run(
         self, stop: threading.Event, buffer: RolloutBuffer, beside_rl: Callable[[], bool],
-        rollouts: Callable[[], int | None] | None = None,
+        rollouts: Callable[[], int | None] | None = None, floor: Floor | None = None,
     ) -> None:
         """Refit whenever new labels arrive, until ``stop``.
 
@@ -170,11 +199,14 @@ class RewardFitter:
                 :data:`REFIT_WAIT_S`. More fits would be thrown away unseen, and each costs
                 the agent's interpreter a little; labels that arrive meanwhile are all in
                 the next. A held agent takes nothing, but the person labelling sees r̂.
+            floor: Where this thread's work runs (:meth:`Floor.turn`: between the agent's
+                rollouts); its waits, and the fit in the fit process, are outside turns.
         """
         import torch
 
         torch.set_num_threads(1)
         self.open()
+        turn: Turn = anytime if floor is None else floor.turn
         last_norm = 0.0
         # The agent's rollout count at the last refit beside it, and when that was.
         published_at: tuple[int, float] | None = None
@@ -188,14 +220,14 @@ class RewardFitter:
 
         try:
             while not stop.is_set():
-                n = self.db.num_comparisons(trainable_only=True)
+                with turn(stop):
+                    n = self.db.num_comparisons(trainable_only=True)
                 if n >= 2 and n != self.fitted_labels and taken():
                     alongside = beside_rl()
-                    t0 = time.monotonic()
                     # A refit beside the agent stops when it stops improving; the fit the
                     # agent waits for (the initial labels) runs in full.
                     patience = self.config.fit_patience if alongside else None
-                    if not self.fit_now(buffer, stop, patience=patience):
+                    if not self.fit_now(buffer, stop, patience=patience, turn=turn):
                         stop.wait(IDLE_WAIT_S)
                         continue
                     count = rollouts() if alongside and rollouts is not None else None
@@ -206,9 +238,10 @@ class RewardFitter:
                         # shares the agent's interpreter (a thread). Labels that arrive
                         # meanwhile are all in the next fit. A fit that ran while RL waited
                         # for it (the initial labels) is followed at once by the next.
-                        stop.wait(time.monotonic() - t0)
+                        stop.wait(self.fit_seconds)
                 elif self.fitted_labels > 0 and time.monotonic() - last_norm > NORMALIZE_EVERY_S:
-                    self.refresh_normalization(buffer)
+                    with turn(stop):
+                        self.refresh_normalization(buffer)
                     last_norm = time.monotonic()
                 else:
                     stop.wait(IDLE_WAIT_S)
@@ -266,20 +299,6 @@ class RewardFitter:
     def _publish(self) -> None:
         assert self._ensemble is not None
         self._published = self._ensemble
-
-    def _fit_in_child(
-        self, ensemble: RewardEnsemble, normalization: tuple[np.ndarray, np.ndarray] | None,
-        stop: threading.Event, patience: int | None,
-    ) -> tuple[FitReport, int] | None:
-        self.open()
-        assert self._process is not None
-        result = self._process.fit(ensemble.state_dict(), self._rng.bit_generator.state,
-                                   normalization, stop, patience)
-        if result is None:
-            return None
-        ensemble.load_state_dict(result.state)
-        self._rng.bit_generator.state = result.rng_state
-        return result.report, result.labels
 
     def _normalization_steps(
         self, buffer: RolloutBuffer | None,

@@ -15,6 +15,7 @@ the seed: two runs on one machine (CPU, one torch thread) are bitwise equal.
 from __future__ import annotations
 
 import threading
+from contextlib import AbstractContextManager, nullcontext
 from typing import Protocol
 
 from prefrl_nb.config import Config
@@ -23,6 +24,7 @@ from prefrl_nb.reward_wrapper import Predictor
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.session.asking import QueryMaker
 from prefrl_nb.session.fitting import RewardFitter
+from prefrl_nb.session.floor import Floor
 from prefrl_nb.session.schedule import lockstep_queries
 from prefrl_nb.session.state import SessionState
 
@@ -35,12 +37,15 @@ class Turns(Protocol):
     def predictor(self) -> Predictor | None: ...
     def before_training(self, stop: threading.Event) -> None: ...
     def before_rollout(self, timesteps: int, stop: threading.Event) -> None: ...
+    def holding(self) -> AbstractContextManager[None]: ...
 
 
 class _Shared:
     def __init__(self, config: Config, db: PreferenceDB, state: SessionState,
-                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer) -> None:
+                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer,
+                 floor: Floor | None = None) -> None:
         self.config = config
+        self.floor = floor
         self.db = db
         self.state = state
         self.asker = asker
@@ -57,25 +62,36 @@ class _Shared:
 
 
 class Concurrent(_Shared):
-    """The asynchronous schedule: queries and fits run in their own threads."""
+    """The asynchronous schedule: queries and fits run in their own threads.
+
+    With a :class:`~prefrl_nb.session.floor.Floor`, their work runs between the agent's
+    rollouts while it trains, and whenever it waits.
+    """
 
     def open(self) -> None:
         pass
 
     def close(self) -> None:
-        pass
+        if self.floor is not None:
+            self.floor.release()
 
     def before_training(self, stop: threading.Event) -> None:
         """Hold RL until the initial labels are answered and r̂ is fitted on them."""
-        if not self.config.wait_for_initial_labels:
-            return
-        self.state.set_phase("waiting_for_labels")
-        needed = min(self.config.initial_labels, self.config.label_budget)
-        while not stop.is_set() and (self.state.labels < needed or self._fit_due()):
-            stop.wait(0.05)
+        if self.config.wait_for_initial_labels:
+            self.state.set_phase("waiting_for_labels")
+            needed = min(self.config.initial_labels, self.config.label_budget)
+            while not stop.is_set() and (self.state.labels < needed or self._fit_due()):
+                stop.wait(0.05)
+        if self.floor is not None:
+            self.floor.claim()
 
     def before_rollout(self, timesteps: int, stop: threading.Event) -> None:
-        pass
+        if self.floor is not None:
+            self.floor.between_rollouts(stop)
+
+    def holding(self) -> AbstractContextManager[None]:
+        """While the agent waits (paused, or for the labeller), the others run."""
+        return nullcontext() if self.floor is None else self.floor.released()
 
 
 class Lockstep(_Shared):
@@ -83,6 +99,9 @@ class Lockstep(_Shared):
 
     def open(self) -> None:
         self.fitter.open()
+
+    def holding(self) -> AbstractContextManager[None]:
+        return nullcontext()  # the others run in this thread
 
     def close(self) -> None:
         self.asker.close()

@@ -216,16 +216,17 @@ def run_session(args: argparse.Namespace, timers: Timers) -> dict[str, Any]:
 
     from prefrl_nb.session.fitting import RewardFitter
 
-    fit_now = RewardFitter.fit_now
+    request = RewardFitter._request
 
-    def first_fits_only(self: Any, *a: Any, **k: Any) -> bool:
+    def first_fits_only(self: Any, *a: Any, **k: Any) -> Any:
         if self.fitted_labels > 0 and "n0" in clock:
+            # As if fitted: no request goes to the fit process.
             self.fitted_labels = self.db.num_comparisons(trainable_only=True)
-            return True
-        return fit_now(self, *a, **k)
+            return None
+        return request(self, *a, **k)
 
     if args.no_refits:
-        RewardFitter.fit_now = first_fits_only  # type: ignore[method-assign]
+        RewardFitter._request = first_fits_only  # type: ignore[method-assign]
     acting.SessionCallback._on_training_start = on_training_start  # type: ignore[method-assign]
     acting.SessionCallback._on_training_end = on_training_end  # type: ignore[method-assign]
     try:
@@ -239,7 +240,7 @@ def run_session(args: argparse.Namespace, timers: Timers) -> dict[str, Any]:
             reports = [report for _, report in wb.history().fits]
     finally:
         acting.SessionCallback._on_training_start = start  # type: ignore[method-assign]
-        RewardFitter.fit_now = fit_now  # type: ignore[method-assign]
+        RewardFitter._request = request  # type: ignore[method-assign]
         acting.SessionCallback._on_training_end = original_end  # type: ignore[method-assign]
     rollouts = round(clock["steps"] / 2048)
     out = breakdown(dict(timers.seconds), clock["wall"], clock["cpu"], rollouts)

@@ -255,8 +255,8 @@ class Workbench:
                 lambda: actor.started.is_set() and self._state.phase != "finished",
                 lambda: None if self._hold_rl() else actor.rollouts, floor))
             workers.spawn("queries", lambda stop: self._asker.run(
-                stop, actor.buffer, lambda: queries_allowed(
-                    cfg, self._state.timesteps, rl_started=actor.started.is_set(),
+                stop, actor.buffer, lambda ahead: queries_allowed(
+                    cfg, self._state.timesteps + ahead, rl_started=actor.started.is_set(),
                     collected=actor.collected.is_set()), floor))
         workers.spawn("rl", actor.run)
 

@@ -172,29 +172,34 @@ class QueryMaker:
 
     # ------------------------------------------------------------------ concurrently
     def run(
-        self, stop: threading.Event, buffer: RolloutBuffer, allowed: Callable[[], int],
+        self, stop: threading.Event, buffer: RolloutBuffer, allowed: Callable[[int], int],
         floor: Floor | None = None,
     ) -> None:
-        """Keep ``prefetch`` pairs ready, within what the label schedule ``allowed``.
+        """Keep ``prefetch`` pairs ready, within what the label schedule ``allowed`` (the
+        queries it allows so many agent steps from now).
 
         With a ``floor``, pairs are chosen and stored between the agent's rollouts
-        (:meth:`Floor.turn`), and while the agent trains as many more are asked ahead as
-        were taken during its last rollout, so that the labeller has pairs until the next.
+        (:meth:`Floor.turn`). While the agent trains, each boundary asks ahead for the
+        rollout that starts there: as many more pairs as were taken during the last one,
+        and what the schedule allows by its end, so that the labeller has pairs until the
+        next boundary.
         """
         import torch
 
         torch.set_num_threads(1)
         turn = anytime if floor is None else floor.turn
-        last_taken = self.pairs.taken
+        last_taken, last_steps = self.pairs.taken, self.state.timesteps
         try:
             while not stop.is_set():
                 with turn(stop):
                     self.render_pending(stop)
-                    taken = self.pairs.taken
-                    ahead = taken - last_taken if floor is not None and floor.held else 0
-                    last_taken = taken
-                    want = min(self.config.prefetch + ahead - self.pairs.depth(),
-                               allowed() - self.state.queries_made)
+                    taken, steps = self.pairs.taken, self.state.timesteps
+                    ahead = floor is not None and floor.held
+                    extra_pairs = taken - last_taken if ahead else 0
+                    extra_steps = steps - last_steps if ahead else 0
+                    last_taken, last_steps = taken, steps
+                    want = min(self.config.prefetch + extra_pairs - self.pairs.depth(),
+                               allowed(extra_steps) - self.state.queries_made)
                     asked = self.ask(buffer, want, stop)
                 self.render_ahead(stop)
                 if asked == 0 and not stop.is_set():

@@ -113,51 +113,65 @@ class RewardFitter:
     # ------------------------------------------------------------------ one fit
     def fit_now(
         self, buffer: RolloutBuffer | None, stop: threading.Event, *,
-        patience: int | None = None, turn: Turn = anytime,
+        patience: int | None = None,
     ) -> bool:
         """Fit to every trainable label, then publish and checkpoint.
 
         Args:
             patience: Early stopping of this fit (see :meth:`RewardEnsemble.fit`).
-            turn: Where this thread's own work runs (:meth:`Floor.turn`: between the
-                agent's rollouts); the fit process fits meanwhile.
 
         Returns:
             False when there were fewer than two trainable labels or ``stop`` came first.
         """
-        ensemble = self._ensure_ensemble()
-        on_labels = self.config.normalize_on == "labels"
-        if self.config.child_processes:
-            from prefrl_nb.fit_process import fit_request, fit_result
+        if not self.config.child_processes:
+            return self._fit_here(buffer, patience)
+        reply = self._send(self._request(buffer, patience), stop)
+        return reply is not None and self._take_up(reply)
 
-            self.open()
-            assert self._process is not None
-            with turn(stop):
-                normalization = None if on_labels else self._normalization_steps(buffer)
-                request = fit_request(ensemble.state_dict(), self._rng.bit_generator.state,
-                                      normalization, patience)
-            t0 = time.monotonic()
-            reply = self._process.send_fit(request, stop)
-            self.fit_seconds = time.monotonic() - t0
-            if reply is None:
-                return False
-            with turn(stop):
-                result = fit_result(reply)
-                ensemble.load_state_dict(result.state)
-                self._rng.bit_generator.state = result.rng_state
-                self._fitted(ensemble, result.report, result.labels)
-            return True
+    def _fit_here(self, buffer: RolloutBuffer | None, patience: int | None) -> bool:
+        """A fit in this thread (``Config(child_processes=False)``)."""
         from prefrl_nb.fit_process import fit_from_db
 
-        with turn(stop):  # in this thread, the fit shares the agent's interpreter anyway
-            normalization = None if on_labels else self._normalization_steps(buffer)
-            t0 = time.monotonic()
-            fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization,
-                                 patience)
-            self.fit_seconds = time.monotonic() - t0
-            if fitted is None:
-                return False
-            self._fitted(ensemble, *fitted)
+        ensemble = self._ensure_ensemble()
+        on_labels = self.config.normalize_on == "labels"
+        normalization = None if on_labels else self._normalization_steps(buffer)
+        t0 = time.monotonic()
+        fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization, patience)
+        self.fit_seconds = time.monotonic() - t0
+        if fitted is None:
+            return False
+        self._fitted(ensemble, *fitted)
+        return True
+
+    def _request(self, buffer: RolloutBuffer | None, patience: int | None) -> tuple[Any, ...]:
+        """The fit process's request: the model as it is, the fit generator, the steps
+        r̂'s normalization is computed on."""
+        from prefrl_nb.fit_process import fit_request
+
+        ensemble = self._ensure_ensemble()
+        on_labels = self.config.normalize_on == "labels"
+        normalization = None if on_labels else self._normalization_steps(buffer)
+        return fit_request(ensemble.state_dict(), self._rng.bit_generator.state,
+                           normalization, patience)
+
+    def _send(self, request: tuple[Any, ...], stop: threading.Event) -> tuple[Any, ...] | None:
+        """Have the fit process fit; its reply, or None (too few labels, or stopped)."""
+        self.open()
+        assert self._process is not None
+        t0 = time.monotonic()
+        reply = self._process.send_fit(request, stop)
+        self.fit_seconds = time.monotonic() - t0
+        return reply
+
+    def _take_up(self, reply: tuple[Any, ...]) -> bool:
+        """Load the fit process's reply into the ensemble, publish and checkpoint it."""
+        from prefrl_nb.fit_process import fit_result
+
+        ensemble = self._ensure_ensemble()
+        result = fit_result(reply)
+        ensemble.load_state_dict(result.state)
+        self._rng.bit_generator.state = result.rng_state
+        self._fitted(ensemble, result.report, result.labels)
         return True
 
     def _fitted(self, ensemble: RewardEnsemble, report: FitReport, labels: int) -> None:
@@ -218,32 +232,63 @@ class RewardFitter:
             return (now is None or now > published_at[0]
                     or time.monotonic() - published_at[1] > REFIT_WAIT_S)
 
+        def after_fit(alongside: bool, at_boundary: bool) -> float:
+            """Note when the agent may take the new model up; how long to pause."""
+            nonlocal published_at
+            count = rollouts() if alongside and rollouts is not None else None
+            # At a rollout boundary the agent takes it up as soon as this turn ends.
+            published_at = (None if count is None or at_boundary
+                            else (count, time.monotonic()))
+            if alongside and not at_boundary and (
+                    not self.config.child_processes or _cores() <= 2):
+                # Fitting beside the agent takes at most half a core where the agent and
+                # the clip renderer need the rest (two cores), or where it shares the
+                # agent's interpreter (a thread). Labels that arrive meanwhile are all in
+                # the next fit. A fit that ran while RL waited for it (the initial labels)
+                # is followed at once by the next. At boundaries the rollouts pace the
+                # fits: one per rollout at most.
+                return self.fit_seconds
+            return 0.0
+
         try:
+            reply: tuple[Any, ...] | None = None  # the fit process's, not yet taken up
+            alongside = False  # whether the fit in flight was asked for beside the agent
             while not stop.is_set():
+                request, pause, idle = None, 0.0, False
                 with turn(stop):
-                    n = self.db.num_comparisons(trainable_only=True)
-                if n >= 2 and n != self.fitted_labels and taken():
-                    alongside = beside_rl()
-                    # A refit beside the agent stops when it stops improving; the fit the
-                    # agent waits for (the initial labels) runs in full.
-                    patience = self.config.fit_patience if alongside else None
-                    if not self.fit_now(buffer, stop, patience=patience, turn=turn):
-                        stop.wait(IDLE_WAIT_S)
-                        continue
-                    count = rollouts() if alongside and rollouts is not None else None
-                    published_at = None if count is None else (count, time.monotonic())
-                    if alongside and (not self.config.child_processes or _cores() <= 2):
-                        # Fitting beside the agent takes at most half a core where the agent
-                        # and the clip renderer need the rest (two cores), or where it
-                        # shares the agent's interpreter (a thread). Labels that arrive
-                        # meanwhile are all in the next fit. A fit that ran while RL waited
-                        # for it (the initial labels) is followed at once by the next.
-                        stop.wait(self.fit_seconds)
-                elif self.fitted_labels > 0 and time.monotonic() - last_norm > NORMALIZE_EVERY_S:
-                    with turn(stop):
+                    # Between the agent's rollouts (floor.open), a fit's reply is taken up
+                    # and the next fit asked for in one turn: the agent starts its next
+                    # rollout on the model, and the fit process fits beside that rollout.
+                    at_boundary = floor is not None and floor.open
+                    if reply is not None:
+                        self._take_up(reply)
+                        reply = None
+                        pause = after_fit(alongside, at_boundary)
+                    n = self.db.num_comparisons(trainable_only=True) if pause == 0.0 else 0
+                    if n >= 2 and n != self.fitted_labels and taken():
+                        alongside = beside_rl()
+                        # A refit beside the agent stops when it stops improving; the fit
+                        # the agent waits for (the initial labels) runs in full.
+                        patience = self.config.fit_patience if alongside else None
+                        if self.config.child_processes:
+                            request = self._request(buffer, patience)
+                        elif self._fit_here(buffer, patience):
+                            pause = after_fit(alongside, at_boundary)
+                        else:
+                            idle = True
+                    elif (pause == 0.0 and self.fitted_labels > 0
+                          and time.monotonic() - last_norm > NORMALIZE_EVERY_S):
                         self.refresh_normalization(buffer)
-                    last_norm = time.monotonic()
-                else:
+                        last_norm = time.monotonic()
+                    elif pause == 0.0:
+                        idle = True
+                if request is not None:
+                    reply = self._send(request, stop)  # the fit process fits meanwhile
+                    if reply is None:
+                        stop.wait(IDLE_WAIT_S)  # too few labels after all, or stopping
+                elif pause > 0.0:
+                    stop.wait(pause)
+                elif idle:
                     stop.wait(IDLE_WAIT_S)
         finally:
             self.close()

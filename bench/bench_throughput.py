@@ -93,6 +93,8 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         floor = getattr(wb, "_floor", None)
         out["floor_boundaries"] = None if floor is None else floor.boundaries
         out["floor_turns_waited"] = None if floor is None else floor.turns_waited
+        out["floor_seconds_per_10k_steps"] = (None if floor is None else
+                                              round(floor.boundary_seconds * 10_000 / steps, 3))
     out.update(memory.stop())
     return out
 
@@ -171,6 +173,8 @@ def main() -> None:
         "labels": [s["labels"] for s in sessions],
         "floor_boundaries": [s["floor_boundaries"] for s in sessions],
         "floor_turns_waited": [s["floor_turns_waited"] for s in sessions],
+        # Seconds the agent stood at its rollout boundaries while the turns ran.
+        "floor_seconds_per_10k_steps": [s["floor_seconds_per_10k_steps"] for s in sessions],
     }
     if args.record:
         from bench.results import record

@@ -114,26 +114,26 @@ def test_no_wait_is_unbounded(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_beside_a_training_agent_queries_and_fits_are_made_between_its_rollouts(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    # Where each pair is chosen and each fit taken up: while the agent trained, only
+    # Where each pair is chosen and each fit published: while the agent trained, only
     # with the agent standing at a rollout boundary (the floor open).
     seen: list[tuple[str, bool, bool]] = []
     floors: list[Floor] = []
-    ask, fitted = QueryMaker.ask, RewardFitter._fitted
+    choose, publish = QueryMaker._choose, RewardFitter._publish_fit
 
     def where(what: str) -> None:
         if floors:
             seen.append((what, floors[0].held, floors[0].open))
 
-    def spy_ask(self: QueryMaker, *a: Any, **k: Any) -> int:
+    def spy_choose(self: QueryMaker, *a: Any, **k: Any) -> Any:
         where("ask")
-        return ask(self, *a, **k)
+        return choose(self, *a, **k)
 
-    def spy_fitted(self: RewardFitter, *a: Any, **k: Any) -> None:
+    def spy_publish(self: RewardFitter, *a: Any, **k: Any) -> None:
         where("fit")
-        fitted(self, *a, **k)
+        publish(self, *a, **k)
 
-    monkeypatch.setattr(QueryMaker, "ask", spy_ask)
-    monkeypatch.setattr(RewardFitter, "_fitted", spy_fitted)
+    monkeypatch.setattr(QueryMaker, "_choose", spy_choose)
+    monkeypatch.setattr(RewardFitter, "_publish_fit", spy_publish)
     cfg = Config(env_id="CartPole-v1", total_timesteps=8_192, label_budget=60, seed=0,
                  render_clips=False, lockstep=False, initial_label_fraction=0.1,
                  labels_done_at=0.8, eval_episodes=1,

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -37,6 +38,15 @@ MAX_POOL = 200
 """Candidate segments cut per round at most."""
 IDLE_WAIT_S = 0.25
 """Longest wait between rounds when no query is due."""
+
+
+@dataclass(frozen=True)
+class _Chosen:
+    """Pairs chosen and not yet stored: (left, right, disagreement, timestep) each, and the
+    query generator's state after choosing them (stored with them)."""
+
+    pairs: list[tuple[Segment, Segment, float | None, int]]
+    rng_state: Mapping[str, Any]
 
 
 class QueryMaker:
@@ -85,13 +95,18 @@ class QueryMaker:
         Returns:
             How many were asked (0 while there are no episodes to cut from).
         """
+        return self._store(self._choose(buffer, want))
+
+    def _choose(self, buffer: RolloutBuffer, want: int) -> _Chosen | None:
+        """Cut candidates, score them and choose up to ``want`` pairs (no writes: this is
+        the work done between the agent's rollouts); None when there is nothing to ask."""
         cfg = self.config
         if want <= 0 or buffer.episodes == 0:
-            return 0
+            return None
         pool = buffer.sample(min(2 * want * cfg.oversampling, MAX_POOL), self.segment_length,
                              self._rng)
         if len(pool) < 2:
-            return 0
+            return None
         from prefrl_nb.query_selection import select_pairs
         from prefrl_nb.reward_model import stack_segments
 
@@ -107,15 +122,21 @@ class QueryMaker:
             features, want, ensemble=ensemble, method=cfg.query_selection,
             oversampling=cfg.oversampling, rng=self._rng, member_returns=member_returns,
         )
-        # One transaction for the pairs and the generator that chose them: each write
-        # beside a training agent takes the interpreter lock from it a few times.
         pairs = [(pool[c.left], pool[c.right], c.disagreement,
                   max(pool[c.left].timestep, pool[c.right].timestep)) for c in choices]
-        queries = self.db.add_pairs(pairs, meta={RNG_KEY: self._rng.bit_generator.state})
-        for query, (left, right, dis, _) in zip(queries, pairs, strict=True):
+        return _Chosen(pairs, self._rng.bit_generator.state)
+
+    def _store(self, chosen: _Chosen | None) -> int:
+        """Store chosen pairs and queue them; how many."""
+        if chosen is None:
+            return 0
+        # One transaction for the pairs and the generator that chose them: each write
+        # beside a training agent takes the interpreter lock from it a few times.
+        queries = self.db.add_pairs(chosen.pairs, meta={RNG_KEY: chosen.rng_state})
+        for query, (left, right, dis, _) in zip(queries, chosen.pairs, strict=True):
             self.state.query_asked()
             self._queue(query.id, left, right, dis)
-        return len(choices)
+        return len(chosen.pairs)
 
     def render_pending(self, stop: threading.Event) -> None:
         """Render again the pairs asked before a stop (or undone long ago), first."""
@@ -200,7 +221,10 @@ class QueryMaker:
                     last_taken, last_steps = taken, steps
                     want = min(self.config.prefetch + extra_pairs - self.pairs.depth(),
                                allowed(extra_steps) - self.state.queries_made)
-                    asked = self.ask(buffer, want, stop)
+                    chosen = self._choose(buffer, want)
+                # Written outside the turn: a commit waits for the disk, and the agent
+                # would wait with it.
+                asked = self._store(chosen)
                 self.render_ahead(stop)
                 if asked == 0 and not stop.is_set():
                     # Until a pair is taken (or a while: the schedule allows more queries

@@ -163,26 +163,38 @@ class RewardFitter:
         self.fit_seconds = time.monotonic() - t0
         return reply
 
-    def _take_up(self, reply: tuple[Any, ...]) -> bool:
-        """Load the fit process's reply into the ensemble, publish and checkpoint it."""
+    def _take_up(self, reply: tuple[Any, ...], *, save: bool = True) -> bool:
+        """Load the fit process's reply into the ensemble, publish it and (with ``save``)
+        checkpoint it."""
         from prefrl_nb.fit_process import fit_result
 
         ensemble = self._ensure_ensemble()
         result = fit_result(reply)
         ensemble.load_state_dict(result.state)
         self._rng.bit_generator.state = result.rng_state
-        self._fitted(ensemble, result.report, result.labels)
+        self._publish_fit(ensemble, result.report, result.labels)
+        if save:
+            self._save_fit(ensemble, result.labels)
         return True
 
     def _fitted(self, ensemble: RewardEnsemble, report: FitReport, labels: int) -> None:
         """Normalize (on labels), publish, report and checkpoint a fit's model."""
+        self._publish_fit(ensemble, report, labels)
+        self._save_fit(ensemble, labels)
+
+    def _publish_fit(self, ensemble: RewardEnsemble, report: FitReport, labels: int) -> None:
+        """Normalize (on labels), publish and report a fit's model."""
         if self.config.normalize_on == "labels":
             self._normalize_on_labels(ensemble)
-        self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
         # Published first: an agent waiting for the initial fit starts on this model.
         self._publish()
         self.fitted_labels = labels
         self.state.add_fit(labels, report)
+
+    def _save_fit(self, ensemble: RewardEnsemble, labels: int) -> None:
+        """Checkpoint a fit's model and the fit generator's state (each write waits for
+        the disk: done outside the agent's rollout boundaries)."""
+        self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
         self.checkpoints.save_reward(ensemble, labels, self.state.timesteps)
 
     def refresh_normalization(self, buffer: RolloutBuffer | None) -> bool:
@@ -254,14 +266,14 @@ class RewardFitter:
             reply: tuple[Any, ...] | None = None  # the fit process's, not yet taken up
             alongside = False  # whether the fit in flight was asked for beside the agent
             while not stop.is_set():
-                request, pause, idle = None, 0.0, False
+                request, pause, idle, taken_up = None, 0.0, False, False
                 with turn(stop):
                     # Between the agent's rollouts (floor.open), a fit's reply is taken up
                     # and the next fit asked for in one turn: the agent starts its next
                     # rollout on the model, and the fit process fits beside that rollout.
                     at_boundary = floor is not None and floor.open
                     if reply is not None:
-                        self._take_up(reply)
+                        taken_up = self._take_up(reply, save=False)
                         reply = None
                         pause = after_fit(alongside, at_boundary)
                     n = self.db.num_comparisons(trainable_only=True) if pause == 0.0 else 0
@@ -282,6 +294,11 @@ class RewardFitter:
                         last_norm = time.monotonic()
                     elif pause == 0.0:
                         idle = True
+                if taken_up:
+                    # Saved outside the turn: each write waits for the disk, and the agent
+                    # would wait with it.
+                    assert self._ensemble is not None
+                    self._save_fit(self._ensemble, self.fitted_labels)
                 if request is not None:
                     reply = self._send(request, stop)  # the fit process fits meanwhile
                     if reply is None:

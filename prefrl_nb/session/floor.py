@@ -60,6 +60,8 @@ class Floor:
         """Turns that waited for a boundary (for benchmarks and tests)."""
         self.boundaries = 0
         """Boundaries at which turns ran."""
+        self.boundary_seconds = 0.0
+        """Time the agent spent at those boundaries, waiting for the turns to end."""
 
     # ------------------------------------------------------------------ the agent's side
     @property
@@ -106,7 +108,8 @@ class Floor:
             self.boundaries += 1
             self._open = True
             self._cond.notify_all()
-            deadline = time.monotonic() + BOUNDARY_WAIT_S
+            t0 = time.monotonic()
+            deadline = t0 + BOUNDARY_WAIT_S
             try:
                 while self._admitted > 0 or self._active > 0:
                     left = deadline - time.monotonic()
@@ -116,6 +119,7 @@ class Floor:
             finally:
                 self._admitted = 0
                 self._open = False
+                self.boundary_seconds += time.monotonic() - t0
 
     # ------------------------------------------------------------------ everyone else's
     @contextmanager

@@ -2,7 +2,10 @@
 
 :class:`Concurrent` is the paper's asynchronous schedule: the query and fit processes run
 in threads of their own beside the agent, which only waits for the initial labels (and
-for a labeller too far behind). A person labels while the agent trains.
+for a labeller too far behind). A person labels while the agent trains. While the agent
+trains, those threads do their work at its rollout boundaries
+(:class:`~prefrl_nb.session.floor.Floor`), where it takes up the newest r̂ anyway; the fit
+itself runs in the fit process beside the agent's rollout.
 
 :class:`Lockstep` runs everything in the agent's thread at fixed points: before RL starts
 and at the first rollout after each scheduled round (:func:`~prefrl_nb.session.schedule.

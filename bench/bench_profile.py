@@ -216,17 +216,16 @@ def run_session(args: argparse.Namespace, timers: Timers) -> dict[str, Any]:
 
     from prefrl_nb.session.fitting import RewardFitter
 
-    request = RewardFitter._request
+    fit_now = RewardFitter.fit_now
 
-    def first_fits_only(self: Any, *a: Any, **k: Any) -> Any:
+    def first_fits_only(self: Any, *a: Any, **k: Any) -> bool:
         if self.fitted_labels > 0 and "n0" in clock:
-            # As if fitted: no request goes to the fit process.
             self.fitted_labels = self.db.num_comparisons(trainable_only=True)
-            return None
-        return request(self, *a, **k)
+            return True
+        return fit_now(self, *a, **k)
 
     if args.no_refits:
-        RewardFitter._request = first_fits_only  # type: ignore[method-assign]
+        RewardFitter.fit_now = first_fits_only  # type: ignore[method-assign]
     acting.SessionCallback._on_training_start = on_training_start  # type: ignore[method-assign]
     acting.SessionCallback._on_training_end = on_training_end  # type: ignore[method-assign]
     try:
@@ -240,7 +239,7 @@ def run_session(args: argparse.Namespace, timers: Timers) -> dict[str, Any]:
             reports = [report for _, report in wb.history().fits]
     finally:
         acting.SessionCallback._on_training_start = start  # type: ignore[method-assign]
-        RewardFitter._request = request  # type: ignore[method-assign]
+        RewardFitter.fit_now = fit_now  # type: ignore[method-assign]
         acting.SessionCallback._on_training_end = original_end  # type: ignore[method-assign]
     rollouts = round(clock["steps"] / 2048)
     out = breakdown(dict(timers.seconds), clock["wall"], clock["cpu"], rollouts)

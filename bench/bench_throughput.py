@@ -89,12 +89,6 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
                                        for k, v in cpu.waits().items()},
                "labels": wb.num_labels() - labels0, "fits": len(wb.history().fits),
                "queue_empty_share": empty_polls / max(polls, 1)}
-        # Rollout boundaries at which the other threads took turns (None: no floor).
-        floor = getattr(wb, "_floor", None)
-        out["floor_boundaries"] = None if floor is None else floor.boundaries
-        out["floor_turns_waited"] = None if floor is None else floor.turns_waited
-        out["floor_seconds_per_10k_steps"] = (None if floor is None else
-                                              round(floor.boundary_seconds * 10_000 / steps, 3))
     out.update(memory.stop())
     return out
 
@@ -171,10 +165,6 @@ def main() -> None:
         "waits_per_10k_steps": _mean_by_key([s["waits_per_10k_steps"] for s in sessions]),
         "plain_waits_per_10k_steps": statistics.mean(q["waits_per_10k_steps"] for q in plains),
         "labels": [s["labels"] for s in sessions],
-        "floor_boundaries": [s["floor_boundaries"] for s in sessions],
-        "floor_turns_waited": [s["floor_turns_waited"] for s in sessions],
-        # Seconds the agent stood at its rollout boundaries while the turns ran.
-        "floor_seconds_per_10k_steps": [s["floor_seconds_per_10k_steps"] for s in sessions],
     }
     if args.record:
         from bench.results import record

@@ -28,9 +28,8 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-COUNTED = ("_request", "_take_up", "refresh_normalization")
-"""The fit thread's work (:class:`prefrl_nb.session.fitting.RewardFitter`): a fit's request
-and the taking up of its reply, and the normalization refreshes between fits."""
+COUNTED = ("fit_now", "refresh_normalization")
+"""The fit thread's two kinds of work (:class:`prefrl_nb.session.fitting.RewardFitter`)."""
 
 
 def count_calls(env_id: str, timesteps: int, labels: int, interval: float,
@@ -62,7 +61,7 @@ def count_calls(env_id: str, timesteps: int, labels: int, interval: float,
         def wrapped(self: Any, *args: Any, **kwargs: Any) -> Any:
             with Count() as c:
                 done = originals[name](self, *args, **kwargs)
-            if done is not None and done is not False:  # False: nothing to do yet
+            if done:  # a fit or refresh that happened (False: nothing to do yet)
                 calls[name].append(c.n)
             return done
         return wrapped
@@ -99,10 +98,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     calls = count_calls(args.env_id, args.timesteps, args.labels, args.interval, args.seed)
     summary: dict[str, Any] = {"env": args.env_id, "timesteps": args.timesteps,
                                "labels": args.labels, "interval": args.interval}
-    # A fit is its request and the taking up of its reply (a last request may have had
-    # none: the session ended first).
-    fits = [r + t for r, t in zip(calls.pop("_request"), calls.pop("_take_up"), strict=False)]
-    for name, counts in {"fit_now": fits, **calls}.items():
+    for name, counts in calls.items():
         summary[name] = {"n": len(counts), "calls_each": counts,
                          "mean": round(statistics.fmean(counts), 1) if counts else None}
     if args.record:

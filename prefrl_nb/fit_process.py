@@ -96,21 +96,6 @@ def _map_leaves(value: Any, fn: Callable[[Any], Any]) -> Any:
     return fn(value)
 
 
-def fit_request(
-    state: dict[str, Any], rng_state: Mapping[str, Any],
-    normalization: tuple[np.ndarray, np.ndarray] | None, patience: int | None,
-) -> tuple[Any, ...]:
-    """What :meth:`FitProcess.send_fit` sends: the ensemble's state, the fit generator's,
-    the normalization steps and the early stopping."""
-    return ("fit", state_to_bytes(state), dict(rng_state), normalization, patience)
-
-
-def fit_result(reply: tuple[Any, ...]) -> FitResult:
-    """The :class:`FitResult` of a reply of :meth:`FitProcess.send_fit`."""
-    report, data, labels, new_rng_state = reply
-    return FitResult(report, state_from_bytes(data), labels, new_rng_state)
-
-
 class FitProcess:
     """A child process that fits a reward ensemble on request.
 
@@ -139,21 +124,14 @@ class FitProcess:
             prefrl_nb.child.ChildError: the fit raised (with the child's traceback), or
                 the child died.
         """
-        reply = self.send_fit(fit_request(state, rng_state, normalization, patience), stop)
-        return None if reply is None else fit_result(reply)
-
-    def send_fit(self, request: tuple[Any, ...], stop: threading.Event) -> tuple[Any, ...] | None:
-        """Send a :func:`fit_request` and wait for its reply, read by :func:`fit_result`
-        (the request is built and the reply read by the caller, where it chooses: between
-        the agent's rollouts, see :mod:`prefrl_nb.session.floor`). None when ``stop`` was
-        set first or there was too little data.
-
-        Raises:
-            prefrl_nb.child.ChildError: the fit raised, or the child died.
-        """
         with self._lock:
-            done, payload = self._child.call(request, stop)
-        return payload if done and payload is not None else None
+            done, payload = self._child.call(
+                ("fit", state_to_bytes(state), dict(rng_state), normalization, patience), stop
+            )
+        if not done or payload is None:
+            return None
+        report, data, labels, new_rng_state = payload
+        return FitResult(report, state_from_bytes(data), labels, new_rng_state)
 
     def evaluate(
         self, policy: bytes, config: dict[str, Any], episodes: int, seed: int,

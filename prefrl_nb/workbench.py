@@ -49,7 +49,6 @@ from prefrl_nb.session.asking import QueryMaker
 from prefrl_nb.session.blocking import in_kernel, ui_polling
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
-from prefrl_nb.session.floor import Floor
 from prefrl_nb.session.labellers import TeacherThread
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.runner_lock import RunnerLock, SessionBusyError
@@ -153,7 +152,6 @@ class Workbench:
             clips_from_observations=self._observation_clips,
         )
         self._actor: Actor | None = None  # this run's agent (made by start())
-        self._floor: Floor | None = None  # this run's turns between the agent's rollouts
         self._workers: Workers | None = None
         self._paused = threading.Event()
         self._teacher: TeacherThread | None = None
@@ -232,14 +230,8 @@ class Workbench:
         self._pairs.restart([q.id for q in self.db.pending_queries()])
         # Made here, before any thread, so every process cuts from this run's steps.
         buffer = make_rollout_buffer(cfg, self.segment_length, self._step_nbytes)
-        # Beside a training agent, the other threads' work waits for its rollout
-        # boundaries, except while a viewer is open (the next pair comes first then).
-        # Not where fits run in a thread: a fit would hold the agent at its boundary.
-        floor = (Floor(bypass=self._asker.has_viewer)
-                 if not self.lockstep and cfg.child_processes else None)
-        self._floor = floor
         turns = (Lockstep if self.lockstep else Concurrent)(
-            cfg, self.db, self._state, self._asker, self._fitter, buffer, floor)
+            cfg, self.db, self._state, self._asker, self._fitter, buffer)
         actor = Actor(cfg, self._state, self.checkpoints, buffer,
                       segment_length=self.segment_length, flag=self._flag, turns=turns,
                       hold=self._hold_rl,
@@ -253,11 +245,11 @@ class Workbench:
                 # Beside the agent while it trains; once it has finished, labels that still
                 # come are fitted in full, at once.
                 lambda: actor.started.is_set() and self._state.phase != "finished",
-                lambda: None if self._hold_rl() else actor.rollouts, floor))
+                lambda: None if self._hold_rl() else actor.rollouts))
             workers.spawn("queries", lambda stop: self._asker.run(
-                stop, actor.buffer, lambda ahead: queries_allowed(
-                    cfg, self._state.timesteps + ahead, rl_started=actor.started.is_set(),
-                    collected=actor.collected.is_set()), floor))
+                stop, actor.buffer, lambda: queries_allowed(
+                    cfg, self._state.timesteps, rl_started=actor.started.is_set(),
+                    collected=actor.collected.is_set())))
         workers.spawn("rl", actor.run)
 
     def next_query(

@@ -15,7 +15,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator
-from contextlib import AbstractContextManager, contextmanager
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -53,8 +53,6 @@ class TrainingHooks:
     """Called with the timestep before each rollout (lockstep takes its turns here)."""
     hold: Callable[[], bool]
     """Whether RL must wait now (paused, or the labeller too far behind)."""
-    holding: Callable[[], AbstractContextManager[None]]
-    """Entered while RL waits for ``hold`` (the session's other threads run meanwhile)."""
     report: Callable[[int, float | None], None]
     """(timesteps, steps per second or None) after every step."""
     evaluate: Callable[[int, BaseAlgorithm], None]
@@ -109,10 +107,8 @@ class SessionCallback(BaseCallback):
             if elapsed > 10.0:
                 self._t0, self._n0 = time.monotonic(), self.num_timesteps
         self.hooks.report(self.num_timesteps, fps)
-        if self.hooks.hold():
-            with self.hooks.holding():
-                while not self.stop.is_set() and self.hooks.hold():
-                    self.stop.wait(0.05)
+        while not self.stop.is_set() and self.hooks.hold():
+            self.stop.wait(0.05)
         if self.num_timesteps >= self._next_eval:
             self._next_eval += self.hooks.eval_every
             self.hooks.evaluate(self.num_timesteps, self.model)
@@ -323,7 +319,7 @@ class Actor:
         cfg = self.config
         return TrainingHooks(
             predictor=self.turns.predictor, before_rollout=self._before_rollout,
-            hold=self.hold, holding=self.turns.holding, report=self.state.report_timesteps,
+            hold=self.hold, report=self.state.report_timesteps,
             evaluate=evaluations.submit, checkpoint=self._checkpoint,
             eval_every=cfg.eval_every or max(1, cfg.total_timesteps // 10),
             checkpoint_every=cfg.checkpoint_every,

@@ -13,8 +13,7 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -25,7 +24,6 @@ from prefrl_nb.reward_features import segment_features
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.segments import Segment
 from prefrl_nb.session.checkpoints import session_rng
-from prefrl_nb.session.floor import Floor, anytime
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.state import SessionState
 
@@ -38,15 +36,6 @@ MAX_POOL = 200
 """Candidate segments cut per round at most."""
 IDLE_WAIT_S = 0.25
 """Longest wait between rounds when no query is due."""
-
-
-@dataclass(frozen=True)
-class _Chosen:
-    """Pairs chosen and not yet stored: (left, right, disagreement, timestep) each, and the
-    query generator's state after choosing them (stored with them)."""
-
-    pairs: list[tuple[Segment, Segment, float | None, int]]
-    rng_state: Mapping[str, Any]
 
 
 class QueryMaker:
@@ -95,18 +84,13 @@ class QueryMaker:
         Returns:
             How many were asked (0 while there are no episodes to cut from).
         """
-        return self._store(self._choose(buffer, want))
-
-    def _choose(self, buffer: RolloutBuffer, want: int) -> _Chosen | None:
-        """Cut candidates, score them and choose up to ``want`` pairs (no writes: this is
-        the work done between the agent's rollouts); None when there is nothing to ask."""
         cfg = self.config
         if want <= 0 or buffer.episodes == 0:
-            return None
+            return 0
         pool = buffer.sample(min(2 * want * cfg.oversampling, MAX_POOL), self.segment_length,
                              self._rng)
         if len(pool) < 2:
-            return None
+            return 0
         from prefrl_nb.query_selection import select_pairs
         from prefrl_nb.reward_model import stack_segments
 
@@ -122,21 +106,15 @@ class QueryMaker:
             features, want, ensemble=ensemble, method=cfg.query_selection,
             oversampling=cfg.oversampling, rng=self._rng, member_returns=member_returns,
         )
-        pairs = [(pool[c.left], pool[c.right], c.disagreement,
-                  max(pool[c.left].timestep, pool[c.right].timestep)) for c in choices]
-        return _Chosen(pairs, self._rng.bit_generator.state)
-
-    def _store(self, chosen: _Chosen | None) -> int:
-        """Store chosen pairs and queue them; how many."""
-        if chosen is None:
-            return 0
         # One transaction for the pairs and the generator that chose them: each write
         # beside a training agent takes the interpreter lock from it a few times.
-        queries = self.db.add_pairs(chosen.pairs, meta={RNG_KEY: chosen.rng_state})
-        for query, (left, right, dis, _) in zip(queries, chosen.pairs, strict=True):
+        pairs = [(pool[c.left], pool[c.right], c.disagreement,
+                  max(pool[c.left].timestep, pool[c.right].timestep)) for c in choices]
+        queries = self.db.add_pairs(pairs, meta={RNG_KEY: self._rng.bit_generator.state})
+        for query, (left, right, dis, _) in zip(queries, pairs, strict=True):
             self.state.query_asked()
             self._queue(query.id, left, right, dis)
-        return len(chosen.pairs)
+        return len(choices)
 
     def render_pending(self, stop: threading.Event) -> None:
         """Render again the pairs asked before a stop (or undone long ago), first."""
@@ -157,10 +135,6 @@ class QueryMaker:
     def viewer_closed(self) -> None:
         with self._viewers_lock:
             self._viewers = max(0, self._viewers - 1)
-
-    def has_viewer(self) -> bool:
-        """Whether a view that shows clips is open now."""
-        return self._viewers > 0
 
     def _ahead(self) -> int | None:
         """How many of the next pairs need clips now (None: all of them)."""
@@ -193,40 +167,19 @@ class QueryMaker:
 
     # ------------------------------------------------------------------ concurrently
     def run(
-        self, stop: threading.Event, buffer: RolloutBuffer, allowed: Callable[[int], int],
-        floor: Floor | None = None,
+        self, stop: threading.Event, buffer: RolloutBuffer, allowed: Callable[[], int],
     ) -> None:
-        """Keep ``prefetch`` pairs ready, within what the label schedule ``allowed`` (the
-        queries it allows so many agent steps from now).
-
-        With a ``floor``, pairs are chosen and stored between the agent's rollouts
-        (:meth:`Floor.turn`). While the agent trains, each boundary asks ahead for the
-        rollout that starts there: as many more pairs as were taken during the last one,
-        and what the schedule allows by its end, so that the labeller has pairs until the
-        next boundary.
-        """
+        """Keep ``prefetch`` pairs ready, within what the label schedule ``allowed``."""
         import torch
 
         torch.set_num_threads(1)
-        turn = anytime if floor is None else floor.turn
-        last_taken, last_steps = self.pairs.taken, self.state.timesteps
         try:
             while not stop.is_set():
-                with turn(stop):
-                    self.render_pending(stop)
-                    taken, steps = self.pairs.taken, self.state.timesteps
-                    ahead = floor is not None and floor.held
-                    extra_pairs = taken - last_taken if ahead else 0
-                    extra_steps = steps - last_steps if ahead else 0
-                    last_taken, last_steps = taken, steps
-                    want = min(self.config.prefetch + extra_pairs - self.pairs.depth(),
-                               allowed(extra_steps) - self.state.queries_made)
-                    chosen = self._choose(buffer, want)
-                # Written outside the turn: a commit waits for the disk, and the agent
-                # would wait with it.
-                asked = self._store(chosen)
+                self.render_pending(stop)
                 self.render_ahead(stop)
-                if asked == 0 and not stop.is_set():
+                want = min(self.config.prefetch - self.pairs.depth(),
+                           allowed() - self.state.queries_made)
+                if self.ask(buffer, want, stop) == 0 and not stop.is_set():
                     # Until a pair is taken (or a while: the schedule allows more queries
                     # as the agent trains, and a viewer may open). Not a fast poll: each
                     # wake-up takes the interpreter lock from the agent.

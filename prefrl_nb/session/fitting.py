@@ -29,7 +29,6 @@ from prefrl_nb.database import PreferenceDB
 from prefrl_nb.reward_features import step_features
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints, session_rng
-from prefrl_nb.session.floor import Floor, Turn, anytime
 from prefrl_nb.session.state import SessionState
 
 if TYPE_CHECKING:
@@ -84,9 +83,6 @@ class RewardFitter:
         self._labelled: tuple[int, np.ndarray, np.ndarray] | None = None
         self.fitted_labels = -1
         """Trainable labels the latest fit used (-1 before any fit in this run)."""
-        self.fit_seconds = 0.0
-        """How long the latest fit took, from its request to its reply (its turns, the
-        waits for the agent's rollout boundaries, left out)."""
         from prefrl_nb.envs import is_image_space
 
         image = is_image_space(ensemble_kwargs["observation_space"])
@@ -123,79 +119,28 @@ class RewardFitter:
         Returns:
             False when there were fewer than two trainable labels or ``stop`` came first.
         """
-        if not self.config.child_processes:
-            return self._fit_here(buffer, patience)
-        reply = self._send(self._request(buffer, patience), stop)
-        return reply is not None and self._take_up(reply)
-
-    def _fit_here(self, buffer: RolloutBuffer | None, patience: int | None) -> bool:
-        """A fit in this thread (``Config(child_processes=False)``)."""
-        from prefrl_nb.fit_process import fit_from_db
-
         ensemble = self._ensure_ensemble()
         on_labels = self.config.normalize_on == "labels"
         normalization = None if on_labels else self._normalization_steps(buffer)
-        t0 = time.monotonic()
-        fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization, patience)
-        self.fit_seconds = time.monotonic() - t0
+        if self.config.child_processes:
+            fitted = self._fit_in_child(ensemble, normalization, stop, patience)
+        else:
+            from prefrl_nb.fit_process import fit_from_db
+
+            fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization,
+                                 patience)
         if fitted is None:
             return False
-        self._fitted(ensemble, *fitted)
-        return True
-
-    def _request(self, buffer: RolloutBuffer | None, patience: int | None) -> tuple[Any, ...]:
-        """The fit process's request: the model as it is, the fit generator, the steps
-        r̂'s normalization is computed on."""
-        from prefrl_nb.fit_process import fit_request
-
-        ensemble = self._ensure_ensemble()
-        on_labels = self.config.normalize_on == "labels"
-        normalization = None if on_labels else self._normalization_steps(buffer)
-        return fit_request(ensemble.state_dict(), self._rng.bit_generator.state,
-                           normalization, patience)
-
-    def _send(self, request: tuple[Any, ...], stop: threading.Event) -> tuple[Any, ...] | None:
-        """Have the fit process fit; its reply, or None (too few labels, or stopped)."""
-        self.open()
-        assert self._process is not None
-        t0 = time.monotonic()
-        reply = self._process.send_fit(request, stop)
-        self.fit_seconds = time.monotonic() - t0
-        return reply
-
-    def _take_up(self, reply: tuple[Any, ...], *, save: bool = True) -> bool:
-        """Load the fit process's reply into the ensemble, publish it and (with ``save``)
-        checkpoint it."""
-        from prefrl_nb.fit_process import fit_result
-
-        ensemble = self._ensure_ensemble()
-        result = fit_result(reply)
-        ensemble.load_state_dict(result.state)
-        self._rng.bit_generator.state = result.rng_state
-        self._publish_fit(ensemble, result.report, result.labels)
-        if save:
-            self._save_fit(ensemble, result.labels)
-        return True
-
-    def _fitted(self, ensemble: RewardEnsemble, report: FitReport, labels: int) -> None:
-        """Normalize (on labels), publish, report and checkpoint a fit's model."""
-        self._publish_fit(ensemble, report, labels)
-        self._save_fit(ensemble, labels)
-
-    def _publish_fit(self, ensemble: RewardEnsemble, report: FitReport, labels: int) -> None:
-        """Normalize (on labels), publish and report a fit's model."""
-        if self.config.normalize_on == "labels":
+        report, labels = fitted
+        if on_labels:
             self._normalize_on_labels(ensemble)
+        self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
         # Published first: an agent waiting for the initial fit starts on this model.
         self._publish()
         self.fitted_labels = labels
         self.state.add_fit(labels, report)
-
-    def _save_fit(self, ensemble: RewardEnsemble, labels: int) -> None:
-        """Checkpoint a fit's model and the fit generator's state (each write waits for
-        the disk: done outside the agent's rollout boundaries)."""
-        self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
         self.checkpoints.save_reward(ensemble, labels, self.state.timesteps)
+        return True
 
     def refresh_normalization(self, buffer: RolloutBuffer | None) -> bool:
         """Keep r̂'s scale tied to what the agent does now (between fits)."""
@@ -213,7 +158,7 @@ class RewardFitter:
     # ------------------------------------------------------------------ concurrently
     def run(
         self, stop: threading.Event, buffer: RolloutBuffer, beside_rl: Callable[[], bool],
-        rollouts: Callable[[], int | None] | None = None, floor: Floor | None = None,
+        rollouts: Callable[[], int | None] | None = None,
     ) -> None:
         """Refit whenever new labels arrive, until ``stop``.
 
@@ -225,14 +170,11 @@ class RewardFitter:
                 :data:`REFIT_WAIT_S`. More fits would be thrown away unseen, and each costs
                 the agent's interpreter a little; labels that arrive meanwhile are all in
                 the next. A held agent takes nothing, but the person labelling sees r̂.
-            floor: Where this thread's work runs (:meth:`Floor.turn`: between the agent's
-                rollouts); its waits, and the fit in the fit process, are outside turns.
         """
         import torch
 
         torch.set_num_threads(1)
         self.open()
-        turn: Turn = anytime if floor is None else floor.turn
         last_norm = 0.0
         # The agent's rollout count at the last refit beside it, and when that was.
         published_at: tuple[int, float] | None = None
@@ -244,68 +186,31 @@ class RewardFitter:
             return (now is None or now > published_at[0]
                     or time.monotonic() - published_at[1] > REFIT_WAIT_S)
 
-        def after_fit(alongside: bool, at_boundary: bool) -> float:
-            """Note when the agent may take the new model up; how long to pause."""
-            nonlocal published_at
-            count = rollouts() if alongside and rollouts is not None else None
-            # At a rollout boundary the agent takes it up as soon as this turn ends.
-            published_at = (None if count is None or at_boundary
-                            else (count, time.monotonic()))
-            if alongside and not at_boundary and (
-                    not self.config.child_processes or _cores() <= 2):
-                # Fitting beside the agent takes at most half a core where the agent and
-                # the clip renderer need the rest (two cores), or where it shares the
-                # agent's interpreter (a thread). Labels that arrive meanwhile are all in
-                # the next fit. A fit that ran while RL waited for it (the initial labels)
-                # is followed at once by the next. At boundaries the rollouts pace the
-                # fits: one per rollout at most.
-                return self.fit_seconds
-            return 0.0
-
         try:
-            reply: tuple[Any, ...] | None = None  # the fit process's, not yet taken up
-            alongside = False  # whether the fit in flight was asked for beside the agent
             while not stop.is_set():
-                request, pause, idle, taken_up = None, 0.0, False, False
-                with turn(stop):
-                    # Between the agent's rollouts (floor.open), a fit's reply is taken up
-                    # and the next fit asked for in one turn: the agent starts its next
-                    # rollout on the model, and the fit process fits beside that rollout.
-                    at_boundary = floor is not None and floor.open
-                    if reply is not None:
-                        taken_up = self._take_up(reply, save=False)
-                        reply = None
-                        pause = after_fit(alongside, at_boundary)
-                    n = self.db.num_comparisons(trainable_only=True) if pause == 0.0 else 0
-                    if n >= 2 and n != self.fitted_labels and taken():
-                        alongside = beside_rl()
-                        # A refit beside the agent stops when it stops improving; the fit
-                        # the agent waits for (the initial labels) runs in full.
-                        patience = self.config.fit_patience if alongside else None
-                        if self.config.child_processes:
-                            request = self._request(buffer, patience)
-                        elif self._fit_here(buffer, patience):
-                            pause = after_fit(alongside, at_boundary)
-                        else:
-                            idle = True
-                    elif (pause == 0.0 and self.fitted_labels > 0
-                          and time.monotonic() - last_norm > NORMALIZE_EVERY_S):
-                        self.refresh_normalization(buffer)
-                        last_norm = time.monotonic()
-                    elif pause == 0.0:
-                        idle = True
-                if taken_up:
-                    # Saved outside the turn: each write waits for the disk, and the agent
-                    # would wait with it.
-                    assert self._ensemble is not None
-                    self._save_fit(self._ensemble, self.fitted_labels)
-                if request is not None:
-                    reply = self._send(request, stop)  # the fit process fits meanwhile
-                    if reply is None:
-                        stop.wait(IDLE_WAIT_S)  # too few labels after all, or stopping
-                elif pause > 0.0:
-                    stop.wait(pause)
-                elif idle:
+                n = self.db.num_comparisons(trainable_only=True)
+                if n >= 2 and n != self.fitted_labels and taken():
+                    alongside = beside_rl()
+                    t0 = time.monotonic()
+                    # A refit beside the agent stops when it stops improving; the fit the
+                    # agent waits for (the initial labels) runs in full.
+                    patience = self.config.fit_patience if alongside else None
+                    if not self.fit_now(buffer, stop, patience=patience):
+                        stop.wait(IDLE_WAIT_S)
+                        continue
+                    count = rollouts() if alongside and rollouts is not None else None
+                    published_at = None if count is None else (count, time.monotonic())
+                    if alongside and (not self.config.child_processes or _cores() <= 2):
+                        # Fitting beside the agent takes at most half a core where the agent
+                        # and the clip renderer need the rest (two cores), or where it
+                        # shares the agent's interpreter (a thread). Labels that arrive
+                        # meanwhile are all in the next fit. A fit that ran while RL waited
+                        # for it (the initial labels) is followed at once by the next.
+                        stop.wait(time.monotonic() - t0)
+                elif self.fitted_labels > 0 and time.monotonic() - last_norm > NORMALIZE_EVERY_S:
+                    self.refresh_normalization(buffer)
+                    last_norm = time.monotonic()
+                else:
                     stop.wait(IDLE_WAIT_S)
         finally:
             self.close()
@@ -361,6 +266,20 @@ class RewardFitter:
     def _publish(self) -> None:
         assert self._ensemble is not None
         self._published = self._ensemble
+
+    def _fit_in_child(
+        self, ensemble: RewardEnsemble, normalization: tuple[np.ndarray, np.ndarray] | None,
+        stop: threading.Event, patience: int | None,
+    ) -> tuple[FitReport, int] | None:
+        self.open()
+        assert self._process is not None
+        result = self._process.fit(ensemble.state_dict(), self._rng.bit_generator.state,
+                                   normalization, stop, patience)
+        if result is None:
+            return None
+        ensemble.load_state_dict(result.state)
+        self._rng.bit_generator.state = result.rng_state
+        return result.report, result.labels
 
     def _normalization_steps(
         self, buffer: RolloutBuffer | None,

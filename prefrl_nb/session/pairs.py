@@ -54,8 +54,6 @@ class PairQueue:
         self._rerender: deque[int] = deque()  # asked but not shown: render again first
         self._outstanding: dict[int, ReadyQuery] = {}
         self._answered: OrderedDict[int, ReadyQuery] = OrderedDict()  # comparison id -> pair
-        self.taken = 0
-        """Pairs taken so far (each handed to a labeller once counts once)."""
 
     def put(self, query: ReadyQuery) -> None:
         """A freshly rendered pair, shown after those already waiting."""
@@ -85,7 +83,6 @@ class PairQueue:
             (self._returned if self._returned and self._returned[0] is query
              else self._ready).popleft()
             self._outstanding[query.id] = query
-            self.taken += 1
             self._cond.notify_all()  # one fewer ready: whoever keeps the queue full
             return query
 

@@ -2,10 +2,7 @@
 
 :class:`Concurrent` is the paper's asynchronous schedule: the query and fit processes run
 in threads of their own beside the agent, which only waits for the initial labels (and
-for a labeller too far behind). A person labels while the agent trains. While the agent
-trains, those threads do their work at its rollout boundaries
-(:class:`~prefrl_nb.session.floor.Floor`), where it takes up the newest r̂ anyway; the fit
-itself runs in the fit process beside the agent's rollout.
+for a labeller too far behind). A person labels while the agent trains.
 
 :class:`Lockstep` runs everything in the agent's thread at fixed points: before RL starts
 and at the first rollout after each scheduled round (:func:`~prefrl_nb.session.schedule.
@@ -18,7 +15,6 @@ the seed: two runs on one machine (CPU, one torch thread) are bitwise equal.
 from __future__ import annotations
 
 import threading
-from contextlib import AbstractContextManager, nullcontext
 from typing import Protocol
 
 from prefrl_nb.config import Config
@@ -27,7 +23,6 @@ from prefrl_nb.reward_wrapper import Predictor
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.session.asking import QueryMaker
 from prefrl_nb.session.fitting import RewardFitter
-from prefrl_nb.session.floor import Floor
 from prefrl_nb.session.schedule import lockstep_queries
 from prefrl_nb.session.state import SessionState
 
@@ -40,15 +35,12 @@ class Turns(Protocol):
     def predictor(self) -> Predictor | None: ...
     def before_training(self, stop: threading.Event) -> None: ...
     def before_rollout(self, timesteps: int, stop: threading.Event) -> None: ...
-    def holding(self) -> AbstractContextManager[None]: ...
 
 
 class _Shared:
     def __init__(self, config: Config, db: PreferenceDB, state: SessionState,
-                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer,
-                 floor: Floor | None = None) -> None:
+                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer) -> None:
         self.config = config
-        self.floor = floor
         self.db = db
         self.state = state
         self.asker = asker
@@ -65,36 +57,25 @@ class _Shared:
 
 
 class Concurrent(_Shared):
-    """The asynchronous schedule: queries and fits run in their own threads.
-
-    With a :class:`~prefrl_nb.session.floor.Floor`, their work runs between the agent's
-    rollouts while it trains, and whenever it waits.
-    """
+    """The asynchronous schedule: queries and fits run in their own threads."""
 
     def open(self) -> None:
         pass
 
     def close(self) -> None:
-        if self.floor is not None:
-            self.floor.release()
+        pass
 
     def before_training(self, stop: threading.Event) -> None:
         """Hold RL until the initial labels are answered and r̂ is fitted on them."""
-        if self.config.wait_for_initial_labels:
-            self.state.set_phase("waiting_for_labels")
-            needed = min(self.config.initial_labels, self.config.label_budget)
-            while not stop.is_set() and (self.state.labels < needed or self._fit_due()):
-                stop.wait(0.05)
-        if self.floor is not None:
-            self.floor.claim()
+        if not self.config.wait_for_initial_labels:
+            return
+        self.state.set_phase("waiting_for_labels")
+        needed = min(self.config.initial_labels, self.config.label_budget)
+        while not stop.is_set() and (self.state.labels < needed or self._fit_due()):
+            stop.wait(0.05)
 
     def before_rollout(self, timesteps: int, stop: threading.Event) -> None:
-        if self.floor is not None:
-            self.floor.between_rollouts(stop)
-
-    def holding(self) -> AbstractContextManager[None]:
-        """While the agent waits (paused, or for the labeller), the others run."""
-        return nullcontext() if self.floor is None else self.floor.released()
+        pass
 
 
 class Lockstep(_Shared):
@@ -102,9 +83,6 @@ class Lockstep(_Shared):
 
     def open(self) -> None:
         self.fitter.open()
-
-    def holding(self) -> AbstractContextManager[None]:
-        return nullcontext()  # the others run in this thread
 
     def close(self) -> None:
         self.asker.close()

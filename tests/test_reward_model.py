@@ -460,9 +460,11 @@ def test_discrete_observations_and_actions_are_one_hot() -> None:
     obs, act = np.array([[0, 4, 2]]), np.array([[1, 2, 2]])
     raw = ens.raw_rewards(obs, act)
     assert raw.shape == (3, 1, 3)
-    # One-hot inputs: o = 4 and o = 2 with the same action differ; the same step repeats.
+    # One-hot inputs: o = 4 and o = 2 with the same action differ; the same step repeats
+    # (to rounding: a batch of another size may take another matmul kernel, e.g. on AMD EPYC).
     again = ens.raw_rewards(np.array([[0, 4, 2, 0]]), np.array([[1, 2, 2, 1]]))
-    assert torch.equal(again[:, 0, :3], raw[:, 0]) and torch.equal(again[..., 3], raw[..., 0])
+    assert torch.allclose(again[:, 0, :3], raw[:, 0], rtol=0, atol=1e-6)
+    assert torch.allclose(again[..., 3], raw[..., 0], rtol=0, atol=1e-6)
     assert not torch.equal(raw[:, 0, 1], raw[:, 0, 2])
     with pytest.raises(ValueError, match=r"must lie in \[1, 3\)"):
         ens.predict(np.array([0]), np.array([0]))

@@ -19,11 +19,14 @@ def test_waits_counts_a_threads_blocking() -> None:
 
 def test_cpu_by_thread_tells_a_busy_thread_from_a_waiting_one() -> None:
     stop = threading.Event()
+    spun = threading.Event()
 
     def spin() -> None:
         end = time.thread_time() + 0.3
         while time.thread_time() < end:
             pass
+        spun.set()
+        stop.wait()  # alive until the sampler's last look, which then sees all it used
 
     def nap() -> None:
         while not stop.wait(0.002):
@@ -35,11 +38,12 @@ def test_cpu_by_thread_tells_a_busy_thread_from_a_waiting_one() -> None:
     spinner = threading.Thread(target=spin, name="test-spin")
     napper.start()
     spinner.start()
-    spinner.join()
+    spun.wait()
     time.sleep(0.1)
     used = sampler.end()
     stop.set()
     napper.join()
+    spinner.join()
     blocked = sampler.waits()
     assert used.get("test-spin", 0.0) >= 0.2
     assert used.get("test-nap", 0.0) < used["test-spin"]

@@ -41,7 +41,7 @@ from prefrl_nb.reward_features import segment_features
 from prefrl_nb.reward_model import RewardEnsemble, stack_segments
 from prefrl_nb.segments import Comparison, Segment, Step, label_to_mu
 from prefrl_nb.stats import correlation
-from prefrl_nb.teachers import PerfectTeacher
+from prefrl_nb.teachers import PerfectTeacher, RewardFn
 
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "cant_tell": "cant_tell"}
 
@@ -495,6 +495,7 @@ def compare_labels(a: PreferenceDB, b: PreferenceDB) -> list[str]:
 def play_segments(
     config: Config, policy: Callable[[np.ndarray], Any] | None, *, episodes: int,
     segment_length: int, seed: int = 0, max_steps: int | None = None,
+    reward_fn: RewardFn | None = None,
 ) -> list[Segment]:
     """Segments cut end to end from ``episodes`` fresh episodes of ``policy`` on the task.
 
@@ -503,7 +504,7 @@ def play_segments(
     ``config.termination == "absorb"`` an episode that ends by failing is followed, as in a
     session, by frozen steps of its final state (``config.absorb_steps``, by default one
     segment length; true reward 0, flagged absorbing), so that segments show failures and
-    what follows them. The true rewards are the env's own.
+    what follows them. The true rewards are the env's own, or ``reward_fn``'s.
 
     Args:
         config: The task (``env_id``, ``env_kwargs`` or ``env_factory``, ``termination``).
@@ -513,14 +514,24 @@ def play_segments(
         segment_length: Steps per segment.
         seed: Seeds the resets and the random actions.
         max_steps: Stop an episode after this many steps (default: the env's own limit).
+        reward_fn: Score each step with ``reward_fn(obs, action, next_obs, info)`` instead
+            of the env's reward, as ``PerfectTeacher(reward_fn=...)`` judges it (frozen
+            steps after a failure score 0): the segments' true returns are then the
+            teacher's, and :func:`return_correlation` says how well a reward model learned
+            a taste that no env reward states.
 
     Raises:
-        ValueError: ``episodes`` or ``segment_length`` below 1.
+        ValueError: ``episodes`` or ``segment_length`` below 1, or ``reward_fn`` not callable.
     """
     if episodes < 1 or segment_length < 1:
         raise ValueError(
             f"play_segments needs episodes >= 1 and segment_length >= 1; got {episodes} "
             f"and {segment_length}"
+        )
+    if reward_fn is not None and not callable(reward_fn):
+        raise ValueError(
+            "reward_fn must be a function reward_fn(obs, action, next_obs, info) -> float, "
+            f"got {type(reward_fn).__name__}"
         )
     hold = 0
     if config.termination == "absorb":
@@ -537,6 +548,8 @@ def play_segments(
                 action = env.action_space.sample() if policy is None else policy(obs)
                 nxt, reward, terminated, truncated, info = env.step(action)
                 live = numeric_info(info) | ({INFO_ABSORBING: 0.0} if hold else {})
+                if reward_fn is not None:
+                    reward = reward_fn(np.asarray(obs), np.asarray(action), np.asarray(nxt), live)
                 steps.append(Step(obs=np.asarray(obs), action=np.asarray(action),
                                   next_obs=np.asarray(nxt), true_reward=float(reward),
                                   info=live))

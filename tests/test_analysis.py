@@ -320,6 +320,25 @@ def test_play_segments_cuts_real_episodes_with_their_absorbing_tail() -> None:
         play_segments(config, None, episodes=1, segment_length=0)
 
 
+def test_play_segments_scores_steps_by_a_reward_fn_as_its_teacher_would() -> None:
+    from prefrl_nb.analysis import play_segments
+    from prefrl_nb.config import Config
+
+    def lean_left(obs, action, next_obs, info):  # a taste the env's reward does not state
+        return -float(next_obs[2])
+
+    config = Config(env_id="CartPole-v1")
+    segs = play_segments(config, None, episodes=3, segment_length=10, seed=3, reward_fn=lean_left)
+    teacher = PerfectTeacher(reward_fn=lean_left)
+    assert any(s.failed.any() for s in segs)  # frozen steps after a fall are among them
+    for s in segs:
+        np.testing.assert_array_equal(s.true_rewards, teacher.segment_rewards(s))
+        assert np.all(s.true_rewards[s.failed] == 0)
+    assert len({round(s.true_return, 6) for s in segs}) > 3  # not the env's reward of 1 a step
+    with pytest.raises(ValueError, match="reward_fn must be a function"):
+        play_segments(config, None, episodes=1, segment_length=5, reward_fn=3)  # type: ignore[arg-type]
+
+
 def test_reward_l2_reaches_the_reward_model(tmp_path: Path) -> None:
     from prefrl_nb import Config, Workbench
 

@@ -20,12 +20,13 @@ lint: setup
 typecheck: setup
 	$(VENV)/mypy
 
-# Two workers: most tests use one core at a time (the notebooks run in lockstep). With
-# worksteal, a worker that runs out takes half of what the other has not started yet.
+# Two workers: most tests use one core at a time (the notebooks run in lockstep). The
+# longest tests come first (tests/conftest.py) and each worker takes the next test when it
+# is free, so the long ones are shared out between the workers.
 PYTEST_WORKERS ?= 2
 
 pytest: setup
-	$(VENV)/python -m pytest tests -n $(PYTEST_WORKERS) --dist worksteal $(PYTEST_ARGS)
+	$(VENV)/python -m pytest tests -n $(PYTEST_WORKERS) --dist load --maxschedchunk 1 $(PYTEST_ARGS)
 
 test: lint typecheck pytest
 

@@ -473,6 +473,18 @@ def _translate(path: Path, e: sqlite3.Error) -> DatabaseError:
     return DatabaseError(f"{path}: {msg}")
 
 
+def _check_magic(path: Path) -> None:
+    """Raise :class:`NotADatabaseError` if ``path`` does not start as SQLite files do (read
+    only where SQLite could not read it: see :func:`_validate_existing`)."""
+    with open(path, "rb") as f:
+        head = f.read(100)
+    if not head.startswith(_SQLITE_MAGIC):
+        raise NotADatabaseError(
+            f"{path} is not an SQLite database (it starts with {head[:16]!r}); "
+            "choose a new file name for the session database"
+        )
+
+
 def _validate_existing(path: Path, verify: bool) -> bool:
     """Check an existing file without writing to it. Returns True if it needs initializing.
 
@@ -481,15 +493,13 @@ def _validate_existing(path: Path, verify: bool) -> bool:
     """
     if path.is_dir():
         raise NotADatabaseError(f"{path} is a directory; give the path of a database file")
-    with open(path, "rb") as f:
-        head = f.read(100)
-    if not head:
+    if path.stat().st_size == 0:
         return True  # SQLite treats an empty file as an empty database
-    if not head.startswith(_SQLITE_MAGIC):
-        raise NotADatabaseError(
-            f"{path} is not an SQLite database (it starts with {head[:16]!r}); "
-            "choose a new file name for the session database"
-        )
+    # The file is read through SQLite only: it may be open in this process already (a
+    # session running while a cell opens it again), and POSIX drops every lock a process
+    # holds on a file when the process closes any descriptor of it, which SQLite avoids for
+    # its own. Without its lock, another process's closing connection would take itself for
+    # the last one and remove the WAL under the running session.
     # Without a WAL or rollback journal beside it the file itself is the whole state, so it
     # is opened immutable: no locks and no -wal/-shm side files are created.
     side_files = any(Path(f"{path}{s}").exists() for s in ("-wal", "-journal"))
@@ -510,6 +520,8 @@ def _validate_existing(path: Path, verify: bool) -> bool:
         finally:
             con.close()
     except sqlite3.Error as e:
+        if isinstance(e, sqlite3.DatabaseError) and "not a database" in str(e):
+            _check_magic(path)
         raise CorruptDatabaseError(
             f"{path} has an SQLite header but cannot be read ({e}); "
             "it is damaged: restore it from a backup or an export"

@@ -722,3 +722,41 @@ def test_add_pairs_stores_segments_queries_and_meta_together(tmp_path: Path) -> 
             db.add_pairs([(tiny_segment(5.0), tiny_segment(6.0), float("nan"), 30)])
         assert db.num_queries() == 2 and db.num_segments() == 4
         assert db.add_pairs([], meta={"rng": 1}) == [] and db.get_meta("rng") == 1
+
+
+WAL_READER = textwrap.dedent("""
+    import sqlite3, sys
+    con = sqlite3.connect(sys.argv[1])
+    con.execute("SELECT count(*) FROM checkpoints").fetchone()
+    print("open", flush=True)
+    sys.stdin.readline()
+    con.close()  # the last connection, if it can lock the file alone, removes the WAL
+    print("closed", flush=True)
+""")
+
+
+def test_opening_a_session_again_while_it_runs_keeps_its_wal_from_another_processs_close(
+    tmp_path: Path,
+) -> None:
+    # A re-run cell opens a running session's file a second time in the same process, while
+    # the fit process reads it. POSIX drops every lock a process holds on a file when the
+    # process closes any descriptor of it, so a plain open() and close() of the file would
+    # leave the running session without its lock: the fit process, closing, would take
+    # itself for the last connection and remove the WAL under the session's writer.
+    path = tmp_path / "s.sqlite"
+    db = PreferenceDB(path)
+    db.add_checkpoint("policy", "before", 0)
+    reader = subprocess.Popen([sys.executable, "-c", WAL_READER, str(path)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert reader.stdout is not None and reader.stdout.readline().strip() == "open"
+        PreferenceDB(path).close()
+        out, _ = reader.communicate("\n", timeout=30)
+        assert out.strip() == "closed"
+        assert Path(f"{path}-wal").exists(), "the other process removed the running session's WAL"
+        db.add_checkpoint("policy", "after", 1)
+    finally:
+        reader.kill()
+        db.close()
+    with PreferenceDB(path) as again:
+        assert [c["path"] for c in again.checkpoints()] == ["before", "after"]

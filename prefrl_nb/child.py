@@ -13,10 +13,21 @@ main script, so a plain script that starts a workbench without an
 threads. It sees the parent's ``sys.path``. A child exits when its parent goes away (its
 pipe closes) and runs in its own session, so the notebook's Ctrl-C (interrupt) is the
 notebook's alone.
+
+Starting a child costs seconds of CPU: a fit child imports torch (~2.5 s on the 2-core
+machine) and, at its first optimizer step, ``torch._dynamo`` (~2 s more: every torch
+optimizer imports it). So a child whose work ended cleanly is kept as a *spare* for a while
+(:data:`SPARE_IDLE_S`, one per kind): the next child of its kind that this process starts (a
+session started after the last one stopped) is the spare, given its new work with what it
+imported still imported. Nothing else carries over: the work's objects are made anew from
+the new arguments (a fit's random generators are its own, seeded by the session), and a
+spare is only taken where the interpreter, ``sys.path`` and environment are those it was
+started with.
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 import signal
 import subprocess
@@ -36,7 +47,15 @@ _PIPE_BYTES = 1 << 20
 """Pipe capacity asked for (Linux's default is 64 KiB). A fit's request and reply are
 ~0.5–1.2 MB; through 64 KiB each took a dozen or more reads and writes, every one of them
 a moment when the interpreter lock could pass from the agent's thread and back."""
+SPARE_IDLE_S = 60.0
+"""How long a child whose work ended waits, unused, for new work before it is ended (0:
+no spares)."""
 _LIVE: weakref.WeakSet[Child] = weakref.WeakSet()
+_SPARES: dict[str, tuple[tuple[Any, ...], Child, threading.Timer]] = {}
+_SPARES_LOCK = threading.Lock()
+_PARKED = ("parked", None)
+_VOLATILE_ENV = frozenset({"PYTEST_CURRENT_TEST"})
+"""Environment variables that change while a process runs and mean nothing to a child."""
 
 
 def _widen(fd: int, size: int = _PIPE_BYTES) -> None:
@@ -59,6 +78,64 @@ class ChildError(RuntimeError):
     """A child process failed or died; the message says how and what to do."""
 
 
+class _Park:
+    """Asks a child to end its work and wait for new work (see :data:`SPARE_IDLE_S`)."""
+
+
+def _fingerprint(paths: list[str], env: dict[str, str]) -> tuple[Any, ...]:
+    return (sys.executable, tuple(paths),
+            tuple(sorted((k, v) for k, v in env.items() if k not in _VOLATILE_ENV)))
+
+
+def _take_spare(name: str, key: tuple[Any, ...]) -> Child | None:
+    """The spare of kind ``name`` started as ``key`` says, if there is one."""
+    with _SPARES_LOCK:
+        entry = _SPARES.pop(name, None)
+    if entry is None:
+        return None
+    spare_key, child, timer = entry
+    timer.cancel()
+    if spare_key != key or not child.alive():
+        child._end()
+        return None
+    return child
+
+
+def _put_spare(name: str, key: tuple[Any, ...], child: Child) -> None:
+    timer = threading.Timer(SPARE_IDLE_S, _expire, (name, child))
+    timer.daemon = True
+    with _SPARES_LOCK:
+        old = _SPARES.pop(name, None)
+        _SPARES[name] = (key, child, timer)
+    timer.start()
+    if old is not None:
+        old[2].cancel()
+        old[1]._end()
+
+
+def _expire(name: str, child: Child) -> None:
+    with _SPARES_LOCK:
+        entry = _SPARES.get(name)
+        if entry is None or entry[1] is not child:
+            return  # taken meanwhile
+        del _SPARES[name]
+    child._end()
+
+
+def end_spares() -> None:
+    """End this process's spare children now (they also end after :data:`SPARE_IDLE_S`
+    unused, and when this process exits)."""
+    with _SPARES_LOCK:
+        entries = list(_SPARES.values())
+        _SPARES.clear()
+    for _, child, timer in entries:
+        timer.cancel()
+        child._end()
+
+
+atexit.register(end_spares)
+
+
 class Child:
     """A child process that answers requests with ``handler(request)``.
 
@@ -71,18 +148,38 @@ class Child:
         args: Picklable arguments of ``setup``.
     """
 
+    _proc: subprocess.Popen[bytes]
+    _out: Connection
+    _in: Connection
+
     def __init__(
         self, name: str, what: str, setup: Callable[..., Callable[[Any], Any]],
         args: tuple[Any, ...],
     ) -> None:
         self.name, self.what = name, what
+        paths = [p or os.getcwd() for p in sys.path]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths),
+               "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        self._key = _fingerprint(paths, env)
+        self._busy = False
+        self._answered = False  # a first reply shows that the child is set up
+        self._released = False  # closed: its process ended, or is a spare now
+        work = (setup, args, os.getcwd())
+        spare = _take_spare(name, self._key)
+        if spare is not None:
+            self._proc, self._out, self._in = spare._proc, spare._out, spare._in
+            self._answered = True  # it answered its earlier work
+            try:
+                self._out.send(work)
+                _LIVE.add(self)
+                return
+            except (BrokenPipeError, OSError):
+                self._end()  # it died while it waited: start a new one
+                self._answered = self._released = False
         to_child_r, to_child_w = os.pipe()
         from_child_r, from_child_w = os.pipe()
         _widen(to_child_w)
         _widen(from_child_w)
-        paths = [p or os.getcwd() for p in sys.path]
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths),
-               "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "prefrl_nb.child", str(to_child_r), str(from_child_w)],
@@ -97,11 +194,9 @@ class Child:
         os.close(from_child_w)
         self._out = Connection(to_child_w, readable=False)
         self._in = Connection(from_child_r, writable=False)
-        self._busy = False
-        self._answered = False  # a first reply shows that the child is set up
         _LIVE.add(self)
         try:
-            self._out.send((setup, args))
+            self._out.send(work)
         except (BrokenPipeError, OSError) as err:
             raise self._died() from err
 
@@ -123,6 +218,8 @@ class Child:
             ChildError: the handler raised (the message holds the child's traceback), or
                 the child died.
         """
+        if self._released:
+            raise ChildError(f"the {self.what} process was closed")
         try:
             self._out.send(request)
         except (BrokenPipeError, OSError) as err:
@@ -156,8 +253,30 @@ class Child:
         )
 
     def close(self, timeout: float = 2.0) -> None:
-        """End the child: asked to if it is idle, by signal if it is busy or still
-        starting (nothing it holds needs saving)."""
+        """End this child's work. An idle child that has answered is kept as a spare for
+        the next child of its kind (:data:`SPARE_IDLE_S`); a busy one, or one still
+        starting, is ended by signal (nothing it holds needs saving)."""
+        if self._released:
+            return  # closed before: its process may be another child's now
+        _LIVE.discard(self)
+        if self.alive() and not self._busy and self._answered and SPARE_IDLE_S > 0:
+            try:
+                self._out.send(_Park())
+                if self._in.poll(timeout) and self._in.recv() == _PARKED:
+                    spare = Child.__new__(Child)
+                    spare.__dict__.update(self.__dict__)
+                    self._released = True
+                    _put_spare(self.name, self._key, spare)
+                    return
+            except (EOFError, OSError):
+                pass
+        self._end(timeout)
+
+    def _end(self, timeout: float = 2.0) -> None:
+        """End the process: asked to where it is idle, by signal where it is busy, still
+        starting or does not go."""
+        _LIVE.discard(self)
+        self._released = True
         asked = False
         if self.alive() and not self._busy and self._answered:
             try:
@@ -176,7 +295,6 @@ class Child:
                 continue
         self._out.close()
         self._in.close()
-        _LIVE.discard(self)
 
 
 class _Unreadable:
@@ -185,19 +303,40 @@ class _Unreadable:
 
 
 def _serve(conn_in: Connection, conn_out: Connection) -> None:
-    """The child's loop: one request at a time until told to stop or the parent is gone."""
+    """The child's loop: one work after another (see :data:`SPARE_IDLE_S`), until told to
+    stop, left unused, or the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        while _work(conn_in, conn_out):
+            if not conn_in.poll(SPARE_IDLE_S + 10.0):  # the parent ends it before that
+                return
+    except (EOFError, OSError):
+        return  # the parent is gone
+
+
+def _work(conn_in: Connection, conn_out: Connection) -> bool:
+    """One work: set up from the parent's first message, then its requests one at a time.
+    True when the parent asked this child to wait for more work."""
     handler: Callable[[Any], Any] | None = None
     failure = ""
     try:
-        setup, args = conn_in.recv()
-        handler = setup(*args)
+        work = conn_in.recv()
+    except (EOFError, OSError):
+        raise
+    except Exception:  # noqa: BLE001 - reported with the first request
+        work, failure = (), traceback.format_exc()
+    if work is None:
+        return False  # ended while it waited as a spare
+    try:
+        if work:
+            setup, args, cwd = work
+            os.chdir(cwd)
+            handler = setup(*args)
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(1)
-    except (EOFError, OSError):
-        return
     except Exception:  # noqa: BLE001 - reported with the first request
         failure = traceback.format_exc()
+    parked = False
     while True:
         try:
             request = conn_in.recv()
@@ -205,7 +344,8 @@ def _serve(conn_in: Connection, conn_out: Connection) -> None:
             break  # the parent is gone
         except Exception:  # noqa: BLE001 - a request this child cannot unpickle
             request = _Unreadable(traceback.format_exc())
-        if request is None:
+        if request is None or isinstance(request, _Park):
+            parked = request is not None
             break
         try:
             if isinstance(request, _Unreadable):
@@ -223,8 +363,15 @@ def _serve(conn_in: Connection, conn_out: Connection) -> None:
     close = getattr(handler, "close", None)
     if callable(close):
         close()
+    if parked:
+        conn_out.send(_PARKED)
+    return parked
 
 
 if __name__ == "__main__":
-    _serve(Connection(int(sys.argv[1]), writable=False),
-           Connection(int(sys.argv[2]), readable=False))
+    # Served by the module under its own name, so that what the parent pickles as
+    # ``prefrl_nb.child._Park`` is the class the loop knows (not ``__main__._Park``).
+    from prefrl_nb.child import _serve as serve
+
+    serve(Connection(int(sys.argv[1]), writable=False),
+          Connection(int(sys.argv[2]), readable=False))

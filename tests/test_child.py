@@ -1,12 +1,18 @@
-"""Child processes on real pipes: large requests and replies cross in few writes."""
+"""Child processes on real pipes: large requests and replies cross in few writes, and a
+closed child is the next one's spare."""
 
 from __future__ import annotations
 
 import fcntl
 import operator
 import os
+import signal
+import time
+from pathlib import Path
 
-from prefrl_nb.child import Child
+import pytest
+
+from prefrl_nb.child import Child, end_spares, running
 
 
 def test_a_child_echoes_a_payload_larger_than_its_pipes_and_its_pipes_are_widened() -> None:
@@ -20,3 +26,92 @@ def test_a_child_echoes_a_payload_larger_than_its_pipes_and_its_pipes_are_widene
         assert ok and out == payload
     finally:
         child.close()
+
+
+class Journal:
+    """A handler that answers with its own arguments and notes its close in a file."""
+
+    def __init__(self, tag: str, closed: str) -> None:
+        self.tag, self.closed = tag, closed
+
+    def __call__(self, request: object) -> tuple[str, object, int]:
+        return self.tag, request, os.getpid()
+
+    def close(self) -> None:
+        with open(self.closed, "a") as f:
+            f.write(self.tag + "\n")
+
+
+def _gone(pid: int, within: float = 5.0) -> bool:
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        if os.waitpid(pid, os.WNOHANG)[0] == pid:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_closed_child_is_the_next_childs_spare_with_new_work_and_nothing_else(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    closed = str(tmp_path / "closed")
+    first = Child("prefrl-test", "journal", Journal, ("first", closed))
+    assert first.call(1)[1][:2] == ("first", 1)
+    pid = first.pid
+    first.close()
+    assert open(closed).read() == "first\n", "a spare's earlier work is closed when it parks"
+    assert running() == [], "a spare is no running child"
+
+    second = Child("prefrl-test", "journal", Journal, ("second", closed))
+    try:
+        tag, request, child_pid = second.call(2)[1]
+        assert (tag, request, child_pid) == ("second", 2, pid), "the spare took the new work"
+        other = Child("prefrl-test", "journal", Journal, ("other", closed))  # none spare now
+        other_pid = other.call(3)[1][2]
+        assert other_pid != pid
+        other.close()  # the spare now, until...
+    finally:
+        second.close()  # ...this one parks in its place: one spare per kind
+    assert _gone(other_pid)
+
+    spare = Child("prefrl-test", "journal", Journal, ("third", closed))
+    assert spare.call(0)[1][2] == pid
+    spare.close()
+    monkeypatch.setenv("PREFRL_TEST_VARIABLE", "changed")  # a new child would see it
+    changed = Child("prefrl-test", "journal", Journal, ("changed", closed))
+    try:
+        assert changed.call(0)[1][2] != pid, "a spare started otherwise is not taken"
+        assert _gone(pid)
+    finally:
+        changed.close()
+    end_spares()
+    assert open(closed).read().split() == ["first", "other", "second", "third", "changed"]
+
+
+def test_a_spare_ends_when_unused_or_dead_and_a_new_child_starts_in_its_place(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import prefrl_nb.child as child_module
+
+    closed = str(tmp_path / "closed")
+    monkeypatch.setattr(child_module, "SPARE_IDLE_S", 0.5)
+    child = Child("prefrl-test", "journal", Journal, ("a", closed))
+    pid = child.call(0)[1][2]
+    child.close()
+    assert _gone(pid), "a spare left unused ends"
+
+    child = Child("prefrl-test", "journal", Journal, ("b", closed))
+    pid = child.call(0)[1][2]
+    child.close()
+    os.kill(pid, signal.SIGKILL)
+    assert _gone(pid)
+    fresh = Child("prefrl-test", "journal", Journal, ("c", closed))
+    try:
+        assert fresh.call(0)[1][:2] == ("c", 0)
+    finally:
+        fresh.close()
+        end_spares()

@@ -82,6 +82,17 @@ _HOLD = 2
 """Pairs the panel keeps: the one on screen and the next, already loaded in the browser."""
 
 _DONE_PHASES = ("finished", "stopped", "error")
+_PLOT_SHARE = 0.05
+"""Redrawing the live plots takes at most this share of one core: a redraw costs ~0.35 s of
+CPU on the 2-core machine (matplotlib lays out the ticks and texts of six axes), in the
+kernel's process, where it holds the interpreter lock against the agent's loop."""
+
+
+def plot_delay(plot_every: float, cost_s: float) -> float:
+    """Seconds until the next redraw of the plots after one that cost ``cost_s`` seconds of
+    CPU: ``plot_every``, or longer where redrawing that often would take more than
+    :data:`_PLOT_SHARE` of a core (7 s for a 0.35 s redraw)."""
+    return max(plot_every, cost_s / _PLOT_SHARE)
 
 
 # --------------------------------------------------------------------------- front end
@@ -202,7 +213,8 @@ class Panel(ipywidgets.VBox):
     Args:
         wb: The workbench to label for.
         labeller: Labeller id of the person, ``human:<name>``; default ``human:<login>``.
-        plot_every: Seconds between plot refreshes (only redrawn when the data changed).
+        plot_every: Seconds between plot refreshes (only redrawn when the data changed; less
+            often where a redraw is costly, see :func:`plot_delay`).
         auto_teacher: Teacher spec (see :func:`teacher_from_spec`) answering every pair;
             default: the ``PREFRL_AUTO_TEACHER`` variable; ``""`` for none.
         clip_scale: Clips are shown at this multiple of their size.
@@ -227,6 +239,7 @@ class Panel(ipywidgets.VBox):
         if plot_every <= 0:
             raise ValueError(f"plot_every must be > 0 seconds, got {plot_every}")
         self.plot_every = float(plot_every)
+        self._plot_cost = 0.0  # CPU seconds of the last refresh of the plots
         self._lock = threading.RLock()
         self._held: list[_Held] = []
         self._answered_ids: set[int] = set()
@@ -493,9 +506,12 @@ class Panel(ipywidgets.VBox):
         history = self.wb.history()
         key = _history_key(history)
         if key == self._plot_key:
+            self._plot_cost = 0.0
             return  # same data: keep the image, no flicker and no work
+        started = time.thread_time()
         self.plots.value = render_plots(history)
         self._plot_key = key
+        self._plot_cost = time.thread_time() - started
 
     def _report(self, where: str, text: str) -> None:
         """Show an error with its traceback (each distinct one once)."""
@@ -555,7 +571,7 @@ class Panel(ipywidgets.VBox):
                     self.refresh(plots=plots)
                     next_status = now + 0.5
                     if plots:
-                        next_plot = now + self.plot_every
+                        next_plot = now + plot_delay(self.plot_every, self._plot_cost)
                     status = self._status
                     if status is not None and not status.running and status.phase != "created":
                         self.refresh(plots=True)  # the final picture, then this thread ends

@@ -18,6 +18,7 @@ from prefrl_nb.panel import (
     KEYMAP,
     ClipPair,
     Panel,
+    plot_delay,
     teacher_from_spec,
     widget_files,
 )
@@ -299,6 +300,35 @@ def test_status_line_waiting_text_and_plots_follow_the_workbench(
     before = panel.plots.value
     panel.refresh(plots=True)
     assert panel.plots.value is before  # unchanged data: the image is not redrawn
+
+
+def test_a_costly_redraw_makes_the_live_plots_wait_longer(
+    session: Callable[..., Panel], monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import prefrl_nb.panel as panel_module
+
+    assert plot_delay(2.5, 0.0) == 2.5 and plot_delay(2.5, 0.35) == pytest.approx(7.0)
+    image = panel_module.render_plots(History(
+        returns=(), eval_returns=(), baseline_returns=(), labels=(), fits=(),
+        segment_returns=np.zeros((0, 2)), episode_rewards=np.zeros((0, 2)),
+        has_true_reward=True))
+    drawn: list[float] = []
+
+    def slow_render(history: History) -> bytes:  # what a redraw costs on a slow machine
+        started = time.thread_time()
+        while time.thread_time() - started < 0.1:
+            pass
+        drawn.append(time.monotonic())
+        return image
+
+    monkeypatch.setattr(panel_module, "render_plots", slow_render)
+    panel = session(line_config(total_timesteps=200_000, label_budget=40,
+                                initial_label_fraction=0.25), plot_every=0.05)
+    panel.set_teacher(PerfectTeacher())  # the data keep changing: labels, fits, returns
+    wait_for(lambda: len(drawn) >= 3, timeout=30, what="three redraws")
+    gaps = np.diff(drawn)
+    # 0.1 s of CPU a redraw: at most 5 % of a core, so 2 s apart, not plot_every's 0.05 s.
+    assert gaps.min() >= 1.8, gaps
 
 
 def test_plots_say_so_where_no_true_reward_exists() -> None:

@@ -133,7 +133,16 @@ def end_spares() -> None:
         child._end()
 
 
+def _forget_spares() -> None:
+    """In a forked process: its parent's spares are not its own to take or end."""
+    global _SPARES_LOCK
+    _SPARES_LOCK = threading.Lock()  # it may have been held by a thread that was not forked
+    _SPARES.clear()
+
+
 atexit.register(end_spares)
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_spares)
 
 
 class Child:

@@ -82,7 +82,7 @@ _HOLD = 2
 """Pairs the panel keeps: the one on screen and the next, already loaded in the browser."""
 
 _DONE_PHASES = ("finished", "stopped", "error")
-_PLOT_SHARE = 0.05
+_PLOT_SHARE = 0.1
 """Redrawing the live plots takes at most this share of one core: a redraw costs ~0.35 s of
 CPU on the 2-core machine (matplotlib lays out the ticks and texts of six axes), in the
 kernel's process, where it holds the interpreter lock against the agent's loop."""
@@ -91,7 +91,7 @@ kernel's process, where it holds the interpreter lock against the agent's loop."
 def plot_delay(plot_every: float, cost_s: float) -> float:
     """Seconds until the next redraw of the plots after one that cost ``cost_s`` seconds of
     CPU: ``plot_every``, or longer where redrawing that often would take more than
-    :data:`_PLOT_SHARE` of a core (7 s for a 0.35 s redraw)."""
+    :data:`_PLOT_SHARE` of a core (3.5 s for a 0.35 s redraw)."""
     return max(plot_every, cost_s / _PLOT_SHARE)
 
 

@@ -307,7 +307,7 @@ def test_a_costly_redraw_makes_the_live_plots_wait_longer(
 ) -> None:
     import prefrl_nb.panel as panel_module
 
-    assert plot_delay(2.5, 0.0) == 2.5 and plot_delay(2.5, 0.35) == pytest.approx(7.0)
+    assert plot_delay(2.5, 0.0) == 2.5 and plot_delay(2.5, 0.35) == pytest.approx(3.5)
     image = panel_module.render_plots(History(
         returns=(), eval_returns=(), baseline_returns=(), labels=(), fits=(),
         segment_returns=np.zeros((0, 2)), episode_rewards=np.zeros((0, 2)),
@@ -316,7 +316,7 @@ def test_a_costly_redraw_makes_the_live_plots_wait_longer(
 
     def slow_render(history: History) -> bytes:  # what a redraw costs on a slow machine
         started = time.thread_time()
-        while time.thread_time() - started < 0.1:
+        while time.thread_time() - started < 0.2:
             pass
         drawn.append(time.monotonic())
         return image
@@ -327,7 +327,7 @@ def test_a_costly_redraw_makes_the_live_plots_wait_longer(
     panel.set_teacher(PerfectTeacher())  # the data keep changing: labels, fits, returns
     wait_for(lambda: len(drawn) >= 3, timeout=30, what="three redraws")
     gaps = np.diff(drawn)
-    # 0.1 s of CPU a redraw: at most 5 % of a core, so 2 s apart, not plot_every's 0.05 s.
+    # 0.2 s of CPU a redraw: at most 10 % of a core, so 2 s apart, not plot_every's 0.05 s.
     assert gaps.min() >= 1.8, gaps
 
 

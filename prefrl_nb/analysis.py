@@ -16,7 +16,10 @@ What a researcher asks of a session file once the labelling is done:
 - **did the labels survive a copy?** :func:`compare_labels` lists every difference
   between the labels of two databases (an export and its re-import);
 - **how good is a reward model on behaviour it never saw?** :func:`play_segments` cuts
-  fresh segments from any policy's episodes, for :func:`return_correlation` to score.
+  fresh segments from any policy's episodes, for :func:`return_correlation` to score;
+- **would it lead the agent astray?** :func:`rank_behaviours` scores several behaviours
+  (the agent's, a reference's, keeping still, random actions) with r̂ and with the true
+  reward, and lists the pairs that r̂ orders the wrong way round.
 
 Every function takes segments as they are stored in the database; the absorbing-state
 flag the session's reward model reads (:mod:`prefrl_nb.reward_features`) is added here,
@@ -565,3 +568,100 @@ def play_segments(
     finally:
         env.close()
     return out
+
+
+# ---------------------------------------------------------------------------------------
+# Behaviours the agent never showed
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BehaviourScore:
+    """How a reward model scores one behaviour (segments of one policy's episodes)."""
+
+    name: str
+    segments: int
+    true_return: float
+    """Mean true return of its segments."""
+    predicted_return: float
+    """Mean predicted return Σ r̂ of its segments (normalized r̂, as the agent gets it)."""
+    correlation: float
+    """Pearson correlation of predicted and true returns within this behaviour (NaN if
+    either is constant)."""
+
+
+@dataclass(frozen=True)
+class BehaviourRanking:
+    """Whether a reward model orders behaviours as the true reward does
+    (:func:`rank_behaviours`)."""
+
+    scores: tuple[BehaviourScore, ...]
+    pooled_correlation: float
+    """Predicted against true return over the segments of every behaviour together."""
+    misordered: tuple[tuple[str, str], ...]
+    """Pairs ``(a, b)`` where r̂ scores behaviour a above b although b's true return is
+    higher: the model would lead an agent from b towards a."""
+
+    def table(self) -> str:
+        """The scores as a fixed-width text table, best true return first."""
+        rows = sorted(self.scores, key=lambda s: -s.true_return)
+        lines = [f"{'behaviour':24s} {'segments':>8s} {'true return':>12s} "
+                 f"{'predicted':>10s} {'r within':>9s}"]
+        for s in rows:
+            lines.append(f"{s.name:24s} {s.segments:8d} {s.true_return:12.2f} "
+                         f"{s.predicted_return:10.2f} {s.correlation:9.2f}")
+        lines.append(f"pooled correlation {self.pooled_correlation:.2f}; "
+                     f"misordered pairs: {len(self.misordered)} of "
+                     f"{len(self.scores) * (len(self.scores) - 1) // 2}")
+        return "\n".join(lines)
+
+
+def rank_behaviours(
+    ensemble: RewardEnsemble, config: Config,
+    policies: Mapping[str, Callable[[np.ndarray], Any] | None], *, episodes: int,
+    segment_length: int, seed: int = 0, min_gap: float = 0.0,
+) -> BehaviourRanking:
+    """Score several behaviours with a reward model and with the true reward.
+
+    A reward model can be right on the behaviour it was labelled on and wrong between
+    behaviours: it may score the agent's own habits above a better behaviour the agent
+    never showed, and the agent then never goes there to be corrected. Give the agent's
+    policy beside others (a trained reference, keeping still, random actions) and this says
+    whether r̂ orders them as the truth does.
+
+    Args:
+        ensemble: The reward model (e.g. ``wb.reward_model``).
+        config: The task (see :func:`play_segments`).
+        policies: Name → ``policy(obs) -> action``; ``None`` for uniform random actions.
+        episodes: Episodes per policy; each is cut into whole segments.
+        segment_length: Steps per segment (e.g. ``wb.segment_length``).
+        seed: Seeds the resets (the same for every policy) and the random actions.
+        min_gap: A pair counts as misordered only if the true means differ by more than
+            this.
+
+    Raises:
+        ValueError: fewer than one policy, or a policy's episodes are shorter than one
+            segment.
+    """
+    if not policies:
+        raise ValueError("rank_behaviours needs at least one policy")
+    scores, preds, trues = [], [], []
+    for name, policy in policies.items():
+        segs = play_segments(config, policy, episodes=episodes, segment_length=segment_length,
+                             seed=seed)
+        if not segs:
+            raise ValueError(f"policy {name!r} gave no whole segment of {segment_length} steps "
+                             f"in {episodes} episodes: use shorter segments or more episodes")
+        true = np.asarray([s.true_return for s in segs], dtype=np.float64)
+        pred = predicted_returns(ensemble, segs)
+        r = correlation(pred, true, min_points=2)
+        scores.append(BehaviourScore(name, len(segs), float(true.mean()), float(pred.mean()),
+                                     math.nan if r is None else r))
+        preds.append(pred)
+        trues.append(true)
+    pooled = correlation(np.concatenate(preds), np.concatenate(trues), min_points=2)
+    misordered = tuple(
+        (a.name, b.name) for a in scores for b in scores
+        if a.predicted_return > b.predicted_return and b.true_return > a.true_return + min_gap
+    )
+    return BehaviourRanking(tuple(scores), math.nan if pooled is None else pooled, misordered)

@@ -351,3 +351,43 @@ def test_reward_l2_reaches_the_reward_model(tmp_path: Path) -> None:
         finally:
             wb.close()
         assert model.l2 == (l2,) * model.n_members
+
+
+def test_rank_behaviours_finds_a_reward_model_that_would_lead_the_agent_astray() -> None:
+    from prefrl_nb.analysis import play_segments, rank_behaviours
+    from prefrl_nb.config import Config
+
+    # Reacher never ends; its reward punishes the fingertip's distance and the torque.
+    config = Config(env_id="Reacher-v5")
+    policies = {"still": lambda o: np.zeros(2, np.float32), "random": None,
+                "spin": lambda o: np.ones(2, np.float32)}
+    segs = [s for i, p in enumerate(policies.values())
+            for s in play_segments(config, p, episodes=10, segment_length=25, seed=10 + i)]
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(segs), size=(300, 2))
+    idx = idx[idx[:, 0] != idx[:, 1]]
+    left, right = [segs[i] for i in idx[:, 0]], [segs[j] for j in idx[:, 1]]
+    mu = answers_mu(PerfectTeacher().judge_many(list(zip(left, right, strict=True))))
+    kwargs = {"observation_space": gym.spaces.Box(-np.inf, np.inf, (10,), np.float64),
+              "action_space": gym.spaces.Box(-1.0, 1.0, (2,), np.float32), "n_members": 2,
+              "hidden_sizes": (32, 32), "seed": 0, "input_norm": True}
+    good = fit_offline(kwargs, left, right, mu, epochs=40)
+    wrong = fit_offline(kwargs, left, right, 1.0 - mu, epochs=40)  # every answer flipped
+
+    ranked = rank_behaviours(good, config, policies, episodes=5, segment_length=25, seed=100)
+    assert [s.name for s in ranked.scores] == ["still", "random", "spin"]
+    assert all(s.segments == 10 for s in ranked.scores)  # 5 episodes of 50 steps each
+    truth = {s.name: s.true_return for s in ranked.scores}
+    assert truth["still"] > truth["random"] > truth["spin"]  # torque costs most
+    assert ranked.pooled_correlation > 0.5 and ranked.misordered == ()
+
+    flipped = rank_behaviours(wrong, config, policies, episodes=5, segment_length=25, seed=100)
+    assert [s.true_return for s in flipped.scores] == [s.true_return for s in ranked.scores]
+    assert flipped.pooled_correlation < -0.5
+    assert ("spin", "still") in flipped.misordered and ("spin", "random") in flipped.misordered
+    assert "misordered pairs: " in flipped.table() and flipped.table().count("\n") == 4
+    with pytest.raises(ValueError, match="at least one policy"):
+        rank_behaviours(good, config, {}, episodes=1, segment_length=25)
+    with pytest.raises(ValueError, match="no whole segment"):
+        rank_behaviours(good, config, {"still": policies["still"]}, episodes=1,
+                        segment_length=60)

@@ -449,6 +449,8 @@ class _EnsembleNet(nn.Module):
 
     in_shift: Tensor
     in_scale: Tensor
+    act_shift: Tensor
+    act_scale: Tensor
     in_set: Tensor
 
     def __init__(
@@ -482,6 +484,10 @@ class _EnsembleNet(nn.Module):
                 self.register_buffer("in_shift", torch.zeros(n_obs))
                 self.register_buffer("in_scale", torch.ones(n_obs))
                 self.register_buffer("in_set", torch.zeros((), dtype=torch.bool))
+                # Box actions too (one-hot actions keep shift 0 and scale 1).
+                self.standardize_actions = layout.act_discrete is None
+                self.register_buffer("act_shift", torch.zeros(layout.act_dim))
+                self.register_buffer("act_scale", torch.ones(layout.act_dim))
         self.fcs = nn.ModuleList()
         for size in hidden_sizes:
             self.fcs.append(_MemberLinear(m, n_in, int(size), gen))
@@ -533,6 +539,7 @@ class _EnsembleNet(nn.Module):
             o = obs[..., :-1] if self.absorbing is not None else obs
             if self.input_norm:
                 o = (o - self.in_shift) * self.in_scale
+                act = (act - self.act_shift) * self.act_scale
             h = torch.cat([o, act], dim=-1)  # (N, D) shared or (M, N, D)
         for fc in self.fcs:
             h = self._act(fc(h), dropout_gen)
@@ -542,20 +549,26 @@ class _EnsembleNet(nn.Module):
             raw = torch.where(flagged, self.absorbing, raw)
         return raw
 
-    def set_input_norm(self, obs: Tensor) -> None:
-        """Standardize observations by these encoded steps (live ones only), once."""
+    def set_input_norm(self, obs: Tensor, act: Tensor) -> None:
+        """Standardize observations and (Box) actions by these encoded steps (live ones
+        only), once."""
         if not self.input_norm or bool(self.in_set):
             return
         if self.absorbing is not None:
-            obs = obs[obs[:, -1] < 0.5, :-1]
+            live = obs[:, -1] < 0.5
+            obs, act = obs[live, :-1], act[live]
         if len(obs) < 2:
             return
-        obs = obs.to(torch.float64)
-        std = obs.std(0, correction=0)
-        # A constant entry (a fixed target, padding) is left as it is.
-        scale = torch.where(std > 1e-6, 1.0 / std, torch.ones_like(std))
-        self.in_shift.copy_(obs.mean(0).to(torch.float32))
-        self.in_scale.copy_(scale.to(torch.float32))
+        for x, shift, scale, on in ((obs, self.in_shift, self.in_scale, True),
+                                    (act, self.act_shift, self.act_scale,
+                                     self.standardize_actions)):
+            if not on:
+                continue
+            x = x.to(torch.float64)
+            std = x.std(0, correction=0)
+            # A constant entry (a fixed target, padding, an unused action) is left as it is.
+            shift.copy_(x.mean(0).to(torch.float32))
+            scale.copy_(torch.where(std > 1e-6, 1.0 / std, torch.ones_like(std)).to(torch.float32))
         self.in_set.fill_(True)
 
     def weight_sq_norms(self) -> Tensor:
@@ -678,10 +691,12 @@ class RewardEnsemble:
             normalization window and saved states stay on the CPU; each forward pass moves
             its (chunk of) steps to the device. Random draws (initial weights, dropout)
             come from CPU generators, so a seed gives the same initial net everywhere.
-        input_norm: Standardize each entry of (vector) observations by the mean and std of
-            the labelled steps of the first fit, then keep that scale: an entry that matters
-            but spans little (Reacher's fingertip-to-target vector, ±0.2, beside joint
-            velocities of ±15) then weighs as much as any other at the network's input.
+        input_norm: Standardize each entry of (vector) observations, and of Box actions,
+            by the mean and std of the labelled steps of the first fit, then keep that
+            scale: an entry that matters but spans little (Reacher's fingertip-to-target
+            vector, ±0.2, beside joint velocities of ±15) then weighs as much as any other
+            at the network's input. (States saved before actions were standardized load
+            with their actions read as they are.)
         temporal_crop: SURF's temporal cropping (Park et al., 2022), an augmentation for
             few labels: in every gradient step each member sees each pair's two segments
             cut to one random length of at least this fraction of them, each at its own
@@ -1012,8 +1027,9 @@ class RewardEnsemble:
             else:
                 net = self._new_net(torch.Generator().manual_seed(int(rng.integers(2**62))))
             if net.input_norm and not bool(net.in_set):
-                net.set_input_norm(torch.cat([pairs.obs_l, pairs.obs_r]).reshape(
-                    -1, *pairs.obs_l.shape[2:]))
+                net.set_input_norm(
+                    torch.cat([pairs.obs_l, pairs.obs_r]).reshape(-1, *pairs.obs_l.shape[2:]),
+                    torch.cat([pairs.act_l, pairs.act_r]).reshape(-1, pairs.act_l.shape[-1]))
             l2, (train_loss, _), (val_loss, val_acc), ran = self._train(
                 net, pairs, train, val, epochs, rng, patience
             )
@@ -1288,7 +1304,12 @@ class RewardEnsemble:
                 f"{diff}; build the ensemble with the same spaces and sizes"
             )
         net = self._new_net(None)
-        net.load_state_dict(dict(state["params"]))  # every parameter and buffer
+        params = dict(state["params"])
+        if net.input_norm and "act_shift" not in params:
+            # Saved before actions were standardized too: they were read as they are.
+            params["act_shift"] = torch.zeros(self._layout.act_dim)
+            params["act_scale"] = torch.ones(self._layout.act_dim)
+        net.load_state_dict(params)  # every parameter and buffer
         # Wait for a running fit, so that its result cannot overwrite what is loaded here.
         with self._fit_lock, self._state_lock:
             self._l2 = np.asarray(state["l2"], dtype=np.float64).copy()

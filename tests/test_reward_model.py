@@ -788,6 +788,8 @@ def test_input_norm_standardizes_by_the_first_fits_steps_and_keeps_that_scale() 
     obs = np.concatenate([s.obs for s in left + right])
     np.testing.assert_allclose(net.in_shift.numpy(), obs.mean(0), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(net.in_scale.numpy(), 1 / obs.std(0), rtol=1e-4)
+    # These actions are all 0: a constant entry is left as it is.
+    assert torch.equal(net.act_shift, torch.zeros(2)) and torch.equal(net.act_scale, torch.ones(2))
     assert accuracy(scaled) > accuracy(plain) + 0.1
     # A refit keeps the scale (a changing input scale would move what was learned).
     before = net.in_scale.clone()
@@ -800,3 +802,44 @@ def test_input_norm_standardizes_by_the_first_fits_steps_and_keeps_that_scale() 
                           scaled.predict(obs[:5], np.zeros((5, 2))))
     with pytest.raises(ValueError, match="does not fit"):
         RewardEnsemble(VEC, ACT).load_state_dict(scaled.state_dict())
+
+
+def test_input_norm_standardizes_box_actions_and_loads_states_saved_before_that() -> None:
+    rng = np.random.default_rng(0)
+
+    def segments(n: int) -> list[Segment]:
+        # Only the first action's entry matters, and it spans ±0.01.
+        out = []
+        for _ in range(n):
+            obs = rng.normal(size=(10, 4))
+            act = (rng.uniform(-1, 1, size=(10, 2)) * np.array([0.01, 1.0])).astype(np.float32)
+            out.append(Segment(obs=obs, actions=act, next_obs=obs,
+                               true_rewards=-np.abs(act[:, 0]) * 100))
+        return out
+
+    left, right = segments(300), segments(300)
+    mu = true_labels(left, right)
+    ens = RewardEnsemble(VEC, ACT, seed=0, input_norm=True)
+    ens.fit(left, right, mu, epochs=5, rng=np.random.default_rng(1))
+    net = ens._snapshot.net
+    act = np.concatenate([s.actions for s in left + right])
+    np.testing.assert_allclose(net.act_shift.numpy(), act.mean(0), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(net.act_scale.numpy(), 1 / act.std(0), rtol=1e-4)
+    # A state saved before actions were standardized has no such buffers: it loads with
+    # actions read as they are (shift 0, scale 1), as it was fitted.
+    old = ens.state_dict()
+    old["params"] = {k: v for k, v in old["params"].items() if not k.startswith("act_")}
+    other = RewardEnsemble(VEC, ACT, input_norm=True)
+    other.load_state_dict(old)
+    loaded = other._snapshot.net
+    assert torch.equal(loaded.act_shift, torch.zeros(2)) and torch.equal(loaded.act_scale,
+                                                                        torch.ones(2))
+    assert torch.equal(loaded.in_scale, net.in_scale)
+    # Discrete actions are one-hot: never standardized.
+    disc = RewardEnsemble(VEC, gym.spaces.Discrete(3), seed=0, input_norm=True)
+    segs = [Segment(obs=rng.normal(size=(10, 4)), actions=rng.integers(0, 3, 10),
+                    next_obs=rng.normal(size=(10, 4)), true_rewards=np.zeros(10))
+            for _ in range(20)]
+    disc.fit(segs[:10], segs[10:], np.full(10, 0.5), epochs=1, rng=np.random.default_rng(0))
+    dnet = disc._snapshot.net
+    assert bool(dnet.in_set) and torch.equal(dnet.act_scale, torch.ones(3))

@@ -146,7 +146,8 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("unscaled", "prefrl", "the agent trains on r̂ as it is, not scaled by its "
             "return's running std", overrides={"scale_agent_reward": False}),
     Variant("input-norm", "prefrl",
-            "the reward model's observations standardized by the first fit's labelled steps",
+            "the reward model's observations and Box actions standardized by the first fit's "
+            "labelled steps (actions too since 2026-12-19)",
             overrides={"reward_input_norm": True}),
     Variant("normalize-labels", "prefrl",
             "r̂ normalized on the agent's recent steps and as many labelled steps",

@@ -76,9 +76,11 @@ class Config:
     reward_lr: float = 3e-4
     """Reward-model learning rate."""
     reward_input_norm: bool = False
-    """Standardize the reward model's (vector) observations by the first fit's labelled
-    steps (``RewardEnsemble(input_norm=True)``). Off by default until measured beyond
-    Reacher (``docs/benchmarks.md``, variant ``input-norm``)."""
+    """Standardize the reward model's (vector) observations and Box actions by the first
+    fit's labelled steps (``RewardEnsemble(input_norm=True)``). Off by default until
+    measured beyond Reacher (``docs/benchmarks.md``, variant ``input-norm``: Reacher-v5 at
+    700 labels, seeds 10–14, better than the default on every seed measured, still far
+    below PPO on the true reward)."""
     reward_dropout: float = 0.0
     """Dropout inside each reward-model member."""
     reward_temporal_crop: float | None = None

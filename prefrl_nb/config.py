@@ -77,10 +77,12 @@ class Config:
     """Reward-model learning rate."""
     reward_input_norm: bool = False
     """Standardize the reward model's (vector) observations and Box actions by the first
-    fit's labelled steps (``RewardEnsemble(input_norm=True)``). Off by default until
-    measured beyond Reacher (``docs/benchmarks.md``, variant ``input-norm``: Reacher-v5 at
-    700 labels, seeds 10–14, better than the default on every seed measured, still far
-    below PPO on the true reward)."""
+    fit's labelled steps (``RewardEnsemble(input_norm=True)``). Off by default
+    (``docs/benchmarks.md``, variant ``input-norm``): Reacher-v5 at 700 labels, seeds
+    10–14, −13.5 ± 3.3 against the default's −25.3 ± 11.0 (better on every seed, still far
+    below PPO on the true reward), but CartPole-v1 at 50 labels 353 on one seed of five
+    where the default reaches 500 on all, and Hopper-v5 at 700 labels below the default on
+    two seeds of three (840 and 1,858 against 1,491 and 3,212)."""
     reward_dropout: float = 0.0
     """Dropout inside each reward-model member."""
     reward_temporal_crop: float | None = None

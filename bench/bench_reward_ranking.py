@@ -9,7 +9,8 @@ Run from the repository root on a session's database, e.g. one that
 A reward model can be right on the behaviour it was labelled on and wrong between
 behaviours. The script scores, with the session's published r̂ and with the true reward,
 segments of: the session's final agent (deterministic), PPO with SB3's defaults trained on
-the true reward for the session's steps and seed (the reference: what the task rewards),
+the true reward for the session's steps and seed (the reference: what the task rewards;
+``--reference model.zip`` uses a saved one instead),
 keeping still (zero action; Box actions only) and uniform random actions, all on the same
 held-out episode seeds (:func:`prefrl_nb.analysis.rank_behaviours`). A pair of behaviours is
 misordered when r̂ scores one above the other although its true return is lower; when the
@@ -60,6 +61,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1_000, help="first episode seed")
     parser.add_argument("--reference-steps", type=int, default=None,
                         help="steps of the reference PPO (default: the session's)")
+    parser.add_argument("--reference", type=Path, default=None,
+                        help="a saved SB3 PPO model (.zip) to use as the reference instead "
+                             "of training one")
     parser.add_argument("--no-record", action="store_true")
     args = parser.parse_args()
 
@@ -83,11 +87,19 @@ def main() -> None:
         config, k = wb.config, wb.segment_length
         agent = wb.agent()
         steps = args.reference_steps or config.total_timesteps
-        t0 = time.monotonic()
-        print(f"progress: training the reference PPO on the true reward, {steps} steps",
-              flush=True)
-        reference = train_baseline(dataclasses.replace(config, total_timesteps=steps)).model
-        print(f"progress: reference trained in {time.monotonic() - t0:.0f} s", flush=True)
+        if args.reference is not None:
+            from stable_baselines3 import PPO
+
+            if not args.reference.exists():
+                raise SystemExit(f"no saved model at {args.reference}: give an SB3 .zip")
+            reference = PPO.load(args.reference, device="cpu")
+            steps = int(reference.num_timesteps)
+        else:
+            t0 = time.monotonic()
+            print(f"progress: training the reference PPO on the true reward, {steps} steps",
+                  flush=True)
+            reference = train_baseline(dataclasses.replace(config, total_timesteps=steps)).model
+            print(f"progress: reference trained in {time.monotonic() - t0:.0f} s", flush=True)
         policies: dict[str, Any] = {
             "session's agent": lambda o: agent.predict(o, deterministic=True)[0],
             "reference PPO": lambda o: reference.predict(o, deterministic=True)[0],
@@ -114,6 +126,7 @@ def main() -> None:
         "session": str(args.session), "env": config.env_id, "seed": config.seed,
         "steps": config.total_timesteps, "labels": config.label_budget,
         "reference_steps": steps, "episodes": args.episodes, "segment_length": k,
+        "reference": None if args.reference is None else str(args.reference),
         "behaviours": [dataclasses.asdict(s) for s in ranking.scores],
         "pooled_correlation": ranking.pooled_correlation,
         "misordered": [list(p) for p in ranking.misordered],

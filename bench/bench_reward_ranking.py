@@ -39,8 +39,8 @@ def input_leverage(ensemble: Any, agent_segments: list[Any], still_segments: lis
                    ) -> list[float]:
     """Change of mean r̂ per step of the agent's steps when observation entry i is set to
     the still behaviour's first value, for each i (normalized units)."""
-    from prefrl_nb.analysis import stack_segments
     from prefrl_nb.reward_features import segment_features
+    from prefrl_nb.reward_model import stack_segments
 
     flag = ensemble.absorbing_flag
     obs, act = stack_segments(segment_features(agent_segments, flag))

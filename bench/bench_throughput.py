@@ -48,10 +48,11 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
                  initial_label_fraction=0.05, labels_done_at=1.0, seed=seed, lockstep=False,
                  child_processes=not args.threads)
     db = Path(tempfile.mkdtemp()) / "throughput.sqlite"
-    # Each sample reads /proc/PID/smaps_rollup of three processes, in this process: at 0.5 s
-    # that took 0.28 CPU-s per 10,000 steps, charged to the session alone. Peak RSS is the
-    # kernel's high-water mark, so only the summed Pss depends on how often it is read.
-    memory = PeakMemory(every=2.0)
+    # Peak RSS only (the kernel's high-water mark, read from a counter): the summed Pss
+    # walks every mapping of each process (bench_session_memory measures it), work that
+    # would be charged to the session alone (0.05-0.08 CPU-s per 10,000 steps at one read
+    # every 2 s, and the session's process cannot map memory meanwhile).
+    memory = PeakMemory(every=2.0, pss=False)
     t_start = time.monotonic()
     with Workbench(cfg, db) as wb:
         wb.start()

@@ -39,22 +39,30 @@ def _pss_mib(pid: int | str) -> float:
 
 class PeakMemory:
     """Watches the ``prefrl-fit`` and ``prefrl-clips`` children while they live
-    (``RUSAGE_CHILDREN`` only counts children after they were waited for)."""
+    (``RUSAGE_CHILDREN`` only counts children after they were waited for).
 
-    def __init__(self, every: float = 1.0) -> None:
+    With ``pss=False`` only the peaks are read (``peak_total_pss_mib`` is then 0): the
+    kernel reads a process's peak from a counter, but walks every mapping of the process
+    for its Pss, ~10 ms of a core each time for a session holding torch, and the process
+    cannot map memory meanwhile. A benchmark of the session's speed should not add that.
+    """
+
+    def __init__(self, every: float = 1.0, *, pss: bool = True) -> None:
         self.child_mib = {"prefrl-fit": 0.0, "prefrl-clips": 0.0}
         self.total_pss_mib = 0.0
+        self._pss = pss
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._watch, args=(every,), daemon=True)
+        self._thread = threading.Thread(target=self._watch, args=(every,), daemon=True,
+                                        name="bench-memory")
         self._thread.start()
 
     def _watch(self, every: float) -> None:
         while not self._stop.wait(every):
-            pss = _pss_mib("self")
+            pss = _pss_mib("self") if self._pss else 0.0
             for name, pid in running():
                 if name in self.child_mib:
                     self.child_mib[name] = max(self.child_mib[name], _peak_mib(pid))
-                    pss += _pss_mib(pid)
+                    pss += _pss_mib(pid) if self._pss else 0.0
             self.total_pss_mib = max(self.total_pss_mib, pss)
 
     def stop(self) -> dict[str, int]:

@@ -55,16 +55,8 @@ _SKIP_INFO = {
 
 def numeric_info(info: Mapping[str, Any]) -> dict[str, float | np.ndarray]:
     """The numeric entries of an ``info`` dict (what a ``reward_fn`` may read)."""
-    # Called on every step the agent takes: which keys to keep, and how, is worked out
-    # once per set of keys (an env's infos have the same few sets, step after step).
-    keys = tuple(info)
-    plan = _INFO_PLANS.get(keys)
-    if plan is None:
-        plan = _info_plan(info)
-        if len(_INFO_PLANS) < 64:
-            _INFO_PLANS[keys] = plan
     out: dict[str, float | np.ndarray] = {}
-    for key, scalar in plan:
+    for key, scalar in info_plan(info):
         value = info[key]
         if scalar and isinstance(value, bool | int | float | np.number):
             out[key] = float(value)
@@ -73,6 +65,19 @@ def numeric_info(info: Mapping[str, Any]) -> dict[str, float | np.ndarray]:
         else:  # this key changed kind: decide again for this step
             return _numeric_info_slow(info)
     return out
+
+
+def info_plan(info: Mapping[str, Any]) -> tuple[tuple[str, bool], ...]:
+    """(key, is a scalar) of the entries of ``info`` that :func:`numeric_info` keeps,
+    worked out once per set of keys (an env's infos have the same few sets, step after
+    step)."""
+    keys = tuple(info)
+    plan = _INFO_PLANS.get(keys)
+    if plan is None:
+        plan = _info_plan(info)
+        if len(_INFO_PLANS) < 64:
+            _INFO_PLANS[keys] = plan
+    return plan
 
 
 def _small_numeric_array(value: Any) -> bool:

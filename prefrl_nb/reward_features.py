@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from prefrl_nb.envs import INFO_ABSORBING
-from prefrl_nb.segments import Segment, Step
+from prefrl_nb.segments import Segment
 
 
 def uses_failure_flag(termination: str, observation_space: gym.Space) -> bool:
@@ -70,14 +70,10 @@ def absorbing_steps(segment: Segment) -> np.ndarray:
     return np.zeros(len(segment), dtype=bool)
 
 
-def step_features(steps: Sequence[Step], flag: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Observations and actions of ``steps`` as the reward model reads them, (N, ...)."""
-    # np.array builds the same (N, ...) array as np.stack, three times as fast on 4,096
-    # small steps (the normalization window, read at every fit).
-    obs = np.array([s.obs for s in steps])
-    act = np.array([s.action for s in steps])
-    if flag:
-        absorbing = np.fromiter((s.info.get(INFO_ABSORBING, 0.0) for s in steps),
-                                dtype=np.float64, count=len(steps))
-        obs = with_flag(obs, absorbing > 0.5)
-    return obs, act
+def step_features(steps: Segment, flag: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Observations and actions of a batch of steps (:meth:`RolloutBuffer.recent_steps
+    <prefrl_nb.rollouts.RolloutBuffer.recent_steps>`) as the reward model reads them,
+    (N, ...)."""
+    if not flag:
+        return steps.obs, steps.actions
+    return with_flag(steps.obs, absorbing_steps(steps)), steps.actions

@@ -17,18 +17,186 @@ from prefrl_nb.envs import (
     INFO_PRE_QVEL,
     INFO_PRE_STATE,
     INFO_TRUE_REWARD,
-    numeric_info,
+    info_plan,
 )
-from prefrl_nb.segments import Segment, Step
+from prefrl_nb.segments import Segment
+
+_FIRST_ROWS = 256
+"""Rows a piece is first made for; it doubles when full."""
+
+_STATES = ((INFO_PRE_QPOS, "qpos"), (INFO_PRE_QVEL, "qvel"), (INFO_PRE_STATE, "state"))
+"""(``info`` key, :class:`Segment` field) of the simulator state recorded before a step."""
+
+
+class _Piece:
+    """Consecutive steps of one episode of one env, column by column.
+
+    Row t is step t: its action, true reward, failure flag, numeric ``info`` entries and
+    simulator state before it. Observations are kept once: ``frames[t]`` is step t's
+    observation and ``frames[t + 1]`` the one after it (the final observation after the
+    last step). The agent's thread appends rows; a finished piece never changes.
+    """
+
+    __slots__ = ("n", "frames", "actions", "rewards", "failed", "infos", "missing", "states",
+                 "timestep", "episode")
+
+    def __init__(self, obs: np.ndarray, action: np.ndarray, info: Mapping[str, Any],
+                 has_reward: bool, rows: int) -> None:
+        self.n = 0
+        self.frames = np.empty((rows + 1, *obs.shape), dtype=obs.dtype)
+        self.frames[0] = obs
+        self.actions = np.empty((rows, *action.shape), dtype=action.dtype)
+        self.rewards: np.ndarray | None = np.empty(rows) if has_reward else None
+        self.failed = np.empty(rows, dtype=bool)
+        # Numeric info entries of the first step (what a reward_fn may read); a later step
+        # without one of them marks its row missing, and a segment over that row drops it.
+        self.infos: dict[str, np.ndarray] = {}
+        for key, scalar in info_plan(info):
+            shape = () if scalar else np.shape(info[key])
+            self.infos[key] = np.empty((rows, *shape))
+        self.missing: dict[str, list[int]] = {}
+        self.states: dict[str, np.ndarray] = {}
+        for key, name in _STATES:
+            value = info.get(key)
+            if value is not None:
+                value = np.asarray(value)
+                self.states[name] = np.empty((rows, *value.shape), dtype=value.dtype)
+        self.timestep = 0
+        """The agent's timestep when the piece was finished (0 while it grows)."""
+        self.episode = -1
+        """Index of the finished piece among the buffer's episodes (-1 while it grows)."""
+
+    def fits(self, info: Mapping[str, Any]) -> bool:
+        """Whether a step with this ``info`` records the same simulator state as this piece."""
+        return all((info.get(key) is not None) == (name in self.states) for key, name in _STATES)
+
+    def _grow(self, rows: int) -> None:
+        cap = len(self.failed)
+        if self.n + rows <= cap:
+            return
+        new = max(2 * cap, self.n + rows)
+
+        def grown(a: np.ndarray, extra: int = 0) -> np.ndarray:
+            out = np.empty((new + extra, *a.shape[1:]), dtype=a.dtype)
+            out[:self.n + extra] = a[:self.n + extra]
+            return out
+
+        self.frames = grown(self.frames, 1)
+        self.actions = grown(self.actions)
+        self.rewards = None if self.rewards is None else grown(self.rewards)
+        self.failed = grown(self.failed)
+        self.infos = {k: grown(v) for k, v in self.infos.items()}
+        self.states = {k: grown(v) for k, v in self.states.items()}
+
+    def append(self, action: np.ndarray, next_obs: np.ndarray, reward: float,
+               failed: bool, info: Mapping[str, Any]) -> None:
+        self._grow(1)
+        t = self.n
+        self.frames[t + 1] = next_obs
+        self.actions[t] = action
+        if self.rewards is not None:
+            self.rewards[t] = reward
+        self.failed[t] = failed
+        for key, column in self.infos.items():
+            value = info.get(key)
+            try:
+                if value is None or isinstance(value, str):
+                    raise TypeError(key)
+                column[t] = value
+            except (TypeError, ValueError):
+                self.missing.setdefault(key, []).append(t)
+        for key, name in _STATES:
+            state = self.states.get(name)
+            if state is not None:
+                state[t] = info[key]
+        self.n = t + 1
+
+    def hold(self, rows: int, info: Mapping[str, Any]) -> None:
+        """``rows`` steps of the frozen state after the failing last step: its final
+        observation and physics, no action, true reward 0, flagged absorbing."""
+        self._grow(rows)
+        t, end = self.n, self.n + rows
+        self.frames[t + 1:end + 1] = self.frames[t]
+        self.actions[t:end] = 0
+        if self.rewards is not None:
+            self.rewards[t:end] = 0.0
+        self.failed[t:end] = True
+        for key, column in self.infos.items():
+            column[t:end] = column[t - 1]
+            if t - 1 in self.missing.get(key, ()):
+                self.missing[key].extend(range(t, end))
+        if INFO_ABSORBING in self.infos:
+            self.infos[INFO_ABSORBING][t:end] = 1.0
+        for key, name in _STATES:
+            state = self.states.get(name)
+            if state is not None:
+                final = info.get(key + FINAL)
+                state[t:end] = state[t - 1] if final is None else final
+        self.n = end
+
+    def finished(self) -> _Piece:
+        """This piece with its columns trimmed to its rows (copied where that frees much)."""
+        n = self.n
+
+        def trim(a: np.ndarray, extra: int = 0) -> np.ndarray:
+            part = a[:n + extra]
+            return part.copy() if len(a) > 1.25 * (n + extra) + 16 else part
+
+        self.frames = trim(self.frames, 1)
+        self.actions = trim(self.actions)
+        self.rewards = None if self.rewards is None else trim(self.rewards)
+        self.failed = trim(self.failed)
+        self.infos = {k: trim(v) for k, v in self.infos.items()}
+        self.states = {k: trim(v) for k, v in self.states.items()}
+        return self
+
+    def segment(self, start: int, length: int, env_id: str, *, timestep: int,
+                episode: int) -> Segment:
+        """Steps ``start`` to ``start + length`` as a segment (copies). Past the last row it
+        is padded honestly: the final state repeats, flagged as failed, true reward 0."""
+        end = min(start + length, self.n)
+        pad = start + length - end
+
+        def rows(a: np.ndarray, last: Any = None) -> np.ndarray:
+            part = a[start:end]
+            if not pad:
+                return part.copy()
+            fill = a[end - 1] if last is None else last
+            return np.concatenate([part, np.broadcast_to(fill, (pad, *a.shape[1:]))])
+
+        frames = self.frames
+        final = frames[end]
+        infos = {}
+        for key, column in self.infos.items():
+            if any(start <= t < end for t in self.missing.get(key, ())):
+                continue
+            infos[key] = rows(column, 1.0 if key == INFO_ABSORBING and pad else None)
+        return Segment(
+            obs=rows(frames, final), actions=rows(self.actions, np.zeros((), self.actions.dtype)),
+            next_obs=np.concatenate([frames[start + 1:end + 1],
+                                     np.broadcast_to(final, (pad, *frames.shape[1:]))]),
+            true_rewards=None if self.rewards is None else rows(self.rewards, np.zeros(())),
+            infos=infos, failed=rows(self.failed, np.ones((), bool)),
+            qpos=_rows_or_none(self.states.get("qpos"), rows),
+            qvel=_rows_or_none(self.states.get("qvel"), rows),
+            state=_rows_or_none(self.states.get("state"), rows),
+            env_id=env_id, timestep=timestep, episode=episode, start=start,
+        )
+
+
+def _rows_or_none(column: np.ndarray | None, rows: Any) -> np.ndarray | None:
+    return None if column is None else rows(column)
 
 
 class RolloutBuffer:
     """Keeps the last ``max_steps`` steps, grouped by episode, for every env of a VecEnv.
 
     Written by the RL thread (:meth:`add`), read by the query thread (:meth:`sample`).
-    With ``hold_steps``, an episode that ends in failure gets that many steps of its
-    frozen final state appended (true reward 0, flagged absorbing), so that segments show
-    the failure and what follows it (see :mod:`prefrl_nb.envs`).
+    Steps are kept column by column, one set of arrays per piece of an episode: recording
+    a step writes one row, and cutting a segment copies slices (no object per step). With
+    ``hold_steps``, an episode that ends in failure gets that many steps of its frozen final
+    state appended (true reward 0, flagged absorbing), so that segments show the failure
+    and what follows it (see :mod:`prefrl_nb.envs`).
     """
 
     def __init__(
@@ -39,8 +207,8 @@ class RolloutBuffer:
         self.hold_steps = hold_steps
         self.env_id = env_id
         self.has_true_reward = has_true_reward
-        self._current: list[list[Step]] = [[] for _ in range(n_envs)]
-        self._done: deque[tuple[int, int, list[Step]]] = deque()  # (episode, timestep, steps)
+        self._current: list[_Piece | None] = [None] * n_envs
+        self._done: deque[_Piece] = deque()
         self._done_steps = 0
         self._episodes = 0
         self._lock = threading.Lock()
@@ -52,9 +220,10 @@ class RolloutBuffer:
         dones: np.ndarray, infos: list[dict[str, Any]],
     ) -> None:
         """Record one VecEnv step; ``next_obs`` are the observations *before* auto-reset."""
-        # A step's observation is the previous step's next one: keep one copy (image
-        # observations are most of a step's memory). The agent's env passes the very
-        # array it was given as next_obs before; anything else is compared.
+        # A step's observation is the previous step's next one, kept once (image
+        # observations are most of a step's memory). The agent's env passes the very array
+        # it was given as next_obs before; anything else is compared, and a step that does
+        # not continue its env's piece starts a new one.
         continued = obs is self._last_next
         self._last_next = next_obs
         with self._lock:
@@ -62,29 +231,24 @@ class RolloutBuffer:
                 nxt = next_obs[i]
                 if dones[i] and "terminal_observation" in info:
                     nxt = info["terminal_observation"]
-                current = self._current[i]
-                if current and (continued or _same(current[-1].next_obs, obs[i])):
-                    o = current[-1].next_obs
-                else:
-                    o = np.array(obs[i])
-                step = Step(
-                    obs=o,
-                    action=np.array(actions[i]),
-                    next_obs=np.array(nxt),
-                    true_reward=float(info[INFO_TRUE_REWARD]) if self.has_true_reward else None,
-                    info=numeric_info(info),
-                    qpos=info.get(INFO_PRE_QPOS),
-                    qvel=info.get(INFO_PRE_QVEL),
-                    state=info.get(INFO_PRE_STATE),
-                    failed=bool(info.get(INFO_FAILED, False)),
-                )
-                self._current[i].append(step)
-                self.total_steps += 1
-                if dones[i] and step.failed and self.hold_steps:
-                    self._current[i].extend([_held(step, info)] * self.hold_steps)
-                if dones[i]:
+                piece = self._current[i]
+                if piece is not None and not (
+                        (continued or _same(piece.frames[piece.n], obs[i])) and piece.fits(info)):
                     self._finish(i)
-                elif len(self._current[i]) >= self.max_steps:
+                    piece = None
+                if piece is None:
+                    rows = min(_FIRST_ROWS, self.max_steps + (self.hold_steps or 0))
+                    piece = _Piece(np.asarray(obs[i]), np.asarray(actions[i]), info,
+                                   self.has_true_reward, rows)
+                    self._current[i] = piece
+                failed = bool(info.get(INFO_FAILED, False))
+                piece.append(actions[i], nxt,
+                             float(info[INFO_TRUE_REWARD]) if self.has_true_reward else 0.0,
+                             failed, info)
+                self.total_steps += 1
+                if dones[i] and failed and self.hold_steps:
+                    piece.hold(self.hold_steps, info)
+                if dones[i] or piece.n >= self.max_steps:
                     # An endless episode: keep its recent part only.
                     self._finish(i)
 
@@ -96,42 +260,52 @@ class RolloutBuffer:
                 self._finish(i)
 
     def _finish(self, i: int) -> None:
-        steps = self._current[i]
-        self._current[i] = []
-        if not steps:
+        piece = self._current[i]
+        self._current[i] = None
+        if piece is None or not piece.n:
             return
-        self._done.append((self._episodes, self.total_steps, steps))
+        piece.episode, piece.timestep = self._episodes, self.total_steps
+        self._done.append(piece.finished())
         self._episodes += 1
-        self._done_steps += len(steps)
+        self._done_steps += piece.n
         while self._done_steps > self.max_steps and len(self._done) > 1:
-            _, _, old = self._done.popleft()
-            self._done_steps -= len(old)
+            self._done_steps -= self._done.popleft().n
 
     def __len__(self) -> int:
         with self._lock:
-            return self._done_steps + sum(len(c) for c in self._current)
+            return self._done_steps + sum(p.n for p in self._current if p is not None)
 
     @property
     def episodes(self) -> int:
         """Episodes completed so far."""
         return self._episodes
 
-    def recent_episode(self) -> list[Step] | None:
-        """The most recent complete episode's steps."""
+    def recent_episode(self) -> Segment | None:
+        """The most recent complete episode's steps, as one segment."""
         with self._lock:
-            return list(self._done[-1][2]) if self._done else None
+            if not self._done:
+                return None
+            piece = self._done[-1]
+            return piece.segment(0, piece.n, self.env_id, timestep=piece.timestep,
+                                 episode=piece.episode)
 
-    def recent_steps(self, n: int) -> list[Step]:
-        """Up to ``n`` of the most recent recorded steps (for reward normalization)."""
+    def recent_steps(self, n: int) -> Segment | None:
+        """Up to ``n`` of the most recent recorded steps (for reward normalization), as one
+        batch: the episodes in progress first, then finished ones, newest first. Not one
+        episode (``episode`` is -1); only the fields every piece has are kept."""
         with self._lock:
-            out: list[Step] = []
-            for cur in self._current:
-                out.extend(cur[-n:])
-            for _, _, steps in reversed(self._done):
-                if len(out) >= n:
+            parts: list[Segment] = []
+            have = 0
+            pieces = [p for p in self._current if p is not None and p.n]
+            pieces += reversed(self._done)
+            for piece in pieces:
+                if have >= n:
                     break
-                out.extend(steps[-(n - len(out)):])
-            return out[:n]
+                take = min(piece.n, n - have)
+                parts.append(piece.segment(piece.n - take, take, self.env_id,
+                                           timestep=self.total_steps, episode=-1))
+                have += take
+        return _joined(parts) if parts else None
 
     def sample(self, n: int, length: int, rng: np.random.Generator) -> list[Segment]:
         """Cut ``n`` random segments of ``length`` steps out of recent episodes.
@@ -142,23 +316,21 @@ class RolloutBuffer:
         failed, with true reward 0.
         """
         with self._lock:
-            episodes = [(ep, t, steps) for ep, t, steps in self._done]
-            episodes += [(-1, self.total_steps, c) for c in self._current if len(c) >= length]
-        if not episodes:
-            return []
-        # Weigh episodes by their number of windows so every window is equally likely.
-        windows = np.array([max(1, len(s) - length + 1) for _, _, s in episodes], dtype=float)
-        choice = rng.choice(len(episodes), size=n, p=windows / windows.sum())
-        out = []
-        for idx in choice:
-            ep, t, steps = episodes[idx]
-            start = int(rng.integers(0, windows[idx]))
-            piece = steps[start:start + length]
-            if len(piece) < length:
-                piece = piece + [_pad_step(piece[-1])] * (length - len(piece))
-            out.append(
-                Segment.from_steps(piece, env_id=self.env_id, timestep=t, episode=ep, start=start)
-            )
+            pieces = list(self._done)
+            current = [p for p in self._current if p is not None and p.n >= length]
+            if not pieces and not current:
+                return []
+            origins = [(p.timestep, p.episode) for p in pieces]
+            origins += [(self.total_steps, -1)] * len(current)  # episodes in progress
+            pieces += current
+            # Weigh episodes by their number of windows so every window is equally likely.
+            windows = np.array([max(1, p.n - length + 1) for p in pieces], dtype=float)
+            choice = rng.choice(len(pieces), size=n, p=windows / windows.sum())
+            out = []
+            for idx in choice:
+                timestep, episode = origins[idx]
+                out.append(pieces[idx].segment(int(rng.integers(0, windows[idx])), length,
+                                               self.env_id, timestep=timestep, episode=episode))
         return out
 
 
@@ -167,21 +339,21 @@ def _same(a: np.ndarray, b: Any) -> bool:
     return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b)
 
 
-def _held(failing: Step, info: Mapping[str, Any]) -> Step:
-    """A step of the frozen state after ``failing``: the final observation and physics."""
-    return Step(
-        obs=failing.next_obs, action=np.zeros_like(failing.action), next_obs=failing.next_obs,
-        true_reward=None if failing.true_reward is None else 0.0,
-        info={**failing.info, INFO_ABSORBING: 1.0},
-        qpos=info.get(INFO_PRE_QPOS + FINAL), qvel=info.get(INFO_PRE_QVEL + FINAL),
-        state=info.get(INFO_PRE_STATE + FINAL), failed=True,
-    )
+def _joined(parts: list[Segment]) -> Segment:
+    """Segments' steps as one batch (``episode`` -1), with the fields all of them have."""
+    if len(parts) == 1:
+        return parts[0]
+    keys = set(parts[0].infos).intersection(*(p.infos.keys() for p in parts[1:]))
 
+    def cat(name: str) -> np.ndarray | None:
+        values = [getattr(p, name) for p in parts]
+        return None if any(v is None for v in values) else np.concatenate(values)
 
-def _pad_step(last: Step) -> Step:
-    return Step(
-        obs=last.next_obs, action=np.zeros_like(last.action), next_obs=last.next_obs,
-        true_reward=None if last.true_reward is None else 0.0,
-        info={**last.info, INFO_ABSORBING: 1.0},
-        qpos=last.qpos, qvel=last.qvel, state=last.state, failed=True,
+    obs, actions, next_obs, failed = (cat(k) for k in ("obs", "actions", "next_obs", "failed"))
+    assert obs is not None and actions is not None and next_obs is not None
+    return Segment(
+        obs=obs, actions=actions, next_obs=next_obs, true_rewards=cat("true_rewards"),
+        infos={k: np.concatenate([p.infos[k] for p in parts]) for k in sorted(keys)},
+        qpos=cat("qpos"), qvel=cat("qvel"), state=cat("state"), failed=failed,
+        env_id=parts[0].env_id, timestep=max(p.timestep for p in parts), episode=-1,
     )

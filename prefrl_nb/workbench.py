@@ -567,8 +567,8 @@ class Workbench:
         ens = self._fitter.published
         actor = self._actor
         steps = actor.buffer.recent_episode() if actor is not None else None
-        if not steps or ens is None:
+        if steps is None or ens is None:
             return np.zeros((0, 2))
-        true = np.array([s.true_reward or 0.0 for s in steps])
+        true = np.zeros(len(steps)) if steps.true_rewards is None else steps.true_rewards
         pred = ens.predict(*step_features(steps, self._flag))
         return np.stack([true, pred], axis=1)

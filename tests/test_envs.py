@@ -56,12 +56,19 @@ def test_a_failure_is_followed_by_frozen_steps_in_segments_only() -> None:
         obs, agent_steps = new_obs, agent_steps + 1
     steps = buffer.recent_episode()
     assert steps is not None and len(steps) == agent_steps + 5
-    failing, held = steps[agent_steps - 1], steps[agent_steps:]
-    assert failing.failed and failing.info[INFO_ABSORBING] == 0.0
-    for step in held:
-        assert step.failed and step.true_reward == 0.0 and step.info[INFO_ABSORBING] == 1.0
-        np.testing.assert_array_equal(step.obs, failing.next_obs)
-        np.testing.assert_allclose(step.state, failing.next_obs)  # CartPole's state is its obs
+    last, held = agent_steps - 1, slice(agent_steps, None)
+    assert steps.failed is not None and steps.true_rewards is not None
+    assert steps.failed[last] and steps.infos[INFO_ABSORBING][last] == 0.0
+    assert not steps.failed[:last].any()
+    assert steps.failed[held].all() and (steps.true_rewards[held] == 0.0).all()
+    np.testing.assert_array_equal(steps.infos[INFO_ABSORBING][held], 1.0)
+    np.testing.assert_array_equal(steps.obs[held], np.broadcast_to(steps.next_obs[last], (5, 4)))
+    np.testing.assert_array_equal(steps.next_obs[held], steps.obs[held])
+    np.testing.assert_array_equal(steps.actions[held], 0)
+    # CartPole's state is its obs: the frozen steps hold the state after the failing step.
+    assert steps.state is not None
+    np.testing.assert_allclose(steps.state[held], steps.obs[held])
+    np.testing.assert_allclose(steps.state[:agent_steps], steps.obs[:agent_steps])
     # What the reward model reads: only the frozen steps carry the absorbing flag.
     (segment,) = buffer.sample(1, len(steps), np.random.default_rng(0))
     (features,) = segment_features([segment], flag=True)
@@ -151,6 +158,55 @@ def test_segments_never_cross_episodes_and_short_ones_are_padded_honestly() -> N
             np.testing.assert_array_equal(s.obs[8:, 0], 8.0)
         assert "x_velocity" in s.infos
     assert {s.episode for s in segments} == {0, 1}
+
+
+def test_long_episodes_keep_every_step_as_recorded() -> None:
+    # A piece grows past the rows it was first made for; every step stays as recorded,
+    # its observation kept once and shared with the step before.
+    buffer = RolloutBuffer(1, max_steps=5000, env_id="x", hold_steps=3)
+    _fill(buffer, [700])
+    episode = buffer.recent_episode()
+    assert episode is not None and len(episode) == 703
+    assert episode.true_rewards is not None and episode.failed is not None
+    np.testing.assert_array_equal(episode.obs[:700, 0], np.arange(700.0))
+    np.testing.assert_array_equal(episode.next_obs[:700, 0], np.arange(1.0, 701.0))
+    np.testing.assert_array_equal(episode.true_rewards, [*range(700), 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(episode.failed, [False] * 699 + [True] * 4)
+    np.testing.assert_array_equal(episode.obs[700:, 0], 700.0)  # the frozen final state
+    np.testing.assert_array_equal(episode.infos["x_velocity"], 0.5)  # held: the last info
+    (segment,) = buffer.sample(1, 703, np.random.default_rng(0))
+    np.testing.assert_array_equal(segment.obs, episode.obs)
+    assert segment.episode == 0 and segment.timestep == 700
+
+
+def test_an_info_entry_a_step_lacks_is_dropped_only_from_segments_over_that_step() -> None:
+    buffer = RolloutBuffer(1, max_steps=1000, env_id="x")
+    obs = np.array([[0.0]])
+    for t in range(20):
+        info = {INFO_TRUE_REWARD: 1.0, INFO_FAILED: False, "x_velocity": float(t)}
+        if t == 12:
+            del info["x_velocity"]
+        nxt = np.array([[t + 1.0]])
+        buffer.add(obs, np.array([0]), nxt, np.array([False]), [info])
+        obs = nxt
+    for seg in buffer.sample(100, 5, np.random.default_rng(0)):
+        covers = seg.start <= 12 < seg.start + 5
+        assert ("x_velocity" in seg.infos) != covers
+        if not covers:
+            np.testing.assert_array_equal(seg.infos["x_velocity"], seg.obs[:, 0])
+
+
+def test_a_step_that_does_not_continue_the_last_starts_a_new_piece() -> None:
+    buffer = RolloutBuffer(1, max_steps=1000, env_id="x")
+    info = {INFO_TRUE_REWARD: 1.0, INFO_FAILED: False}
+    for t in range(10):  # observations 0..9, then a jump to 100..109
+        start = t if t < 5 else 95 + t
+        buffer.add(np.array([[float(start)]]), np.array([0]), np.array([[start + 1.0]]),
+                   np.array([False]), [dict(info)])
+    assert buffer.episodes == 1 and len(buffer) == 10
+    for seg in buffer.sample(50, 5, np.random.default_rng(0)):
+        np.testing.assert_array_equal(np.diff(seg.obs[:, 0]), 1.0)
+        np.testing.assert_array_equal(seg.next_obs[:, 0], seg.obs[:, 0] + 1.0)
 
 
 def test_buffer_memory_is_bounded() -> None:

@@ -146,7 +146,7 @@ def test_a_reset_ends_the_episode_in_progress_so_no_segment_crosses_it() -> None
     assert buffer.episodes == 1
     first = buffer.recent_episode()
     assert first is not None and len(first) == 7
-    assert all(s.action == 1 for s in first)
+    np.testing.assert_array_equal(first.actions, 1)
     for seg in buffer.sample(50, 3, np.random.default_rng(0)):
         # Every window lies in one episode: its actions are all right or all left.
         assert len(set(seg.actions.tolist())) == 1

@@ -36,6 +36,11 @@ from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints
 from prefrl_nb.session.state import SessionState
 
+CHECK_EVERY = 8
+"""The agent reports its progress, and looks whether it must wait (paused, the labeller
+behind), every this many steps and at the end of each rollout: each look takes the
+session state's locks, a few microseconds that every step paid before."""
+
 RETURN_STATS_KEY = "agent_return_stats"
 """Meta key of the agent's running return statistics (``Config.scale_agent_reward``)."""
 
@@ -52,9 +57,11 @@ class TrainingHooks:
     before_rollout: Callable[[int, threading.Event], None]
     """Called with the timestep before each rollout (lockstep takes its turns here)."""
     hold: Callable[[], bool]
-    """Whether RL must wait now (paused, or the labeller too far behind)."""
+    """Whether RL must wait now (paused, or the labeller too far behind); asked every
+    :data:`CHECK_EVERY` steps."""
     report: Callable[[int, float | None], None]
-    """(timesteps, steps per second or None) after every step."""
+    """(timesteps, steps per second or None), every :data:`CHECK_EVERY` steps and at the
+    end of each rollout."""
     evaluate: Callable[[int, BaseAlgorithm], None]
     """Evaluate the model's deterministic policy as it is at that timestep (the return is
     reported when known, see :class:`Evaluations`)."""
@@ -100,6 +107,16 @@ class SessionCallback(BaseCallback):
         self.wrapper.begin_rollout()
 
     def _on_step(self) -> bool:
+        if self.n_calls % CHECK_EVERY == 0:
+            self._report()
+            while not self.stop.is_set() and self.hooks.hold():
+                self.stop.wait(0.05)
+        if self.num_timesteps >= self._next_eval:
+            self._next_eval += self.hooks.eval_every
+            self.hooks.evaluate(self.num_timesteps, self.model)
+        return not self.stop.is_set()
+
+    def _report(self) -> None:
         elapsed = time.monotonic() - self._t0
         fps = None
         if elapsed > 1.0:
@@ -107,14 +124,9 @@ class SessionCallback(BaseCallback):
             if elapsed > 10.0:
                 self._t0, self._n0 = time.monotonic(), self.num_timesteps
         self.hooks.report(self.num_timesteps, fps)
-        while not self.stop.is_set() and self.hooks.hold():
-            self.stop.wait(0.05)
-        if self.num_timesteps >= self._next_eval:
-            self._next_eval += self.hooks.eval_every
-            self.hooks.evaluate(self.num_timesteps, self.model)
-        return not self.stop.is_set()
 
     def _on_rollout_end(self) -> None:
+        self._report()  # the steps since the last report: the count is exact between rollouts
         if self._normalizes:
             # SB3 gives the next rollout new arrays: this one stays as it is.
             self._trained_on = self.model.rollout_buffer.observations  # type: ignore[attr-defined]

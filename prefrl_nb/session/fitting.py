@@ -294,8 +294,8 @@ class RewardFitter:
         mixed in, 257 / 1000 / 1000 (docs/results/quick.jsonl). Off by default until more
         seeds and tasks have measured it.
         """
-        steps = buffer.recent_steps(self._norm_steps) if buffer is not None else []
-        if len(steps) < 16:
+        steps = buffer.recent_steps(self._norm_steps) if buffer is not None else None
+        if steps is None or len(steps) < 16:
             return None
         assert buffer is not None
         self._norm_at = buffer.total_steps

@@ -57,7 +57,6 @@ from prefrl_nb.session.state import RECENT_SEGMENTS, SessionState
 from prefrl_nb.session.turns import Concurrent, Lockstep
 from prefrl_nb.session.views import History, Status
 from prefrl_nb.session.workers import Workers
-from prefrl_nb.stats import correlation
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -419,7 +418,6 @@ class Workbench:
     def status(self) -> Status:
         """A snapshot for progress displays."""
         p = self._state.progress()
-        series = self._state.series()
         running = self._workers is not None and bool(self._workers.alive())
         paused = self._paused.is_set()
         return Status(
@@ -427,8 +425,7 @@ class Workbench:
             timesteps=p.timesteps, total_timesteps=self.config.total_timesteps, fps=p.fps,
             labels=p.labels, label_budget=self.config.label_budget,
             queue_depth=self._pairs.depth(), fit=p.last_fit,
-            true_pred_correlation=correlation(series.segment_returns[:, 0],
-                                              series.segment_returns[:, 1]),
+            true_pred_correlation=self._state.segment_correlation(),
             human_agreement=p.human_agreement,
             # Where the task's reward is not the task (Config.true_reward=False), the env's
             # return is no measure of it: show none.

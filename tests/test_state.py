@@ -85,3 +85,30 @@ def test_counters_and_saved_series() -> None:
     saved = state.saved()
     assert saved["label_history"] == [(0, 3), (10, 4)]
     assert saved["timesteps"] == 10
+
+
+def test_the_segment_correlation_follows_the_segments_added() -> None:
+    state = SessionState()
+    assert state.segment_correlation() is None  # no segments yet
+    rng = np.random.default_rng(0)
+    true = rng.normal(size=50)
+    state.add_segment_returns(true + 0.1 * rng.normal(size=50), true)
+    first = state.segment_correlation()
+    assert first is not None and first > 0.95
+    assert state.segment_correlation() == first  # nothing added: the same value
+    # Many segments whose prediction is the opposite of the truth outweigh the first.
+    more = rng.normal(size=250)
+    state.add_segment_returns(-more, more)
+    later = state.segment_correlation()
+    assert later is not None and later < 0.0
+    pairs = state.series().segment_returns
+    assert later == pytest.approx(np.corrcoef(pairs[:, 0], pairs[:, 1])[0, 1])
+
+
+def test_outside_a_kernel_ipython_is_not_imported_to_find_that_out() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys; from prefrl_nb.session.blocking import in_kernel; "
+            "assert not in_kernel(); assert 'IPython' not in sys.modules, 'imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -10,17 +10,19 @@ Outside a kernel (scripts, tests) it does nothing.
 from __future__ import annotations
 
 import contextlib
+import sys
 import warnings
 from collections.abc import Callable, Iterator
 
 
 def in_kernel() -> bool:
     """Whether this runs inside an IPython kernel (a notebook)."""
-    try:
-        from IPython import get_ipython
-    except ImportError:
+    # A kernel has imported IPython long before; a script that has not is no kernel, and
+    # importing IPython to find that out takes half a second beside a training agent.
+    ipython = sys.modules.get("IPython")
+    if ipython is None:
         return False
-    shell = get_ipython()
+    shell = ipython.get_ipython()
     return shell is not None and getattr(shell, "kernel", None) is not None
 
 

@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from prefrl_nb.stats import correlation
+
 if TYPE_CHECKING:
     from prefrl_nb.reward_model import FitReport
 
@@ -85,6 +87,8 @@ class SessionState:
         self._label_history = [(int(t), int(n)) for t, n in label_history]
         self._fits: list[tuple[int, FitReport]] = [(int(n), r) for n, r in fits]
         self._segment_returns: deque[tuple[float, float]] = deque(maxlen=RECENT_SEGMENTS)
+        self._segments_added = 0
+        self._correlation: tuple[int, float | None] = (0, None)  # (segments added, value)
         self._human = [0, 0]  # agreeing, total
 
     # ------------------------------------------------------------------ phase and error
@@ -171,6 +175,7 @@ class SessionState:
         with self._lock:
             self._segment_returns.extend(
                 zip(map(float, predicted), map(float, true), strict=True))
+            self._segments_added += len(predicted)
 
     # ------------------------------------------------------------------ readers
     def progress(self) -> Progress:
@@ -182,6 +187,21 @@ class SessionState:
                 last_true_return=self._returns[-1][1] if self._returns else None,
                 human_agreement=human, last_fit=self._fits[-1][1] if self._fits else None,
             )
+
+    def segment_correlation(self) -> float | None:
+        """Correlation of predicted and true returns over the recent candidate segments
+        (:func:`prefrl_nb.stats.correlation`), computed again only when segments were added:
+        ``status()`` asks for it at every poll of a progress display."""
+        with self._lock:
+            added, value = self._correlation
+            if added == self._segments_added:
+                return value
+            added = self._segments_added
+            pairs = np.array(self._segment_returns, dtype=float).reshape(-1, 2)
+        value = correlation(pairs[:, 0], pairs[:, 1])
+        with self._lock:
+            self._correlation = (added, value)
+        return value
 
     def series(self) -> Series:
         with self._lock:

@@ -149,6 +149,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "the reward model's observations and Box actions standardized by the first fit's "
             "labelled steps (actions too since 2026-12-19)",
             overrides={"reward_input_norm": True}),
+    Variant("input-norm-val15", "prefrl",
+            "input-norm, with each reward-model member holding out 15 % of the labels for "
+            "its L2 controller instead of the paper's 1/e (more labels to fit)",
+            overrides={"reward_input_norm": True, "reward_val_fraction": 0.15}),
     Variant("normalize-labels", "prefrl",
             "r̂ normalized on the agent's recent steps and as many labelled steps",
             overrides={"normalize_on": "recent+labels"}),

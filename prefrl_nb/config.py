@@ -92,6 +92,10 @@ class Config:
     ``temporal-crop``: 0.5). None: whole segments. Hopper-v5, seeds 10–12: 1,818 ± 963 at
     100 labels and 2,060 ± 1,064 at 350, against the default's 1,723 ± 964 and
     1,927 ± 1,186 (``docs/benchmarks.md``): within the seeds' spread, so not the default."""
+    reward_val_fraction: float = 1.0 / math.e
+    """The share of the labels each reward-model member holds out to adapt its L2
+    coefficient (``RewardEnsemble(val_fraction=...)``): the paper's 1/e; the rest is each
+    member's bootstrap pool."""
     reward_l2: float = 1e-4
     """Initial L2 coefficient of each reward-model member, adapted at every fit to keep the
     validation loss at 1.1–1.5× the training loss; 0 turns L2 regularization off."""
@@ -281,6 +285,12 @@ class Config:
         if not isinstance(self.normalize_observations, bool):
             raise ValueError("normalize_observations must be True or False, "
                              f"got {self.normalize_observations!r}")
+        if isinstance(self.reward_val_fraction, bool) or not (
+                isinstance(self.reward_val_fraction, int | float)
+                and 0.0 < self.reward_val_fraction < 1.0):
+            raise ValueError("reward_val_fraction must be the share of labels each member "
+                             "holds out, in (0, 1) (the paper's 1/e ≈ 0.37), "
+                             f"got {self.reward_val_fraction!r}")
         if not isinstance(self.reward_input_norm, bool):
             raise ValueError(
                 f"reward_input_norm must be True or False, got {self.reward_input_norm!r}")

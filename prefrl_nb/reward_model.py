@@ -146,11 +146,12 @@ def stack_segments(
     return np.stack([s.obs for s in segments]), np.stack([s.actions for s in segments])
 
 
-def validation_size(n: int) -> int:
-    """How many of ``n`` comparisons a member holds out: round(n / e), at least 1 if n ≥ 2."""
+def validation_size(n: int, fraction: float = VAL_FRACTION) -> int:
+    """How many of ``n`` comparisons a member holds out: round(n · fraction) (the paper's
+    1/e by default), at least 1 if n ≥ 2."""
     if n < 2:
         return 0
-    return max(1, round(n * VAL_FRACTION))
+    return max(1, round(n * fraction))
 
 
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -198,14 +199,16 @@ def pair_keys(
 
 def member_splits(
     keys: np.ndarray, n_members: int, *, salt: int, rng: np.random.Generator,
+    val_fraction: float = VAL_FRACTION,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each member's validation hold-out and bootstrap resample of the rest.
 
     Member m ranks the pairs by a member-specific scramble of their content keys and holds
-    out the first round(n/e). The hold-out is therefore random per member but *the same in
-    every fit*: fits warm-start from the previous weights, and a split drawn afresh each fit
-    would soon put pairs a member was trained on into its validation set, making validation
-    loss look like training loss and the L2 controller useless. The bootstrap (|train| draws
+    out the first round(n · val_fraction), n/e by default. The hold-out is therefore random
+    per member but *the same in every fit*: fits warm-start from the previous weights, and
+    a split drawn afresh each fit would soon put pairs a member was trained on into its
+    validation set, making validation loss look like training loss and the L2 controller
+    useless. The bootstrap (|train| draws
     with replacement from the member's training pairs) is drawn anew from ``rng``.
 
     Args:
@@ -213,13 +216,14 @@ def member_splits(
         n_members: M.
         salt: Makes the ranking specific to this ensemble (its seed).
         rng: Source of the bootstrap draws.
+        val_fraction: The share of pairs each member holds out (:func:`validation_size`).
 
     Returns:
         ``train`` of shape ``(M, P - n_val)`` (indices, with repeats) and ``val`` of shape
         ``(M, n_val)`` (distinct indices, disjoint from that member's training pairs).
     """
     n = len(keys)
-    n_val = validation_size(n)
+    n_val = validation_size(n, val_fraction)
     salts = _mix64(np.arange(n_members, dtype=np.uint64) + np.uint64(salt * 1_000_003 + 1))
     ranked = np.argsort(_mix64(keys[None, :] ^ salts[:, None]), axis=1, kind="stable")
     val, rest = ranked[:, :n_val], ranked[:, n_val:]
@@ -702,6 +706,10 @@ class RewardEnsemble:
             cut to one random length of at least this fraction of them, each at its own
             random start, under the pair's own label. None: whole segments. The held-out
             loss is always on whole segments.
+        val_fraction: The share of the comparisons each member holds out to adapt its L2
+            coefficient and report its held-out accuracy (the paper's 1/e); the rest is
+            bootstrapped for training. A smaller share leaves each member more labels to
+            fit.
         absorbing_flag: The last entry of each (vector) observation says "this step is in
             the absorbing state" (see :mod:`prefrl_nb.reward_features`). Flagged steps get
             one learned reward per member instead of the net's output: the absorbing state
@@ -717,7 +725,7 @@ class RewardEnsemble:
         batch_size: int = 64, l2_init: float = 1e-4, l2_max: float = 1.0, noise: float = 0.1,
         norm_window: int | None = None, seed: int = 0, absorbing_flag: bool = False,
         input_norm: bool = False, device: str | torch.device = "cpu", l2_adaptive: bool = True,
-        temporal_crop: float | None = None,
+        temporal_crop: float | None = None, val_fraction: float = VAL_FRACTION,
     ) -> None:
         if n_members < 1:
             raise ValueError(f"n_members must be at least 1, got {n_members}")
@@ -734,6 +742,10 @@ class RewardEnsemble:
             raise ValueError("temporal_crop must be a fraction of the segment in (0, 1] "
                              f"(the shortest crop) or None, got {temporal_crop!r}")
         self.temporal_crop = None if temporal_crop is None else float(temporal_crop)
+        if isinstance(val_fraction, bool) or not 0.0 < val_fraction < 1.0:
+            raise ValueError("val_fraction must be the share of comparisons each member holds "
+                             f"out, in (0, 1) (the paper's 1/e ≈ 0.37), got {val_fraction!r}")
+        self.val_fraction = float(val_fraction)
         if not 1e-6 <= l2_max < math.inf:
             raise ValueError(f"l2_max must be a number >= 1e-6 (λ's lower bound), got {l2_max}")
         if any(int(h) < 1 for h in hidden_sizes):
@@ -1021,7 +1033,8 @@ class RewardEnsemble:
         pairs, keys = self._comparisons(left, right, mu)
         rng = self._rng if rng is None else rng
         with self._fit_lock:
-            train, val = member_splits(keys, self.n_members, salt=self.seed, rng=rng)
+            train, val = member_splits(keys, self.n_members, salt=self.seed, rng=rng,
+                                       val_fraction=self.val_fraction)
             if warm_start:
                 net = copy.deepcopy(self._snapshot.net)
             else:

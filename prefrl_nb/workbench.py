@@ -479,6 +479,7 @@ class Workbench:
             "l2_max": cfg.reward_l2_max, "l2_adaptive": cfg.reward_l2_adapt, "seed": cfg.seed,
             "absorbing_flag": self._flag, "input_norm": cfg.reward_input_norm,
             "device": cfg.torch_device, "temporal_crop": cfg.reward_temporal_crop,
+            "val_fraction": cfg.reward_val_fraction,
         }
 
     def evaluate(self, episodes: int = 5) -> float | None:

@@ -152,6 +152,23 @@ def test_member_splits_hold_out_and_bootstrap() -> None:
     assert np.array_equal(val, val2) and not np.array_equal(train, train2)
 
 
+def test_a_smaller_hold_out_leaves_each_member_more_labels() -> None:
+    keys = np.random.default_rng(0).integers(0, 2**63, size=1000, dtype=np.uint64)
+    train, val = member_splits(keys, 3, salt=0, rng=np.random.default_rng(1), val_fraction=0.15)
+    assert train.shape == (3, 850) and val.shape == (3, 150)
+    for m in range(3):
+        assert not set(train[m]) & set(val[m])
+    # The 1/e hold-out is the start of the smaller one's ranking: the same scramble.
+    _, val_e = member_splits(keys, 3, salt=0, rng=np.random.default_rng(1))
+    assert all(set(val[m]) <= set(val_e[m]) for m in range(3))
+    space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+    for bad in (0.0, 1.0, -0.1, True):
+        with pytest.raises(ValueError, match="val_fraction"):
+            RewardEnsemble(space, space, val_fraction=bad)
+    with pytest.raises(ValueError, match="reward_val_fraction"):
+        Config(env_id="CartPole-v1", reward_val_fraction=1.5)
+
+
 def test_pair_keys_follow_content() -> None:
     rng = np.random.default_rng(0)
     segs = make_segments(6, 5, rng)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import operator
 import threading
 from collections import deque
 from collections.abc import Mapping
@@ -37,8 +38,8 @@ class _Piece:
     last step). The agent's thread appends rows; a finished piece never changes.
     """
 
-    __slots__ = ("n", "frames", "actions", "rewards", "failed", "infos", "missing", "states",
-                 "timestep", "episode")
+    __slots__ = ("n", "frames", "actions", "rewards", "failed", "keys", "scalars", "_get",
+                 "infos", "missing", "states", "timestep", "episode")
 
     def __init__(self, obs: np.ndarray, action: np.ndarray, info: Mapping[str, Any],
                  has_reward: bool, rows: int) -> None:
@@ -48,12 +49,15 @@ class _Piece:
         self.actions = np.empty((rows, *action.shape), dtype=action.dtype)
         self.rewards: np.ndarray | None = np.empty(rows) if has_reward else None
         self.failed = np.empty(rows, dtype=bool)
-        # Numeric info entries of the first step (what a reward_fn may read); a later step
-        # without one of them marks its row missing, and a segment over that row drops it.
-        self.infos: dict[str, np.ndarray] = {}
-        for key, scalar in info_plan(info):
-            shape = () if scalar else np.shape(info[key])
-            self.infos[key] = np.empty((rows, *shape))
+        # Numeric info entries of the first step (what a reward_fn may read): the scalars
+        # in one block, a column each, written in one go; small arrays a column each. A later
+        # step without one of them marks its row missing, and a segment over it drops it.
+        plan = info_plan(info)
+        self.keys = tuple(key for key, scalar in plan if scalar)
+        self.scalars = np.empty((rows, len(self.keys)))
+        self._get = operator.itemgetter(*self.keys) if len(self.keys) > 1 else None
+        self.infos: dict[str, np.ndarray] = {
+            key: np.empty((rows, *np.shape(info[key]))) for key, scalar in plan if not scalar}
         self.missing: dict[str, list[int]] = {}
         self.states: dict[str, np.ndarray] = {}
         for key, name in _STATES:
@@ -85,6 +89,7 @@ class _Piece:
         self.actions = grown(self.actions)
         self.rewards = None if self.rewards is None else grown(self.rewards)
         self.failed = grown(self.failed)
+        self.scalars = grown(self.scalars)
         self.infos = {k: grown(v) for k, v in self.infos.items()}
         self.states = {k: grown(v) for k, v in self.states.items()}
 
@@ -97,6 +102,11 @@ class _Piece:
         if self.rewards is not None:
             self.rewards[t] = reward
         self.failed[t] = failed
+        try:
+            self.scalars[t] = (self._get(info) if self._get is not None
+                               else [info[k] for k in self.keys])
+        except (KeyError, TypeError, ValueError):  # an entry is gone or changed kind
+            self._scalars_one_by_one(t, info)
         for key, column in self.infos.items():
             value = info.get(key)
             try:
@@ -111,6 +121,15 @@ class _Piece:
                 state[t] = info[key]
         self.n = t + 1
 
+    def _scalars_one_by_one(self, t: int, info: Mapping[str, Any]) -> None:
+        for j, key in enumerate(self.keys):
+            value = info.get(key)
+            if isinstance(value, bool | int | float | np.number):
+                self.scalars[t, j] = value
+            else:
+                self.scalars[t, j] = 0.0
+                self.missing.setdefault(key, []).append(t)
+
     def hold(self, rows: int, info: Mapping[str, Any]) -> None:
         """``rows`` steps of the frozen state after the failing last step: its final
         observation and physics, no action, true reward 0, flagged absorbing."""
@@ -121,12 +140,14 @@ class _Piece:
         if self.rewards is not None:
             self.rewards[t:end] = 0.0
         self.failed[t:end] = True
-        for key, column in self.infos.items():
+        self.scalars[t:end] = self.scalars[t - 1]
+        if INFO_ABSORBING in self.keys:
+            self.scalars[t:end, self.keys.index(INFO_ABSORBING)] = 1.0
+        for column in self.infos.values():
             column[t:end] = column[t - 1]
-            if t - 1 in self.missing.get(key, ()):
-                self.missing[key].extend(range(t, end))
-        if INFO_ABSORBING in self.infos:
-            self.infos[INFO_ABSORBING][t:end] = 1.0
+        for rows_missing in self.missing.values():
+            if rows_missing[-1] == t - 1:
+                rows_missing.extend(range(t, end))
         for key, name in _STATES:
             state = self.states.get(name)
             if state is not None:
@@ -146,6 +167,7 @@ class _Piece:
         self.actions = trim(self.actions)
         self.rewards = None if self.rewards is None else trim(self.rewards)
         self.failed = trim(self.failed)
+        self.scalars = trim(self.scalars)
         self.infos = {k: trim(v) for k, v in self.infos.items()}
         self.states = {k: trim(v) for k, v in self.states.items()}
         return self
@@ -166,11 +188,17 @@ class _Piece:
 
         frames = self.frames
         final = frames[end]
-        infos = {}
-        for key, column in self.infos.items():
-            if any(start <= t < end for t in self.missing.get(key, ())):
-                continue
-            infos[key] = rows(column, 1.0 if key == INFO_ABSORBING and pad else None)
+        last = self.scalars[end - 1]
+        if pad and INFO_ABSORBING in self.keys:
+            last = last.copy()
+            last[self.keys.index(INFO_ABSORBING)] = 1.0
+        block = rows(self.scalars, last)
+        infos = {key: block[:, j] for j, key in enumerate(self.keys)}
+        infos.update((key, rows(column)) for key, column in self.infos.items())
+        for key, at in self.missing.items():
+            if any(start <= t < end for t in at):
+                del infos[key]
+        infos = {key: infos[key] for key in sorted(infos)}  # as Segment.from_steps orders them
         return Segment(
             obs=rows(frames, final), actions=rows(self.actions, np.zeros((), self.actions.dtype)),
             next_obs=np.concatenate([frames[start + 1:end + 1],

@@ -71,8 +71,8 @@ def absorbing_steps(segment: Segment) -> np.ndarray:
 
 
 def step_features(steps: Segment, flag: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Observations and actions of a batch of steps (:meth:`RolloutBuffer.recent_steps
-    <prefrl_nb.rollouts.RolloutBuffer.recent_steps>`) as the reward model reads them,
+    """Observations and actions of a batch of steps (:meth:`RolloutBuffer.recent_episode
+    <prefrl_nb.rollouts.RolloutBuffer.recent_episode>`) as the reward model reads them,
     (N, ...)."""
     if not flag:
         return steps.obs, steps.actions

@@ -317,12 +317,16 @@ class RolloutBuffer:
             return piece.segment(0, piece.n, self.env_id, timestep=piece.timestep,
                                  episode=piece.episode)
 
-    def recent_steps(self, n: int) -> Segment | None:
-        """Up to ``n`` of the most recent recorded steps (for reward normalization), as one
-        batch: the episodes in progress first, then finished ones, newest first. Not one
-        episode (``episode`` is -1); only the fields every piece has are kept."""
+    def recent_steps(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Up to ``n`` of the most recent recorded steps (for reward normalization): their
+        observations, actions and absorbing flags, ``(N, ...)``, the episodes in progress
+        first, then finished ones, newest first; None before any step.
+
+        One copy per field: numpy lets go of the interpreter lock for every large copy,
+        and each time the agent's thread may take it and this one must wait to get it back
+        (the fit thread reads this window at every fit and normalization refresh)."""
         with self._lock:
-            parts: list[Segment] = []
+            obs, actions, absorbing = [], [], []
             have = 0
             pieces = [p for p in self._current if p is not None and p.n]
             pieces += reversed(self._done)
@@ -330,10 +334,15 @@ class RolloutBuffer:
                 if have >= n:
                     break
                 take = min(piece.n, n - have)
-                parts.append(piece.segment(piece.n - take, take, self.env_id,
-                                           timestep=self.total_steps, episode=-1))
+                rows = slice(piece.n - take, piece.n)
+                obs.append(piece.frames[rows])
+                actions.append(piece.actions[rows])
+                absorbing.append(piece.scalars[rows, piece.keys.index(INFO_ABSORBING)] > 0.5
+                                 if INFO_ABSORBING in piece.keys else np.zeros(take, bool))
                 have += take
-        return _joined(parts) if parts else None
+            if not obs:
+                return None
+            return np.concatenate(obs), np.concatenate(actions), np.concatenate(absorbing)
 
     def sample(self, n: int, length: int, rng: np.random.Generator) -> list[Segment]:
         """Cut ``n`` random segments of ``length`` steps out of recent episodes.
@@ -365,23 +374,3 @@ class RolloutBuffer:
 def _same(a: np.ndarray, b: Any) -> bool:
     b = np.asarray(b)
     return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b)
-
-
-def _joined(parts: list[Segment]) -> Segment:
-    """Segments' steps as one batch (``episode`` -1), with the fields all of them have."""
-    if len(parts) == 1:
-        return parts[0]
-    keys = set(parts[0].infos).intersection(*(p.infos.keys() for p in parts[1:]))
-
-    def cat(name: str) -> np.ndarray | None:
-        values = [getattr(p, name) for p in parts]
-        return None if any(v is None for v in values) else np.concatenate(values)
-
-    obs, actions, next_obs, failed = (cat(k) for k in ("obs", "actions", "next_obs", "failed"))
-    assert obs is not None and actions is not None and next_obs is not None
-    return Segment(
-        obs=obs, actions=actions, next_obs=next_obs, true_rewards=cat("true_rewards"),
-        infos={k: np.concatenate([p.infos[k] for p in parts]) for k in sorted(keys)},
-        qpos=cat("qpos"), qvel=cat("qvel"), state=cat("state"), failed=failed,
-        env_id=parts[0].env_id, timestep=max(p.timestep for p in parts), episode=-1,
-    )

@@ -26,7 +26,7 @@ import numpy as np
 
 from prefrl_nb.config import Config
 from prefrl_nb.database import PreferenceDB
-from prefrl_nb.reward_features import step_features
+from prefrl_nb.reward_features import with_flag
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints, session_rng
 from prefrl_nb.session.state import SessionState
@@ -294,12 +294,14 @@ class RewardFitter:
         mixed in, 257 / 1000 / 1000 (docs/results/quick.jsonl). Off by default until more
         seeds and tasks have measured it.
         """
-        steps = buffer.recent_steps(self._norm_steps) if buffer is not None else None
-        if steps is None or len(steps) < 16:
+        recent = buffer.recent_steps(self._norm_steps) if buffer is not None else None
+        if recent is None or len(recent[0]) < 16:
             return None
         assert buffer is not None
         self._norm_at = buffer.total_steps
-        obs, act = step_features(steps, self.flag)
+        obs, act, absorbing = recent
+        if self.flag:
+            obs = with_flag(obs, absorbing)
         if self.config.normalize_on != "recent+labels":
             return obs, act
         labelled = self._labelled_steps()

@@ -95,7 +95,9 @@ class Config:
     reward_val_fraction: float = 1.0 / math.e
     """The share of the labels each reward-model member holds out to adapt its L2
     coefficient (``RewardEnsemble(val_fraction=...)``): the paper's 1/e; the rest is each
-    member's bootstrap pool."""
+    member's bootstrap pool. Variant ``input-norm-val15`` (with ``reward_input_norm``,
+    0.15) on Reacher-v5 at 700 labels, seeds 10–14: −12.7 ± 2.8 against ``input-norm``'s
+    −13.5 ± 3.3 (``docs/benchmarks.md``), within the seeds' spread."""
     reward_l2: float = 1e-4
     """Initial L2 coefficient of each reward-model member, adapted at every fit to keep the
     validation loss at 1.1–1.5× the training loss; 0 turns L2 regularization off."""

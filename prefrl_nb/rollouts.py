@@ -5,7 +5,7 @@ from __future__ import annotations
 import operator
 import threading
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -50,8 +50,9 @@ class _Piece:
         self.rewards: np.ndarray | None = np.empty(rows) if has_reward else None
         self.failed = np.empty(rows, dtype=bool)
         # Numeric info entries of the first step (what a reward_fn may read): the scalars
-        # in one block, a column each, written in one go; small arrays a column each. A later
-        # step without one of them marks its row missing, and a segment over it drops it.
+        # in one block with a column each, written in one go, and each small array in a
+        # column of its own. A later step without one of them marks its row missing, and a
+        # segment over that row drops the entry.
         plan = info_plan(info)
         self.keys = tuple(key for key, scalar in plan if scalar)
         self.scalars = np.empty((rows, len(self.keys)))
@@ -80,18 +81,22 @@ class _Piece:
             return
         new = max(2 * cap, self.n + rows)
 
-        def grown(a: np.ndarray, extra: int = 0) -> np.ndarray:
+        def grown(a: np.ndarray, extra: int) -> np.ndarray:
             out = np.empty((new + extra, *a.shape[1:]), dtype=a.dtype)
             out[:self.n + extra] = a[:self.n + extra]
             return out
 
-        self.frames = grown(self.frames, 1)
-        self.actions = grown(self.actions)
-        self.rewards = None if self.rewards is None else grown(self.rewards)
-        self.failed = grown(self.failed)
-        self.scalars = grown(self.scalars)
-        self.infos = {k: grown(v) for k, v in self.infos.items()}
-        self.states = {k: grown(v) for k, v in self.states.items()}
+        self._replace_columns(grown)
+
+    def _replace_columns(self, f: Callable[[np.ndarray, int], np.ndarray]) -> None:
+        """Every column replaced by ``f(column, extra rows)``; frames have one extra row."""
+        self.frames = f(self.frames, 1)
+        self.actions = f(self.actions, 0)
+        self.rewards = None if self.rewards is None else f(self.rewards, 0)
+        self.failed = f(self.failed, 0)
+        self.scalars = f(self.scalars, 0)
+        self.infos = {k: f(v, 0) for k, v in self.infos.items()}
+        self.states = {k: f(v, 0) for k, v in self.states.items()}
 
     def append(self, action: np.ndarray, next_obs: np.ndarray, reward: float,
                failed: bool, info: Mapping[str, Any]) -> None:
@@ -159,17 +164,11 @@ class _Piece:
         """This piece with its columns trimmed to its rows (copied where that frees much)."""
         n = self.n
 
-        def trim(a: np.ndarray, extra: int = 0) -> np.ndarray:
+        def trim(a: np.ndarray, extra: int) -> np.ndarray:
             part = a[:n + extra]
             return part.copy() if len(a) > 1.25 * (n + extra) + 16 else part
 
-        self.frames = trim(self.frames, 1)
-        self.actions = trim(self.actions)
-        self.rewards = None if self.rewards is None else trim(self.rewards)
-        self.failed = trim(self.failed)
-        self.scalars = trim(self.scalars)
-        self.infos = {k: trim(v) for k, v in self.infos.items()}
-        self.states = {k: trim(v) for k, v in self.states.items()}
+        self._replace_columns(trim)
         return self
 
     def segment(self, start: int, length: int, env_id: str, *, timestep: int,

@@ -208,8 +208,8 @@ def member_splits(
     per member but *the same in every fit*: fits warm-start from the previous weights, and
     a split drawn afresh each fit would soon put pairs a member was trained on into its
     validation set, making validation loss look like training loss and the L2 controller
-    useless. The bootstrap (|train| draws
-    with replacement from the member's training pairs) is drawn anew from ``rng``.
+    useless. The bootstrap (|train| draws with replacement from the member's training
+    pairs) is drawn anew from ``rng``.
 
     Args:
         keys: Content keys of the pairs, shape ``(P,)`` uint64 (:func:`pair_keys`).
@@ -742,7 +742,8 @@ class RewardEnsemble:
             raise ValueError("temporal_crop must be a fraction of the segment in (0, 1] "
                              f"(the shortest crop) or None, got {temporal_crop!r}")
         self.temporal_crop = None if temporal_crop is None else float(temporal_crop)
-        if isinstance(val_fraction, bool) or not 0.0 < val_fraction < 1.0:
+        if isinstance(val_fraction, bool) or not (
+                isinstance(val_fraction, int | float) and 0.0 < val_fraction < 1.0):
             raise ValueError("val_fraction must be the share of comparisons each member holds "
                              f"out, in (0, 1) (the paper's 1/e ≈ 0.37), got {val_fraction!r}")
         self.val_fraction = float(val_fraction)

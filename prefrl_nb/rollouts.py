@@ -275,8 +275,7 @@ class RolloutBuffer:
                 self.total_steps += 1
                 if dones[i] and failed and self.hold_steps:
                     piece.hold(self.hold_steps, info)
-                if dones[i] or piece.n >= self.max_steps:
-                    # An endless episode: keep its recent part only.
+                if dones[i] or piece.n >= self.max_steps:  # ended, or endless: a piece
                     self._finish(i)
 
     def cut(self) -> None:

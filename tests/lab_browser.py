@@ -285,7 +285,14 @@ class PanelPage:
         raise TimeoutError(f"the clips did not play within {timeout} s: {last}")
 
     def focus(self) -> None:
-        self.page.click(".prefrl-pair .prefrl-why", force=True)
+        """Click the panel where it has no button, as a person does before using keys.
+
+        The panel is scrolled into view first: in a long notebook it may sit outside the
+        window (a click on an element there fails), and its empty lines have no size.
+        """
+        panel = self.page.locator(".prefrl-pair").first
+        panel.scroll_into_view_if_needed()
+        panel.click(position={"x": 6, "y": 6})
 
     def plot_src(self) -> str:
         return self.page.evaluate(

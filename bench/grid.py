@@ -129,6 +129,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "the held-out loss has not improved for fit_patience epochs, as refits beside "
             "a running agent do (lockstep_early_stopping)",
             overrides={"lockstep_early_stopping": True}),
+    Variant("fit-lag-3", "prefrl", "every fit after the first runs in the fit process "
+            "while the agent trains on, and is taken up three rollouts after its round "
+            "(lockstep_fit_lag=3): the agent does not wait for fits",
+            overrides={"lockstep_fit_lag": 3}),
     Variant("no-l2-adapt", "prefrl", "the reward model's L2 coefficient fixed at its "
             "initial value, not adapted to the validation loss",
             overrides={"reward_l2_adapt": False}),

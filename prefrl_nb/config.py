@@ -225,6 +225,15 @@ class Config:
     the fits, and so the run, differ from full ones (variant ``lockstep-early-stopping``).
     Hopper-v5, 300k steps, 700 labels, seeds 10–12: 2,266 ± 1,091 against 2,640 ± 995, and
     no wall time saved that shows (a lockstep row is mostly RL; ``docs/benchmarks.md``)."""
+    lockstep_fit_lag: int = 0
+    """Lockstep only: rollouts the agent trains on beside each fit after the first. The
+    fit starts in the fit process at its round and is published at the start of the
+    ``lockstep_fit_lag``-th rollout after it (or at the next round, if that comes first);
+    the agent waits there only if it is not done. Still reproducible (the model changes
+    at fixed points), and the fit uses the spare core instead of stopping the agent; but
+    the agent trains on each round's new labels that many rollouts later (variant
+    ``fit-lag-3``). 0: the agent waits for every fit. Without child processes the fit
+    runs in the agent's thread and this is ignored."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 
@@ -302,6 +311,10 @@ class Config:
             raise ValueError(f"n_members must be at least 1, got {self.n_members}")
         if self.lockstep_rounds < 1:
             raise ValueError(f"lockstep_rounds must be at least 1, got {self.lockstep_rounds}")
+        if isinstance(self.lockstep_fit_lag, bool) or not (
+                isinstance(self.lockstep_fit_lag, int) and self.lockstep_fit_lag >= 0):
+            raise ValueError("lockstep_fit_lag must be a whole number of rollouts >= 0 "
+                             f"(0: the agent waits for each fit), got {self.lockstep_fit_lag!r}")
         if self.lockstep not in (None, True, False):
             raise ValueError(f"lockstep must be True, False or None, got {self.lockstep!r}")
         if not isinstance(self.device, str) or not _DEVICE.fullmatch(self.device):

@@ -133,3 +133,40 @@ def test_lockstep_fits_can_stop_early_and_stay_reproducible(tmp_path: Path) -> N
     assert all(e <= f for e, f in pairs) and any(e < f for e, f in pairs)
     assert early == again
     assert early["reward"] != full["reward"]
+
+
+def test_lockstep_fits_beside_the_agent_are_taken_up_later_and_stay_reproducible(
+    tmp_path: Path, monkeypatch: Any,
+) -> None:
+    from prefrl_nb.session.fitting import RewardFitter
+
+    taken: list[tuple[int, int]] = []  # (labels, agent timesteps) as each fit is taken up
+    adopt = RewardFitter._adopt
+
+    def spy(self: RewardFitter, report: Any, labels: int) -> None:
+        taken.append((labels, self.state.timesteps))
+        adopt(self, report, labels)
+
+    monkeypatch.setattr(RewardFitter, "_adopt", spy)
+    waited = run_lockstep(tmp_path / "a.sqlite", 6, PerfectTeacher())
+    at_round, taken[:] = taken[:], []
+    lagged = run_lockstep(tmp_path / "b.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
+    later, taken[:] = taken[:], []
+    again = run_lockstep(tmp_path / "c.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
+    assert lagged == again
+    assert lagged["fit_labels"] == waited["fit_labels"] == [4, 8, 12, 16]
+    # The first fit is waited for; each later one is taken up two rollouts (of 256 steps)
+    # after its round, or at the next round if that comes first, or as training ends.
+    rounds = [t for _, t in at_round]
+    ends = [*rounds[2:], 3_072]
+    assert later[0] == at_round[0]
+    assert [t for _, t in later[1:]] == [
+        min(t + 2 * 256, end) for t, end in zip(rounds[1:], ends, strict=True)]
+    assert any(t + 2 * 256 <= end for t, end in zip(rounds[1:], ends, strict=True))
+    assert lagged["policy"] != waited["policy"]
+
+
+def test_lockstep_fit_lag_must_be_a_whole_number_of_rollouts() -> None:
+    for bad in (-1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="lockstep_fit_lag"):
+            Config(lockstep_fit_lag=bad)  # type: ignore[arg-type]

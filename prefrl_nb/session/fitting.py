@@ -20,6 +20,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -32,7 +33,7 @@ from prefrl_nb.session.checkpoints import Checkpoints, session_rng
 from prefrl_nb.session.state import SessionState
 
 if TYPE_CHECKING:
-    from prefrl_nb.fit_process import FitProcess
+    from prefrl_nb.fit_process import FitProcess, FitResult
     from prefrl_nb.reward_model import FitReport, RewardEnsemble
 
 RNG_KEY = "fit_rng_state"
@@ -52,6 +53,17 @@ next rollout) before the next fit (see :meth:`RewardFitter.run`)."""
 IDLE_WAIT_S = 0.5
 """How often the fit thread looks for new labels when idle (each look is a wake-up that
 takes the interpreter lock from the agent, and a database query)."""
+
+
+@dataclass
+class PendingFit:
+    """A fit running in the fit process (:meth:`RewardFitter.start_fit`)."""
+
+    thread: threading.Thread | None = None
+    result: FitResult | None = None
+    error: BaseException | None = None
+    due: int = 0
+    """The agent's rollout at whose start it is taken up (set by whoever started it)."""
 
 
 class RewardFitter:
@@ -131,15 +143,63 @@ class RewardFitter:
                                  patience)
         if fitted is None:
             return False
-        report, labels = fitted
-        if on_labels:
-            self._normalize_on_labels(ensemble)
-        self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
-        # Published first: an agent waiting for the initial fit starts on this model.
-        self._publish()
-        self.fitted_labels = labels
-        self.state.add_fit(labels, report)
-        self.checkpoints.save_reward(ensemble, labels, self.state.timesteps)
+        self._adopt(*fitted)
+        return True
+
+    def start_fit(self, stop: threading.Event, *, patience: int | None = None) -> PendingFit:
+        """Start a fit to every trainable label in the fit process and return at once; the
+        model changes only at :meth:`finish_fit` (``Config.lockstep_fit_lag``).
+
+        The fit starts from the model and generator as they are now, so what it gives
+        depends on when it started, not on when it is taken up.
+        """
+        ensemble = self._ensure_ensemble()
+        self.open()
+        process = self._process
+        assert process is not None
+        state, rng_state = ensemble.state_dict(), self._rng.bit_generator.state
+        pending = PendingFit()
+
+        def wait() -> None:  # a thread that only waits on the pipe
+            try:
+                pending.result = process.fit(state, rng_state, None, stop, patience)
+            except BaseException as e:  # noqa: BLE001 - raised again by finish_fit
+                pending.error = e
+
+        pending.thread = threading.Thread(target=wait, name="prefrl-fit-wait", daemon=True)
+        pending.thread.start()
+        return pending
+
+    def finish_fit(self, pending: PendingFit, buffer: RolloutBuffer | None,
+                   stop: threading.Event) -> bool:
+        """Wait for the fit :meth:`start_fit` began, then normalize r̂ on the agent's recent
+        steps, publish and checkpoint it.
+
+        Returns:
+            False when ``stop`` came first or there were fewer than two labels.
+
+        Raises:
+            prefrl_nb.child.ChildError: the fit raised, or the fit process died.
+        """
+        thread = pending.thread
+        assert thread is not None
+        while thread.is_alive() and not stop.is_set():
+            thread.join(0.05)
+        if thread.is_alive():
+            return False
+        if pending.error is not None:
+            raise pending.error
+        result = pending.result
+        if result is None:
+            return False
+        ensemble = self._ensure_ensemble()
+        ensemble.load_state_dict(result.state)
+        self._rng.bit_generator.state = result.rng_state
+        if self.config.normalize_on != "labels":
+            steps = self._normalization_steps(buffer)
+            if steps is not None:
+                ensemble.update_normalization(*steps)
+        self._adopt(result.report, result.labels)
         return True
 
     def refresh_normalization(self, buffer: RolloutBuffer | None) -> bool:
@@ -262,6 +322,18 @@ class RewardFitter:
         if self._ensemble is None:
             self._ensemble = self.new_ensemble()
         return self._ensemble
+
+    def _adopt(self, report: FitReport, labels: int) -> None:
+        """Publish, report and checkpoint the model a fit on ``labels`` labels gave."""
+        ensemble = self._ensure_ensemble()
+        if self.config.normalize_on == "labels":
+            self._normalize_on_labels(ensemble)
+        self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
+        # Published first: an agent waiting for the initial fit starts on this model.
+        self._publish()
+        self.fitted_labels = labels
+        self.state.add_fit(labels, report)
+        self.checkpoints.save_reward(ensemble, labels, self.state.timesteps)
 
     def _publish(self) -> None:
         assert self._ensemble is not None

@@ -9,7 +9,9 @@ and at the first rollout after each scheduled round (:func:`~prefrl_nb.session.s
 lockstep_queries`), the round's queries are made, the agent waits until whoever labels
 has answered them all, the fit on that label count finishes and is published, then RL
 runs on. Query choices, answers of a synthetic teacher, fits and RL then depend only on
-the seed: two runs on one machine (CPU, one torch thread) are bitwise equal.
+the seed: two runs on one machine (CPU, one torch thread) are bitwise equal. With
+``Config.lockstep_fit_lag`` the agent trains on while a round's fit runs in the fit
+process, and takes the model up at a fixed later rollout: still a function of the seed.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from prefrl_nb.database import PreferenceDB
 from prefrl_nb.reward_wrapper import Predictor
 from prefrl_nb.rollouts import RolloutBuffer
 from prefrl_nb.session.asking import QueryMaker
-from prefrl_nb.session.fitting import RewardFitter
+from prefrl_nb.session.fitting import PendingFit, RewardFitter
 from prefrl_nb.session.schedule import lockstep_queries
 from prefrl_nb.session.state import SessionState
 
@@ -79,21 +81,54 @@ class Concurrent(_Shared):
 
 
 class Lockstep(_Shared):
-    """The reproducible schedule: every process in the agent's thread, in turn."""
+    """The reproducible schedule: every process in the agent's thread, in turn.
+
+    With ``Config.lockstep_fit_lag`` a round's fit (after the first) runs in the fit
+    process while the agent trains on, and is taken up at a fixed later rollout.
+    """
+
+    def __init__(self, config: Config, db: PreferenceDB, state: SessionState,
+                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer) -> None:
+        super().__init__(config, db, state, asker, fitter, buffer)
+        self.lag = self.config.lockstep_fit_lag if self.config.child_processes else 0
+        self._rollouts = 0
+        self._pending: PendingFit | None = None
+        self._stop: threading.Event | None = None
 
     def open(self) -> None:
         self.fitter.open()
 
     def close(self) -> None:
-        self.asker.close()
-        self.fitter.close()
+        pending, self._pending = self._pending, None
+        try:
+            if pending is not None and self._stop is not None and not self._stop.is_set():
+                # Training ended before the last fit was due: its labels still make the
+                # session's final reward model.
+                self.fitter.finish_fit(pending, self.buffer, self._stop)
+        finally:
+            self.asker.close()
+            self.fitter.close()
+            if pending is not None and pending.thread is not None:
+                pending.thread.join(5.0)  # returns once its process is closed
 
     def before_training(self, stop: threading.Event) -> None:
+        self._stop = stop
         self._round(self.config.initial_labels, stop)
 
     def before_rollout(self, timesteps: int, stop: threading.Event) -> None:
+        self._stop = stop
+        self._rollouts += 1
         target = lockstep_queries(self.config, timesteps)
-        if target > self.state.queries_made or self._fit_due():
+        round_due = target > self.state.queries_made
+        if self._pending is not None:
+            if not round_due and self._rollouts < self._pending.due:
+                self.fitter.refresh_normalization(self.buffer)
+                return
+            pending, self._pending = self._pending, None
+            self.fitter.finish_fit(pending, self.buffer, stop)
+            if not round_due and not self._fit_due():
+                return  # r̂ was normalized on the recent steps as it was taken up
+        if round_due or self._fit_due():
             self._round(target, stop)
             self.state.set_phase("training")
         else:
@@ -118,6 +153,11 @@ class Lockstep(_Shared):
         if not stop.is_set() and self._fit_due():
             # The first fit runs in full; later ones start from the last model, and with
             # lockstep_early_stopping stop once the held-out loss stops improving.
-            early = self.config.lockstep_early_stopping and self.fitter.fitted_labels > 0
+            later = self.fitter.fitted_labels > 0
+            early = self.config.lockstep_early_stopping and later
             patience = self.config.fit_patience if early else None
-            self.fitter.fit_now(self.buffer, stop, patience=patience)
+            if self.lag > 0 and later:
+                self._pending = self.fitter.start_fit(stop, patience=patience)
+                self._pending.due = self._rollouts + self.lag
+            else:
+                self.fitter.fit_now(self.buffer, stop, patience=patience)

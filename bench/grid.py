@@ -177,10 +177,11 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("ppo-paper-1M", "ppo-tuned", "ppo-paper for 1M steps: the converged reference",
             ppo_settings="paper", families=_MUJOCO, steps=CONVERGED_STEPS),
     Variant("imitation-basic", "imitation", "imitation's PreferenceComparisons: one reward "
-            "net, random fragment pairs", imitation_setting="basic", versus=("prefrl",)),
+            "net, random fragment pairs", imitation_setting="basic",
+            versus=("prefrl", "fit-lag-3")),
     Variant("imitation-ensemble", "imitation", "imitation's PreferenceComparisons: "
             "RewardEnsemble, active selection by disagreement", imitation_setting="ensemble",
-            versus=("prefrl",)),
+            versus=("prefrl", "fit-lag-3")),
     Variant("imitation-basic-seals", "imitation", "imitation-basic trained on seals' "
             "fixed-horizon task", imitation_setting="basic", fixed_horizon=True,
             families=_SEALS, versus=("prefrl", "no-early-termination")),

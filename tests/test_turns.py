@@ -170,3 +170,27 @@ def test_lockstep_fit_lag_must_be_a_whole_number_of_rollouts() -> None:
     for bad in (-1, 1.5, True, "2"):
         with pytest.raises(ValueError, match="lockstep_fit_lag"):
             Config(lockstep_fit_lag=bad)  # type: ignore[arg-type]
+
+
+def test_a_last_fit_that_fails_as_training_ends_is_the_sessions_error_and_the_policy_is_saved(
+    tmp_path: Path, monkeypatch: Any,
+) -> None:
+    from prefrl_nb.session.fitting import RewardFitter
+    from prefrl_nb.workbench import WorkbenchError
+
+    def broken(self: RewardFitter, *args: Any) -> bool:
+        raise RuntimeError("the fit process went away")
+
+    # A lag longer than the run: every fit after the first is still pending at the end.
+    monkeypatch.setattr(RewardFitter, "finish_fit", broken)
+    cfg = Config(env_id="CartPole-v1", total_timesteps=1_500, label_budget=12, seed=0,
+                 render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=True,
+                 lockstep_rounds=1, eval_episodes=1, lockstep_fit_lag=100)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        with pytest.raises(WorkbenchError, match="the fit process went away"):
+            wb.wait(finished=True, timeout=120)
+        assert "fit worker" in (wb.status().error or "")
+        assert wb.agent().num_timesteps >= 1_500  # saved after the failure
+        wb.stop()

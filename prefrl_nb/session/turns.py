@@ -17,6 +17,7 @@ process, and takes the model up at a fixed later rollout: still a function of th
 from __future__ import annotations
 
 import threading
+import traceback
 from typing import Protocol
 
 from prefrl_nb.config import Config
@@ -105,6 +106,8 @@ class Lockstep(_Shared):
                 # Training ended before the last fit was due: its labels still make the
                 # session's final reward model.
                 self.fitter.finish_fit(pending, self.buffer, self._stop)
+        except Exception:  # noqa: BLE001 - the policy is still saved after this
+            self.state.fail("fit", traceback.format_exc())
         finally:
             self.asker.close()
             self.fitter.close()

@@ -228,10 +228,11 @@ class Config:
     lockstep_fit_lag: int = 0
     """Lockstep only: rollouts the agent trains on beside each fit after the first. The
     fit starts in the fit process at its round and is published at the start of the
-    ``lockstep_fit_lag``-th rollout after it (or at the next round, if that comes first);
-    the agent waits there only if it is not done. Still reproducible (the model changes
-    at fixed points), and the fit uses the spare core instead of stopping the agent; but
-    the agent trains on each round's new labels that many rollouts later (variant
+    ``lockstep_fit_lag``-th rollout after it (or at the next round, if that comes first,
+    or as training ends); the agent waits there only if it is not done. Still
+    reproducible (the model changes at fixed points), and the fit uses the spare core
+    instead of stopping the agent; but the agent trains on each round's new labels that
+    many rollouts later (variant
     ``fit-lag-3``). 0: the agent waits for every fit. Without child processes the fit
     runs in the agent's thread and this is ignored."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)

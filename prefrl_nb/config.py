@@ -232,9 +232,8 @@ class Config:
     or as training ends); the agent waits there only if it is not done. Still
     reproducible (the model changes at fixed points), and the fit uses the spare core
     instead of stopping the agent; but the agent trains on each round's new labels that
-    many rollouts later (variant
-    ``fit-lag-3``). 0: the agent waits for every fit. Without child processes the fit
-    runs in the agent's thread and this is ignored."""
+    many rollouts later (variant ``fit-lag-3``). 0: the agent waits for every fit.
+    Without child processes the fit runs in the agent's thread and this is ignored."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 

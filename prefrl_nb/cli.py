@@ -148,7 +148,7 @@ def _report_dict(report: Any) -> dict[str, Any]:
     return {
         "train_loss": report.train_loss, "val_loss": report.val_loss,
         "val_accuracy": report.val_accuracy, "l2": list(report.l2),
-        "return_correlation": report.return_correlation,
+        "return_correlation": report.return_correlation, "timesteps": report.timesteps,
     }
 
 

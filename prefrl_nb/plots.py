@@ -96,10 +96,10 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
     """Draw the four live plots (Agg canvas, no pyplot state: safe in a thread).
 
     (a) predicted against true segment return with their correlation; (b) true and
-    predicted reward along a recent episode; (c) the agent's true return over timesteps
-    and the baseline's when one was run; (d) the reward model's train and validation loss
-    and its L2 coefficient. Where the task has no true reward, the plots say so and show
-    what exists without it.
+    predicted reward along a recent episode; (c) the agent's true return over timesteps,
+    the baseline's when one was run, and a rug where the reward model was refitted; (d) the
+    reward model's train and validation loss and its L2 coefficient. Where the task has no
+    true reward, the plots say so and show what exists without it.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
@@ -169,6 +169,10 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
         if history.baseline_returns:
             x, y = _xy(history.baseline_returns)
             ax_ret.plot(x, y, "--", color="C3", label="baseline (RL on true reward)")
+        refits = [f.timesteps for _, f in history.fits if f.timesteps is not None]
+        if refits:  # a rug along the bottom: where the agent's reward changed
+            ax_ret.plot(refits, np.zeros(len(refits)), "|", ms=11, mew=1.2, color="0.4",
+                        transform=ax_ret.get_xaxis_transform(), label="reward model refitted")
         ax_ret.set_ylabel("true return")
         ax_ret.legend(fontsize=8, loc="lower right")
 

@@ -619,6 +619,9 @@ class FitReport:
     """Per member, shape ``(M,)``."""
     version: int = 0
     """Version of the model this fit published (see :attr:`RewardEnsemble.version`)."""
+    timesteps: int | None = None
+    """The agent's timesteps when a session published this model (the agent trains on it
+    from its next rollout); None for a fit outside a session."""
 
 
 @dataclass(frozen=True)

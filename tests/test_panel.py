@@ -349,6 +349,25 @@ def test_plots_say_so_where_no_true_reward_exists() -> None:
     assert "r = 0.98" in titles[0] and not any("no true reward" in t for t in titles)
 
 
+def test_the_return_plot_marks_where_the_reward_model_was_refitted() -> None:
+    from prefrl_nb.reward_model import FitReport
+
+    def fit(timesteps: int | None) -> FitReport:
+        return FitReport(train_loss=0.6, val_loss=0.7, val_accuracy=0.6, l2=(0.01,), epochs=5,
+                         seconds=0.1, n_train=8, n_val=2, return_correlation=None,
+                         timesteps=timesteps)
+
+    history = History(
+        returns=((100, 1.0), (900, 3.0)), eval_returns=(), baseline_returns=(), labels=(),
+        fits=((4, fit(0)), (8, fit(512)), (12, fit(None))), segment_returns=np.zeros((0, 2)),
+        episode_rewards=np.zeros((0, 2)), has_true_reward=True,
+    )
+    returns_ax = plot_figure(history).axes[2]
+    rug = [line for line in returns_ax.get_lines() if line.get_label() == "reward model refitted"]
+    # A fit from before fits knew their timestep (an older checkpoint) has no mark.
+    assert len(rug) == 1 and list(rug[0].get_xdata()) == [0, 512]
+
+
 def test_front_end_files_are_found_in_a_checkout_and_in_a_wheel(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -43,6 +43,7 @@ def run_lockstep(path: Path, seed: int, teacher: Any, **kw: Any) -> dict[str, An
                 "normalizer_counts": counts,
                 "fit_labels": [n for n, _ in wb.history().fits],
                 "fit_epochs": [r.epochs for _, r in wb.history().fits],
+                "fit_timesteps": [r.timesteps for _, r in wb.history().fits],
                 "evals": wb.history().eval_returns,
                 "labels": wb.num_labels()}
 
@@ -136,32 +137,19 @@ def test_lockstep_fits_can_stop_early_and_stay_reproducible(tmp_path: Path) -> N
 
 
 def test_lockstep_fits_beside_the_agent_are_taken_up_later_and_stay_reproducible(
-    tmp_path: Path, monkeypatch: Any,
+    tmp_path: Path,
 ) -> None:
-    from prefrl_nb.session.fitting import RewardFitter
-
-    taken: list[tuple[int, int]] = []  # (labels, agent timesteps) as each fit is taken up
-    adopt = RewardFitter._adopt
-
-    def spy(self: RewardFitter, report: Any, labels: int) -> None:
-        taken.append((labels, self.state.timesteps))
-        adopt(self, report, labels)
-
-    monkeypatch.setattr(RewardFitter, "_adopt", spy)
     waited = run_lockstep(tmp_path / "a.sqlite", 6, PerfectTeacher())
-    at_round, taken[:] = taken[:], []
     lagged = run_lockstep(tmp_path / "b.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
-    later, taken[:] = taken[:], []
     again = run_lockstep(tmp_path / "c.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
     assert lagged == again
     assert lagged["fit_labels"] == waited["fit_labels"] == [4, 8, 12, 16]
     # The first fit is waited for; each later one is taken up two rollouts (of 256 steps)
     # after its round, or at the next round if that comes first, or as training ends.
-    rounds = [t for _, t in at_round]
+    rounds, later = waited["fit_timesteps"], lagged["fit_timesteps"]
     ends = [*rounds[2:], 3_072]
-    assert later[0] == at_round[0]
-    assert [t for _, t in later[1:]] == [
-        min(t + 2 * 256, end) for t, end in zip(rounds[1:], ends, strict=True)]
+    assert later[0] == rounds[0]
+    assert later[1:] == [min(t + 2 * 256, end) for t, end in zip(rounds[1:], ends, strict=True)]
     assert any(t + 2 * 256 <= end for t, end in zip(rounds[1:], ends, strict=True))
     assert lagged["policy"] != waited["policy"]
 

@@ -256,8 +256,8 @@ def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: P
         assert wb.wait(finished=True, timeout=60), wb.status()
         wb.stop()
         labels = wb.num_labels()
-        fits = [(n, r.train_loss) for n, r in wb.history().fits]
-        assert fits
+        fits = [(n, r.train_loss, r.timesteps) for n, r in wb.history().fits]
+        assert fits and all(t is not None and 0 <= t <= 3_000 for *_, t in fits)
         assert wb.reward_model is not None
         before = wb.reward_model.predict(np.array([[1.0, 0.0], [-1.0, 0.0]], dtype=np.float32),
                                        np.array([0, 0]))
@@ -268,7 +268,7 @@ def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: P
                         label_budget=30)
     assert wb.num_labels() == labels
     # The fits so far are in its history and status, for plots of a reopened session.
-    assert [(n, r.train_loss) for n, r in wb.history().fits] == fits
+    assert [(n, r.train_loss, r.timesteps) for n, r in wb.history().fits] == fits
     assert wb.status().fit is not None
     # The reward model is the saved one, before any new fit.
     assert wb.reward_model is not None

@@ -16,6 +16,7 @@ torch calls each, every one a moment its lock could pass to this thread.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -332,7 +333,7 @@ class RewardFitter:
         # Published first: an agent waiting for the initial fit starts on this model.
         self._publish()
         self.fitted_labels = labels
-        self.state.add_fit(labels, report)
+        self.state.add_fit(labels, dataclasses.replace(report, timesteps=self.state.timesteps))
         self.checkpoints.save_reward(ensemble, labels, self.state.timesteps)
 
     def _publish(self) -> None:

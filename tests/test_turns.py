@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -152,6 +153,51 @@ def test_lockstep_fits_beside_the_agent_are_taken_up_later_and_stay_reproducible
     assert later[1:] == [min(t + 2 * 256, end) for t, end in zip(rounds[1:], ends, strict=True)]
     assert any(t + 2 * 256 <= end for t, end in zip(rounds[1:], ends, strict=True))
     assert lagged["policy"] != waited["policy"]
+
+
+def test_a_fit_pending_when_a_lagged_session_stops_is_made_again_when_it_resumes(
+    tmp_path: Path, monkeypatch: Any,
+) -> None:
+    from prefrl_nb.session.fitting import RewardFitter
+
+    start_fit = RewardFitter.start_fit
+    started = threading.Event()
+
+    def stop_once_started(self: RewardFitter, stop: Any, **kw: Any) -> Any:
+        pending = start_fit(self, stop, **kw)
+        monkeypatch.setattr(RewardFitter, "start_fit", start_fit)
+        stop.set()  # the person stops the session while the fit runs beside the agent
+        started.set()
+        return pending
+
+    monkeypatch.setattr(RewardFitter, "start_fit", stop_once_started)
+    path = tmp_path / "s.sqlite"
+    cfg = Config(env_id="CartPole-v1", total_timesteps=3_000, label_budget=16, seed=0,
+                 render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=True,
+                 lockstep_rounds=3, eval_episodes=1, lockstep_fit_lag=2)
+    with Workbench(cfg, path) as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert started.wait(120), wb.status()
+        wb.stop()
+        assert wb.status().error is None
+        # The second round's 8 labels are in the database; its fit was dropped unfinished.
+        assert wb.num_labels() == 8
+        assert [n for n, _ in wb.history().fits] == [4]
+    wb = Workbench.open(path)
+    with wb:
+        stopped_at = wb.status().timesteps
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        fits = wb.history().fits
+        assert wb.status().error is None
+    # Resumed, the agent first waits for a fit on every label (none was lost), then each
+    # later round's fit runs beside it again.
+    assert [n for n, _ in fits] == [4, 8, 12, 16]
+    assert fits[1][1].timesteps == stopped_at
+    taken_up = [r.timesteps for _, r in fits[1:]]
+    assert taken_up == sorted(set(taken_up)), taken_up
 
 
 def test_lockstep_fit_lag_must_be_a_whole_number_of_rollouts() -> None:

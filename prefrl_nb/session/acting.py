@@ -363,4 +363,7 @@ class Actor:
         if self._wrapper is not None and self._wrapper.scale_returns:
             self.checkpoints.db.set_meta(RETURN_STATS_KEY, self._wrapper.scale_state())
         self.checkpoints.save_policy(model)
+        # The agent reports its timesteps every few steps: saved with its own count, a
+        # resumed session's status starts where the policy does.
+        self.state.report_timesteps(int(model.num_timesteps))
         self.checkpoints.save_progress(self.state.saved())

@@ -118,6 +118,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("no-absorbing-floor", "prefrl", "the agent's r̂_abs as fitted, however low "
             "(agent_absorbing_floor=None, the default before 2026-12-17)",
             overrides={"agent_absorbing_floor": None}),
+    Variant("absorbing-ceiling-3", "prefrl", "the agent's r̂_abs taken as at most −3 (and "
+            "at least −5, the floor): a failure costs at least three standard deviations of "
+            "r̂ below an average step (agent_absorbing_ceiling=3)",
+            overrides={"agent_absorbing_ceiling": 3.0}),
     Variant("absorbing-zero", "prefrl", "the agent's r̂_abs fixed at 0 (an average step) "
             "whatever the labels made of it; segments still show the failure "
             "(agent_absorbing_value=0)", overrides={"agent_absorbing_value": 0.0}),

@@ -141,6 +141,15 @@ class Config:
     without); Walker2d-v5 at 700 labels 709 ± 60 against 571 ± 115 (seeds 10–12); Hopper-v5
     at 700 labels 2,640 ± 995 against 2,572 ± 1,025. Tasks that never fail (HalfCheetah,
     Reacher) are unchanged. None: r̂_abs as fitted (variant ``no-absorbing-floor``)."""
+    agent_absorbing_ceiling: float | None = None
+    """Where the agent's reward takes the absorbing state's value after a failure, r̂_abs is
+    taken as at most −C with C this, after the floor (so C ≤ ``agent_absorbing_floor``): a
+    failure costs at least C standard deviations of r̂ below an average step, for as long
+    as the absorbing state lasts. A prior for few labels: few segments show a failure, the
+    fit (its L2 penalty) draws r̂_abs towards the average step, and an agent for which a
+    fall late in an episode costs little learns to dive forward and fall (Hopper-v5 at 100
+    labels, seed 10: r̂_abs −1.68, the final policy falls after 180 steps). None: as
+    fitted (the default)."""
     agent_absorbing_value: float | None = None
     """An ablation: the agent's r̂_abs fixed at this value (normalized units; the floor
     then does not apply), whatever the labels made of it. 0 makes a failure worth an
@@ -285,6 +294,14 @@ class Config:
         if not _optional_number(self.reward_temporal_crop, lambda x: 0 < x <= 1):
             raise ValueError("reward_temporal_crop must be a fraction in (0, 1] (the shortest "
                              f"crop of a segment) or None, got {self.reward_temporal_crop!r}")
+        if not _optional_number(self.agent_absorbing_ceiling, lambda x: 0 < x < math.inf) or (
+                self.agent_absorbing_ceiling is not None
+                and self.agent_absorbing_floor is not None
+                and self.agent_absorbing_ceiling > self.agent_absorbing_floor):
+            raise ValueError("agent_absorbing_ceiling must be a positive number (standard "
+                             "deviations of r̂) no larger than agent_absorbing_floor "
+                             f"({self.agent_absorbing_floor!r}), or None, "
+                             f"got {self.agent_absorbing_ceiling!r}")
         if not _optional_number(self.agent_absorbing_value, math.isfinite):
             raise ValueError("agent_absorbing_value must be a finite number (standard "
                              f"deviations of r̂) or None, got {self.agent_absorbing_value!r}")

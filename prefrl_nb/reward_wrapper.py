@@ -51,7 +51,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     normalized, so B standard deviations below the mean of its normalization steps) before
     γ·r̂_abs/(1−γ) is added (``Config.agent_absorbing_floor``). With ``absorbing_value``
     it is that value instead, whatever was scored (``Config.agent_absorbing_value``, an
-    ablation).
+    ablation). With ``absorbing_ceiling`` C, r̂_abs is taken as at most −C
+    (``Config.agent_absorbing_ceiling``), after the floor.
     """
 
     def __init__(
@@ -59,6 +60,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         on_episode: Callable[[float], None] | None = None, *, failure_flag: bool = False,
         absorbing: bool = False, scale_returns: bool | Literal["auto"] = False,
         absorbing_floor: float | None = None, absorbing_value: float | None = None,
+        absorbing_ceiling: float | None = None,
     ) -> None:
         if scale_returns not in (True, False, "auto"):
             raise ValueError(f"scale_returns must be True, False or 'auto', got {scale_returns!r}")
@@ -68,8 +70,15 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         if absorbing_value is not None and not np.isfinite(absorbing_value):
             raise ValueError(f"absorbing_value must be a finite number or None, "
                              f"got {absorbing_value!r}")
+        if absorbing_ceiling is not None and not (
+                0 < absorbing_ceiling < np.inf
+                and absorbing_ceiling <= (absorbing_floor or np.inf)):
+            raise ValueError(f"absorbing_ceiling must be a positive number no larger than "
+                             f"absorbing_floor ({absorbing_floor!r}) or None, "
+                             f"got {absorbing_ceiling!r}")
         self.absorbing_floor = absorbing_floor
         self.absorbing_value = absorbing_value
+        self.absorbing_ceiling = absorbing_ceiling
         self.lowest_absorbing: float | None = None
         """The lowest r̂_abs scored so far, before the floor (None: no failure yet). With
         it a run tells whether a floor of B ever bound: only if this is below −B."""
@@ -141,8 +150,11 @@ class LearnedRewardVecEnv(VecEnvWrapper):
                 low, self.lowest_absorbing)
         if self.absorbing_value is not None:
             values = np.full_like(values, self.absorbing_value)
-        elif self.absorbing_floor is not None:
-            values = np.maximum(values, -self.absorbing_floor)
+        else:
+            if self.absorbing_floor is not None:
+                values = np.maximum(values, -self.absorbing_floor)
+            if self.absorbing_ceiling is not None:
+                values = np.minimum(values, -self.absorbing_ceiling)
         for (t, i, _, _), value in zip(tails, values, strict=True):
             rewards[t - first, i] += gamma * value / (1.0 - gamma)
         if self.scale_returns == "auto" and tails:

@@ -106,6 +106,7 @@ def build_vec_env(
         absorbing=config.termination == "absorb", scale_returns=config.scale_agent_reward,
         absorbing_floor=config.agent_absorbing_floor,
         absorbing_value=config.agent_absorbing_value,
+        absorbing_ceiling=config.agent_absorbing_ceiling,
     )
     return venv, wrapper
 

@@ -219,3 +219,37 @@ def test_scale_agent_reward_must_be_auto_or_a_bool() -> None:
         with pytest.raises(ValueError, match="scale_agent_reward must be 'auto', True or False"):
             Config(scale_agent_reward=bad)  # type: ignore[arg-type]
     assert Config().scale_agent_reward == "auto"
+
+
+def test_the_absorbing_ceiling_makes_a_failure_cost_at_least_so_much() -> None:
+    def failure_reward(fitted: float, ceiling: float | None) -> tuple[np.ndarray, float]:
+        venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
+        wrapper = LearnedRewardVecEnv(
+            venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"), absorbing=True,
+            failure_flag=True, absorbing_floor=5.0, absorbing_ceiling=ceiling,
+        )
+        wrapper.set_predictor(lambda obs, act: np.where(obs[:, -1] > 0.5, fitted, 2.0))
+        model = build_agent(Config(algorithm_kwargs={"n_steps": 256, "batch_size": 64}),
+                            wrapper)
+        model.learn(256, callback=BeginRollout(wrapper))
+        ends = model.rollout_buffer.episode_starts[1:, 0].astype(bool)
+        assert ends.sum() >= 3, "a random CartPole policy fails every ~20 steps"
+        return model.rollout_buffer.rewards[:-1, 0][ends], model.gamma
+
+    # Fitted −1 (close to an average step): taken as −3; −4 and −50 are below the ceiling
+    # and stay as the floor leaves them.
+    for fitted, ceiling, r_abs in ((-1.0, 3.0, -3.0), (-1.0, None, -1.0), (-4.0, 3.0, -4.0),
+                                   (-50.0, 3.0, -5.0), (1.0, 5.0, -5.0)):
+        rewards, gamma = failure_reward(fitted, ceiling)
+        np.testing.assert_allclose(rewards, 2.0 + gamma * r_abs / (1 - gamma), rtol=1e-5)
+    import pytest
+
+    for bad in (0.0, -1.0, 6.0, float("inf")):
+        with pytest.raises(ValueError, match="absorbing_ceiling must be a positive number"):
+            LearnedRewardVecEnv(DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))]),
+                                RolloutBuffer(1, max_steps=10, env_id="CartPole-v1"),
+                                absorbing_floor=5.0, absorbing_ceiling=bad)
+    for bad_config in (0, -2.0, 6.0, True, "3"):
+        with pytest.raises(ValueError, match="agent_absorbing_ceiling must be a positive"):
+            Config(agent_absorbing_ceiling=bad_config)  # type: ignore[arg-type]
+    assert Config(agent_absorbing_floor=None, agent_absorbing_ceiling=8.0)

@@ -695,10 +695,11 @@ def _status_html(
         f"({status.fps:,.0f} steps/s)",
     ]
     fit = status.fit
-    parts.append(
-        "<b>reward model</b> not fitted yet" if fit is None
-        else f"<b>reward model</b> val. accuracy {_fmt_pct(fit.val_accuracy)}"
-    )
+    if fit is None:
+        parts.append("<b>reward model</b> not fitted yet")
+    else:
+        at = "" if fit.timesteps is None else f", refitted at step {fit.timesteps:,}"
+        parts.append(f"<b>reward model</b> val. accuracy {_fmt_pct(fit.val_accuracy)}{at}")
     if status.human_agreement is not None:
         parts.append(f"<b>your answers agree with the true reward</b> "
                      f"{_fmt_pct(status.human_agreement)}")

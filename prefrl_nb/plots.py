@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.markers import TICKDOWN
 
 from prefrl_nb.stats import correlation
 
@@ -97,7 +98,7 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
 
     (a) predicted against true segment return with their correlation; (b) true and
     predicted reward along a recent episode; (c) the agent's true return over timesteps,
-    the baseline's when one was run, and a rug where the reward model was refitted; (d) the
+    the baseline's when one was run, and ticks where the reward model was refitted; (d) the
     reward model's train and validation loss and its L2 coefficient. Where the task has no
     true reward, the plots say so and show what exists without it.
     """
@@ -170,9 +171,11 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
             x, y = _xy(history.baseline_returns)
             ax_ret.plot(x, y, "--", color="C3", label="baseline (RL on true reward)")
         refits = [f.timesteps for _, f in history.fits if f.timesteps is not None]
-        if refits:  # a rug along the bottom: where the agent's reward changed
-            ax_ret.plot(refits, np.zeros(len(refits)), "|", ms=11, mew=1.2, color="0.4",
-                        transform=ax_ret.get_xaxis_transform(), label="reward model refitted")
+        if refits:  # ticks hanging from the top: where the agent's reward changed
+            ax_ret.plot(refits, np.ones(len(refits)), ls="", marker=TICKDOWN, ms=9, mew=1.3,
+                        color="C2", zorder=3, transform=ax_ret.get_xaxis_transform(),
+                        label="reward model refitted")
+            ax_ret.margins(y=0.14)  # room under the ticks for a return at the top
         ax_ret.set_ylabel("true return")
         ax_ret.legend(fontsize=8, loc="lower right")
 

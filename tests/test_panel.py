@@ -290,9 +290,11 @@ def test_status_line_waiting_text_and_plots_follow_the_workbench(
     assert first_pair(panel)["left_clip"] is None
     for label in ("left", "right", "left"):
         answer_by_click(panel, label)
+    fit = wait_for(lambda: panel.wb.status().fit, what="a fit on the answers")
     panel.refresh(plots=True)
     assert "labels</b> 3 / 3" in panel.status_line.value
     assert "steps/s" in panel.status_line.value and "reward model" in panel.status_line.value
+    assert f"refitted at step {fit.timesteps:,}" in panel.status_line.value
     image = panel.plots.value
     assert image[:8] == b"\x89PNG\r\n\x1a\n"
     panel.wb.stop()

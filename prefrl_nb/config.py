@@ -144,12 +144,17 @@ class Config:
     agent_absorbing_ceiling: float | None = None
     """Where the agent's reward takes the absorbing state's value after a failure, r̂_abs is
     taken as at most −C with C this, after the floor (so C ≤ ``agent_absorbing_floor``): a
-    failure costs at least C standard deviations of r̂ below an average step, for as long
-    as the absorbing state lasts. A prior for few labels: few segments show a failure, the
-    fit (its L2 penalty) draws r̂_abs towards the average step, and an agent for which a
-    fall late in an episode costs little learns to dive forward and fall (Hopper-v5 at 100
-    labels, seed 10: r̂_abs −1.68, the final policy falls after 180 steps). None: as
-    fitted (the default)."""
+    failure costs at least C standard deviations of r̂ below an average step, for as long as
+    the absorbing state lasts. A prior for few labels: few segments show a failure, and an
+    agent for which a fall late in an episode costs little learns to dive forward and fall
+    (Hopper-v5 at 100 labels, seeds 10 and 12: r̂_abs −1.68 and −1.51, the final policies
+    fall after 180 steps). Measured with C = 3 (variant ``absorbing-ceiling-3``,
+    ``docs/benchmarks.md``, results ``hopper-small-amd``): at 100 labels, seeds 10–14, the
+    lowest seed rises (890 against 401) but the mean does not (1,744 ± 1,049 against 1,881 ±
+    1,452): of the agents that fell, one stands through the episode (seed 12), one falls
+    later (seed 10, after 404 steps), and two that hopped end lower; at 700 labels, seeds
+    10–13, 2,577 ± 1,088 against 2,660 ± 873; CartPole-v1 and InvertedPendulum-v5 at 50
+    labels reach the maximum on every seed, as without. None: as fitted (the default)."""
     agent_absorbing_value: float | None = None
     """An ablation: the agent's r̂_abs fixed at this value (normalized units; the floor
     then does not apply), whatever the labels made of it. 0 makes a failure worth an

@@ -157,7 +157,7 @@ class Config:
     labels reach the maximum on every seed, as without. None: as fitted (the default)."""
     agent_absorbing_value: float | None = None
     """An ablation: the agent's r̂_abs fixed at this value (normalized units; the floor
-    then does not apply), whatever the labels made of it. 0 makes a failure worth an
+    and the ceiling then do not apply), whatever the labels made of it. 0 makes a failure worth an
     average step forever after, as a plain termination of normalized r̂ does, while the
     reward model still learns from segments that show the failure (variant
     ``absorbing-zero``). None: r̂_abs as fitted. Hopper-v5 at 700 labels, seeds 10–12:

@@ -108,6 +108,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "what the zoo's VecNormalize, which normalizes rewards too, gives its agent",
             agent_settings="zoo",
             overrides={"normalize_observations": True, "scale_agent_reward": True}),
+    Variant("agent-zoo-norm-lag-3", "prefrl", "agent-zoo-norm with every fit after the "
+            "first run beside the agent and taken up three rollouts after its round "
+            "(lockstep_fit_lag=3, as fit-lag-3)", agent_settings="zoo",
+            overrides={"normalize_observations": True, "lockstep_fit_lag": 3}),
     Variant("obs-norm", "prefrl", "SB3's defaults with the agent's observations "
             "standardized by running statistics (normalize_observations)",
             overrides={"normalize_observations": True}),

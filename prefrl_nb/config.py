@@ -247,7 +247,8 @@ class Config:
     reproducible (the model changes at fixed points), and the fit uses the spare core
     instead of stopping the agent; but the agent trains on each round's new labels that
     many rollouts later (variant ``fit-lag-3``). 0: the agent waits for every fit.
-    Without child processes the fit runs in the agent's thread and this is ignored."""
+    Without child processes each fit is made in the agent's thread at its round and taken
+    up as late: the same session as with them, no time saved."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 

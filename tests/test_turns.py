@@ -144,6 +144,11 @@ def test_lockstep_fits_beside_the_agent_are_taken_up_later_and_stay_reproducible
     lagged = run_lockstep(tmp_path / "b.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
     again = run_lockstep(tmp_path / "c.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
     assert lagged == again
+    # Without child processes each fit is made at its round and taken up as late: the
+    # same session.
+    here = run_lockstep(tmp_path / "d.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2,
+                        child_processes=False)
+    assert here == lagged
     assert lagged["fit_labels"] == waited["fit_labels"] == [4, 8, 12, 16]
     # The first fit is waited for; each later one is taken up two rollouts (of 256 steps)
     # after its round, or at the next round if that comes first, or as training ends.

@@ -16,6 +16,7 @@ torch calls each, every one a moment its lock could pass to this thread.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import threading
@@ -152,14 +153,26 @@ class RewardFitter:
         model changes only at :meth:`finish_fit` (``Config.lockstep_fit_lag``).
 
         The fit starts from the model and generator as they are now, so what it gives
-        depends on when it started, not on when it is taken up.
+        depends on when it started, not on when it is taken up. Without child processes
+        the same fit is made here, before this returns, and taken up as late: the same
+        session, no time saved.
         """
         ensemble = self._ensure_ensemble()
+        pending = PendingFit()
+        if not self.config.child_processes:
+            from prefrl_nb.fit_process import FitResult, fit_from_db
+
+            model, rng = self.new_ensemble(), copy.deepcopy(self._rng)
+            model.load_state_dict(ensemble.state_dict())  # as the fit process starts
+            fitted = fit_from_db(model, self.db, self.flag, rng, None, patience)
+            if fitted is not None:
+                pending.result = FitResult(fitted[0], model.state_dict(), fitted[1],
+                                           rng.bit_generator.state)
+            return pending
         self.open()
         process = self._process
         assert process is not None
         state, rng_state = ensemble.state_dict(), self._rng.bit_generator.state
-        pending = PendingFit()
 
         def wait() -> None:  # a thread that only waits on the pipe
             try:
@@ -183,10 +196,9 @@ class RewardFitter:
             prefrl_nb.child.ChildError: the fit raised, or the fit process died.
         """
         thread = pending.thread
-        assert thread is not None
-        while thread.is_alive() and not stop.is_set():
+        while thread is not None and thread.is_alive() and not stop.is_set():
             thread.join(0.05)
-        if thread.is_alive():
+        if thread is not None and thread.is_alive():
             return False
         if pending.error is not None:
             raise pending.error

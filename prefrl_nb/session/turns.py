@@ -91,7 +91,7 @@ class Lockstep(_Shared):
     def __init__(self, config: Config, db: PreferenceDB, state: SessionState,
                  asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer) -> None:
         super().__init__(config, db, state, asker, fitter, buffer)
-        self.lag = self.config.lockstep_fit_lag if self.config.child_processes else 0
+        self.lag = self.config.lockstep_fit_lag
         self._rollouts = 0
         self._pending: PendingFit | None = None
         self._stop: threading.Event | None = None

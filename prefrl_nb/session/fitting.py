@@ -167,7 +167,7 @@ class RewardFitter:
             fitted = fit_from_db(model, self.db, self.flag, rng, None, patience)
             if fitted is not None:
                 pending.result = FitResult(fitted[0], model.state_dict(), fitted[1],
-                                           rng.bit_generator.state)
+                                           dict(rng.bit_generator.state))
             return pending
         self.open()
         process = self._process

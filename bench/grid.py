@@ -139,7 +139,8 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             overrides={"lockstep_early_stopping": True}),
     Variant("fit-lag-3", "prefrl", "every fit after the first runs in the fit process "
             "while the agent trains on, and is taken up three rollouts after its round "
-            "(lockstep_fit_lag=3): the agent does not wait for fits",
+            "(lockstep_fit_lag=3): the agent does not wait for fits. Today's default "
+            "(since 2026-12-20), kept so that its rows count as prefrl",
             overrides={"lockstep_fit_lag": 3}),
     Variant("no-l2-adapt", "prefrl", "the reward model's L2 coefficient fixed at its "
             "initial value, not adapted to the validation loss",
@@ -242,7 +243,8 @@ def make_row(env: str, steps: int, labels: int, seed: int, variant: str) -> Row:
 
 
 # --------------------------------------------------------------------------- the method a row ran
-ABSENT_MEANS: dict[str, Any] = {"scale_agent_reward": False, "agent_absorbing_floor": None}
+ABSENT_MEANS: dict[str, Any] = {"scale_agent_reward": False, "agent_absorbing_floor": None,
+                                 "lockstep_fit_lag": 0}
 """What a saved config without one of these fields ran with: the fields whose default
 changed after they were added. A field missing from an older row otherwise ran with
 today's default (a new field's default keeps the behaviour from before it)."""

@@ -239,15 +239,19 @@ class Config:
     the fits, and so the run, differ from full ones (variant ``lockstep-early-stopping``).
     Hopper-v5, 300k steps, 700 labels, seeds 10–12: 2,266 ± 1,091 against 2,640 ± 995, and
     no wall time saved that shows (a lockstep row is mostly RL; ``docs/benchmarks.md``)."""
-    lockstep_fit_lag: int = 0
+    lockstep_fit_lag: int = 3
     """Lockstep only: rollouts the agent trains on beside each fit after the first. The
     fit starts in the fit process at its round and is published at the start of the
     ``lockstep_fit_lag``-th rollout after it (or at the next round, if that comes first,
     or as training ends); the agent waits there only if it is not done. Still
     reproducible (the model changes at fixed points), and the fit uses the spare core
     instead of stopping the agent; but the agent trains on each round's new labels that
-    many rollouts later (variant ``fit-lag-3``). 0: the agent waits for every fit.
-    Without child processes the fit runs in the agent's thread and this is ignored."""
+    many rollouts later. 0: the agent waits for every fit (the default before
+    2026-12-20). Hopper-v5 at 300k steps, seeds 10–14 (``docs/benchmarks.md``): 700
+    labels 2,558 ± 907 in 286 ± 46 s against 2,723 ± 769 in 388 ± 54 s with 0; 350
+    labels 2,837 ± 445 against 1,958 ± 784; 100 labels 1,895 ± 1,290 against
+    1,881 ± 1,452. Without child processes the fit runs in the agent's thread and this
+    is ignored."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 

@@ -140,7 +140,7 @@ def test_lockstep_fits_can_stop_early_and_stay_reproducible(tmp_path: Path) -> N
 def test_lockstep_fits_beside_the_agent_are_taken_up_later_and_stay_reproducible(
     tmp_path: Path,
 ) -> None:
-    waited = run_lockstep(tmp_path / "a.sqlite", 6, PerfectTeacher())
+    waited = run_lockstep(tmp_path / "a.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=0)
     lagged = run_lockstep(tmp_path / "b.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
     again = run_lockstep(tmp_path / "c.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
     assert lagged == again

@@ -247,11 +247,12 @@ class Config:
     reproducible (the model changes at fixed points), and the fit uses the spare core
     instead of stopping the agent; but the agent trains on each round's new labels that
     many rollouts later (variant ``fit-lag-3``). 0: the agent waits for every fit.
-    Measured with 3 (``docs/benchmarks.md``, seeds 10–14): Hopper-v5 no worse at 100, 350
-    and 700 labels, a quarter less wall time at 700; HalfCheetah-v5 with the zoo's agent
-    at 700 labels 3,705 ± 682 against 4,423 ± 867, so not the default. Without child
-    processes each fit is made in the agent's thread at its round and taken up as late:
-    the same session as with them, no time saved."""
+    Measured with 3 (``docs/benchmarks.md``): Hopper-v5 no worse at 100, 350 and 700
+    labels (seeds 10–14), a quarter less wall time at 700; HalfCheetah-v5 with the zoo's
+    agent at 700 labels 3,904 ± 1,026 against 4,262 ± 800 (seeds 10–16) and 8 % less
+    time, so not the default. Without child processes each fit is made in the agent's
+    thread at its round and taken up as late: the same session as with them, no time
+    saved."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 

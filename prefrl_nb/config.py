@@ -249,7 +249,7 @@ class Config:
     many rollouts later (variant ``fit-lag-3``). 0: the agent waits for every fit.
     Measured with 3 (``docs/benchmarks.md``): Hopper-v5 no worse at 100, 350 and 700
     labels (seeds 10–14), a quarter less wall time at 700; HalfCheetah-v5 with the zoo's
-    agent at 700 labels 3,904 ± 1,026 against 4,262 ± 800 (seeds 10–16) and 8 % less
+    agent at 700 labels 3,904 ± 1,026 against 4,262 ± 800 (seeds 10–16) and 10 % less
     time, so not the default. Without child processes each fit is made in the agent's
     thread at its round and taken up as late: the same session as with them, no time
     saved."""

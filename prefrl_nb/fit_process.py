@@ -69,6 +69,23 @@ def fit_from_db(
     return report, len(mu)
 
 
+def fit_from_state(
+    ensemble: RewardEnsemble, db: PreferenceDB, flag: bool, state: dict[str, Any],
+    rng_state: Mapping[str, Any], normalization: tuple[np.ndarray, np.ndarray] | None,
+    patience: int | None = None,
+) -> FitResult | None:
+    """:func:`fit_from_db` from a given model and generator state, as the fit process
+    fits: ``ensemble`` is loaded with ``state`` first (and left fitted)."""
+    ensemble.load_state_dict(state)
+    rng = np.random.default_rng()
+    rng.bit_generator.state = rng_state
+    out = fit_from_db(ensemble, db, flag, rng, normalization, patience)
+    if out is None:
+        return None
+    report, labels = out
+    return FitResult(report, ensemble.state_dict(), labels, dict(rng.bit_generator.state))
+
+
 def state_to_bytes(state: dict[str, Any]) -> bytes:
     """A reward model's state dict as bytes for the other process: its tensors as NumPy
     arrays in a pickle, which both ends read in C (``torch.load`` with
@@ -165,14 +182,11 @@ class _Fitter:
         if request[0] == "evaluate":
             return self._evaluate(*request[1:])
         _, data, rng_state, normalization, patience = request
-        self.ensemble.load_state_dict(state_from_bytes(data))
-        rng = np.random.default_rng()
-        rng.bit_generator.state = rng_state
-        out = fit_from_db(self.ensemble, self.db, self.flag, rng, normalization, patience)
-        if out is None:
+        fitted = fit_from_state(self.ensemble, self.db, self.flag, state_from_bytes(data),
+                                rng_state, normalization, patience)
+        if fitted is None:
             return None
-        report, labels = out
-        return report, state_to_bytes(self.ensemble.state_dict()), labels, rng.bit_generator.state
+        return fitted.report, state_to_bytes(fitted.state), fitted.labels, fitted.rng_state
 
     def _evaluate(self, policy: bytes, config: dict[str, Any], episodes: int, seed: int) -> float:
         # Imported at the first evaluation: a session that makes none starts no simulator.

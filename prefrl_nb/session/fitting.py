@@ -16,7 +16,6 @@ torch calls each, every one a moment its lock could pass to this thread.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import os
 import threading
@@ -160,14 +159,11 @@ class RewardFitter:
         ensemble = self._ensure_ensemble()
         pending = PendingFit()
         if not self.config.child_processes:
-            from prefrl_nb.fit_process import FitResult, fit_from_db
+            from prefrl_nb.fit_process import fit_from_state
 
-            model, rng = self.new_ensemble(), copy.deepcopy(self._rng)
-            model.load_state_dict(ensemble.state_dict())  # as the fit process starts
-            fitted = fit_from_db(model, self.db, self.flag, rng, None, patience)
-            if fitted is not None:
-                pending.result = FitResult(fitted[0], model.state_dict(), fitted[1],
-                                           dict(rng.bit_generator.state))
+            pending.result = fit_from_state(self.new_ensemble(), self.db, self.flag,
+                                            ensemble.state_dict(), self._rng.bit_generator.state,
+                                            None, patience)
             return pending
         self.open()
         process = self._process

@@ -171,6 +171,12 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("normalize-labels-only", "prefrl",
             "r̂ normalized on the labelled segments' steps only, not on the agent's",
             overrides={"normalize_on": "labels"}),
+    Variant("explore-30k", "prefrl",
+            "the agent first trains 30,000 steps on novelty (each step's distance to its "
+            "5th nearest neighbour among the rollout's observations), unsupervised "
+            "pre-training as PEBBLE's, before the first labels are asked on its clips "
+            "(explore_steps=30000, counted in the run's steps)",
+            overrides={"explore_steps": 30_000}),
     Variant("no-early-termination", "prefrl",
             "trained with terminate_when_unhealthy=False (fixed-length episodes)",
             env_kwargs={"terminate_when_unhealthy": False}, families=_UNHEALTHY),

@@ -43,7 +43,7 @@ a file has several for a task, the one with the higher mean final return over it
 CONVERGED = ("ppo-tuned-1M", "ppo-paper-1M")
 """Converged references: they ran longer, so they are matched by env and seed alone."""
 _ORDER = ("prefrl", "agent-zoo", "scale-reward", "unscaled", "normalize-labels",
-          "normalize-labels-only", "random-queries", "ensemble-1", "no-l2-adapt",
+          "normalize-labels-only", "explore-30k", "random-queries", "ensemble-1", "no-l2-adapt",
           "offline-labels", "segments-2", "env-termination", "no-early-termination",
           "imitation-basic", "imitation-ensemble", "imitation-basic-seals",
           "imitation-ensemble-seals", "ppo-default", "ppo-tuned", "ppo-paper", "ppo-tuned-1M",

@@ -55,6 +55,15 @@ class Config:
     labels_done_at: float = 0.9
     """Fraction of ``total_timesteps`` by which the rest of the budget has been asked;
     queries come at a decreasing rate (∝ 1/√t) until then."""
+    explore_steps: int = 0
+    """Steps the agent first trains on novelty instead of r̂, before any label is asked
+    (unsupervised pre-training, as PEBBLE does): each step's reward is its observation's
+    distance to the 5th nearest of the rollout's observations
+    (standardized), over the rollout's mean, a particle estimate of how much new ground
+    the agent covers; a failure ends that stream (what follows is worth 0). The initial
+    labels are then asked on the explorer's clips, and r̂ takes over. Counted in
+    ``total_timesteps``; the label schedule starts when it ends. Vector observations only.
+    0: none, the initial labels are asked on the untrained policy's clips."""
     max_labels_behind: int | None = None
     """Pause RL while more than this many asked queries wait for an answer (None: never)."""
     segment_length: int | None = None
@@ -274,6 +283,13 @@ class Config:
             )
         if not 0.0 < self.labels_done_at <= 1.0:
             raise ValueError(f"labels_done_at must be in (0, 1], got {self.labels_done_at}")
+        if isinstance(self.explore_steps, bool) or not (
+                isinstance(self.explore_steps, int)
+                and 0 <= self.explore_steps < self.labels_done_at * self.total_timesteps):
+            raise ValueError(
+                "explore_steps must be a whole number of steps >= 0 (0: no exploration) and "
+                "leave time to ask the labels, below labels_done_at × total_timesteps "
+                f"({self.labels_done_at * self.total_timesteps:g}); got {self.explore_steps!r}")
         if not (self.reward_l2 >= 0 and math.isfinite(self.reward_l2)):
             raise ValueError(
                 f"reward_l2 must be a number >= 0 (0: no L2 regularization), got {self.reward_l2}"

@@ -673,6 +673,9 @@ def _waiting_text(status: Status) -> str:
         return f"Training {status.phase}: no more pairs to judge."
     if status.phase == "created":
         return "The workbench has not started yet: run wb.start()."
+    if status.phase == "exploring":
+        return ("The agent explores on its own first (Config.explore_steps): the first pairs "
+                "come when it has, from its clips.")
     if status.clips_unavailable:
         return f"{status.clips_unavailable} (the teacher controls are below)"
     if status.labels >= status.label_budget:

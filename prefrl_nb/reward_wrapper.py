@@ -18,6 +18,50 @@ from prefrl_nb.rollouts import RolloutBuffer
 Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``predict(obs (N, *obs_shape), actions (N, *act_shape)) -> r̂ (N,)``."""
 
+EXPLORE_NEIGHBOURS = 5
+"""k of the k-th nearest neighbour whose distance is an exploring step's reward (PEBBLE's)."""
+
+NOVELTY_REFERENCE = 4096
+"""At most this many of a rollout's observations are the neighbours searched (every
+n-th, in order): the distances then cost at most N × 4,096 per rollout."""
+
+
+def novelty(obs: np.ndarray, k: int = EXPLORE_NEIGHBOURS) -> np.ndarray:
+    """Each observation's distance to its ``k``-th nearest neighbour among ``obs``, over the
+    mean of those distances: the reward of an exploring step (``Config.explore_steps``).
+
+    The observations are standardized per dimension first, so that no coordinate's units
+    decide; identical observations are not each other's neighbours. The result is
+    positive with mean 1, a particle estimate of the state entropy's integrand (as APT and
+    PEBBLE use) on the scale of an alive bonus.
+
+    >>> line = np.arange(10.0)[:, None]
+    >>> novelty(line, k=1).round(2).tolist() == [1.0] * 10
+    True
+    >>> r = novelty(np.array([[0.0], [0.1], [0.2], [5.0]]), k=1)
+    >>> bool(r[3] > 10 * r[0])
+    True
+    """
+    x = np.asarray(obs, dtype=np.float64).reshape(len(obs), -1)
+    if len(x) <= k:
+        return np.ones(len(x), dtype=np.float32)
+    x = (x - x.mean(0)) / (x.std(0) + 1e-8)
+    stride = -(-len(x) // NOVELTY_REFERENCE)
+    ref = x[::stride]
+    ref_sq = (ref * ref).sum(1)
+    kth = np.empty(len(x))
+    k_ref = min(k, len(ref) - 1)
+    for start in range(0, len(x), 512):
+        block = x[start:start + 512]
+        d2 = (block * block).sum(1)[:, None] + ref_sq[None, :] - 2.0 * block @ ref.T
+        d2[d2 <= 1e-12] = np.inf  # itself, or a copy of it
+        kth[start:start + 512] = np.partition(d2, k_ref - 1, axis=1)[:, k_ref - 1]
+    dist = np.sqrt(np.where(np.isfinite(kth), kth, 0.0))
+    mean = dist.mean()
+    if mean <= 0:
+        return np.ones(len(x), dtype=np.float32)
+    return (dist / mean).astype(np.float32)
+
 
 class LearnedRewardVecEnv(VecEnvWrapper):
     """Replaces the reward with r̂(o, a) and records every step for segment sampling.
@@ -53,6 +97,10 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     it is that value instead, whatever was scored (``Config.agent_absorbing_value``, an
     ablation). With ``absorbing_ceiling`` C, r̂_abs is taken as at most −C
     (``Config.agent_absorbing_ceiling``), after the floor.
+
+    While exploring (:meth:`set_exploring`, ``Config.explore_steps``) a rollout is scored
+    by :func:`novelty` instead of r̂: no absorbing state's value follows a failure, and
+    the return statistics are left for r̂'s rollouts.
     """
 
     def __init__(
@@ -95,6 +143,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self._returns = np.zeros(self.num_envs)
         self._predictor: Predictor | None = None
         self._rollout_predictor: Predictor | None = None
+        self._exploring = False
+        self._rollout_exploring = False
         self._obs: np.ndarray | None = None
         self._actions: np.ndarray | None = None
         self._inputs: list[tuple[np.ndarray, np.ndarray]] = []
@@ -106,9 +156,24 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         """Score rollouts with ``predictor`` from the next :meth:`begin_rollout` on."""
         self._predictor = predictor
 
+    def set_exploring(self, exploring: bool) -> None:
+        """Score rollouts by :func:`novelty` (True) or r̂ (False) from the next
+        :meth:`begin_rollout` on.
+
+        Raises:
+            ValueError: exploring on observations that are not vectors (images).
+        """
+        shape = self.observation_space.shape
+        if exploring and (shape is None or len(shape) != 1):
+            raise ValueError(
+                f"explore_steps needs vector observations; this env's are {shape}: "
+                "set Config(explore_steps=0)")
+        self._exploring = exploring
+
     def begin_rollout(self) -> None:
         """Take the newest predictor for the rollout that starts now."""
         self._rollout_predictor = self._predictor
+        self._rollout_exploring = self._exploring
         self._inputs.clear()
         self._dones.clear()
         self._tails.clear()
@@ -126,6 +191,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self._inputs.clear()
         self._dones.clear()
         self._tails.clear()
+        if self._rollout_exploring:  # a failure's tail is worth 0: nothing added
+            steps = np.concatenate([o for o, _ in inputs])
+            return novelty(steps).reshape(n_steps, self.num_envs)
         predictor = self._rollout_predictor
         if predictor is None:
             return np.zeros((n_steps, self.num_envs), dtype=np.float32)

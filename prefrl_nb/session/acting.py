@@ -2,9 +2,10 @@
 
 The agent is a stable-baselines3 algorithm (see :mod:`prefrl_nb.rl`) whose VecEnv replaces
 the env's reward by the published reward model's prediction, scored once per rollout. It
-first runs untrained so that the first labels have clips to be asked on, then lets the
-session's turns (:mod:`prefrl_nb.session.turns`) decide when it may train and, in
-lockstep, when it must wait for a round of labels and its fit.
+first runs untrained (or, with ``Config.explore_steps``, trains on novelty) so that the
+first labels have clips to be asked on, then lets the session's turns
+(:mod:`prefrl_nb.session.turns`) decide when it may train and, in lockstep, when it must
+wait for a round of labels and its fit.
 """
 
 from __future__ import annotations
@@ -66,6 +67,10 @@ class TrainingHooks:
     """Evaluate the model's deterministic policy as it is at that timestep (the return is
     reported when known, see :class:`Evaluations`)."""
     checkpoint: Callable[[BaseAlgorithm], None]
+    explored: Callable[[threading.Event], None]
+    """Called once, at the first rollout from ``explore_until`` on, if the agent explored:
+    the initial labels are asked and r̂ takes over (``Config.explore_steps``)."""
+    explore_until: int
     eval_every: int
     checkpoint_every: float
     """Seconds between checkpoints."""
@@ -87,11 +92,13 @@ class SessionCallback(BaseCallback):
         self._n0 = 0
         self._trained_on: Any = None  # the last rollout's observations, for normalizers
         self._normalizes = False  # the policy standardizes its observations
+        self._exploring = False  # rollouts are scored by novelty (Config.explore_steps)
 
     def _on_training_start(self) -> None:
         self._normalizes = bool(observation_normalizers(self.model))
         self._n0 = self.num_timesteps
         self._t0 = time.monotonic()
+        self._exploring = self.num_timesteps < self.hooks.explore_until
         every = self.hooks.eval_every
         self._next_eval = (self.num_timesteps // every + 1) * every
 
@@ -101,6 +108,14 @@ class SessionCallback(BaseCallback):
             # with: only now may they change (Config.normalize_observations).
             update_observation_stats(self.model, self._trained_on)
             self._trained_on = None
+        if self._exploring:
+            if self.num_timesteps < self.hooks.explore_until:
+                self.wrapper.begin_rollout()
+                return
+            self._exploring = False
+            self.hooks.explored(self.stop)
+            if self.stop.is_set():
+                return  # the next step ends learn()
         self.hooks.before_rollout(self.num_timesteps, self.stop)
         # Between rollouts: the newest reward model scores the whole next rollout.
         self.wrapper.set_predictor(self.hooks.predictor())
@@ -303,15 +318,16 @@ class Actor:
         self.turns.open()
         evaluations = Evaluations(cfg, self.state.add_eval, self.remote_eval, self.state.fail)
         try:
-            if self.state.labels < cfg.initial_labels or path is None:
-                self._collect_initial(model, wrapper, stop)
-            self.collected.set()
-            self.turns.before_training(stop)
-            if stop.is_set():
-                return
-            wrapper.set_predictor(self.turns.predictor())
-            self.state.set_phase("training")
-            self.started.set()
+            if int(model.num_timesteps) < cfg.explore_steps:
+                # The labels wait until the agent has explored: asked on its clips.
+                wrapper.set_exploring(True)
+                self.state.set_phase("exploring")
+            else:
+                if self.state.labels < cfg.initial_labels or path is None:
+                    self._collect_initial(model, wrapper, stop)
+                self._begin_learning(stop)
+                if stop.is_set():
+                    return
             remaining = cfg.total_timesteps - int(model.num_timesteps)
             if remaining > 0:
                 callback = SessionCallback(wrapper, stop, self._hooks(evaluations))
@@ -327,12 +343,25 @@ class Actor:
             # Only now: whoever waits for "finished" finds the final policy saved.
             self.state.set_phase("finished")
 
+    def _begin_learning(self, stop: threading.Event) -> None:
+        """The initial labels (their clips are in the buffer now), then r̂ as the reward."""
+        assert self._wrapper is not None
+        self._wrapper.set_exploring(False)
+        self.collected.set()
+        self.turns.before_training(stop)
+        if stop.is_set():
+            return
+        self._wrapper.set_predictor(self.turns.predictor())
+        self.state.set_phase("training")
+        self.started.set()
+
     def _hooks(self, evaluations: Evaluations) -> TrainingHooks:
         cfg = self.config
         return TrainingHooks(
             predictor=self.turns.predictor, before_rollout=self._before_rollout,
             hold=self.hold, report=self.state.report_timesteps,
             evaluate=evaluations.submit, checkpoint=self._checkpoint,
+            explored=self._begin_learning, explore_until=cfg.explore_steps,
             eval_every=cfg.eval_every or max(1, cfg.total_timesteps // 10),
             checkpoint_every=cfg.checkpoint_every,
         )

@@ -2,7 +2,8 @@
 
 A first batch (``initial_label_fraction`` of the budget) is asked on clips of the
 untrained policy before RL starts; the rest at a decreasing rate, the number asked
-growing like √t until ``labels_done_at`` of the run. Lockstep sessions ask the same
+growing like √t until ``labels_done_at`` of the run (with ``Config.explore_steps``, t
+counts from the end of the agent's exploration). Lockstep sessions ask the same
 schedule in ``lockstep_rounds`` equal rounds, so that each round's fit is worth its cost.
 Pure functions of the config and the point in training.
 """
@@ -33,12 +34,17 @@ def queries_allowed(
     (25, 63)
     >>> queries_allowed(cfg, 10_000, rl_started=True)
     100
+    >>> explore = Config(total_timesteps=10_000, label_budget=100, labels_done_at=1.0,
+    ...                  explore_steps=2_000)
+    >>> [queries_allowed(explore, t, rl_started=True) for t in (2_000, 4_000, 10_000)]
+    [25, 63, 100]
     """
     initial = config.initial_labels
     if not rl_started:
         return initial if collected else 0
-    horizon = config.labels_done_at * config.total_timesteps
-    frac = min(1.0, math.sqrt(max(timesteps, 0) / horizon))
+    explored = config.explore_steps
+    horizon = config.labels_done_at * config.total_timesteps - explored
+    frac = min(1.0, math.sqrt(max(timesteps - explored, 0) / horizon))
     return min(config.label_budget, initial + math.ceil((config.label_budget - initial) * frac))
 
 

@@ -24,8 +24,8 @@ if TYPE_CHECKING:
 RECENT_SEGMENTS = 300
 """Segments kept for the predicted-vs-true scatter."""
 
-PHASES = ("created", "collecting", "waiting_for_labels", "training", "finished", "stopped",
-          "error")
+PHASES = ("created", "collecting", "exploring", "waiting_for_labels", "training", "finished",
+          "stopped", "error")
 
 
 @dataclass(frozen=True)

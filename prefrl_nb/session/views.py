@@ -16,7 +16,7 @@ class Status:
     """A snapshot of the session."""
 
     phase: str
-    """``created``, ``collecting``, ``waiting_for_labels``, ``training``, ``paused``,
+    """``created``, ``collecting``, ``exploring``, ``waiting_for_labels``, ``training``, ``paused``,
     ``finished``, ``stopped`` or ``error``."""
     running: bool
     paused: bool

@@ -253,3 +253,63 @@ def test_the_absorbing_ceiling_makes_a_failure_cost_at_least_so_much() -> None:
         with pytest.raises(ValueError, match="agent_absorbing_ceiling must be a positive"):
             Config(agent_absorbing_ceiling=bad_config)  # type: ignore[arg-type]
     assert Config(agent_absorbing_floor=None, agent_absorbing_ceiling=8.0)
+
+
+def test_an_exploring_rollout_is_scored_by_novelty_and_a_failure_adds_nothing() -> None:
+    from prefrl_nb.reward_wrapper import novelty
+
+    venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
+    wrapper = LearnedRewardVecEnv(
+        venv, RolloutBuffer(1, max_steps=1000, env_id="CartPole-v1"), absorbing=True,
+        scale_returns="auto")
+    # A model is published, but the explorer's rollouts never see it.
+    wrapper.set_predictor(lambda obs, act: np.full(len(obs), 2.0, dtype=np.float32))
+    wrapper.set_exploring(True)
+    model = build_agent(Config(algorithm_kwargs={"n_steps": 256, "batch_size": 64}), wrapper)
+    model.learn(256, callback=BeginRollout(wrapper))
+    rewards = model.rollout_buffer.rewards[:, 0]
+    ends = model.rollout_buffer.episode_starts[1:, 0].astype(bool)
+    assert ends.sum() >= 3, "a random CartPole policy fails every ~20 steps"
+    # Each step's reward is its observation's novelty among the rollout's; the failing
+    # steps get no absorbing value (a failure ends the stream of positive rewards).
+    # (SB3 flattened the buffer's observations for training: one env, the same order.)
+    expected = novelty(model.rollout_buffer.observations.reshape(256, -1))
+    np.testing.assert_allclose(rewards, expected, rtol=1e-5)
+    assert rewards.min() > 0 and abs(rewards.mean() - 1.0) < 1e-4
+    assert rewards[:-1][ends].max() < 10, "no γ·r̂_abs/(1−γ) after a failure"
+    # r̂'s return statistics are left for r̂'s rollouts.
+    assert not wrapper.scaling and wrapper.return_stats.count < 1
+    wrapper.set_exploring(False)
+    model.learn(256, callback=BeginRollout(wrapper), reset_num_timesteps=False)
+    assert wrapper.scaling, "r̂'s rollouts are scaled from the first failure on"
+
+
+def test_novelty_rewards_the_states_far_from_the_rest_in_any_units() -> None:
+    from prefrl_nb.reward_wrapper import NOVELTY_REFERENCE, novelty
+
+    rng = np.random.default_rng(0)
+    crowd = rng.normal(size=(300, 3))
+    lone = np.array([[8.0, 8.0, 8.0]])
+    r = novelty(np.concatenate([crowd, lone]))
+    assert r.shape == (301,) and r.dtype == np.float32
+    assert r[-1] > 3 * np.median(r[:-1])
+    # Units do not decide: a coordinate measured in thousandths changes nothing.
+    scaled = np.concatenate([crowd, lone]) * np.array([1.0, 1000.0, 1.0])
+    np.testing.assert_allclose(novelty(scaled), r, rtol=1e-4)
+    # A copy of a state is not its neighbour; a long rollout is searched in part.
+    assert np.isfinite(novelty(np.repeat(crowd, 2, axis=0))).all()
+    long = novelty(rng.normal(size=(NOVELTY_REFERENCE + 1000, 3)))
+    assert long.shape == (NOVELTY_REFERENCE + 1000,) and long.min() > 0
+
+
+def test_exploring_needs_vector_observations() -> None:
+    import ale_py
+    import pytest
+
+    gym.register_envs(ale_py)
+    venv = DummyVecEnv([lambda: gym.make("ALE/Pong-v5")])
+    wrapper = LearnedRewardVecEnv(venv, RolloutBuffer(1, max_steps=100, env_id="ALE/Pong-v5"))
+    with pytest.raises(ValueError, match=r"explore_steps needs vector observations.*"
+                                         r"explore_steps=0"):
+        wrapper.set_exploring(True)
+    venv.close()

@@ -233,3 +233,44 @@ def test_a_last_fit_that_fails_as_training_ends_is_the_sessions_error_and_the_po
         assert "fit worker" in (wb.status().error or "")
         assert wb.agent().num_timesteps >= 1_500  # saved after the failure
         wb.stop()
+
+
+def test_an_agent_that_explores_first_is_asked_about_only_after_it_has(
+    tmp_path: Path,
+) -> None:
+    # Exploring to 1,000 steps takes four rollouts of 256: the initial labels are asked,
+    # and the first fit made, at the fifth (1,024 steps), not before the agent moves.
+    a = run_lockstep(tmp_path / "a.sqlite", 3, PerfectTeacher(), explore_steps=1_000)
+    plain = run_lockstep(tmp_path / "c.sqlite", 3, PerfectTeacher())
+    assert a["fit_timesteps"][0] == 1_024 and plain["fit_timesteps"][0] == 0
+    assert a["labels"] == 16 and a["fit_labels"] == plain["fit_labels"]
+    assert a["comparisons"] != plain["comparisons"], "asked on the explorer's clips"
+    assert a["policy"] != plain["policy"]
+
+
+def test_while_the_agent_explores_nothing_is_asked_and_the_status_says_so(
+    tmp_path: Path,
+) -> None:
+    cfg = Config(env_id="CartPole-v1", total_timesteps=4_000, label_budget=10, seed=0,
+                 render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=False,
+                 eval_episodes=1, explore_steps=2_500)
+    seen = []
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        while wb.status().phase in ("collecting", "exploring"):
+            status = wb.status()
+            seen.append((status.phase, status.timesteps, wb.db.num_queries()))
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        first_fit = wb.history().fits[0][1].timesteps
+    exploring = [(t, asked) for phase, t, asked in seen if phase == "exploring"]
+    assert exploring, "the status shows the agent exploring"
+    assert all(asked == 0 for _, asked in exploring)
+    assert first_fit >= 2_500
+
+
+def test_explore_steps_must_leave_time_for_the_labels() -> None:
+    for bad in (-1, True, 1.5, 45_000):
+        with pytest.raises(ValueError, match="explore_steps must be a whole number"):
+            Config(total_timesteps=50_000, explore_steps=bad)  # type: ignore[arg-type]
+    assert Config(total_timesteps=50_000, explore_steps=44_999).explore_steps == 44_999

@@ -58,9 +58,8 @@ class Config:
     explore_steps: int = 0
     """Steps the agent first trains on novelty instead of r̂, before any label is asked
     (unsupervised pre-training, as PEBBLE does): each step's reward is its observation's
-    distance to the 5th nearest of the rollout's observations
-    (standardized), over the rollout's mean, a particle estimate of how much new ground
-    the agent covers; a failure ends that stream (what follows is worth 0). The initial
+    distance to the 5th nearest of the rollout's observations (standardized), over the
+    rollout's mean, a particle estimate of how much new ground the agent covers; a failure ends that stream (what follows is worth 0). The initial
     labels are then asked on the explorer's clips, and r̂ takes over. Counted in
     ``total_timesteps``; the label schedule starts when it ends. Vector observations only.
     0: none, the initial labels are asked on the untrained policy's clips. Measured with

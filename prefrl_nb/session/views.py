@@ -16,8 +16,8 @@ class Status:
     """A snapshot of the session."""
 
     phase: str
-    """``created``, ``collecting``, ``exploring``, ``waiting_for_labels``, ``training``, ``paused``,
-    ``finished``, ``stopped`` or ``error``."""
+    """``created``, ``collecting``, ``exploring``, ``waiting_for_labels``, ``training``,
+    ``paused``, ``finished``, ``stopped`` or ``error``."""
     running: bool
     paused: bool
     timesteps: int

@@ -59,13 +59,14 @@ class Config:
     """Steps the agent first trains on novelty instead of r̂, before any label is asked
     (unsupervised pre-training, as PEBBLE does): each step's reward is its observation's
     distance to the 5th nearest of the rollout's observations (standardized), over the
-    rollout's mean, a particle estimate of how much new ground the agent covers; a failure ends that stream (what follows is worth 0). The initial
-    labels are then asked on the explorer's clips, and r̂ takes over. Counted in
-    ``total_timesteps``; the label schedule starts when it ends. Vector observations only.
-    0: none, the initial labels are asked on the untrained policy's clips. Measured with
-    30,000 (variant ``explore-30k``, ``docs/benchmarks.md``): Hopper-v5, 300k steps, 100
-    labels, seeds 10–14: 2,011 ± 680 against 1,881 ± 1,452, the agents that dived hop;
-    other tasks and budgets not yet, so not the default."""
+    rollout's mean, a particle estimate of how much new ground the agent covers; a
+    failure ends that stream (what follows is worth 0). The initial labels are then asked
+    on the explorer's clips, and r̂ takes over. Counted in ``total_timesteps``; the label
+    schedule starts when it ends. Vector observations only. 0: none, the initial labels
+    are asked on the untrained policy's clips. Measured with 30,000 (variant
+    ``explore-30k``, ``docs/benchmarks.md``): Hopper-v5, 300k steps, 100 labels, seeds
+    10–14: 2,011 ± 680 against 1,881 ± 1,452, the agents that dived hop; other tasks and
+    budgets not yet, so not the default."""
     max_labels_behind: int | None = None
     """Pause RL while more than this many asked queries wait for an answer (None: never)."""
     segment_length: int | None = None

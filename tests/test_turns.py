@@ -274,3 +274,31 @@ def test_explore_steps_must_leave_time_for_the_labels() -> None:
         with pytest.raises(ValueError, match="explore_steps must be a whole number"):
             Config(total_timesteps=50_000, explore_steps=bad)  # type: ignore[arg-type]
     assert Config(total_timesteps=50_000, explore_steps=44_999).explore_steps == 44_999
+
+
+def test_a_session_stopped_while_exploring_explores_on_when_it_resumes(
+    tmp_path: Path,
+) -> None:
+    import time
+
+    cfg = Config(env_id="CartPole-v1", total_timesteps=4_000, label_budget=10, seed=0,
+                 render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=False,
+                 eval_episodes=1, explore_steps=3_000)
+    path = tmp_path / "s.sqlite"
+    with Workbench(cfg, path) as wb:
+        wb.start()
+        deadline = time.monotonic() + 60
+        while wb.status().timesteps < 600 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        wb.stop()
+        stopped_at = wb.status().timesteps
+        assert wb.db.num_queries() == 0
+    assert 600 <= stopped_at < 3_000
+    with Workbench.open(path) as wb:
+        assert wb.status().timesteps == stopped_at
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        first_fit = wb.history().fits[0][1].timesteps
+        assert wb.num_labels() == 10
+    assert first_fit >= 3_000, "the resumed agent explored to the end before any label"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -248,12 +249,17 @@ def test_an_agent_that_explores_first_is_asked_about_only_after_it_has(
     assert a["policy"] != plain["policy"]
 
 
+def concurrent_explorer(explore_steps: int) -> Config:
+    """A small CartPole session, labels asked concurrently, exploring its first steps."""
+    return Config(env_id="CartPole-v1", total_timesteps=4_000, label_budget=10, seed=0,
+                  render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=False,
+                  eval_episodes=1, explore_steps=explore_steps)
+
+
 def test_while_the_agent_explores_nothing_is_asked_and_the_status_says_so(
     tmp_path: Path,
 ) -> None:
-    cfg = Config(env_id="CartPole-v1", total_timesteps=4_000, label_budget=10, seed=0,
-                 render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=False,
-                 eval_episodes=1, explore_steps=2_500)
+    cfg = concurrent_explorer(2_500)
     seen = []
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
@@ -261,6 +267,7 @@ def test_while_the_agent_explores_nothing_is_asked_and_the_status_says_so(
         while wb.status().phase in ("collecting", "exploring"):
             status = wb.status()
             seen.append((status.phase, status.timesteps, wb.db.num_queries()))
+            time.sleep(0.005)
         assert wb.wait(finished=True, timeout=120), wb.status()
         first_fit = wb.history().fits[0][1].timesteps
     exploring = [(t, asked) for phase, t, asked in seen if phase == "exploring"]
@@ -279,11 +286,7 @@ def test_explore_steps_must_leave_time_for_the_labels() -> None:
 def test_a_session_stopped_while_exploring_explores_on_when_it_resumes(
     tmp_path: Path,
 ) -> None:
-    import time
-
-    cfg = Config(env_id="CartPole-v1", total_timesteps=4_000, label_budget=10, seed=0,
-                 render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=False,
-                 eval_episodes=1, explore_steps=3_000)
+    cfg = concurrent_explorer(3_000)
     path = tmp_path / "s.sqlite"
     with Workbench(cfg, path) as wb:
         wb.start()

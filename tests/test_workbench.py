@@ -240,7 +240,9 @@ def test_cartpole_learns_from_a_perfect_teacher(tmp_path: Path) -> None:
     with Workbench(cfg, tmp_path / "cartpole.sqlite") as wb:
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=150), wb.status()
+        # About 60 s alone on a fast 2-core machine, 125 s alone on a slow one and 150 s
+        # there beside the other test worker: the wait leaves room for a slower one still.
+        assert wb.wait(finished=True, timeout=450), wb.status()
         assert wb.num_labels() == 60
         final = wb.evaluate(episodes=5)
     # A random policy scores ~20; RL on the true reward reaches 500 by ~25k steps. Thread

@@ -24,6 +24,9 @@ def test_there_are_notebooks() -> None:
     assert any(nb.name == "01_quickstart.ipynb" for nb in NOTEBOOKS)
 
 
+# A notebook takes 2–4 minutes on a fast 2-core machine and up to 9 on a slow one (05, AMD
+# EPYC, 2026-12-21), more beside the other test worker: it gets longer than the suite's 10.
+@pytest.mark.timeout(1500)
 @pytest.mark.parametrize("notebook", NOTEBOOKS, ids=[nb.stem for nb in NOTEBOOKS])
 def test_notebook_runs_unattended(notebook: Path, tmp_path: Path) -> None:
     work = tmp_path / notebook.name
@@ -32,6 +35,6 @@ def test_notebook_runs_unattended(notebook: Path, tmp_path: Path) -> None:
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "--nbmake", "--nbmake-timeout=900",
          "-p", "no:cacheprovider", "-q", str(work)],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200,
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1440,
     )
     assert result.returncode == 0, f"{notebook.name} failed under nbmake:\n{result.stdout[-6000:]}"

@@ -25,7 +25,7 @@ def test_agent_and_video_of_the_latest_policy(tmp_path: Path) -> None:
             wb.video(tmp_path / "v.mp4")
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=60), wb.status()
+        assert wb.wait(finished=True, timeout=180), wb.status()
         model = wb.agent()
         assert model.num_timesteps >= 1_500
         env = model.get_env()

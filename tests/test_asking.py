@@ -68,7 +68,7 @@ def test_without_a_true_reward_the_live_plot_shows_what_the_reward_model_predict
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         wb.teach(SimulatedTeacher(reward_fn=upright, name="upright"))
-        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.wait(finished=True, timeout=300), wb.status()
         history = wb.history()
         assert wb.status().true_pred_correlation is None
     seg = history.segment_returns

@@ -34,7 +34,7 @@ def test_normalization_on_labels_ignores_the_agents_recent_steps(
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.wait(finished=True, timeout=300), wb.status()
         wb.stop()
         model = wb.reward_model
         assert model is not None

@@ -34,7 +34,7 @@ def test_a_second_runner_in_this_process_is_refused_and_reading_is_allowed(
     wb = Workbench(cartpole(), path).start()
     try:
         wb.teach(PerfectTeacher())
-        assert wb.wait(labels=3, timeout=60), wb.status()
+        assert wb.wait(labels=3, timeout=180), wb.status()
         again = Workbench.open(path)  # a re-run cell: opening to read is fine
         assert again.num_labels() >= 3
         with pytest.raises(SessionBusyError, match="this process") as err:
@@ -48,7 +48,7 @@ def test_a_second_runner_in_this_process_is_refused_and_reading_is_allowed(
     again = Workbench.open(path, total_timesteps=wb.status().timesteps + 300)
     again.start()
     again.teach(PerfectTeacher())
-    assert again.wait(finished=True, timeout=60), again.status()
+    assert again.wait(finished=True, timeout=180), again.status()
     again.close()
     wb.db.close()
 

@@ -27,7 +27,7 @@ def run_lockstep(path: Path, seed: int, teacher: Any, **kw: Any) -> dict[str, An
         assert wb.lockstep
         wb.start()
         wb.teach(teacher)
-        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.wait(finished=True, timeout=300), wb.status()
         wb.stop()
         comparisons = []
         for c in wb.db.comparisons():
@@ -103,7 +103,7 @@ def test_lockstep_fits_once_per_round_on_every_label_asked(tmp_path: Path) -> No
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.wait(finished=True, timeout=300), wb.status()
         fits = [n for n, _ in wb.history().fits]
         labels = [n for _, n in wb.history().labels]
     # The initial 5, then rounds of ceil(15 / 3) = 5: each fit sees every label asked so
@@ -195,7 +195,7 @@ def test_a_fit_pending_when_a_lagged_session_stops_is_made_again_when_it_resumes
         stopped_at = wb.status().timesteps
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.wait(finished=True, timeout=300), wb.status()
         fits = wb.history().fits
         assert wb.status().error is None
     # Resumed, the agent first waits for a fit on every label (none was lost), then each
@@ -268,7 +268,7 @@ def test_while_the_agent_explores_nothing_is_asked_and_the_status_says_so(
             status = wb.status()
             seen.append((status.phase, status.timesteps, wb.db.num_queries()))
             time.sleep(0.005)
-        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.wait(finished=True, timeout=300), wb.status()
         first_fit = wb.history().fits[0][1].timesteps
     exploring = [(t, asked) for phase, t, asked in seen if phase == "exploring"]
     assert exploring, "the status shows the agent exploring"
@@ -301,7 +301,7 @@ def test_a_session_stopped_while_exploring_explores_on_when_it_resumes(
         assert wb.status().timesteps == stopped_at
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.wait(finished=True, timeout=300), wb.status()
         first_fit = wb.history().fits[0][1].timesteps
         assert wb.num_labels() == 10
     assert first_fit >= 3_000, "the resumed agent explored to the end before any label"

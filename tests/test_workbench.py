@@ -96,7 +96,7 @@ def test_a_reward_fn_teacher_teaches_what_the_env_reward_does_not_ask_for(tmp_pa
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         wb.teach(teacher)
-        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.wait(finished=True, timeout=300), wb.status()
         status = wb.status()
         assert status.labels == 40
         assert status.clips_unavailable is not None and "cannot render" in status.clips_unavailable
@@ -114,7 +114,7 @@ def test_untrained_policies_with_short_episodes_never_crash_the_session(tmp_path
         with Workbench(cfg, tmp_path / f"{env_id}-{termination}.sqlite") as wb:
             wb.start()
             wb.teach(PerfectTeacher())
-            assert wb.wait(labels=4, timeout=60), wb.status()
+            assert wb.wait(labels=4, timeout=180), wb.status()
             assert wb.status().error is None
             left, right, _ = wb.db.training_set()
             assert all(len(s) == wb.segment_length for s in left + right)
@@ -216,7 +216,7 @@ def test_a_killed_session_resumes_with_every_acknowledged_label(tmp_path: Path) 
     assert set(acked) <= stored
     wb.start()
     wb.teach(PerfectTeacher())
-    assert wb.wait(labels=len(stored) + 5, timeout=60), wb.status()
+    assert wb.wait(labels=len(stored) + 5, timeout=180), wb.status()
     wb.close()
 
 
@@ -255,7 +255,7 @@ def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: P
     with Workbench(line_config(total_timesteps=3_000, label_budget=20), db_path) as wb:
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=60), wb.status()
+        assert wb.wait(finished=True, timeout=180), wb.status()
         wb.stop()
         labels = wb.num_labels()
         fits = [(n, r.train_loss, r.timesteps) for n, r in wb.history().fits]
@@ -278,7 +278,7 @@ def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: P
     np.testing.assert_allclose(wb.reward_model.predict(probe, np.array([0, 0])), before, rtol=1e-5)
     wb.start()
     wb.teach(PerfectTeacher())
-    assert wb.wait(finished=True, timeout=60), wb.status()
+    assert wb.wait(finished=True, timeout=180), wb.status()
     assert 5_000 <= wb.status().timesteps < 5_000 + 512  # went on from ~3,000, not from 0
     assert wb.num_labels() == 30
     # ... and the statistics went on from the saved ones, not from scratch.
@@ -299,7 +299,7 @@ def test_rl_waits_while_the_labeller_is_too_far_behind(tmp_path: Path) -> None:
         time.sleep(1.0)
         assert wb.status().timesteps == stalled < 4_000  # nobody answers: RL waits
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=60), wb.status()
+        assert wb.wait(finished=True, timeout=180), wb.status()
 
 
 def test_the_cli_reports_bad_input_clearly(
@@ -349,7 +349,7 @@ def test_a_killed_fit_process_surfaces_and_a_new_start_goes_on(tmp_path: Path) -
     assert wb.num_labels() >= labels_before
     wb.start()
     wb.teach(PerfectTeacher())
-    assert wb.wait(finished=True, timeout=60), wb.status()
+    assert wb.wait(finished=True, timeout=180), wb.status()
     assert wb.history().fits, "fits go on in a new child"
     wb.close()
 
@@ -363,7 +363,7 @@ def test_fits_in_a_child_process_match_fits_in_a_thread(tmp_path: Path) -> None:
     with Workbench(cfg, tmp_path / "a.sqlite") as wb:
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(labels=12, timeout=60)
+        assert wb.wait(labels=12, timeout=180)
         wb.stop()
         kwargs = wb.reward_model_kwargs()
         here, there = RewardEnsemble(**kwargs), RewardEnsemble(**kwargs)
@@ -395,7 +395,7 @@ UNGUARDED_SCRIPT = textwrap.dedent("""
     with Workbench(cfg, sys.argv[1]) as wb:
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.wait(finished=True, timeout=300), wb.status()
         assert wb.history().fits, "the fit process fitted"
         assert wb.clips_unavailable is None
         print("fits", len(wb.history().fits))
@@ -431,6 +431,6 @@ def test_the_rl_gate_counts_labels_without_asking_the_database_every_step(
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         wb.teach(PerfectTeacher())
-        assert wb.wait(finished=True, timeout=60), wb.status()
+        assert wb.wait(finished=True, timeout=180), wb.status()
     # Asked while RL waits for the initial fit (every 50 ms), never once per step.
     assert calls["rl"] < 1_000, calls

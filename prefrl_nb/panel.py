@@ -570,8 +570,9 @@ class Panel(ipywidgets.VBox):
                     plots = now >= next_plot
                     self.refresh(plots=plots)
                     next_status = now + 0.5
-                    if plots:
-                        next_plot = now + plot_delay(self.plot_every, self._plot_cost)
+                    if plots:  # counted from the redraw's end: its wall time varies with load
+                        next_plot = (time.monotonic()
+                                     + plot_delay(self.plot_every, self._plot_cost))
                     status = self._status
                     if status is not None and not status.running and status.phase != "created":
                         self.refresh(plots=True)  # the final picture, then this thread ends

@@ -177,6 +177,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "pre-training as PEBBLE's, before the first labels are asked on its clips "
             "(explore_steps=30000, counted in the run's steps)",
             overrides={"explore_steps": 30_000}),
+    Variant("explore-30k-lag-3", "prefrl",
+            "explore-30k with every fit after the first run beside the agent, taken up "
+            "three rollouts after its round (explore_steps=30000, lockstep_fit_lag=3)",
+            overrides={"explore_steps": 30_000, "lockstep_fit_lag": 3}),
     Variant("no-early-termination", "prefrl",
             "trained with terminate_when_unhealthy=False (fixed-length episodes)",
             env_kwargs={"terminate_when_unhealthy": False}, families=_UNHEALTHY),

@@ -91,6 +91,10 @@ class Setting:
     """Per seed: the final return ÷ the best evaluation of its own curve (where the curve
     is on the standard task and that best is positive): how much of its best a run kept
     at the end."""
+    second_half: Stat | None = None
+    """Per seed: the mean of its curve's evaluations from half the run's steps on (where
+    the curve is on the standard task): steadier than one final evaluation, which a late
+    swing of the agent's can make or break."""
     curve_on_training_env: bool = False
     """The curves were measured on the variant's training env, not the standard task."""
     against: dict[str, str | None] = field(default_factory=dict)
@@ -105,6 +109,8 @@ class Setting:
             "min": round(self.final.min, 2),
         }
         out["kept"] = None if self.kept is None else round(self.kept.mean, 3)
+        out["second_half"] = None if self.second_half is None else round(
+            self.second_half.mean, 2)
         for base, stat in self.ratios.items():
             out[f"ratio_{base}"] = None if stat is None else round(stat.mean, 3)
         return out
@@ -159,8 +165,11 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[Setting]:
             for r in group if "peak_rss_mib" in r]
         kept = [float(r["final_return"]) / best for r in group
                 if r.get("curve_on") != "training env" and (best := _best(r)) is not None]
+        late = [mean for r in group if r.get("curve_on") != "training env"
+                and (mean := _second_half(r)) is not None]
         settings.append(Setting(
             env=env, steps=steps, labels=labels, variant=variant, kept=Stat.of(kept),
+            second_half=Stat.of(late),
             seeds=tuple(int(r["seed"]) for r in group),
             final=Stat.of([float(r["final_return"]) for r in group]),  # type: ignore[arg-type]
             ratios=ratios, wall_seconds=float(np.mean([r["wall_seconds"] for r in group])),
@@ -178,6 +187,12 @@ def _best(row: dict[str, Any]) -> float | None:
     """The best evaluation of a row's curve, where it is positive."""
     values = [float(v) for _, v in row.get("eval_curve", [])]
     return max(values) if values and max(values) > 0 else None
+
+
+def _second_half(row: dict[str, Any]) -> float | None:
+    """The mean of a row's evaluations from half its steps on (None: it has none)."""
+    values = [float(v) for t, v in row.get("eval_curve", []) if 2 * int(t) >= int(row["steps"])]
+    return float(np.mean(values)) if values else None
 
 
 def _stronger(baseline: dict[str, dict[tuple[Any, ...], float]], names: Sequence[str],
@@ -363,9 +378,9 @@ def _duration(seconds: float) -> str:
 def table(settings: Sequence[Setting]) -> str:
     """A markdown table of the settings."""
     lines = [
-        "| task | steps | labels | variant | n | final return | min | ÷ own best "
-        "| ÷ PPO default | ÷ PPO tuned | ÷ tuned 1M | wall time | peak memory |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | steps | labels | variant | n | final return | min | second half "
+        "| ÷ own best | ÷ PPO default | ÷ PPO tuned | ÷ tuned 1M | wall time | peak memory |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in settings:
         ratios = [_stat(s.ratios[column], decimals=2, of=s.final.n, lowest=True)
@@ -373,7 +388,7 @@ def table(settings: Sequence[Setting]) -> str:
         memory = "—" if s.peak_mib is None else f"{s.peak_mib:,.0f} MiB"
         lines.append(
             f"| {s.env} | {steps_text(s.steps)} | {s.labels or '—'} | {s.variant} | {s.final.n} "
-            f"| {_stat(s.final)} | {_num(s.final.min)} "
+            f"| {_stat(s.final)} | {_num(s.final.min)} | {_stat(s.second_half, of=s.final.n)} "
             f"| {_stat(s.kept, decimals=2, of=s.final.n)} | {' | '.join(ratios)} "
             f"| {_duration(s.wall_seconds)} | {memory} |"
         )
@@ -509,7 +524,9 @@ def section(results_dir: Path, docs: Path) -> tuple[str, list[str]]:
              "seeds. Ratios: per seed against the baseline of the same task, steps and seed "
              "in the same file, then mean ± sd over the seeds that have one and the lowest "
              "seed's ratio (n shown when fewer than all); — where none has (or its return "
-             "is not positive). ÷ own "
+             "is not positive). Second half: each seed's mean evaluation from half its "
+             "steps on, then mean ± sd over seeds: steadier than the final return, which "
+             "one late swing of the agent's makes or breaks. ÷ own "
              "best: the final return ÷ the best evaluation on the run's own curve (3 "
              "episodes each, so the best is a lucky draw as often as not), what a run kept "
              "of its best at the end.")

@@ -195,9 +195,11 @@ def test_the_report_takes_ratios_against_same_seed_baselines() -> None:
     assert settings[("ppo-default", 50_000)].ratios["ppo-default"] is None
     assert settings[("ppo-tuned", 50_000)].ratios["ppo-default"] is not None
     text = table(summarize(ROWS))
-    assert "| CartPole-v1 | 50k | 100 | prefrl | 3 | 323 ± 125 | 200 | 1.00 ± 0.00 " \
+    # Second half: each curve's points from 25k steps on (final / 2 and final), 0.75 of it.
+    assert "| CartPole-v1 | 50k | 100 | prefrl | 3 | 323 ± 125 | 200 | 242 ± 94 | 1.00 ± 0.00 " \
            "| 0.85 ± 0.07, lowest 0.80 (n=2) | 0.75 (n=1) | 0.90 (n=1) | 60 s | 700 MiB |" in text
-    assert "| CartPole-v1 | 20k | — | ppo-default | 1 | 10.0 | 10.0 | 1.00 | — | — | — |" in text
+    assert "| CartPole-v1 | 20k | — | ppo-default | 1 | 10.0 | 10.0 | 7.5 | 1.00 | — | — | — |" \
+        in text
 
 
 def test_the_report_says_how_much_of_its_best_a_run_kept() -> None:
@@ -212,6 +214,23 @@ def test_the_report_says_how_much_of_its_best_a_run_kept() -> None:
     assert s.kept is not None and s.kept.n == 2
     assert s.kept.mean == pytest.approx((200 / 500 + 1.0) / 2) and s.kept.min == 0.4
     assert s.figures()["kept"] == pytest.approx(0.7)
+
+
+def test_the_report_gives_each_runs_mean_evaluation_over_its_second_half() -> None:
+    swung = synthetic("prefrl", 0, 100.0, labels=50)  # the final evaluation fell at the end
+    swung["eval_curve"] = [[10_000, 50.0], [25_000, 400.0], [40_000, 500.0], [50_000, 100.0]]
+    steady = synthetic("prefrl", 1, 300.0, labels=50)
+    steady["eval_curve"] = [[10_000, 900.0], [30_000, 300.0], [50_000, 300.0]]
+    bare = synthetic("prefrl", 2, 200.0, labels=50)
+    bare["eval_curve"] = [[10_000, 150.0]]  # nothing in its second half: left out
+    elsewhere = synthetic("prefrl", 3, 10.0, labels=50)
+    elsewhere["curve_on"] = "training env"  # not the task the final return is on
+    s = summarize([swung, steady, bare, elsewhere])[0]
+    assert s.second_half is not None and s.second_half.n == 2
+    assert s.second_half.mean == pytest.approx((1000 / 3 + 300) / 2)
+    assert s.second_half.min == pytest.approx(300.0)
+    assert s.figures()["second_half"] == pytest.approx(316.67)
+    assert "| 4 | 152 ± 125 | 10.0 | 317 ± 24 (n=2) |" in table([s])
 
 
 def test_a_ratio_column_takes_the_stronger_of_its_baselines_by_mean_over_seeds() -> None:

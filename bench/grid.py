@@ -112,6 +112,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "first run beside the agent and taken up three rollouts after its round "
             "(lockstep_fit_lag=3, as fit-lag-3)", agent_settings="zoo",
             overrides={"normalize_observations": True, "lockstep_fit_lag": 3}),
+    Variant("agent-zoo-norm-explore-30k", "prefrl", "agent-zoo-norm with the agent first "
+            "training 30,000 steps on novelty before the first labels (explore_steps=30000, "
+            "as explore-30k)", agent_settings="zoo",
+            overrides={"normalize_observations": True, "explore_steps": 30_000}),
     Variant("obs-norm", "prefrl", "SB3's defaults with the agent's observations "
             "standardized by running statistics (normalize_observations)",
             overrides={"normalize_observations": True}),

@@ -410,9 +410,28 @@ def provenance(rows: Sequence[dict[str, Any]]) -> str:
 
 
 # --------------------------------------------------------------------------- figures
+def panels(settings: Sequence[Setting]) -> dict[tuple[str, int, int], list[Setting]]:
+    """The settings each figure panel shows, by (env, steps, label budget): one panel per
+    budget of the learned settings, the baselines on the true reward (no labels) in each
+    of their task's panels; budget 0 where a task has baselines only. Converged references
+    and settings without curves are left out."""
+    budgets: dict[tuple[str, int], set[int]] = defaultdict(set)
+    for s in settings:
+        if s.labels and s.variant not in CONVERGED:
+            budgets[(s.env, s.steps)].add(s.labels)
+    out: dict[tuple[str, int, int], list[Setting]] = defaultdict(list)
+    for s in settings:
+        if s.variant in CONVERGED or not any(s.curves):
+            continue
+        for labels in [s.labels] if s.labels else sorted(budgets[(s.env, s.steps)]) or [0]:
+            out[(s.env, s.steps, labels)].append(s)
+    return dict(sorted(out.items()))
+
+
 def plot(settings: Sequence[Setting], path: Path, title: str) -> bool:
-    """True return over timesteps, a panel per (env, steps), a line per setting (mean over
-    seeds, min–max shaded); the converged reference as a dashed line. False: no curves."""
+    """True return over timesteps, a panel per (env, steps, label budget) (:func:`panels`),
+    a line per setting (mean over seeds, min–max shaded), each variant in one colour
+    throughout; the converged reference as a dashed line. False: no curves."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -421,23 +440,23 @@ def plot(settings: Sequence[Setting], path: Path, title: str) -> bool:
     converged = {}
     for s in sorted((s for s in settings if s.variant in CONVERGED), key=lambda s: s.final.mean):
         converged[s.env] = (s.final.mean, s.variant)  # the stronger one last
-    panels: dict[tuple[str, int], list[Setting]] = defaultdict(list)
-    for s in settings:
-        if s.variant not in CONVERGED and any(s.curves):
-            panels[(s.env, s.steps)].append(s)
-    if not panels:
+    shown = panels(settings)
+    if not shown:
         return False
-    cols = min(3, len(panels))
-    rows = math.ceil(len(panels) / cols)
+    order = {v: i for i, v in enumerate(dict.fromkeys(
+        s.variant for group in shown.values() for s in group))}
+    cols = min(3, len(shown))
+    rows = math.ceil(len(shown) / cols)
     # Room for the legend under each panel: a line of it per setting.
-    entries = max(len(g) for g in panels.values()) + 1
+    entries = max(len(g) for g in shown.values()) + 1
     fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, (3.8 + 0.17 * entries) * rows),
                              squeeze=False)
     colors = [plt.get_cmap("tab10")(i) for i in range(10)]
-    for ax, ((env, steps), group) in zip(axes.flat, sorted(panels.items()), strict=False):
-        for i, s in enumerate(group):
+    for ax, ((env, steps, labels), group) in zip(axes.flat, shown.items(), strict=False):
+        for s in group:
+            i = order[s.variant]
             t, mean, lo, hi = _band(s.curves)
-            label = s.variant + (f", {s.labels} labels" if s.labels else "")
+            label = s.variant  # the panel's title gives the budget
             if s.curve_on_training_env:
                 label += ", on its training env"
             # Ten colours, then the same colours dashed, then dotted: no two lines alike.
@@ -449,15 +468,16 @@ def plot(settings: Sequence[Setting], path: Path, title: str) -> bool:
             level, name = converged[env]
             ax.axhline(level, color="0.4", linestyle="--", linewidth=1,
                        label=f"{name.removesuffix('-1M')}, 1M steps")
-        ax.set_title(f"{env}, {steps_text(steps)} steps")
+        ax.set_title(f"{env}, {steps_text(steps)} steps"
+                     + (f", {labels} labels" if labels else ""))
         ax.set_xlabel("timesteps")
         ax.set_ylabel("true return (deterministic eval)")
         # Below the panel: curves fill the whole height early in training.
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.17))
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(shown):]:
         ax.set_visible(False)
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))  # room for the title
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90, bbox_inches="tight")
     plt.close(fig)

@@ -30,6 +30,8 @@ from bench.report import (
     aliases,
     denominators,
     labelled,
+    panels,
+    plot,
     summarize,
     table,
     versus_imitation,
@@ -614,3 +616,26 @@ def test_agent_zoo_gives_the_session_the_zoos_agent_without_its_vecnormalize() -
     assert train.algorithm_kwargs["n_epochs"] == 3 and train.algorithm_kwargs["gamma"] == 0.98
     with pytest.raises(GridError, match="agent-zoo.*no tuned PPO hyperparameters"):
         validate([make_row("Pendulum-v1", 1_000, 10, 0, "agent-zoo")], {})
+
+
+def test_the_figure_has_a_panel_per_label_budget_with_the_baselines_in_each() -> None:
+    rows = [
+        synthetic("prefrl", 0, 450.0, labels=100), synthetic("prefrl", 0, 480.0, labels=50),
+        synthetic("explore", 0, 470.0, labels=50), synthetic("ppo-default", 0, 500.0),
+        synthetic("ppo-tuned-1M", 0, 500.0, steps=1_000_000),  # a level line, not a panel
+        synthetic("ppo-default", 0, 20.0, steps=20_000),  # a task with baselines only
+    ]
+    shown = {key: [s.variant for s in group] for key, group in panels(summarize(rows)).items()}
+    assert shown == {
+        ("CartPole-v1", 20_000, 0): ["ppo-default"],
+        # In the table's order (summarize's), the baseline in both panels.
+        ("CartPole-v1", 50_000, 50): ["prefrl", "ppo-default", "explore"],
+        ("CartPole-v1", 50_000, 100): ["prefrl", "ppo-default"],
+    }
+
+
+def test_the_report_draws_its_figure(tmp_path: Path) -> None:
+    path = tmp_path / "fig.png"
+    assert plot(summarize(ROWS), path, "test") and path.stat().st_size > 1000
+    assert not plot(summarize([synthetic("ppo-tuned-1M", 0, 1.0, steps=1_000_000)]),
+                    tmp_path / "none.png", "nothing")

@@ -25,6 +25,7 @@ labeller sees the fall even when the environment keeps running (fixed-length epi
 
 from __future__ import annotations
 
+import logging
 import os
 
 # (MUJOCO_GL=egl for headless MuJoCo is set by the package, see prefrl_nb/__init__.py.)
@@ -592,6 +593,10 @@ class Mp4Encoder:
             codec="libx264",
             pix_fmt_out="yuv420p",
             macro_block_size=1,  # we pad to even sizes; don't let it rescale
+            # An encoder ended unfed (a session stopping mid-pair) is no fault; its
+            # "Output file is empty" warning would reach the notebook through the kernel's
+            # captured stderr. Errors still show.
+            ffmpeg_log_level="error",
             output_params=[
                 "-movflags", "+faststart", "-preset", "veryfast",
                 # Clip-sized frames gain nothing from more threads; the cores are RL's.
@@ -625,8 +630,20 @@ class Mp4Encoder:
 
     def abandon(self) -> None:
         """End ffmpeg and remove the file (done by :meth:`finish`; safe to repeat)."""
-        self._writer.close()
+        # An encoder ended before any frame (a session stopping mid-pair) leaves no video,
+        # as intended: imageio-ffmpeg's warning that it is invalid would only alarm.
+        logger = logging.getLogger("imageio_ffmpeg")
+        logger.addFilter(_unfed_warning)
+        try:
+            self._writer.close()
+        finally:
+            logger.removeFilter(_unfed_warning)
         self._tmp.cleanup()
+
+
+def _unfed_warning(record: logging.LogRecord) -> bool:
+    """False for imageio-ffmpeg's warning that an encoder got no frames."""
+    return not record.getMessage().startswith("No frames have been written")
 
 
 def decode_mp4(data: bytes) -> np.ndarray:

@@ -489,3 +489,22 @@ def test_a_pair_that_fails_to_render_leaves_no_encoder_running(
     with pytest.raises(ClipsUnavailable, match="no recorded MuJoCo state"):
         in_thread(work)
     assert children() <= before, "an ffmpeg started for the pair is still running"
+
+
+def test_an_encoder_ended_unfed_prints_nothing() -> None:
+    # A session that stops mid-pair ends the pair's encoders before any frame: no video is
+    # wanted, and nothing may reach the notebook (the kernel captures its children's
+    # stderr), neither ffmpeg's warning nor imageio-ffmpeg's. A fed encoder still encodes.
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\n"
+            "from prefrl_nb.clips import Mp4Encoder, decode_mp4\n"
+            "Mp4Encoder(32, 32, 10).abandon()\n"
+            "data = Mp4Encoder(32, 32, 10).finish(np.zeros((3, 32, 32, 3), np.uint8))\n"
+            "print(decode_mp4(data).shape)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "(3, 32, 32, 3)"
+    assert done.stderr == ""

@@ -169,6 +169,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "input-norm, with each reward-model member holding out 15 % of the labels for "
             "its L2 controller instead of the paper's 1/e (more labels to fit)",
             overrides={"reward_input_norm": True, "reward_val_fraction": 0.15}),
+    Variant("input-norm-explore-30k", "prefrl",
+            "input-norm with the agent first training 30,000 steps on novelty before the "
+            "first labels (reward_input_norm=True, explore_steps=30000)",
+            overrides={"reward_input_norm": True, "explore_steps": 30_000}),
     Variant("normalize-labels", "prefrl",
             "r̂ normalized on the agent's recent steps and as many labelled steps",
             overrides={"normalize_on": "recent+labels"}),

@@ -5,7 +5,9 @@ and renders the next pairs, as for a person), ``--labels`` labels over ``--times
 steps. Memory does not grow with the run's length once its bounded stores are full: the
 step buffer keeps ``Config.buffer_steps`` steps (reached after that many steps) and each
 database connection's segment cache is capped; what grows with the run is the labelled
-segments. So a short run with the labels of a long one measures the long one's peak; the
+segments. So a short run with the labels of a long one comes near the long one's peak, but
+not all the way: on Hopper-v5 with 700 labels, 100k steps peaked at 940 MiB of summed Pss
+and 1M steps at 998 MiB (the fit process grew most; ``docs/benchmarks.md``, Memory). The
 run's length is given with the result.
 
 Usage::

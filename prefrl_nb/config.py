@@ -65,8 +65,10 @@ class Config:
     schedule starts when it ends. Vector observations only. 0: none, the initial labels
     are asked on the untrained policy's clips. Measured with 30,000 (variant
     ``explore-30k``, ``docs/benchmarks.md``): Hopper-v5, 300k steps, 100 labels, seeds
-    10–14: 2,011 ± 680 against 1,881 ± 1,452, the agents that dived hop; other tasks and
-    budgets not yet, so not the default."""
+    10–14: 2,011 ± 680 against 1,881 ± 1,452, the agents that dived hop. Not the default:
+    on tasks that never fail it costs (HalfCheetah-v5 at 700 labels, seeds 10–16, 3,406 ±
+    1,308 against 4,262 ± 800; Reacher-v5, seeds 10–14, −28.3 ± 22.0 against −25.3 ±
+    11.0)."""
     max_labels_behind: int | None = None
     """Pause RL while more than this many asked queries wait for an answer (None: never)."""
     segment_length: int | None = None

@@ -66,9 +66,9 @@ class Config:
     are asked on the untrained policy's clips. Measured with 30,000 (variant
     ``explore-30k``, ``docs/benchmarks.md``): Hopper-v5, 300k steps, 100 labels, seeds
     10–14: 2,011 ± 680 against 1,881 ± 1,452, the agents that dived hop. Not the default:
-    on tasks that never fail it costs (HalfCheetah-v5 at 700 labels, seeds 10–16, 3,406 ±
-    1,308 against 4,262 ± 800; Reacher-v5, seeds 10–14, −28.3 ± 22.0 against −25.3 ±
-    11.0)."""
+    on tasks that never fail it does not pay (HalfCheetah-v5 at 700 labels, seeds 10–16,
+    3,406 ± 1,308 against 4,262 ± 800, lower on five; Reacher-v5, seeds 10–14, −28.3 ±
+    22.0 against −25.3 ± 11.0)."""
     max_labels_behind: int | None = None
     """Pause RL while more than this many asked queries wait for an answer (None: never)."""
     segment_length: int | None = None

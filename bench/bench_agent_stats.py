@@ -83,8 +83,8 @@ def show(name: str, rows: list[dict[str, float]]) -> None:
 
 def session_run(config: Any) -> tuple[list[dict[str, float]], float]:
     from bench.session_wait import wait_until_finished
-    from prefrl_nb.evaluation import evaluate_saved_policy
-    from prefrl_nb.rl import set_training_log
+    from prefrl_nb.rl.agent import set_training_log
+    from prefrl_nb.rl.evaluation import evaluate_saved_policy
     from prefrl_nb.teachers import PerfectTeacher
     from prefrl_nb.workbench import Workbench
 
@@ -106,9 +106,9 @@ def session_run(config: Any) -> tuple[list[dict[str, float]], float]:
 def plain_run(config: Any) -> tuple[list[dict[str, float]], float]:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from prefrl_nb.envs import make_env
-    from prefrl_nb.evaluation import evaluate_model
-    from prefrl_nb.rl import build_agent, set_training_log
+    from prefrl_nb.envs.make import make_env
+    from prefrl_nb.rl.agent import build_agent, set_training_log
+    from prefrl_nb.rl.evaluation import evaluate_model
 
     log = Collect()
     set_training_log(log)

@@ -91,9 +91,9 @@ def plain_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
 def clip_pair_seconds(args: argparse.Namespace) -> dict[str, float]:
     """Replay and encode one pair of 25-step clips from recorded steps (median of 5)."""
     from prefrl_nb import Config
-    from prefrl_nb.clips import ClipRenderer, render_pair
-    from prefrl_nb.envs import INFO_PRE_STATE, make_session_env
-    from prefrl_nb.segments import Segment
+    from prefrl_nb.data.segments import Segment
+    from prefrl_nb.envs.make import INFO_PRE_STATE, make_session_env
+    from prefrl_nb.media.clips import ClipRenderer, render_pair
 
     env = make_session_env(Config(env_id=args.env_id))
     obs, _ = env.reset(seed=0)
@@ -142,7 +142,7 @@ def main() -> None:
 
     from bench.results import append_row, commit, machine, versions
     from prefrl_nb import Config
-    from prefrl_nb.envs import make_env, step_nbytes
+    from prefrl_nb.envs.make import make_env, step_nbytes
 
     env = make_env(Config(env_id=args.env_id))
     env.reset(seed=0)

@@ -28,8 +28,8 @@ import gymnasium
 import numpy as np
 import torch
 
-from prefrl_nb.clips import ClipRenderer, encode_mp4, render_pair
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.media.clips import ClipRenderer, encode_mp4, render_pair
 
 ENV_ID = "Hopper-v5"
 FPS = 30
@@ -77,7 +77,7 @@ def _cpu_seconds() -> float:
 
 def in_process(left: Segment, right: Segment) -> dict[str, object]:
     """Pairs rendered by the session's clip process (wall time, as the session waits)."""
-    from prefrl_nb.clip_process import ClipProcess
+    from prefrl_nb.session.clip_process import ClipProcess
 
     t0 = time.perf_counter()
     proc = ClipProcess(ENV_ID, width=SIZE, height=SIZE)

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.segments import LABELS, Comparison, Segment
+from prefrl_nb.data.segments import LABELS, Comparison, Segment
+from prefrl_nb.data.store import PreferenceDB
 
 STEPS = 50
 

@@ -32,10 +32,10 @@ def stack_run(env_id: str, timesteps: int, seed: int) -> dict[str, float]:
     from stable_baselines3.common.callbacks import BaseCallback
 
     from prefrl_nb import Config
-    from prefrl_nb.envs import default_segment_length, make_env
-    from prefrl_nb.reward_features import reward_observation_space, uses_failure_flag
-    from prefrl_nb.reward_model import RewardEnsemble
-    from prefrl_nb.rl import build_agent, build_vec_env, make_rollout_buffer
+    from prefrl_nb.envs.make import default_segment_length, make_env
+    from prefrl_nb.reward.ensemble import RewardEnsemble
+    from prefrl_nb.reward.features import reward_observation_space, uses_failure_flag
+    from prefrl_nb.rl.agent import build_agent, build_vec_env, make_rollout_buffer
 
     cfg = Config(env_id=env_id, seed=seed)
     probe = make_env(cfg)

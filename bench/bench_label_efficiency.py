@@ -45,7 +45,7 @@ def main() -> None:
     from bench.memory import PeakMemory
     from prefrl_nb.cli import run_session
     from prefrl_nb.config import Config
-    from prefrl_nb.evaluation import train_on_true_reward
+    from prefrl_nb.rl.evaluation import train_on_true_reward
     from prefrl_nb.teachers import PerfectTeacher
 
     torch.set_num_threads(1)

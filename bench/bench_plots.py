@@ -23,10 +23,10 @@ import time
 import numpy as np
 
 from bench.results import record
-from prefrl_nb.panel import plot_delay
-from prefrl_nb.plots import plot_figure, render_plots
-from prefrl_nb.reward_model import FitReport
+from prefrl_nb.reward.ensemble import FitReport
 from prefrl_nb.session.views import History
+from prefrl_nb.ui.panel import plot_delay
+from prefrl_nb.ui.plots import plot_figure, render_plots
 
 PLOT_EVERY = 2.5  # the panel's default
 

@@ -137,9 +137,9 @@ def install(timers: Timers) -> None:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from prefrl_nb import evaluation
-    from prefrl_nb.envs import SessionEnv
-    from prefrl_nb.reward_wrapper import LearnedRewardVecEnv
-    from prefrl_nb.rollouts import RolloutBuffer
+    from prefrl_nb.envs.make import SessionEnv
+    from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv
+    from prefrl_nb.rl.rollouts import RolloutBuffer
     from prefrl_nb.session import acting
 
     for owner, attr, name in [
@@ -255,8 +255,8 @@ def run_plain(args: argparse.Namespace, timers: Timers) -> dict[str, Any]:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from prefrl_nb import Config
-    from prefrl_nb.envs import make_env
-    from prefrl_nb.rl import build_agent
+    from prefrl_nb.envs.make import make_env
+    from prefrl_nb.rl.agent import build_agent
 
     cfg = Config(env_id=args.env_id, total_timesteps=args.timesteps, seed=args.seed)
     venv = DummyVecEnv([lambda: make_env(cfg)])

@@ -27,10 +27,10 @@ def main() -> None:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from prefrl_nb.clip_process import ClipProcess
-    from prefrl_nb.clips import ClipRenderer, render_pair
-    from prefrl_nb.envs import SessionEnv
-    from prefrl_nb.rollouts import RolloutBuffer
+    from prefrl_nb.envs.make import SessionEnv
+    from prefrl_nb.media.clips import ClipRenderer, render_pair
+    from prefrl_nb.rl.rollouts import RolloutBuffer
+    from prefrl_nb.session.clip_process import ClipProcess
 
     torch.set_num_threads(1)
     p = argparse.ArgumentParser()

@@ -24,9 +24,9 @@ import gymnasium
 import numpy as np
 import torch
 
-from prefrl_nb.query_selection import select_pairs
-from prefrl_nb.reward_model import RewardEnsemble
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.reward.ensemble import RewardEnsemble
+from prefrl_nb.reward.query_selection import select_pairs
 
 OBS_DIM, ACT_DIM, K, PAIRS, ROLLOUT = 11, 3, 50, 1000, 2048
 

@@ -39,8 +39,8 @@ def input_leverage(ensemble: Any, agent_segments: list[Any], still_segments: lis
                    ) -> list[float]:
     """Change of mean r̂ per step of the agent's steps when observation entry i is set to
     the still behaviour's first value, for each i (normalized units)."""
-    from prefrl_nb.reward_features import segment_features
-    from prefrl_nb.reward_model import stack_segments
+    from prefrl_nb.reward.ensemble import stack_segments
+    from prefrl_nb.reward.features import segment_features
 
     flag = ensemble.absorbing_flag
     obs, act = stack_segments(segment_features(agent_segments, flag))
@@ -72,7 +72,7 @@ def main() -> None:
 
     from bench.results import record
     from prefrl_nb.analysis import play_segments, rank_behaviours
-    from prefrl_nb.evaluation import train_baseline
+    from prefrl_nb.rl.evaluation import train_baseline
     from prefrl_nb.workbench import Workbench
 
     torch.set_num_threads(1)

@@ -60,8 +60,8 @@ def run(env_id: str, steps: int, seed: int, standardized: bool) -> dict[str, Any
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from prefrl_nb.config import Config
-    from prefrl_nb.evaluation import evaluate_model
-    from prefrl_nb.rl import build_agent
+    from prefrl_nb.rl.agent import build_agent
+    from prefrl_nb.rl.evaluation import evaluate_model
 
     torch.set_num_threads(1)
     config = Config(env_id=env_id, total_timesteps=steps, seed=seed, termination="env")

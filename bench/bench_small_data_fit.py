@@ -37,8 +37,8 @@ import torch
 
 from prefrl_nb import Config, Workbench
 from prefrl_nb.analysis import fit_offline, play_segments, return_correlation
-from prefrl_nb.fit_process import fit_epochs
-from prefrl_nb.segments import label_to_mu
+from prefrl_nb.data.segments import label_to_mu
+from prefrl_nb.session.fit_process import fit_epochs
 from prefrl_nb.teachers import PerfectTeacher
 
 RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results" / "small_data_fit.jsonl"

@@ -19,7 +19,7 @@ import os
 import threading
 from pathlib import Path
 
-from prefrl_nb.child import running
+from prefrl_nb.session.child import running
 
 _TICK = os.sysconf("SC_CLK_TCK")
 

@@ -69,7 +69,7 @@ class Variant:
         Raises:
             ValueError: the zoo publishes none for that task.
         """
-        from prefrl_nb.evaluation import paper_ppo_hyperparameters, tuned_ppo_hyperparameters
+        from prefrl_nb.rl.evaluation import paper_ppo_hyperparameters, tuned_ppo_hyperparameters
 
         if self.kind != "ppo-tuned":
             return None
@@ -354,7 +354,7 @@ def _floor_bound(row: dict[str, Any], saved: dict[str, Any], theirs: Any, ours: 
 def _task_env(env_id: str, env_kwargs: str) -> Iterator[Any]:
     """The task's env as a session makes it (``env_kwargs`` as sorted JSON), closed after."""
     from prefrl_nb.config import Config
-    from prefrl_nb.envs import make_env
+    from prefrl_nb.envs.make import make_env
 
     env = make_env(Config(env_id=env_id, env_kwargs=json.loads(env_kwargs)))
     try:
@@ -365,7 +365,7 @@ def _task_env(env_id: str, env_kwargs: str) -> Iterator[Any]:
 
 @functools.cache
 def _default_segment_length(env_id: str, env_kwargs: str) -> int:
-    from prefrl_nb.envs import default_segment_length
+    from prefrl_nb.envs.make import default_segment_length
 
     with _task_env(env_id, env_kwargs) as env:
         return default_segment_length(env)
@@ -417,7 +417,7 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
     fields = {**overrides, **v.overrides}
     fields["env_kwargs"] = {**base_kwargs, **v.env_kwargs}
     if v.agent_settings == "zoo":
-        from prefrl_nb.rl import zoo_agent
+        from prefrl_nb.rl.agent import zoo_agent
 
         # The zoo's hyperparameters; whether observations are normalized is the variant's.
         fields["algorithm_kwargs"] = {**zoo_agent(row.env)["algorithm_kwargs"],
@@ -529,7 +529,7 @@ def validate(rows: Sequence[Row], overrides: dict[str, Any]) -> None:
     import gymnasium as gym
 
     from prefrl_nb.config import Config
-    from prefrl_nb.evaluation import tuned_ppo_hyperparameters
+    from prefrl_nb.rl.evaluation import tuned_ppo_hyperparameters
 
     if not rows:
         raise GridError("the grid has no rows: give at least one env, seed and variant")

@@ -13,7 +13,7 @@ import resource
 import threading
 from pathlib import Path
 
-from prefrl_nb.child import running
+from prefrl_nb.session.child import running
 
 
 def _status_mib(path: str, field: str) -> float:

@@ -15,8 +15,8 @@ def plain_run(config: Any, timesteps: int) -> dict[str, float]:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from bench.cpu import waits
-    from prefrl_nb.envs import make_env
-    from prefrl_nb.rl import build_agent
+    from prefrl_nb.envs.make import make_env
+    from prefrl_nb.rl.agent import build_agent
 
     venv = DummyVecEnv([lambda: make_env(config)])
     model = build_agent(config, venv)

@@ -127,7 +127,7 @@ def run_row(row: Row, *, final_episodes: int, overrides: dict[str, Any], out: Pa
         "schema": SCHEMA, "env": row.env, "steps": row.steps, "labels": row.labels,
         "seed": row.seed, "variant": row.variant, **peaks, **provenance,
         **measured, "final_episodes": final_episodes, "eval_episodes": train.eval_episodes,
-        # A session's evaluations during training run on its own env (prefrl_nb.rl), so a
+        # A session's evaluations during training run on its own env (prefrl_nb.rl.agent), so a
         # variant that changes the env has its curve there; the final return is standard.
         "curve_on": "standard" if train.env_kwargs == task.env_kwargs else "training env",
         "wall_seconds": round(time.monotonic() - t0, 1),
@@ -137,7 +137,7 @@ def run_row(row: Row, *, final_episodes: int, overrides: dict[str, Any], out: Pa
 
 
 def _run_baseline(v: Variant, config: Any, final_episodes: int) -> dict[str, Any]:
-    from prefrl_nb.evaluation import train_baseline
+    from prefrl_nb.rl.evaluation import train_baseline
 
     hp = v.ppo_hyperparameters(config.env_id)
     print(f"progress: training {v.name} on the true reward", flush=True)
@@ -154,7 +154,7 @@ def _run_baseline(v: Variant, config: Any, final_episodes: int) -> dict[str, Any
 def _run_imitation(row: Row, v: Variant, config: Any, final_episodes: int,
                    out: Path) -> dict[str, Any]:
     from bench.vs_imitation import measured_fields, run_worker, worker_spec
-    from prefrl_nb.envs import default_segment_length, make_env
+    from prefrl_nb.envs.make import default_segment_length, make_env
 
     # The session's own fragment length, unless --set segment_length gives one.
     probe = make_env(config)
@@ -170,7 +170,7 @@ def _run_imitation(row: Row, v: Variant, config: Any, final_episodes: int,
 
 def _run_session(config: Any, task: Any, final_episodes: int, out: Path) -> dict[str, Any]:
     from bench.session_wait import wait_until_finished
-    from prefrl_nb.evaluation import evaluate_saved_policy
+    from prefrl_nb.rl.evaluation import evaluate_saved_policy
     from prefrl_nb.session.acting import RETURN_STATS_KEY
     from prefrl_nb.teachers import PerfectTeacher
     from prefrl_nb.workbench import Workbench

@@ -9,16 +9,20 @@ from typing import Any
 # package, or by a gymnasium env it makes). A value the user set wins.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from prefrl_nb import _moved  # noqa: E402
+
+_moved.install()  # old module paths (prefrl_nb.database, ...) keep working
+
 __version__ = "0.1.0"
 
-# Imported lazily so that `import prefrl_nb.database` does not pull in torch and SB3.
+# Imported lazily so that `import prefrl_nb.data.store` does not pull in torch and SB3.
 _LAZY = {
     "Config": "prefrl_nb.config",
     "Workbench": "prefrl_nb.workbench",
-    "PreferenceDB": "prefrl_nb.database",
-    "RewardEnsemble": "prefrl_nb.reward_model",
-    "Segment": "prefrl_nb.segments",
-    "Comparison": "prefrl_nb.segments",
+    "PreferenceDB": "prefrl_nb.data.store",
+    "RewardEnsemble": "prefrl_nb.reward.ensemble",
+    "Segment": "prefrl_nb.data.segments",
+    "Comparison": "prefrl_nb.data.segments",
 }
 
 __all__ = sorted(_LAZY)

@@ -78,7 +78,7 @@ def run_session(
     """
     from tqdm import tqdm
 
-    from prefrl_nb.evaluation import train_on_true_reward
+    from prefrl_nb.rl.evaluation import train_on_true_reward
     from prefrl_nb.workbench import Workbench, WorkbenchError
 
     out.mkdir(parents=True, exist_ok=True)
@@ -171,7 +171,7 @@ def _write_report(out: Path, metrics: dict[str, Any]) -> None:
         for fit in metrics["fits"]:
             w.writerow([fit["labels"], fit["train_loss"], fit["val_loss"], fit["val_accuracy"],
                         fit["return_correlation"]])
-    from prefrl_nb.plots import report_figure
+    from prefrl_nb.ui.plots import report_figure
 
     fig = report_figure(metrics)
     fig.savefig(out / "curves.png", dpi=100)
@@ -180,8 +180,8 @@ def _write_report(out: Path, metrics: dict[str, Any]) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     from prefrl_nb.config import Config
-    from prefrl_nb.envs import UnsupportedEnvError
-    from prefrl_nb.teachers import make_teacher
+    from prefrl_nb.envs.make import UnsupportedEnvError
+    from prefrl_nb.teachers.simulated import make_teacher
 
     try:
         config = Config(

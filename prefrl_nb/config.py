@@ -209,7 +209,7 @@ class Config:
     it gave 0.31 against 0.29 (``docs/benchmarks.md``)."""
     child_processes: bool = True
     """Fit the reward model and render clips in child processes, beside the agent rather
-    than sharing its interpreter (see ``prefrl_nb.child``); False: in threads of this
+    than sharing its interpreter (see ``prefrl_nb.session.child``); False: in threads of this
     process (slower RL, but no processes to start)."""
     device: str = "auto"
     """Where the policy and the reward model compute: ``auto`` (CUDA when there is a GPU,
@@ -222,7 +222,7 @@ class Config:
     termination: Termination = "absorb"
     """``absorb``: a failure leads to an absorbing state whose worth the labels decide; the
     agent's last reward is followed by that state's value forever, so ending early carries
-    no reward of its own, and segments show the frozen aftermath (see ``prefrl_nb.envs``).
+    no reward of its own, and segments show the frozen aftermath (see ``prefrl_nb.envs.make``).
     ``env``: the env's own termination (what follows a failure is implicitly worth 0)."""
     absorb_steps: int | None = None
     """Frozen steps appended to a failed episode for segments (the agent never acts in

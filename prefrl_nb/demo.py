@@ -15,7 +15,7 @@ def main() -> int:
 
     from prefrl_nb.cli import run_session
     from prefrl_nb.config import Config
-    from prefrl_nb.teachers import PerfectTeacher
+    from prefrl_nb.teachers.simulated import PerfectTeacher
 
     torch.set_num_threads(1)
     config = Config(env_id="CartPole-v1", total_timesteps=30_000, label_budget=60, seed=0,

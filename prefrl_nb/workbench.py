@@ -28,8 +28,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from prefrl_nb.config import Config
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.envs import (
+from prefrl_nb.data.segments import Comparison, check_labeller, label_to_mu
+from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.envs.make import (
     default_segment_length,
     episode_limit,
     is_atari,
@@ -37,13 +38,12 @@ from prefrl_nb.envs import (
     make_env,
     step_nbytes,
 )
-from prefrl_nb.reward_features import (
+from prefrl_nb.reward.features import (
     reward_observation_space,
     step_features,
     uses_failure_flag,
 )
-from prefrl_nb.rl import check_agent_settings, make_rollout_buffer
-from prefrl_nb.segments import Comparison, check_labeller, label_to_mu
+from prefrl_nb.rl.agent import check_agent_settings, make_rollout_buffer
 from prefrl_nb.session.acting import Actor
 from prefrl_nb.session.asking import QueryMaker
 from prefrl_nb.session.blocking import in_kernel, ui_polling
@@ -62,8 +62,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.base_class import BaseAlgorithm
 
-    from prefrl_nb.reward_model import RewardEnsemble
-    from prefrl_nb.teachers import SimulatedTeacher
+    from prefrl_nb.reward.ensemble import RewardEnsemble
+    from prefrl_nb.teachers.simulated import SimulatedTeacher
 
 
 __all__ = [
@@ -187,7 +187,7 @@ class Workbench:
         """(width, height) of the clips: ``Config.clip_size``, or on Atari the screen at
         a whole scale of at least 2 (:func:`prefrl_nb.clips.atari_clip_size`)."""
         if self._atari:
-            from prefrl_nb.clips import atari_clip_size
+            from prefrl_nb.media.clips import atari_clip_size
 
             return atari_clip_size(*self.config.clip_size)
         return self.config.clip_size
@@ -449,13 +449,13 @@ class Workbench:
         Keyword arguments go to :class:`prefrl_nb.panel.Panel`, over
         ``Config.panel_defaults``.
         """
-        from prefrl_nb.panel import Panel
+        from prefrl_nb.ui.panel import Panel
 
         return Panel(self, **{**self.config.panel_defaults, **kwargs})
 
     def plot(self, *, dpi: int = 80) -> Figure:
         """The live plots as a matplotlib figure (for a static record in a notebook)."""
-        from prefrl_nb.plots import plot_figure
+        from prefrl_nb.ui.plots import plot_figure
 
         return plot_figure(self.history(), dpi=dpi)
 
@@ -485,7 +485,7 @@ class Workbench:
     def evaluate(self, episodes: int = 5) -> float | None:
         """Mean true return of the latest saved policy, deterministic, on the env with its
         own termination (how RL on the true reward is scored); None before any policy."""
-        from prefrl_nb.evaluation import evaluate_saved_policy
+        from prefrl_nb.rl.evaluation import evaluate_saved_policy
 
         path = self.checkpoints.policy_path()
         if path is None:
@@ -501,7 +501,7 @@ class Workbench:
         """
         from stable_baselines3.common.vec_env import DummyVecEnv
 
-        from prefrl_nb.rl import load_agent
+        from prefrl_nb.rl.agent import load_agent
 
         path = self.checkpoints.require_policy()
         return load_agent(self.config, path, DummyVecEnv([lambda: make_env(self.config)]))
@@ -525,7 +525,7 @@ class Workbench:
             NoPolicyError: the session has not saved a policy yet.
             prefrl_nb.clips.ClipsUnavailable: the env cannot render images here.
         """
-        from prefrl_nb.evaluation import record_video
+        from prefrl_nb.rl.evaluation import record_video
 
         model = self.agent()
         try:

@@ -25,11 +25,11 @@ from prefrl_nb.analysis import (
     return_correlation,
     table_html,
 )
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.envs import INFO_ABSORBING
-from prefrl_nb.reward_features import reward_observation_space, segment_features
-from prefrl_nb.reward_model import RewardEnsemble, stack_segments
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.envs.make import INFO_ABSORBING
+from prefrl_nb.reward.ensemble import RewardEnsemble, stack_segments
+from prefrl_nb.reward.features import reward_observation_space, segment_features
 from prefrl_nb.teachers import PerfectTeacher
 
 OBS = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)

@@ -6,8 +6,8 @@ from pathlib import Path
 from typing import Any
 
 from prefrl_nb import Config, Workbench
-from prefrl_nb.child import running
-from prefrl_nb.clips import decode_mp4
+from prefrl_nb.media.clips import decode_mp4
+from prefrl_nb.session.child import running
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 2}
 
@@ -56,8 +56,8 @@ def test_without_a_true_reward_the_live_plot_shows_what_the_reward_model_predict
 ) -> None:
     import numpy as np
 
-    from prefrl_nb.plots import plot_figure
     from prefrl_nb.teachers import SimulatedTeacher
+    from prefrl_nb.ui.plots import plot_figure
 
     def upright(obs: Any, action: Any, next_obs: Any, info: Any) -> float:
         return -abs(float(next_obs[2]))  # the pole's angle: a task the env does not pay for

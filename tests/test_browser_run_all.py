@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from prefrl_nb.database import PreferenceDB
+from prefrl_nb.data.store import PreferenceDB
 from tests.lab_browser import LabSession, PanelPage
 from tests.test_browser import ARTIFACTS, require_chromium
 

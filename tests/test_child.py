@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from prefrl_nb.child import Child, end_spares, running
+from prefrl_nb.session.child import Child, end_spares, running
 
 
 def test_a_child_echoes_a_payload_larger_than_its_pipes_and_its_pipes_are_widened() -> None:
@@ -95,7 +95,7 @@ def test_a_closed_child_is_the_next_childs_spare_with_new_work_and_nothing_else(
 def test_a_spare_ends_when_unused_or_dead_and_a_new_child_starts_in_its_place(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    import prefrl_nb.child as child_module
+    import prefrl_nb.session.child as child_module
 
     closed = str(tmp_path / "closed")
     monkeypatch.setattr(child_module, "SPARE_IDLE_S", 0.5)

@@ -15,7 +15,8 @@ import gymnasium
 import numpy as np
 import pytest
 
-from prefrl_nb.clips import (
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.media.clips import (
     FAILED_COLOR,
     ClipRenderer,
     ClipsUnavailable,
@@ -27,7 +28,6 @@ from prefrl_nb.clips import (
     pad_frames,
     render_pair,
 )
-from prefrl_nb.segments import Segment
 
 T = TypeVar("T")
 
@@ -367,7 +367,7 @@ def test_no_opengl_is_unavailable_with_a_hint(monkeypatch: pytest.MonkeyPatch) -
 def test_a_clip_process_renders_what_a_clip_thread_renders(
     hopper_segs: tuple[Segment, Segment],
 ) -> None:
-    from prefrl_nb.clip_process import ClipProcess
+    from prefrl_nb.session.clip_process import ClipProcess
 
     left, right = hopper_segs
 
@@ -398,8 +398,8 @@ def test_a_clip_process_that_dies_is_started_again_once(
 ) -> None:
     import signal
 
-    from prefrl_nb.child import ChildError
-    from prefrl_nb.clip_process import ClipProcess
+    from prefrl_nb.session.child import ChildError
+    from prefrl_nb.session.clip_process import ClipProcess
 
     left, right = hopper_segs
     process = ClipProcess("Hopper-v5", width=32, height=32)
@@ -436,7 +436,7 @@ def test_the_renderer_leaves_no_mujoco_log_beside_the_notebook(tmp_path: Any) ->
     import sys
 
     code = ("import warnings; warnings.simplefilter('ignore')\n"
-            "from prefrl_nb.clips import ClipRenderer\n"
+            "from prefrl_nb.media.clips import ClipRenderer\n"
             "r = ClipRenderer('HalfCheetah-v5', width=32, height=32); r.close()\n")
     env = {**os.environ, "MUJOCO_GL": "egl",
            "PYTHONPATH": os.pathsep.join([os.getcwd(), *sys.path])}
@@ -499,7 +499,7 @@ def test_an_encoder_ended_unfed_prints_nothing() -> None:
     import sys
 
     code = ("import numpy as np\n"
-            "from prefrl_nb.clips import Mp4Encoder, decode_mp4\n"
+            "from prefrl_nb.media.clips import Mp4Encoder, decode_mp4\n"
             "Mp4Encoder(32, 32, 10).abandon()\n"
             "data = Mp4Encoder(32, 32, 10).finish(np.zeros((3, 32, 32, 3), np.uint8))\n"
             "print(decode_mp4(data).shape)\n")

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prefrl_nb.database import (
+from prefrl_nb.data.segments import Comparison, Segment
+from prefrl_nb.data.store import (
     SCHEMA_VERSION,
     AlreadyAnsweredError,
     CorruptDatabaseError,
@@ -32,7 +33,6 @@ from prefrl_nb.database import (
     decode_segment,
     encode_segment,
 )
-from prefrl_nb.segments import Comparison, Segment
 
 SEGMENT_FIELDS = ("obs", "actions", "next_obs", "true_rewards", "qpos", "qvel", "state", "failed")
 
@@ -411,7 +411,7 @@ def test_concurrent_writers_and_readers(tmp_path: Path) -> None:
 _WRITER = textwrap.dedent(
     """
     import sys
-    from prefrl_nb.database import PreferenceDB
+    from prefrl_nb.data.store import PreferenceDB
 
     db = PreferenceDB(sys.argv[1])
     left, right = int(sys.argv[2]), int(sys.argv[3])

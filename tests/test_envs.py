@@ -10,7 +10,7 @@ import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb.config import Config
-from prefrl_nb.envs import (
+from prefrl_nb.envs.make import (
     FINAL,
     INFO_ABSORBING,
     INFO_EPISODE_RETURN,
@@ -23,8 +23,8 @@ from prefrl_nb.envs import (
     default_segment_length,
     make_env,
 )
-from prefrl_nb.reward_features import segment_features, step_features
-from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.reward.features import segment_features, step_features
+from prefrl_nb.rl.rollouts import RolloutBuffer
 
 
 def test_session_env_keeps_the_env_termination_and_records_the_final_state() -> None:
@@ -223,7 +223,7 @@ def test_mujoco_warnings_go_through_python_and_gymnasiums_own_noise_is_dropped(
 
     import mujoco
 
-    from prefrl_nb.envs import make_env
+    from prefrl_nb.envs.make import make_env
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -15,9 +15,9 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from prefrl_nb.config import Config
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.envs import make_env
-from prefrl_nb.evaluation import (
+from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.envs.make import make_env
+from prefrl_nb.rl.evaluation import (
     TUNED_PPO,
     PolicyEvaluator,
     evaluate_model,
@@ -28,8 +28,8 @@ from prefrl_nb.evaluation import (
     train_on_true_reward,
     tuned_ppo_hyperparameters,
 )
-from prefrl_nb.fit_process import FitProcess
 from prefrl_nb.session.acting import Evaluations
+from prefrl_nb.session.fit_process import FitProcess
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 4}
 

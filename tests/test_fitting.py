@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from prefrl_nb import Config, Workbench
-from prefrl_nb.reward_features import segment_features
+from prefrl_nb.reward.features import segment_features
 from prefrl_nb.teachers import PerfectTeacher
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 2}

@@ -1,4 +1,4 @@
-"""The package's layers: data → reward → agent → session → UI, imports never upward."""
+"""The package's layers are its folders; imports only go downward and never in a cycle."""
 
 from __future__ import annotations
 
@@ -10,28 +10,45 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parent.parent / "prefrl_nb"
 
 LAYERS: dict[str, int] = {
-    "config": 0, "envs": 0, "segments": 0, "database": 0, "stats": 0,
-    "reward_model": 1, "reward_features": 1, "query_selection": 1, "teachers": 1,
-    "analysis": 1,
-    "reward_wrapper": 2, "rollouts": 2, "rl": 2, "evaluation": 2, "clips": 2,
-    "child": 3, "fit_process": 3, "clip_process": 3, "session": 3, "workbench": 3,
-    "plots": 4, "panel": 4, "cli": 4, "demo": 4,
+    "_lazy": 0, "_moved": 0, "config": 0, "data": 0, "envs": 0,
+    "reward": 1, "teachers": 1,
+    "rl": 2, "media": 2,
+    "session": 3,
+    "workbench": 4, "analysis": 4,
+    "ui": 5, "cli": 5, "demo": 5,
 }
-"""Layer of each module (a subpackage by its name): a module may import its own layer and
-those below. Imports only for type checking are allowed to point anywhere."""
+"""Layer of each folder (or top-level module): data → reward → agent and media → session →
+workbench and analysis → UI. A module may import its own layer and those below, at run time
+or lazily inside a function; imports only for type checking may point anywhere."""
 
-CONVENIENCES = {("workbench", "panel"), ("workbench", "plots")}
+CONVENIENCES = {("prefrl_nb.workbench", "prefrl_nb.ui.panel"),
+                ("prefrl_nb.workbench", "prefrl_nb.ui.plots")}
 """``wb.panel()`` and ``wb.plot()`` import the UI when called, never before (see
 :func:`test_the_workbench_never_imports_the_ui`)."""
 
 
-def module_name(path: Path) -> str:
-    rel = path.relative_to(PACKAGE).with_suffix("")
-    return rel.parts[0]
+def module_of(path: Path) -> str:
+    rel = path.relative_to(PACKAGE.parent).with_suffix("")
+    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+    return ".".join(parts)
+
+
+MODULES = {module_of(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+def layer(module: str) -> int:
+    return LAYERS[module.split(".")[1]]
+
+
+def resolve(name: str) -> str | None:
+    """The package module that an imported dotted name refers to (a module or a name in it)."""
+    while name and name not in MODULES:
+        name = name.rpartition(".")[0]
+    return name or None
 
 
 def runtime_imports(path: Path) -> set[str]:
-    """prefrl_nb modules imported at run time (``if TYPE_CHECKING:`` blocks skipped)."""
+    """Package modules imported at run time, lazily included (``if TYPE_CHECKING:`` skipped)."""
     tree = ast.parse(path.read_text())
     found: set[str] = set()
 
@@ -40,41 +57,79 @@ def runtime_imports(path: Path) -> set[str]:
             if isinstance(child, ast.If) and "TYPE_CHECKING" in ast.unparse(child.test):
                 continue
             if isinstance(child, ast.ImportFrom) and child.module:
-                names = [child.module] + [f"{child.module}.{a.name}" for a in child.names]
+                names = [f"{child.module}.{a.name}" for a in child.names]
             elif isinstance(child, ast.Import):
                 names = [a.name for a in child.names]
             else:
                 names = []
             for name in names:
-                parts = name.split(".")
-                if parts[0] == "prefrl_nb" and len(parts) > 1 and parts[1] in LAYERS:
-                    found.add(parts[1])
+                if name.startswith("prefrl_nb.") and (module := resolve(name)):
+                    found.add(module)
             visit(child)
 
     visit(tree)
     return found
 
 
-def test_every_module_has_a_layer() -> None:
-    names = {module_name(p) for p in PACKAGE.rglob("*.py")} - {"__init__"}
-    assert names <= set(LAYERS), sorted(names - set(LAYERS))
+GRAPH = {module: runtime_imports(path) - {module} for module, path in MODULES.items()}
+
+
+def test_every_folder_and_module_has_a_layer() -> None:
+    tops = {m.split(".")[1] for m in MODULES if m != "prefrl_nb"}
+    assert tops <= set(LAYERS), sorted(tops - set(LAYERS))
 
 
 def test_no_module_imports_from_a_higher_layer() -> None:
-    upward = []
-    for path in sorted(PACKAGE.rglob("*.py")):
-        name = module_name(path)
-        if name == "__init__":
-            continue
-        for imported in runtime_imports(path):
-            if LAYERS[imported] > LAYERS[name] and (name, imported) not in CONVENIENCES:
-                upward.append(f"{path.relative_to(PACKAGE)} imports {imported}")
+    upward = [f"{m} imports {i}" for m, imported in GRAPH.items() if m != "prefrl_nb"
+              for i in sorted(imported)
+              if i != "prefrl_nb" and layer(i) > layer(m) and (m, i) not in CONVENIENCES]
     assert not upward, upward
+
+
+def test_no_import_cycles() -> None:
+    graph = {m: {i for i in imported if (m, i) not in CONVENIENCES and i != "prefrl_nb"}
+             for m, imported in GRAPH.items()}
+    cycles: list[list[str]] = []
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+
+    def visit(m: str, path: list[str]) -> None:
+        state[m] = 1
+        for i in sorted(graph.get(m, ())):
+            if state.get(i) == 1:
+                cycles.append(path[path.index(i):] + [i] if i in path else [m, i])
+            elif i not in state:
+                visit(i, path + [i])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+    assert not cycles, [" → ".join(c) for c in cycles]
+
+
+def test_moved_module_paths_are_not_used_inside_the_package() -> None:
+    from prefrl_nb._moved import MOVED
+
+    used = [f"{m} imports {name}" for m, path in MODULES.items()
+            for name in MOVED if f"import {name}\n" in path.read_text()
+            or f"from {name} import" in path.read_text()]
+    assert not used, used
+
+
+def test_old_module_paths_still_import() -> None:
+    code = ("import prefrl_nb.database as d, prefrl_nb.reward_model as r; "
+            "from prefrl_nb.evaluation import evaluate_model; "
+            "from prefrl_nb.segments import Segment; "
+            "print(d.PreferenceDB.__module__, r.RewardEnsemble.__module__, Segment.__module__)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == [
+        "prefrl_nb.data.store", "prefrl_nb.reward.ensemble", "prefrl_nb.data.segments"]
 
 
 def test_the_workbench_never_imports_the_ui() -> None:
     code = ("import sys, prefrl_nb.workbench, prefrl_nb.session.turns; "
-            "bad = [m for m in ('ipywidgets', 'anywidget', 'prefrl_nb.panel') "
+            "bad = [m for m in ('ipywidgets', 'anywidget', 'prefrl_nb.ui.panel') "
             "if m in sys.modules]; print(bad); sys.exit(bool(bad))")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr

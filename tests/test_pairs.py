@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.resources
+import importlib
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from prefrl_nb import Config, Workbench
-from prefrl_nb.panel import (
+from prefrl_nb.teachers import PerfectTeacher
+from prefrl_nb.ui.panel import (
     AUTO_TEACHER_ENV,
     KEYMAP,
     ClipPair,
@@ -22,8 +23,7 @@ from prefrl_nb.panel import (
     teacher_from_spec,
     widget_files,
 )
-from prefrl_nb.plots import plot_figure
-from prefrl_nb.teachers import PerfectTeacher
+from prefrl_nb.ui.plots import plot_figure
 from prefrl_nb.workbench import History
 from tests.envs_for_tests import LineEnv, make_line_env
 
@@ -307,7 +307,7 @@ def test_status_line_waiting_text_and_plots_follow_the_workbench(
 def test_a_costly_redraw_makes_the_live_plots_wait_longer(
     session: Callable[..., Panel], monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    import prefrl_nb.panel as panel_module
+    import prefrl_nb.ui.panel as panel_module
 
     assert plot_delay(2.5, 0.0) == 2.5 and plot_delay(2.5, 0.35) == pytest.approx(3.5)
     image = panel_module.render_plots(History(
@@ -352,7 +352,7 @@ def test_plots_say_so_where_no_true_reward_exists() -> None:
 
 
 def test_the_return_plot_marks_where_the_reward_model_was_refitted() -> None:
-    from prefrl_nb.reward_model import FitReport
+    from prefrl_nb.reward.ensemble import FitReport
 
     def fit(timesteps: int | None) -> FitReport:
         return FitReport(train_loss=0.6, val_loss=0.7, val_accuracy=0.6, l2=(0.01,), epochs=5,
@@ -370,19 +370,13 @@ def test_the_return_plot_marks_where_the_reward_model_was_refitted() -> None:
     assert len(rug) == 1 and list(rug[0].get_xdata()) == [0, 512]
 
 
-def test_front_end_files_are_found_in_a_checkout_and_in_a_wheel(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_front_end_files_are_package_data_of_the_ui() -> None:
     here = widget_files()
     assert (here / "clip_pair.js").is_file() and (here / "clip_pair.css").is_file()
     assert "prefrl-cant-tell" in ClipPair._esm and ".prefrl-undo" in ClipPair._css
-    # An installed wheel has them inside the package, as prefrl_nb/_widgets.
-    package = tmp_path / "prefrl_nb"
-    (package / "_widgets").mkdir(parents=True)
-    for name in ("clip_pair.js", "clip_pair.css"):
-        (package / "_widgets" / name).write_text("/* installed */")
-    monkeypatch.setattr(importlib.resources, "files", lambda _name: package)
-    assert (widget_files() / "clip_pair.js").read_text() == "/* installed */"
+    # Inside the package (anywidget's static/ convention), so a wheel carries them as they are.
+    package = Path(importlib.import_module("prefrl_nb.ui").__file__ or "").parent
+    assert Path(str(here)) == package / "static"
 
 
 def test_the_text_fallback_says_when_the_front_end_did_not_load(

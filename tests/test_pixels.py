@@ -12,17 +12,17 @@ import pytest
 import torch
 
 from prefrl_nb import Config, Workbench
-from prefrl_nb.clips import ClipRenderer, decode_mp4
-from prefrl_nb.envs import (
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.envs.make import (
     INFO_PRE_STATE,
     UnsupportedEnvError,
     make_env,
     make_session_env,
     step_nbytes,
 )
-from prefrl_nb.reward_model import RewardEnsemble
-from prefrl_nb.rl import BUFFER_BYTES, make_rollout_buffer
-from prefrl_nb.segments import Segment
+from prefrl_nb.media.clips import ClipRenderer, decode_mp4
+from prefrl_nb.reward.ensemble import RewardEnsemble
+from prefrl_nb.rl.agent import BUFFER_BYTES, make_rollout_buffer
 from prefrl_nb.teachers import PerfectTeacher, SimulatedTeacher
 from tests.envs_for_tests import make_square_env, square_column
 

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from prefrl_nb.query_selection import (
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.reward.ensemble import RewardEnsemble
+from prefrl_nb.reward.query_selection import (
     PairChoice,
     _unrank_pairs,
     candidate_pairs,
     disagreement,
     select_pairs,
 )
-from prefrl_nb.reward_model import RewardEnsemble
-from prefrl_nb.segments import Segment
 
 OBS = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
 ACT = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
@@ -85,7 +85,7 @@ def test_selects_the_highest_variance_pairs() -> None:
     assert all(c.disagreement is not None for c in rand)
     # Returns scored beforehand (the query thread's one pass) choose the same pairs; the
     # wrong number of them is named.
-    from prefrl_nb.reward_model import stack_segments
+    from prefrl_nb.reward.ensemble import stack_segments
 
     member, _ = ens.segment_scores(*stack_segments(segs))
     again = select_pairs(segs, 4, ensemble=ens, oversampling=10, rng=np.random.default_rng(0),

@@ -603,7 +603,7 @@ def test_a_row_whose_default_segment_length_differs_from_todays_is_an_older_meth
 
 def test_agent_zoo_gives_the_session_the_zoos_agent_without_its_vecnormalize() -> None:
     from bench.grid import validate
-    from prefrl_nb.evaluation import TUNED_PPO
+    from prefrl_nb.rl.evaluation import TUNED_PPO
 
     train, _ = build_row_config(make_row("HalfCheetah-v5", 300_000, 700, 10, "agent-zoo"), {})
     zoo = TUNED_PPO["HalfCheetah"]

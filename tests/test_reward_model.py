@@ -13,7 +13,8 @@ import torch
 import torch.nn.functional as F
 
 from prefrl_nb.config import Config
-from prefrl_nb.reward_model import (
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.reward.ensemble import (
     FitReport,
     RewardEnsemble,
     adapt_l2,
@@ -24,7 +25,6 @@ from prefrl_nb.reward_model import (
     stack_segments,
     validation_size,
 )
-from prefrl_nb.segments import Segment
 from prefrl_nb.workbench import Workbench
 
 VEC = gym.spaces.Box(-np.inf, np.inf, (4,), np.float64)

@@ -8,10 +8,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb.config import Config
-from prefrl_nb.envs import SessionEnv
-from prefrl_nb.reward_wrapper import LearnedRewardVecEnv
-from prefrl_nb.rl import build_agent
-from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.envs.make import SessionEnv
+from prefrl_nb.rl.agent import build_agent
+from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv
+from prefrl_nb.rl.rollouts import RolloutBuffer
 
 
 class BeginRollout(BaseCallback):
@@ -256,7 +256,7 @@ def test_the_absorbing_ceiling_makes_a_failure_cost_at_least_so_much() -> None:
 
 
 def test_an_exploring_rollout_is_scored_by_novelty_and_a_failure_adds_nothing() -> None:
-    from prefrl_nb.reward_wrapper import novelty
+    from prefrl_nb.rl.learned_reward import novelty
 
     venv = DummyVecEnv([lambda: SessionEnv(gym.make("CartPole-v1"))])
     wrapper = LearnedRewardVecEnv(
@@ -285,7 +285,7 @@ def test_an_exploring_rollout_is_scored_by_novelty_and_a_failure_adds_nothing() 
 
 
 def test_novelty_rewards_the_states_far_from_the_rest_in_any_units() -> None:
-    from prefrl_nb.reward_wrapper import NOVELTY_REFERENCE, novelty
+    from prefrl_nb.rl.learned_reward import NOVELTY_REFERENCE, novelty
 
     rng = np.random.default_rng(0)
     crowd = rng.normal(size=(300, 3))

@@ -1,4 +1,4 @@
-"""prefrl_nb.rl: agents write no log folders."""
+"""prefrl_nb.rl.agent: agents write no log folders."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb import Config
-from prefrl_nb.envs import make_env
-from prefrl_nb.evaluation import train_baseline
-from prefrl_nb.rl import SessionVecEnv, build_agent, load_agent
+from prefrl_nb.envs.make import make_env
+from prefrl_nb.rl.agent import SessionVecEnv, build_agent, load_agent
+from prefrl_nb.rl.evaluation import train_baseline
 
 TINY_PPO = {"n_steps": 64, "batch_size": 32, "n_epochs": 1}
 
@@ -45,7 +45,7 @@ def test_learning_and_resuming_make_no_sb3_folder(
 def test_the_training_log_receives_ppos_statistics_and_nothing_by_default() -> None:
     from stable_baselines3.common.logger import KVWriter
 
-    from prefrl_nb.rl import set_training_log
+    from prefrl_nb.rl.agent import set_training_log
 
     class Keep(KVWriter):
         def __init__(self) -> None:
@@ -101,7 +101,7 @@ def test_the_session_vecenv_returns_what_sb3s_returns_as_arrays_of_its_own(env_i
 
 
 def test_the_agent_takes_hyperparameters_in_the_zoos_notation() -> None:
-    from prefrl_nb.evaluation import TUNED_PPO
+    from prefrl_nb.rl.evaluation import TUNED_PPO
 
     zoo = {k: v for k, v in TUNED_PPO["Hopper"].items() if k not in ("n_envs", "normalize")}
     cfg = Config(env_id="Hopper-v5", algorithm_kwargs={**zoo, "clip_range": "lin_0.2"})
@@ -132,7 +132,7 @@ def test_algorithm_kwargs_in_sb3s_own_form_pass_and_bad_notation_is_named() -> N
 def test_the_observation_normalizer_keeps_running_moments_as_sb3s_and_reads_raw_inputs() -> None:
     from stable_baselines3.common.running_mean_std import RunningMeanStd
 
-    from prefrl_nb.rl import ObservationNormalizer, observation_normalizers
+    from prefrl_nb.rl.agent import ObservationNormalizer, observation_normalizers
 
     cfg = Config(env_id="Hopper-v5", normalize_observations=True, algorithm_kwargs=TINY_PPO)
     model = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
@@ -169,8 +169,8 @@ def test_the_observation_normalizer_keeps_running_moments_as_sb3s_and_reads_raw_
 
 
 def test_zoo_agent_gives_the_zoos_ppo_with_its_observation_normalization() -> None:
-    from prefrl_nb.evaluation import TUNED_PPO
-    from prefrl_nb.rl import observation_normalizers, zoo_agent
+    from prefrl_nb.rl.agent import observation_normalizers, zoo_agent
+    from prefrl_nb.rl.evaluation import TUNED_PPO
 
     fields = zoo_agent("HalfCheetah-v5")
     assert fields["normalize_observations"] is True

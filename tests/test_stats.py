@@ -7,8 +7,8 @@ import doctest
 import numpy as np
 import pytest
 
-import prefrl_nb.stats as stats
-from prefrl_nb.stats import correlation
+import prefrl_nb.reward.stats as stats
+from prefrl_nb.reward.stats import correlation
 
 
 def test_the_docstring_examples_hold() -> None:

@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.teachers import (
     TEACHER_KINDS,
     BoltzmannTeacher,

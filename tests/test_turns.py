@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from prefrl_nb import Config, Workbench
-from prefrl_nb.rl import observation_normalizers
+from prefrl_nb.rl.agent import observation_normalizers
 from prefrl_nb.teachers import PerfectTeacher, make_teacher
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 4}
@@ -121,7 +121,7 @@ def test_lockstep_is_the_default_while_a_teacher_answers_panels(monkeypatch: Any
 
 
 def test_lockstep_fits_can_stop_early_and_stay_reproducible(tmp_path: Path) -> None:
-    from prefrl_nb.fit_process import fit_epochs
+    from prefrl_nb.session.fit_process import fit_epochs
 
     teacher = PerfectTeacher
     full = run_lockstep(tmp_path / "a.sqlite", 6, teacher())

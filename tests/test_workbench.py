@@ -18,11 +18,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb import Config, Workbench
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.envs import SessionEnv, UnsupportedEnvError
-from prefrl_nb.reward_wrapper import LearnedRewardVecEnv
-from prefrl_nb.rl import build_agent
-from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.envs.make import SessionEnv, UnsupportedEnvError
+from prefrl_nb.rl.agent import build_agent
+from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv
+from prefrl_nb.rl.rollouts import RolloutBuffer
 from prefrl_nb.session.acting import RETURN_STATS_KEY
 from prefrl_nb.teachers import PerfectTeacher
 from tests.envs_for_tests import LineEnv, make_line_env
@@ -41,7 +41,7 @@ def line_config(**kw: object) -> Config:
 
 def prefrl_threads() -> list[str]:
     """Threads, and child processes, of prefrl-nb still running."""
-    from prefrl_nb.child import running
+    from prefrl_nb.session.child import running
 
     threads = [t.name for t in threading.enumerate() if t.name.startswith("prefrl-")]
     return threads + [name for name, _ in running()]
@@ -136,8 +136,8 @@ def test_start_stop_twenty_times_leaks_no_threads(tmp_path: Path) -> None:
 def test_an_error_in_any_worker_surfaces_and_stops_the_session(
     worker: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import prefrl_nb.query_selection
-    import prefrl_nb.reward_model
+    import prefrl_nb.reward.ensemble
+    import prefrl_nb.reward.query_selection
 
     def boom(*args: object, **kwargs: object) -> None:
         raise RuntimeError(f"injected failure in {worker}")
@@ -153,7 +153,7 @@ def test_an_error_in_any_worker_surfaces_and_stops_the_session(
         cfg = line_config(reward_lr=1e30)
         expected = "lower the learning rate"
     elif worker == "queries":
-        monkeypatch.setattr(prefrl_nb.query_selection, "select_pairs", boom)
+        monkeypatch.setattr(prefrl_nb.reward.query_selection, "select_pairs", boom)
     elif worker == "rl":
         cfg = line_config(env_factory=lambda: LineEnv(fail="step"))
     else:
@@ -324,7 +324,7 @@ def test_the_cli_reports_bad_input_clearly(
 
 
 def test_a_killed_fit_process_surfaces_and_a_new_start_goes_on(tmp_path: Path) -> None:
-    from prefrl_nb.child import running
+    from prefrl_nb.session.child import running
 
     db_path = tmp_path / "s.sqlite"
     wb = Workbench(line_config(total_timesteps=200_000), db_path)
@@ -355,8 +355,8 @@ def test_a_killed_fit_process_surfaces_and_a_new_start_goes_on(tmp_path: Path) -
 
 
 def test_fits_in_a_child_process_match_fits_in_a_thread(tmp_path: Path) -> None:
-    from prefrl_nb.fit_process import FitProcess, fit_from_db
-    from prefrl_nb.reward_model import RewardEnsemble
+    from prefrl_nb.reward.ensemble import RewardEnsemble
+    from prefrl_nb.session.fit_process import FitProcess, fit_from_db
 
     rng = np.random.default_rng(0)
     cfg = line_config(total_timesteps=2_000, label_budget=12)

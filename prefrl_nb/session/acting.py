@@ -1,6 +1,6 @@
 """Process 1 of the paper: the agent acts in the env and learns on r̂.
 
-The agent is a stable-baselines3 algorithm (see :mod:`prefrl_nb.rl`) whose VecEnv replaces
+The agent is a stable-baselines3 algorithm (see :mod:`prefrl_nb.rl.agent`) whose VecEnv replaces
 the env's reward by the published reward model's prediction, scored once per rollout. It
 first runs untrained (or, with ``Config.explore_steps``, trains on novelty) so that the
 first labels have clips to be asked on, then lets the session's turns
@@ -25,15 +25,15 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
 from prefrl_nb.config import Config
-from prefrl_nb.reward_wrapper import LearnedRewardVecEnv, Predictor
-from prefrl_nb.rl import (
+from prefrl_nb.rl.agent import (
     build_agent,
     build_vec_env,
     load_agent,
     observation_normalizers,
     update_observation_stats,
 )
-from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv, Predictor
+from prefrl_nb.rl.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints
 from prefrl_nb.session.state import SessionState
 
@@ -191,7 +191,7 @@ class Evaluations:
 
     def submit(self, timesteps: int, model: BaseAlgorithm) -> None:
         """Evaluate ``model``'s policy as it is now, at ``timesteps``."""
-        from prefrl_nb.evaluation import evaluate_model, policy_bytes
+        from prefrl_nb.rl.evaluation import evaluate_model, policy_bytes
 
         cfg = self.config
         if self._failed:
@@ -217,7 +217,7 @@ class Evaluations:
             self._thread.join(5.0)
 
     def _run(self) -> None:
-        from prefrl_nb.evaluation import PolicyEvaluator
+        from prefrl_nb.rl.evaluation import PolicyEvaluator
 
         cfg = self.config
         here = None

@@ -3,7 +3,7 @@
 Candidates are cut from the agent's recent episodes; the pairs the reward ensemble
 disagrees about most (or random ones) are stored as queries and queued for whoever labels.
 Clips are only for eyes: a synthetic teacher judges segments, so pairs are rendered (in a
-child process, see :mod:`prefrl_nb.clip_process`) only while a viewer such as the panel is
+child process, see :mod:`prefrl_nb.session.clip_process`) only while a viewer such as the panel is
 open, and then only the next few it will show. The query generator belongs to this
 process alone and is saved by it after every round, so a resumed session continues the
 same stream.
@@ -19,16 +19,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from prefrl_nb.config import Config
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.reward_features import segment_features
-from prefrl_nb.rollouts import RolloutBuffer
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.reward.features import segment_features
+from prefrl_nb.rl.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import session_rng
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.state import SessionState
 
 if TYPE_CHECKING:
-    from prefrl_nb.reward_model import RewardEnsemble
+    from prefrl_nb.reward.ensemble import RewardEnsemble
 
 RNG_KEY = "rng_state"
 """``meta`` key of the query generator's state."""
@@ -91,8 +91,8 @@ class QueryMaker:
                              self._rng)
         if len(pool) < 2:
             return 0
-        from prefrl_nb.query_selection import select_pairs
-        from prefrl_nb.reward_model import stack_segments
+        from prefrl_nb.reward.ensemble import stack_segments
+        from prefrl_nb.reward.query_selection import select_pairs
 
         ensemble = self.published()
         features = segment_features(pool, self.flag)
@@ -225,8 +225,13 @@ class QueryMaker:
         self, left: Segment, right: Segment, stop: threading.Event,
     ) -> tuple[bytes, bytes] | None | bool:
         """(left, right) MP4s; None when the env turned out not to render; False if stopped."""
-        from prefrl_nb.clip_process import ClipProcess
-        from prefrl_nb.clips import ClipRenderer, ClipsUnavailable, ObservationClips, render_pair
+        from prefrl_nb.media.clips import (
+            ClipRenderer,
+            ClipsUnavailable,
+            ObservationClips,
+            render_pair,
+        )
+        from prefrl_nb.session.clip_process import ClipProcess
 
         fps = round(self.clip_fps)
         try:

@@ -8,10 +8,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from prefrl_nb.database import PreferenceDB
+from prefrl_nb.data.store import PreferenceDB
 
 if TYPE_CHECKING:
-    from prefrl_nb.reward_model import RewardEnsemble
+    from prefrl_nb.reward.ensemble import RewardEnsemble
 
 
 class NoPolicyError(RuntimeError):

@@ -1,7 +1,7 @@
 """Process 3 of the paper: fit the reward ensemble to the labels and publish it.
 
 The fit itself runs in a child process beside the agent (see
-:mod:`prefrl_nb.fit_process`), or in the calling thread with
+:mod:`prefrl_nb.session.fit_process`), or in the calling thread with
 ``Config(child_processes=False)``. This object is the one owner of the ensemble: it
 publishes it for the agent and the query process once the first fit is done, keeps r̂'s
 normalization tied to what the agent does now, checkpoints, and saves its generator's
@@ -27,15 +27,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from prefrl_nb.config import Config
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.reward_features import with_flag
-from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.reward.features import with_flag
+from prefrl_nb.rl.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints, session_rng
 from prefrl_nb.session.state import SessionState
 
 if TYPE_CHECKING:
-    from prefrl_nb.fit_process import FitProcess, FitResult
-    from prefrl_nb.reward_model import FitReport, RewardEnsemble
+    from prefrl_nb.reward.ensemble import FitReport, RewardEnsemble
+    from prefrl_nb.session.fit_process import FitProcess, FitResult
 
 RNG_KEY = "fit_rng_state"
 """``meta`` key of the fit generator's state."""
@@ -96,7 +96,7 @@ class RewardFitter:
         self._labelled: tuple[int, np.ndarray, np.ndarray] | None = None
         self.fitted_labels = -1
         """Trainable labels the latest fit used (-1 before any fit in this run)."""
-        from prefrl_nb.envs import is_image_space
+        from prefrl_nb.envs.make import is_image_space
 
         image = is_image_space(ensemble_kwargs["observation_space"])
         self._norm_steps = IMAGE_NORMALIZATION_STEPS if image else NORMALIZATION_STEPS
@@ -110,7 +110,7 @@ class RewardFitter:
 
     def new_ensemble(self) -> RewardEnsemble:
         """A fresh ensemble of this session's shape."""
-        from prefrl_nb.reward_model import RewardEnsemble
+        from prefrl_nb.reward.ensemble import RewardEnsemble
 
         return RewardEnsemble(**self.ensemble_kwargs)
 
@@ -138,7 +138,7 @@ class RewardFitter:
         if self.config.child_processes:
             fitted = self._fit_in_child(ensemble, normalization, stop, patience)
         else:
-            from prefrl_nb.fit_process import fit_from_db
+            from prefrl_nb.session.fit_process import fit_from_db
 
             fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization,
                                  patience)
@@ -159,7 +159,7 @@ class RewardFitter:
         ensemble = self._ensure_ensemble()
         pending = PendingFit()
         if not self.config.child_processes:
-            from prefrl_nb.fit_process import fit_from_state
+            from prefrl_nb.session.fit_process import fit_from_state
 
             pending.result = fit_from_state(self.new_ensemble(), self.db, self.flag,
                                             ensemble.state_dict(), self._rng.bit_generator.state,
@@ -287,7 +287,7 @@ class RewardFitter:
     def open(self) -> None:
         """Start the fit process now, so it has imported torch when the first labels come."""
         if self.config.child_processes and self._process is None:
-            from prefrl_nb.fit_process import FitProcess
+            from prefrl_nb.session.fit_process import FitProcess
 
             self._process = FitProcess(str(self.db.path), self.ensemble_kwargs, self.flag)
 
@@ -302,7 +302,7 @@ class RewardFitter:
         """Mean true return of ``policy`` (:func:`prefrl_nb.evaluation.policy_bytes`),
         evaluated in the fit process between fits; None where it cannot be (not
         :attr:`evaluates`, or this run's fit process is not open) or ``stop`` was set."""
-        from prefrl_nb.child import ChildError
+        from prefrl_nb.session.child import ChildError
 
         process = self._process
         if process is None or not self.evaluates:
@@ -414,7 +414,7 @@ class RewardFitter:
         if n == 0:
             return None
         if self._labelled is None or self._labelled[0] != n:
-            from prefrl_nb.reward_features import segment_features
+            from prefrl_nb.reward.features import segment_features
 
             left, right, _ = self.db.training_set()
             segs = segment_features(list(left) + list(right), self.flag)

@@ -12,9 +12,9 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from prefrl_nb.segments import Comparison
+    from prefrl_nb.data.segments import Comparison
     from prefrl_nb.session.pairs import ReadyQuery
-    from prefrl_nb.teachers import SimulatedTeacher
+    from prefrl_nb.teachers.simulated import SimulatedTeacher
 
 
 class TeacherThread:

@@ -13,7 +13,7 @@ import threading
 from collections import OrderedDict, deque
 from dataclasses import dataclass
 
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
 
 _RECENT_ANSWERS = 20
 """Answered pairs kept so that an undo can show the pair again at once."""

@@ -21,9 +21,9 @@ import traceback
 from typing import Protocol
 
 from prefrl_nb.config import Config
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.reward_wrapper import Predictor
-from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.rl.learned_reward import Predictor
+from prefrl_nb.rl.rollouts import RolloutBuffer
 from prefrl_nb.session.asking import QueryMaker
 from prefrl_nb.session.fitting import PendingFit, RewardFitter
 from prefrl_nb.session.schedule import lockstep_queries

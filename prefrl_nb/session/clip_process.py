@@ -1,4 +1,4 @@
-"""Clip rendering and encoding in a process of its own (see :mod:`prefrl_nb.child`).
+"""Clip rendering and encoding in a process of its own (see :mod:`prefrl_nb.session.child`).
 
 The child owns the :class:`prefrl_nb.clips.ClipRenderer`, made and used in its main
 thread, so the renderer's one-thread rule holds by construction. Segments go over the
@@ -10,8 +10,8 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-from prefrl_nb.child import Child
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.session.child import Child
 
 
 class ClipProcess:
@@ -43,8 +43,8 @@ class ClipProcess:
             prefrl_nb.clips.ClipsUnavailable: this environment cannot be rendered here.
             prefrl_nb.child.ChildError: rendering failed otherwise, or the child died.
         """
-        from prefrl_nb.child import ChildError
-        from prefrl_nb.clips import ClipsUnavailable
+        from prefrl_nb.media.clips import ClipsUnavailable
+        from prefrl_nb.session.child import ChildError
 
         try:
             done, payload = self._child.call((left, right, fps), stop)
@@ -78,7 +78,7 @@ class _ClipMaker:
         self.renderer: Any = None
 
     def __call__(self, request: tuple[Segment, Segment, int]) -> tuple[str, Any]:
-        from prefrl_nb.clips import ClipRenderer, ClipsUnavailable, render_pair
+        from prefrl_nb.media.clips import ClipRenderer, ClipsUnavailable, render_pair
 
         left, right, fps = request
         try:

@@ -38,8 +38,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from prefrl_nb.segments import Segment
-from prefrl_nb.stats import correlation
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.reward.stats import correlation
 
 VAL_FRACTION = 1.0 / math.e
 """Share of the comparisons each member holds out for validation (the paper's 1/e)."""
@@ -714,7 +714,7 @@ class RewardEnsemble:
             bootstrapped for training. A smaller share leaves each member more labels to
             fit.
         absorbing_flag: The last entry of each (vector) observation says "this step is in
-            the absorbing state" (see :mod:`prefrl_nb.reward_features`). Flagged steps get
+            the absorbing state" (see :mod:`prefrl_nb.reward.features`). Flagged steps get
             one learned reward per member instead of the net's output: the absorbing state
             is a single state, so its reward must not depend on the frozen observation or
             on the placeholder action, which a net would confuse with real ones (a zero

@@ -20,7 +20,7 @@ Three promises shape the implementation:
 
 Example:
     >>> import tempfile, numpy as np
-    >>> from prefrl_nb.segments import Segment
+    >>> from prefrl_nb.data.segments import Segment
     >>> seg = Segment(obs=np.zeros((2, 3)), actions=np.zeros((2, 1)), next_obs=np.zeros((2, 3)))
     >>> with tempfile.TemporaryDirectory() as tmp, PreferenceDB(f"{tmp}/s.db") as db:
     ...     a, b = db.add_segments([seg, seg])
@@ -50,7 +50,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from prefrl_nb.segments import (
+from prefrl_nb.data.segments import (
     LABELS,
     Comparison,
     Label,

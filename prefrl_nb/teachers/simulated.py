@@ -14,7 +14,7 @@ A teacher is a labeller like a person: :meth:`SimulatedTeacher.answer_query` wri
 answer through the same database call the labelling panel uses.
 
 >>> import numpy as np
->>> from prefrl_nb.segments import Segment
+>>> from prefrl_nb.data.segments import Segment
 >>> def seg(rewards):
 ...     k = len(rewards)
 ...     return Segment(obs=np.zeros((k, 1)), actions=np.zeros((k, 1)),
@@ -33,11 +33,11 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
-from prefrl_nb.envs import INFO_ABSORBING
-from prefrl_nb.segments import Comparison, Label, Query, Segment, check_labeller
+from prefrl_nb.data.segments import Comparison, Label, Query, Segment, check_labeller
+from prefrl_nb.envs.make import INFO_ABSORBING
 
 if TYPE_CHECKING:  # only for annotations: judging needs no database
-    from prefrl_nb.database import PreferenceDB
+    from prefrl_nb.data.store import PreferenceDB
 
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray, Mapping[str, Any]], float]
 """``reward_fn(obs, action, next_obs, info) -> float``, applied to each step of a segment."""

@@ -2,7 +2,7 @@
 the agent's evaluations run there too, between fits.
 
 A fit is thousands of small torch calls driven from Python; in a thread it would share the
-interpreter lock with SB3's loop (see :mod:`prefrl_nb.child`).
+interpreter lock with SB3's loop (see :mod:`prefrl_nb.session.child`).
 
 The child reads the comparisons from the session's database itself (SQLite in WAL mode
 lets another process read while this one writes), so only the reward model crosses the
@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from prefrl_nb.child import Child
-from prefrl_nb.database import PreferenceDB
-from prefrl_nb.reward_features import segment_features
-from prefrl_nb.reward_model import FitReport, RewardEnsemble
+from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.reward.ensemble import FitReport, RewardEnsemble
+from prefrl_nb.reward.features import segment_features
+from prefrl_nb.session.child import Child
 
 
 def fit_epochs(n_labels: int, batch_size: int = 64) -> int:
@@ -191,7 +191,7 @@ class _Fitter:
     def _evaluate(self, policy: bytes, config: dict[str, Any], episodes: int, seed: int) -> float:
         # Imported at the first evaluation: a session that makes none starts no simulator.
         from prefrl_nb.config import Config
-        from prefrl_nb.evaluation import PolicyEvaluator
+        from prefrl_nb.rl.evaluation import PolicyEvaluator
 
         if self._evaluator is None:
             self._evaluator = PolicyEvaluator()

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from prefrl_nb.envs import (
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.envs.make import (
     FINAL,
     INFO_ABSORBING,
     INFO_FAILED,
@@ -20,7 +21,6 @@ from prefrl_nb.envs import (
     INFO_TRUE_REWARD,
     info_plan,
 )
-from prefrl_nb.segments import Segment
 
 _FIRST_ROWS = 256
 """Rows a piece is first made for; it doubles when full."""
@@ -223,7 +223,7 @@ class RolloutBuffer:
     a step writes one row, and cutting a segment copies slices (no object per step). With
     ``hold_steps``, an episode that ends in failure gets that many steps of its frozen final
     state appended (true reward 0, flagged absorbing), so that segments show the failure
-    and what follows it (see :mod:`prefrl_nb.envs`).
+    and what follows it (see :mod:`prefrl_nb.envs.make`).
     """
 
     def __init__(

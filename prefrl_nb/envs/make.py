@@ -134,7 +134,7 @@ def make_atari_env(env_id: str, *, render_mode: str | None = None, **kwargs: Any
     uint8. The env's score is kept unclipped (it is the true reward, for plots and
     evaluation only: the agent never sees it), and losing a life does not end the
     episode, which would tell the agent the score without a label (see
-    :mod:`prefrl_nb.envs`'s notes on termination); game over does.
+    :mod:`prefrl_nb.envs.make`'s notes on termination); game over does.
 
     Args:
         env_id: An ALE id, e.g. ``"ALE/Pong-v5"``.

@@ -10,7 +10,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.markers import TICKDOWN
 
-from prefrl_nb.stats import correlation
+from prefrl_nb.reward.stats import correlation
 
 if TYPE_CHECKING:
     from prefrl_nb.workbench import History

@@ -11,9 +11,9 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from prefrl_nb.envs import INFO_EPISODE_RETURN, INFO_FAILED
-from prefrl_nb.reward_features import with_flag
-from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.envs.make import INFO_EPISODE_RETURN, INFO_FAILED
+from prefrl_nb.reward.features import with_flag
+from prefrl_nb.rl.rollouts import RolloutBuffer
 
 Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``predict(obs (N, *obs_shape), actions (N, *act_shape)) -> r̂ (N,)``."""
@@ -77,9 +77,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     With ``absorbing``, a step on which the env failed is followed by the absorbing
     state's value if it lasted forever, γ·r̂_abs/(1−γ), with r̂_abs the reward of the
     frozen final observation (flagged absorbing, zero action): ending the episode then
-    carries no reward of its own (see :mod:`prefrl_nb.envs`). With ``failure_flag`` the
+    carries no reward of its own (see :mod:`prefrl_nb.envs.make`). With ``failure_flag`` the
     predictor reads each observation with the absorbing-state flag appended (see
-    :mod:`prefrl_nb.reward_features`): 0 on the agent's steps, 1 for the tail.
+    :mod:`prefrl_nb.reward.features`): 0 on the agent's steps, 1 for the tail.
 
     With ``scale_returns``, the rollout's rewards (the absorbing state's value included)
     are divided by the running standard deviation of the agent's discounted return, as

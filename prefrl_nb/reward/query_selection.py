@@ -17,8 +17,8 @@ from typing import Literal
 
 import numpy as np
 
-from prefrl_nb.reward_model import RewardEnsemble, preference_probability, stack_segments
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.reward.ensemble import RewardEnsemble, preference_probability, stack_segments
 
 Method = Literal["disagreement", "random"]
 METHODS: tuple[Method, ...] = ("disagreement", "random")

@@ -1,12 +1,12 @@
 """Worker child processes: one request at a time over a pipe, errors sent back in full.
 
 The reward fit and the clip renderer each run in a child of their own (see
-:mod:`prefrl_nb.fit_process` and :mod:`prefrl_nb.clip_process`): their work is Python
-driving torch or OpenGL, and in a thread it would share the interpreter lock with the
-agent's loop. Measured on two cores, Hopper PPO kept 73 % of its steps with a clip thread
+:mod:`prefrl_nb.session.fit_process` and :mod:`prefrl_nb.session.clip_process`): their
+work is Python driving torch or OpenGL, and in a thread it would share the interpreter lock
+with the agent's loop. Measured on two cores, Hopper PPO kept 73 % of its steps with a clip thread
 rendering a pair per second and 87 % with the same work in a child process.
 
-A child is a fresh interpreter, ``python -m prefrl_nb.child``, with two pipes to its
+A child is a fresh interpreter, ``python -m prefrl_nb.session.child``, with two pipes to its
 parent. Unlike ``multiprocessing``'s spawn and forkserver, it never imports the parent's
 main script, so a plain script that starts a workbench without an
 ``if __name__ == "__main__":`` guard works; and nothing is forked from a process that runs
@@ -191,7 +191,7 @@ class Child:
         _widen(from_child_w)
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "prefrl_nb.child", str(to_child_r), str(from_child_w)],
+                [sys.executable, "-m", __name__, str(to_child_r), str(from_child_w)],
                 pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL, env=env,
                 start_new_session=True,
             )
@@ -379,8 +379,8 @@ def _work(conn_in: Connection, conn_out: Connection) -> bool:
 
 if __name__ == "__main__":
     # Served by the module under its own name, so that what the parent pickles as
-    # ``prefrl_nb.child._Park`` is the class the loop knows (not ``__main__._Park``).
-    from prefrl_nb.child import _serve as serve
+    # ``prefrl_nb.session.child._Park`` is the class the loop knows (not ``__main__._Park``).
+    from prefrl_nb.session.child import _serve as serve
 
     serve(Connection(int(sys.argv[1]), writable=False),
           Connection(int(sys.argv[2]), readable=False))

@@ -19,8 +19,8 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from prefrl_nb.config import Config
-from prefrl_nb.envs import make_env
-from prefrl_nb.rl import build_agent, load_agent, silent_logger
+from prefrl_nb.envs.make import make_env
+from prefrl_nb.rl.agent import build_agent, load_agent, silent_logger
 
 
 def evaluate_model(
@@ -135,7 +135,7 @@ def record_video(
     Raises:
         prefrl_nb.clips.ClipsUnavailable: the env cannot render images here.
     """
-    from prefrl_nb.clips import ClipsUnavailable, encode_mp4
+    from prefrl_nb.media.clips import ClipsUnavailable, encode_mp4
 
     seed = config.seed + 30_000 if seed is None else seed
     probe = make_env(config)
@@ -163,8 +163,8 @@ def _frames_from_states(
     model: Any, config: Config, *, episodes: int, seed: int, size: tuple[int, int],
 ) -> np.ndarray:
     """Play without rendering, then re-render the recorded states, (k, H, W, 3)."""
-    from prefrl_nb.clips import ClipRenderer
-    from prefrl_nb.segments import Segment, Step
+    from prefrl_nb.data.segments import Segment, Step
+    from prefrl_nb.media.clips import ClipRenderer
 
     env = make_env(config)
     steps: list[Step] = []
@@ -200,7 +200,7 @@ def _frames_as_played(
     model: Any, config: Config, *, episodes: int, seed: int, size: tuple[int, int],
 ) -> np.ndarray:
     """Play in an env that renders, one frame before each step, (k, H, W, 3)."""
-    from prefrl_nb.clips import ClipsUnavailable, fit_frame
+    from prefrl_nb.media.clips import ClipsUnavailable, fit_frame
 
     env = make_env(config, render_mode="rgb_array")
     frames: list[np.ndarray] = []

@@ -22,7 +22,7 @@ What a researcher asks of a session file once the labelling is done:
   reward, and lists the pairs that r̂ orders the wrong way round.
 
 Every function takes segments as they are stored in the database; the absorbing-state
-flag the session's reward model reads (:mod:`prefrl_nb.reward_features`) is added here,
+flag the session's reward model reads (:mod:`prefrl_nb.reward.features`) is added here,
 from the ensemble's own ``absorbing_flag``.
 """
 
@@ -38,13 +38,13 @@ from typing import Any
 import numpy as np
 
 from prefrl_nb.config import Config
-from prefrl_nb.database import PreferenceDB, encode_segment
-from prefrl_nb.envs import INFO_ABSORBING, make_env, numeric_info
-from prefrl_nb.reward_features import segment_features
-from prefrl_nb.reward_model import RewardEnsemble, stack_segments
-from prefrl_nb.segments import Comparison, Segment, Step, label_to_mu
-from prefrl_nb.stats import correlation
-from prefrl_nb.teachers import PerfectTeacher, RewardFn
+from prefrl_nb.data.segments import Comparison, Segment, Step, label_to_mu
+from prefrl_nb.data.store import PreferenceDB, encode_segment
+from prefrl_nb.envs.make import INFO_ABSORBING, make_env, numeric_info
+from prefrl_nb.reward.ensemble import RewardEnsemble, stack_segments
+from prefrl_nb.reward.features import segment_features
+from prefrl_nb.reward.stats import correlation
+from prefrl_nb.teachers.simulated import PerfectTeacher, RewardFn
 
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "cant_tell": "cant_tell"}
 

@@ -19,9 +19,9 @@ from stable_baselines3.common.vec_env.util import dict_to_obs
 from torch import nn
 
 from prefrl_nb.config import Config
-from prefrl_nb.envs import hold_steps, is_image_space, make_session_env
-from prefrl_nb.reward_wrapper import LearnedRewardBuffer, LearnedRewardVecEnv
-from prefrl_nb.rollouts import RolloutBuffer
+from prefrl_nb.envs.make import hold_steps, is_image_space, make_session_env
+from prefrl_nb.rl.learned_reward import LearnedRewardBuffer, LearnedRewardVecEnv
+from prefrl_nb.rl.rollouts import RolloutBuffer
 
 
 def algorithm_class(name: str) -> type[BaseAlgorithm]:
@@ -251,7 +251,7 @@ def agent_kwargs(algorithm_kwargs: dict[str, Any]) -> dict[str, Any]:
         ValueError: a zoo setting of the env rather than the agent (``n_envs``,
             ``normalize``), which a session does not apply.
     """
-    from prefrl_nb.evaluation import ENV_SETTINGS, ppo_kwargs
+    from prefrl_nb.rl.evaluation import ENV_SETTINGS, ppo_kwargs
 
     env_settings = sorted(set(ENV_SETTINGS) & set(algorithm_kwargs))
     if env_settings:
@@ -279,7 +279,7 @@ def zoo_agent(env_id: str) -> dict[str, Any]:
     Raises:
         ValueError: the zoo publishes no PPO settings for that task.
     """
-    from prefrl_nb.evaluation import ENV_SETTINGS, tuned_ppo_hyperparameters
+    from prefrl_nb.rl.evaluation import ENV_SETTINGS, tuned_ppo_hyperparameters
 
     zoo = tuned_ppo_hyperparameters(env_id)
     return {"algorithm_kwargs": {k: v for k, v in zoo.items() if k not in ENV_SETTINGS},

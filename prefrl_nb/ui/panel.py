@@ -6,7 +6,7 @@ records answers with ``wb.answer`` / ``wb.undo``, reads ``wb.status()`` and
 ``wb.history()`` for its status line and plots, and calls ``wb.pause`` / ``resume`` /
 ``stop``. It holds no training logic.
 
-The clip player runs in the browser (``widgets/clip_pair.js``, an anywidget module). It
+The clip player runs in the browser (``ui/static/clip_pair.js``, an anywidget module). It
 keeps the next pair loaded, so after an answer the next pair is on screen at once while
 Python records the answer; the answer reaches Python as a custom message with the query
 id and the response time measured in the browser (from the moment both clips could play).
@@ -34,7 +34,6 @@ import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import anywidget
@@ -43,10 +42,10 @@ import numpy as np
 import traitlets
 
 from prefrl_nb.config import AUTO_TEACHER_ENV
-from prefrl_nb.database import AlreadyAnsweredError
-from prefrl_nb.plots import render_plots
-from prefrl_nb.segments import LABELS, label_to_mu
-from prefrl_nb.teachers import SimulatedTeacher, make_teacher
+from prefrl_nb.data.segments import LABELS, label_to_mu
+from prefrl_nb.data.store import AlreadyAnsweredError
+from prefrl_nb.teachers.simulated import SimulatedTeacher, make_teacher
+from prefrl_nb.ui.plots import render_plots
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
@@ -99,24 +98,9 @@ def plot_delay(plot_every: float, cost_s: float) -> float:
 
 
 def widget_files() -> Traversable:
-    """The folder holding ``clip_pair.js`` and ``clip_pair.css``.
-
-    In a wheel they are ``prefrl_nb/_widgets``; in a source checkout (editable install)
-    they are the repository's top-level ``widgets/`` folder.
-
-    Raises:
-        FileNotFoundError: neither place has them (a broken install).
-    """
-    installed = importlib.resources.files("prefrl_nb") / "_widgets"
-    if installed.is_dir() and (installed / "clip_pair.js").is_file():
-        return installed
-    checkout = Path(__file__).resolve().parent.parent / "widgets"
-    if (checkout / "clip_pair.js").is_file():
-        return checkout
-    raise FileNotFoundError(
-        f"the labelling panel's front end (clip_pair.js, clip_pair.css) is missing: looked in "
-        f"{installed} and {checkout}; reinstall prefrl-nb (pip install --force-reinstall prefrl-nb)"
-    )
+    """The folder holding ``clip_pair.js`` and ``clip_pair.css``: this package's ``static/``
+    (anywidget's convention), in a checkout and in a wheel alike."""
+    return importlib.resources.files("prefrl_nb.ui") / "static"
 
 
 _FILES = widget_files()

@@ -21,8 +21,8 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
-from prefrl_nb.envs import INFO_ABSORBING
-from prefrl_nb.segments import Segment
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.envs.make import INFO_ABSORBING
 
 
 def uses_failure_flag(termination: str, observation_space: gym.Space) -> bool:

@@ -51,14 +51,14 @@ import gymnasium
 import numpy as np
 from gymnasium.envs.registration import load_env_creator
 
-from prefrl_nb.envs import (
+from prefrl_nb.data.segments import Segment
+from prefrl_nb.envs.make import (
     ATARI_FRAME_SKIP,
     INFO_ABSORBING,
     ale_state_bytes,
     is_atari,
     make_atari_env,
 )
-from prefrl_nb.segments import Segment
 
 FAILED_COLOR = np.array([230, 20, 20], dtype=np.uint8)
 """RGB of the border and tint that mark frames of failed steps."""
@@ -157,7 +157,7 @@ class ClipRenderer:
         if self.is_mujoco:
             kwargs.setdefault("width", self.width)
             kwargs.setdefault("height", self.height)
-        from prefrl_nb.envs import route_mujoco_warnings
+        from prefrl_nb.envs.make import route_mujoco_warnings
 
         route_mujoco_warnings()  # else MuJoCo writes MUJOCO_LOG.TXT beside the notebook
         self.env = gymnasium.make(env_id, render_mode="rgb_array", **kwargs)

@@ -93,7 +93,8 @@ def clip_pair_seconds(args: argparse.Namespace) -> dict[str, float]:
     from prefrl_nb import Config
     from prefrl_nb.data.segments import Segment
     from prefrl_nb.envs.make import INFO_PRE_STATE, make_session_env
-    from prefrl_nb.media.clips import ClipRenderer, render_pair
+    from prefrl_nb.media.pair import render_pair
+    from prefrl_nb.media.render import ClipRenderer
 
     env = make_session_env(Config(env_id=args.env_id))
     obs, _ = env.reset(seed=0)

@@ -29,7 +29,9 @@ import numpy as np
 import torch
 
 from prefrl_nb.data.segments import Segment
-from prefrl_nb.media.clips import ClipRenderer, encode_mp4, render_pair
+from prefrl_nb.media.mp4 import encode_mp4
+from prefrl_nb.media.pair import render_pair
+from prefrl_nb.media.render import ClipRenderer
 
 ENV_ID = "Hopper-v5"
 FPS = 30

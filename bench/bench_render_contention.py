@@ -28,7 +28,8 @@ def main() -> None:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from prefrl_nb.envs.make import SessionEnv
-    from prefrl_nb.media.clips import ClipRenderer, render_pair
+    from prefrl_nb.media.pair import render_pair
+    from prefrl_nb.media.render import ClipRenderer
     from prefrl_nb.rl.rollouts import RolloutBuffer
     from prefrl_nb.session.clip_process import ClipProcess
 

@@ -185,9 +185,9 @@ class Workbench:
     @property
     def clip_size(self) -> tuple[int, int]:
         """(width, height) of the clips: ``Config.clip_size``, or on Atari the screen at
-        a whole scale of at least 2 (:func:`prefrl_nb.clips.atari_clip_size`)."""
+        a whole scale of at least 2 (:func:`prefrl_nb.media.render.atari_clip_size`)."""
         if self._atari:
-            from prefrl_nb.media.clips import atari_clip_size
+            from prefrl_nb.media.render import atari_clip_size
 
             return atari_clip_size(*self.config.clip_size)
         return self.config.clip_size
@@ -523,7 +523,7 @@ class Workbench:
 
         Raises:
             NoPolicyError: the session has not saved a policy yet.
-            prefrl_nb.clips.ClipsUnavailable: the env cannot render images here.
+            prefrl_nb.media.render.ClipsUnavailable: the env cannot render images here.
         """
         from prefrl_nb.rl.evaluation import record_video
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from prefrl_nb import Config, Workbench
-from prefrl_nb.media.clips import ClipsUnavailable, decode_mp4
+from prefrl_nb.media.mp4 import decode_mp4
+from prefrl_nb.media.render import ClipsUnavailable
 from prefrl_nb.rl.evaluation import record_video
 from prefrl_nb.session.checkpoints import NoPolicyError
 from prefrl_nb.teachers import PerfectTeacher

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from prefrl_nb import Config, Workbench
-from prefrl_nb.media.clips import decode_mp4
+from prefrl_nb.media.mp4 import decode_mp4
 from prefrl_nb.session.child import running
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 2}

@@ -20,7 +20,8 @@ from prefrl_nb.envs.make import (
     make_session_env,
     step_nbytes,
 )
-from prefrl_nb.media.clips import ClipRenderer, decode_mp4
+from prefrl_nb.media.mp4 import decode_mp4
+from prefrl_nb.media.render import ClipRenderer
 from prefrl_nb.reward.ensemble import RewardEnsemble
 from prefrl_nb.rl.agent import BUFFER_BYTES, make_rollout_buffer
 from prefrl_nb.teachers import PerfectTeacher, SimulatedTeacher

@@ -119,7 +119,7 @@ def record_video(
 
     Where the simulator state can be restored (MuJoCo ``qpos``/``qvel``, classic control's
     ``state``), the episodes run without rendering and their states are then rendered by
-    :class:`prefrl_nb.clips.ClipRenderer` (fast settings, the camera following the robot),
+    :class:`prefrl_nb.media.render.ClipRenderer` (fast settings, the camera following the robot),
     as clips are. Other envs (Box2D's LunarLander, whose physics cannot be set back to a
     recorded state) render each frame as they play, with ``render_mode="rgb_array"``.
 
@@ -133,9 +133,10 @@ def record_video(
         seed: Seed of the first reset (default ``config.seed + 30_000``).
 
     Raises:
-        prefrl_nb.clips.ClipsUnavailable: the env cannot render images here.
+        prefrl_nb.media.render.ClipsUnavailable: the env cannot render images here.
     """
-    from prefrl_nb.media.clips import ClipsUnavailable, encode_mp4
+    from prefrl_nb.media.mp4 import encode_mp4
+    from prefrl_nb.media.render import ClipsUnavailable
 
     seed = config.seed + 30_000 if seed is None else seed
     probe = make_env(config)
@@ -164,7 +165,7 @@ def _frames_from_states(
 ) -> np.ndarray:
     """Play without rendering, then re-render the recorded states, (k, H, W, 3)."""
     from prefrl_nb.data.segments import Segment, Step
-    from prefrl_nb.media.clips import ClipRenderer
+    from prefrl_nb.media.render import ClipRenderer
 
     env = make_env(config)
     steps: list[Step] = []
@@ -200,7 +201,8 @@ def _frames_as_played(
     model: Any, config: Config, *, episodes: int, seed: int, size: tuple[int, int],
 ) -> np.ndarray:
     """Play in an env that renders, one frame before each step, (k, H, W, 3)."""
-    from prefrl_nb.media.clips import ClipsUnavailable, fit_frame
+    from prefrl_nb.media.frames import fit_frame
+    from prefrl_nb.media.render import ClipsUnavailable
 
     env = make_env(config, render_mode="rgb_array")
     frames: list[np.ndarray] = []

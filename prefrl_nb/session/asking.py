@@ -52,7 +52,7 @@ class QueryMaker:
         clip_fps: Playback rate of the clips.
         clips_unavailable: Why clips cannot be rendered, if known already.
         clips_from_observations: The observations are pictures with no state to replay:
-            clips show them (:class:`prefrl_nb.clips.ObservationClips`).
+            clips show them (:class:`prefrl_nb.media.render.ObservationClips`).
     """
 
     def __init__(
@@ -225,12 +225,8 @@ class QueryMaker:
         self, left: Segment, right: Segment, stop: threading.Event,
     ) -> tuple[bytes, bytes] | None | bool:
         """(left, right) MP4s; None when the env turned out not to render; False if stopped."""
-        from prefrl_nb.media.clips import (
-            ClipRenderer,
-            ClipsUnavailable,
-            ObservationClips,
-            render_pair,
-        )
+        from prefrl_nb.media.pair import render_pair
+        from prefrl_nb.media.render import ClipRenderer, ClipsUnavailable, ObservationClips
         from prefrl_nb.session.clip_process import ClipProcess
 
         fps = round(self.clip_fps)

@@ -1,6 +1,6 @@
 """Clip rendering and encoding in a process of its own (see :mod:`prefrl_nb.session.child`).
 
-The child owns the :class:`prefrl_nb.clips.ClipRenderer`, made and used in its main
+The child owns the :class:`prefrl_nb.media.render.ClipRenderer`, made and used in its main
 thread, so the renderer's one-thread rule holds by construction. Segments go over the
 pipe (they are a few kilobytes of simulator state); MP4 bytes come back.
 """
@@ -40,10 +40,10 @@ class ClipProcess:
         """(left MP4, right MP4); None when ``stop`` was set first.
 
         Raises:
-            prefrl_nb.clips.ClipsUnavailable: this environment cannot be rendered here.
+            prefrl_nb.media.render.ClipsUnavailable: this environment cannot be rendered here.
             prefrl_nb.child.ChildError: rendering failed otherwise, or the child died.
         """
-        from prefrl_nb.media.clips import ClipsUnavailable
+        from prefrl_nb.media.render import ClipsUnavailable
         from prefrl_nb.session.child import ChildError
 
         try:
@@ -78,7 +78,8 @@ class _ClipMaker:
         self.renderer: Any = None
 
     def __call__(self, request: tuple[Segment, Segment, int]) -> tuple[str, Any]:
-        from prefrl_nb.media.clips import ClipRenderer, ClipsUnavailable, render_pair
+        from prefrl_nb.media.pair import render_pair
+        from prefrl_nb.media.render import ClipRenderer, ClipsUnavailable
 
         left, right, fps = request
         try:

@@ -1,4 +1,4 @@
-"""Video clips of segments: re-render the chosen segments and encode them as MP4.
+"""Rendering segments to frames: :class:`ClipRenderer` and :class:`ObservationClips`.
 
 Segments hold no frames, only the simulator state of every step (MuJoCo ``qpos``/``qvel``,
 classic control's ``state``, or the Atari emulator's serialized state). Rendering is the
@@ -7,7 +7,8 @@ expensive part, so only segments chosen for a query are rendered, later, by a
 thread that made them, and an environment created in one thread and rendered from another
 gives black frames with no error. The renderer therefore checks the calling thread on every call.
 
-Typical use, inside the clip worker thread::
+Typical use, inside the clip worker thread (:func:`prefrl_nb.media.pair.render_pair`
+encodes the two clips of a query)::
 
     with ClipRenderer("Hopper-v5") as renderer:
         left_mp4, right_mp4 = render_pair(renderer, left, right, fps=30)
@@ -19,13 +20,13 @@ rather than the agent's 84×84 grey input (measured on Pong: ~14 KB of state a s
 ~0.2 ms to compress it to ~1 KB). Other image observations have no state to restore, but
 are pictures themselves: :class:`ObservationClips` shows them as they are.
 
-Steps where the episode had failed (``seg.failed``) get a red border and tint, so a
-labeller sees the fall even when the environment keeps running (fixed-length episodes).
+Steps where the episode had failed (``seg.failed``) get a red border and tint
+(:func:`prefrl_nb.media.frames.mark_failed`), so a labeller sees the fall even when the
+environment keeps running (fixed-length episodes).
 """
 
 from __future__ import annotations
 
-import logging
 import os
 
 # (MUJOCO_GL=egl for headless MuJoCo is set by the package, see prefrl_nb/__init__.py.)
@@ -41,10 +42,7 @@ os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # no display: no window to lose
 
-import tempfile
 import threading
-from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 from typing import Any
 
 import gymnasium
@@ -59,14 +57,10 @@ from prefrl_nb.envs.make import (
     is_atari,
     make_atari_env,
 )
+from prefrl_nb.media.frames import fit_frame, mark_failed, observation_frame
 
-FAILED_COLOR = np.array([230, 20, 20], dtype=np.uint8)
-"""RGB of the border and tint that mark frames of failed steps."""
 ATARI_SCREEN = (160, 210)
 """(width, height) of the Atari screen."""
-_TINT = np.clip(np.rint(0.7 * np.arange(256, dtype=np.float32)[:, None] + 0.3 * FAILED_COLOR),
-                0, 255).astype(np.uint8)
-"""(256, 3): each channel's value in a failed frame (see ``mark_failed``)."""
 MAX_PLANE_QUADS = 16
 """Grid quads along a MuJoCo plane's side in clips (see ``ClipRenderer``)."""
 
@@ -434,259 +428,3 @@ class ObservationClips:
 
     def close(self) -> None:
         pass
-
-
-def observation_frame(obs: np.ndarray) -> np.ndarray:
-    """The newest picture in an image observation, as RGB of shape ``(H, W, 3)``, uint8.
-
-    Args:
-        obs: shape ``(H, W)``, ``(H, W, C)`` or ``(C, H, W)``, dtype uint8.
-    """
-    obs = np.asarray(obs)
-    if obs.dtype != np.uint8 or obs.ndim not in (2, 3):
-        raise ValueError(
-            f"an image observation must be uint8 of shape (H, W), (H, W, C) or (C, H, W); "
-            f"got {obs.dtype} {obs.shape}"
-        )
-    if obs.ndim == 3:
-        channels_last = int(np.argmin(obs.shape)) == 2
-        hwc = obs if channels_last else obs.transpose(1, 2, 0)
-        obs = hwc if hwc.shape[2] == 3 else hwc[:, :, -1]
-    if obs.ndim == 2:
-        obs = np.repeat(obs[:, :, None], 3, axis=2)
-    return np.ascontiguousarray(obs)
-
-
-def fit_frame(
-    frame: np.ndarray, height: int, width: int, *, nearest: bool = False,
-) -> np.ndarray:
-    """Scale a frame to fit ``(height, width)`` without distortion, padding the rest.
-
-    The padding takes the colour of the frame's top-left pixel (the background).
-
-    Args:
-        frame: image, shape ``(h, w, 3)``, dtype uint8.
-        nearest: scale without smoothing (for pixel art), else bilinear.
-
-    Returns:
-        Image, shape ``(height, width, 3)``, dtype uint8.
-    """
-    h, w = frame.shape[:2]
-    if (h, w) == (height, width):
-        return frame
-    from PIL import Image
-
-    scale = min(height / h, width / w)
-    new_h, new_w = max(1, round(h * scale)), max(1, round(w * scale))
-    small = np.asarray(
-        Image.fromarray(frame).resize(
-            (new_w, new_h),
-            Image.Resampling.NEAREST if nearest else Image.Resampling.BILINEAR,
-        )
-    )
-    out = np.empty((height, width, 3), dtype=np.uint8)
-    out[:] = frame[0, 0]
-    top, left = (height - new_h) // 2, (width - new_w) // 2
-    out[top : top + new_h, left : left + new_w] = small
-    return out
-
-
-def mark_failed(frames: np.ndarray, failed: np.ndarray) -> np.ndarray:
-    """Give frames of failed steps a red border and a light red tint.
-
-    Args:
-        frames: clip, shape ``(k, H, W, 3)``, dtype uint8 (not modified).
-        failed: per-frame flag, shape ``(k,)``.
-
-    Returns:
-        Marked copy of the clip, shape ``(k, H, W, 3)``, dtype uint8.
-    """
-    if failed.shape != frames.shape[:1]:
-        raise ValueError(f"failed has shape {failed.shape}, expected ({len(frames)},)")
-    if not failed.any():
-        return frames
-    out = frames.copy()
-    h, w = frames.shape[1:3]
-    b = max(2, min(h, w) // 32)  # 5 px at 160 px: visible in a small clip
-    sel = out[failed]  # (m, H, W, 3)
-    # Tint the picture so the whole frame reads "failed": one lookup per channel, the
-    # same values as computing 0.7·v + 0.3·red per pixel, at a fifth of the time.
-    for c in range(3):
-        sel[..., c] = np.take(_TINT[:, c], sel[..., c])
-    sel[:, :b] = FAILED_COLOR
-    sel[:, -b:] = FAILED_COLOR
-    sel[:, :, :b] = FAILED_COLOR
-    sel[:, :, -b:] = FAILED_COLOR
-    out[failed] = sel
-    return out
-
-
-def pad_frames(frames: np.ndarray, length: int) -> np.ndarray:
-    """Lengthen a clip to ``length`` frames by repeating its last frame.
-
-    Args:
-        frames: clip, shape ``(k, H, W, 3)`` with ``k <= length``.
-
-    Returns:
-        Clip, shape ``(length, H, W, 3)``.
-    """
-    k = len(frames)
-    if k > length:
-        raise ValueError(f"cannot pad a clip of {k} frames to a shorter length {length}")
-    if k == length:
-        return frames
-    return np.concatenate([frames, np.repeat(frames[-1:], length - k, axis=0)])
-
-
-def encode_mp4(frames: np.ndarray, fps: int) -> bytes:
-    """Encode frames as a browser-playable H.264 MP4 (yuv420p, ``+faststart``).
-
-    Odd widths or heights are padded by one edge row/column (H.264 with yuv420p needs even
-    sizes).
-
-    Args:
-        frames: clip, shape ``(k, H, W, 3)``, dtype uint8.
-        fps: frames per second, > 0.
-
-    Returns:
-        The MP4 file's bytes.
-    """
-    frames = _checked_frames(frames)
-    return Mp4Encoder(frames.shape[2], frames.shape[1], fps).finish(frames)
-
-
-def _checked_frames(frames: np.ndarray) -> np.ndarray:
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or not len(frames):
-        raise ValueError(
-            "encode_mp4 needs uint8 RGB frames of shape (k, H, W, 3) with k >= 1; got "
-            f"shape {frames.shape}, dtype {frames.dtype}"
-        )
-    return frames
-
-
-class Mp4Encoder:
-    """One clip's encoder: its ffmpeg process starts at once (~25 ms), so that a caller
-    can start it before the frames exist; :meth:`finish` sends them and returns the MP4.
-
-    Args:
-        width: frame width in pixels.
-        height: frame height in pixels.
-        fps: frames per second, > 0.
-    """
-
-    def __init__(self, width: int, height: int, fps: int) -> None:
-        import imageio_ffmpeg
-
-        if fps <= 0:
-            raise ValueError(f"fps must be > 0, got {fps}")
-        self.size = (int(width), int(height))
-        w, h = width + width % 2, height + height % 2
-        self._tmp = tempfile.TemporaryDirectory(prefix="prefrl-clip-")
-        # +faststart rewrites the file to put the index first; ffmpeg needs a seekable
-        # output for that, hence a file rather than a pipe.
-        self._path = Path(self._tmp.name) / "clip.mp4"
-        self._writer = imageio_ffmpeg.write_frames(
-            str(self._path),
-            (w, h),
-            fps=fps,
-            codec="libx264",
-            pix_fmt_out="yuv420p",
-            macro_block_size=1,  # we pad to even sizes; don't let it rescale
-            # An encoder ended unfed (a session stopping mid-pair) is no fault; its
-            # "Output file is empty" warning would reach the notebook through the kernel's
-            # captured stderr. Errors still show.
-            ffmpeg_log_level="error",
-            output_params=[
-                "-movflags", "+faststart", "-preset", "veryfast",
-                # Clip-sized frames gain nothing from more threads; the cores are RL's.
-                "-threads", "1",
-            ],
-        )
-        try:
-            self._writer.send(None)  # starts ffmpeg
-        except BaseException:
-            self._tmp.cleanup()
-            raise
-
-    def finish(self, frames: np.ndarray) -> bytes:
-        """Encode ``frames`` (``(k, height, width, 3)`` uint8) and return the MP4's bytes."""
-        try:
-            frames = _checked_frames(frames)
-            if frames.shape[1:3] != self.size[::-1]:
-                raise ValueError(
-                    f"frames of {frames.shape[2]}×{frames.shape[1]} sent to an encoder "
-                    f"started for {self.size[0]}×{self.size[1]}"
-                )
-            h, w = frames.shape[1:3]
-            if h % 2 or w % 2:
-                frames = np.pad(frames, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), mode="edge")
-            for frame in frames:
-                self._writer.send(np.ascontiguousarray(frame))
-            self._writer.close()
-            return self._path.read_bytes()
-        finally:
-            self.abandon()
-
-    def abandon(self) -> None:
-        """End ffmpeg and remove the file (done by :meth:`finish`; safe to repeat)."""
-        # An encoder ended before any frame (a session stopping mid-pair) leaves no video,
-        # as intended: imageio-ffmpeg's warning that it is invalid would only alarm.
-        logger = logging.getLogger("imageio_ffmpeg")
-        logger.addFilter(_unfed_warning)
-        try:
-            self._writer.close()
-        finally:
-            logger.removeFilter(_unfed_warning)
-        self._tmp.cleanup()
-
-
-def _unfed_warning(record: logging.LogRecord) -> bool:
-    """False for imageio-ffmpeg's warning that an encoder got no frames."""
-    return not record.getMessage().startswith("No frames have been written")
-
-
-def decode_mp4(data: bytes) -> np.ndarray:
-    """Decode MP4 bytes back to frames.
-
-    Returns:
-        Frames, shape ``(k, H, W, 3)``, dtype uint8.
-    """
-    import imageio.v3 as iio
-
-    return np.asarray(iio.imread(data, index=None, extension=".mp4", plugin="FFMPEG"))
-
-
-def render_pair(
-    renderer: ClipRenderer | ObservationClips, left: Segment, right: Segment, fps: int
-) -> tuple[bytes, bytes]:
-    """Render and encode the two clips of a query, of the same length and size.
-
-    The shorter clip is padded with its last frame, so both play in step.
-
-    Returns:
-        (left MP4 bytes, right MP4 bytes).
-    """
-    k = max(len(left), len(right))
-    size = (renderer.width, renderer.height)
-    # Both ffmpeg processes start while this thread renders; ffmpeg encodes the left clip
-    # while the right one renders. The pool's threads touch no GL state, so the
-    # renderer's thread rule holds.
-    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="prefrl-encode") as pool:
-        encoders = [pool.submit(Mp4Encoder, *size, fps) for _ in range(2)]
-        unfed = list(encoders)  # encoders no finish() was given: they wait for frames
-        try:
-            a = pad_frames(renderer.render(left), k)
-            left_mp4 = pool.submit(lambda: encoders[0].result().finish(a))
-            unfed.remove(encoders[0])
-            b = pad_frames(renderer.render(right), k)
-            if a.shape != b.shape:
-                raise ValueError(f"clips of a pair differ in shape: {a.shape} vs {b.shape}")
-            unfed.clear()
-            right_mp4 = encoders[1].result().finish(b)  # finish() ends its ffmpeg either way
-            return left_mp4.result(), right_mp4
-        except BaseException:
-            for e in unfed:  # end their ffmpeg processes
-                if e.exception() is None:
-                    e.result().abandon()
-            raise

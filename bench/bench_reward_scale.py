@@ -5,7 +5,7 @@ Run from the repository root::
     .venv/bin/python -m bench.bench_reward_scale Reacher-v5 --steps 300000 --seeds 10 11
 
 A session gives its agent r̂ normalized to zero mean and unit standard deviation over the
-agent's recent steps (``Config.normalize_on="recent"``, the reward model's normalization
+agent's recent steps (``Experimental.normalize_on="recent"``, the reward model's normalization
 window of 10,000 steps), which on a task like Reacher (true rewards of −0.1 to −2 a step)
 changes the reward's scale and offset as the agent changes. Here the agent a session
 builds by default (``prefrl_nb.rl.build_agent``: SB3's PPO defaults) trains on the true

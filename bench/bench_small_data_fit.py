@@ -15,7 +15,7 @@ on the same pairs, from scratch, one torch thread:
 - ``l2-off``: the same with ``reward_l2=0``;
 - ``default-300``, ``l2-off-300``: 300 epochs at lr 1e-3 (more, larger steps);
 - ``one-member``: the default with one member instead of three;
-- ``l2-cap-1e-3``, ``l2-cap-1e-3-300``: λ bounded by 1e-3 (``Config.reward_l2_max``).
+- ``l2-cap-1e-3``, ``l2-cap-1e-3-300``: λ bounded by 1e-3 (``Experimental.reward_l2_max``).
 
 It prints the final λ of each fit too: on small data the L2 controller meets its upper bound
 (λ = 1) within a few dozen epochs. The figures are printed last as one JSON line and appended to

@@ -287,7 +287,7 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
     the runner runs the rows again and the report lists the older ones apart, named by
     what differed (e.g. ``prefrl [scale_agent_reward=False]``).
     """
-    from prefrl_nb.config import migrated
+    from prefrl_nb.config import flat
 
     name = row["variant"]
     if name not in VARIANTS or "config" not in row:
@@ -295,8 +295,8 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
     today, _ = build_row_config(Row(env=row["env"], steps=int(row["steps"]),
                                     labels=int(row["labels"]), seed=int(row["seed"]),
                                     variant=name), row.get("overrides", {}))
-    now = today.to_dict()
-    saved = migrated(row["config"])
+    now = flat(today.to_dict())
+    saved = flat(row["config"])
     kind = VARIANTS[name].kind
     fields = (_BASELINE_METHOD if VARIANTS[name].is_baseline else
               _IMITATION_METHOD if kind == "imitation" else
@@ -410,7 +410,7 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
     They differ only in the variant's ``env_kwargs``: the final evaluation is always on
     the standard task (with ``--set env_kwargs`` if given).
     """
-    from prefrl_nb.config import Config
+    from prefrl_nb.config import EXPERIMENTAL_FIELDS, Config, Experimental
 
     v = variant_named(row.variant)
     base_kwargs = dict(overrides.get("env_kwargs", {}))
@@ -426,7 +426,12 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
         # Clips are for people; a PerfectTeacher reads the segments' true rewards.
         fields.setdefault("render_clips", False)
         fields.update(label_budget=row.labels, lockstep=True)
-    train = Config(env_id=row.env, total_timesteps=row.steps, seed=row.seed, **fields)
+    # Variants and --set name experimental options flat, as they were written before the
+    # group existed; they go into Config.experimental.
+    experimental = Experimental(**{k: fields.pop(k) for k in sorted(set(fields)
+                                                                     & EXPERIMENTAL_FIELDS)})
+    train = Config(env_id=row.env, total_timesteps=row.steps, seed=row.seed,
+                   experimental=experimental, **fields)
     task = dataclasses.replace(train, env_kwargs=base_kwargs)
     return train, task
 

@@ -74,7 +74,7 @@ def fingerprint(name: str) -> dict[str, Any]:
         wb.stop()
         history = wb.history()
         final_return = wb.evaluate(episodes=10)
-        model = wb.reward_model()
+        model = wb.reward_model
         reward_weights = [] if model is None else [
             np.asarray(v.detach().cpu() if isinstance(v, torch.Tensor) else v, dtype=float)
             for v in _leaves(model.state_dict())]

@@ -18,6 +18,7 @@ __version__ = "0.1.0"
 # Imported lazily so that `import prefrl_nb.data.store` does not pull in torch and SB3.
 _LAZY = {
     "Config": "prefrl_nb.config",
+    "Experimental": "prefrl_nb.config",
     "Workbench": "prefrl_nb.workbench",
     "PreferenceDB": "prefrl_nb.data.store",
     "RewardEnsemble": "prefrl_nb.reward.ensemble",

@@ -36,13 +36,14 @@ from prefrl_nb.envs.make import (
     is_atari,
     is_image_space,
     make_env,
-    step_nbytes,
 )
+from prefrl_nb.envs.session_env import step_nbytes
 from prefrl_nb.reward.features import (
     reward_observation_space,
     step_features,
     uses_failure_flag,
 )
+from prefrl_nb.reward.settings import ensemble_kwargs
 from prefrl_nb.rl.agent import check_agent_settings, make_rollout_buffer
 from prefrl_nb.session.acting import Actor
 from prefrl_nb.session.asking import QueryMaker
@@ -468,19 +469,11 @@ class Workbench:
         return self._fitter.published
 
     def reward_model_kwargs(self) -> dict[str, Any]:
-        """Arguments of :class:`prefrl_nb.reward_model.RewardEnsemble` for this session's
+        """Arguments of :class:`prefrl_nb.reward.ensemble.RewardEnsemble` for this session's
         spaces and settings (to fit one offline, e.g. with other settings)."""
-        cfg = self.config
-        return {
-            "observation_space": reward_observation_space(self.observation_space, self._flag),
-            "action_space": self.action_space, "n_members": cfg.n_members,
-            "hidden_sizes": cfg.reward_hidden_sizes, "dropout": cfg.reward_dropout,
-            "lr": cfg.reward_lr, "l2_init": cfg.reward_l2,
-            "l2_max": cfg.reward_l2_max, "l2_adaptive": cfg.reward_l2_adapt, "seed": cfg.seed,
-            "absorbing_flag": self._flag, "input_norm": cfg.reward_input_norm,
-            "device": cfg.torch_device, "temporal_crop": cfg.reward_temporal_crop,
-            "val_fraction": cfg.reward_val_fraction,
-        }
+        return ensemble_kwargs(self.config,
+                               reward_observation_space(self.observation_space, self._flag),
+                               self.action_space, self._flag)
 
     def evaluate(self, episodes: int = 5) -> float | None:
         """Mean true return of the latest saved policy, deterministic, on the env with its

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prefrl_nb import Config, Workbench
+from prefrl_nb import Config, Experimental, Workbench
 from prefrl_nb.reward.features import segment_features
 from prefrl_nb.teachers import PerfectTeacher
 
@@ -30,7 +30,7 @@ def test_normalization_on_labels_ignores_the_agents_recent_steps(
     cfg = Config(env_id="CartPole-v1", total_timesteps=2_048, label_budget=12, seed=0,
                  render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=True,
                  lockstep_rounds=2, eval_episodes=1, child_processes=False,
-                 normalize_on=normalize_on)  # type: ignore[arg-type]
+                 experimental=Experimental(normalize_on=normalize_on))  # type: ignore[arg-type]
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         wb.teach(PerfectTeacher())
@@ -49,13 +49,14 @@ def test_normalization_on_labels_ignores_the_agents_recent_steps(
 
 def test_normalize_on_is_checked() -> None:
     with pytest.raises(ValueError, match="normalize_on"):
-        Config(normalize_on="everything")  # type: ignore[arg-type]
+        Experimental(normalize_on="everything")  # type: ignore[arg-type]
 
 
 def test_a_config_saved_with_the_old_normalize_on_labels_flag_still_opens() -> None:
-    old = {k: v for k, v in Config().to_dict().items() if k != "normalize_on"}
-    assert Config.from_dict({**old, "normalize_on_labels": True}).normalize_on == "recent+labels"
-    assert Config.from_dict({**old, "normalize_on_labels": False}).normalize_on == "recent"
+    old = {k: v for k, v in Config().to_dict().items() if k != "experimental"}
+    on = Config.from_dict({**old, "normalize_on_labels": True}).experimental.normalize_on
+    off = Config.from_dict({**old, "normalize_on_labels": False}).experimental.normalize_on
+    assert (on, off) == ("recent+labels", "recent")
 
 
 def test_beside_the_agent_a_refit_waits_until_the_agent_took_the_last_one_up(

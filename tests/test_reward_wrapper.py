@@ -7,8 +7,8 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from prefrl_nb.config import Config
-from prefrl_nb.envs.make import SessionEnv
+from prefrl_nb.config import Config, Experimental
+from prefrl_nb.envs.session_env import SessionEnv
 from prefrl_nb.rl.agent import build_agent
 from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv
 from prefrl_nb.rl.rollouts import RolloutBuffer
@@ -90,7 +90,7 @@ def test_the_absorbing_floor_bounds_what_a_failure_costs_the_agent() -> None:
             Config(agent_absorbing_floor=bad_config)  # type: ignore[arg-type]
     for bad_value in (float("nan"), float("inf"), True, "0"):
         with pytest.raises(ValueError, match="agent_absorbing_value must be a finite number"):
-            Config(agent_absorbing_value=bad_value)  # type: ignore[arg-type]
+            Experimental(agent_absorbing_value=bad_value)  # type: ignore[arg-type]
 
 
 def test_no_model_means_zero_reward_and_the_env_reward_never_leaks() -> None:
@@ -251,8 +251,10 @@ def test_the_absorbing_ceiling_makes_a_failure_cost_at_least_so_much() -> None:
                                 absorbing_floor=5.0, absorbing_ceiling=bad)
     for bad_config in (0, -2.0, 6.0, True, "3"):
         with pytest.raises(ValueError, match="agent_absorbing_ceiling must be a positive"):
-            Config(agent_absorbing_ceiling=bad_config)  # type: ignore[arg-type]
-    assert Config(agent_absorbing_floor=None, agent_absorbing_ceiling=8.0)
+            Config(experimental=Experimental(
+                agent_absorbing_ceiling=bad_config))  # type: ignore[arg-type]
+    assert Config(agent_absorbing_floor=None,
+                  experimental=Experimental(agent_absorbing_ceiling=8.0))
 
 
 def test_an_exploring_rollout_is_scored_by_novelty_and_a_failure_adds_nothing() -> None:

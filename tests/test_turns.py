@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from prefrl_nb import Config, Workbench
+from prefrl_nb import Config, Experimental, Workbench
 from prefrl_nb.rl.agent import observation_normalizers
 from prefrl_nb.teachers import PerfectTeacher, make_teacher
 
@@ -125,8 +125,10 @@ def test_lockstep_fits_can_stop_early_and_stay_reproducible(tmp_path: Path) -> N
 
     teacher = PerfectTeacher
     full = run_lockstep(tmp_path / "a.sqlite", 6, teacher())
-    early = run_lockstep(tmp_path / "b.sqlite", 6, teacher(), lockstep_early_stopping=True)
-    again = run_lockstep(tmp_path / "c.sqlite", 6, teacher(), lockstep_early_stopping=True)
+    early = run_lockstep(tmp_path / "b.sqlite", 6, teacher(),
+                         experimental=Experimental(lockstep_early_stopping=True))
+    again = run_lockstep(tmp_path / "c.sqlite", 6, teacher(),
+                         experimental=Experimental(lockstep_early_stopping=True))
     assert full["fit_labels"] == early["fit_labels"] == [4, 8, 12, 16]
     assert full["fit_epochs"] == [fit_epochs(n) for n in full["fit_labels"]]
     # The first fit (from scratch) in full; the later ones stop once the held-out loss
@@ -142,12 +144,15 @@ def test_lockstep_fits_beside_the_agent_are_taken_up_later_and_stay_reproducible
     tmp_path: Path,
 ) -> None:
     waited = run_lockstep(tmp_path / "a.sqlite", 6, PerfectTeacher())
-    lagged = run_lockstep(tmp_path / "b.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
-    again = run_lockstep(tmp_path / "c.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2)
+    lagged = run_lockstep(tmp_path / "b.sqlite", 6, PerfectTeacher(),
+                          experimental=Experimental(lockstep_fit_lag=2))
+    again = run_lockstep(tmp_path / "c.sqlite", 6, PerfectTeacher(),
+                          experimental=Experimental(lockstep_fit_lag=2))
     assert lagged == again
     # Without child processes each fit is made at its round and taken up as late: the
     # same session.
-    here = run_lockstep(tmp_path / "d.sqlite", 6, PerfectTeacher(), lockstep_fit_lag=2,
+    here = run_lockstep(tmp_path / "d.sqlite", 6, PerfectTeacher(),
+                        experimental=Experimental(lockstep_fit_lag=2),
                         child_processes=False)
     assert here == lagged
     assert lagged["fit_labels"] == waited["fit_labels"] == [4, 8, 12, 16]
@@ -180,7 +185,8 @@ def test_a_fit_pending_when_a_lagged_session_stops_is_made_again_when_it_resumes
     path = tmp_path / "s.sqlite"
     cfg = Config(env_id="CartPole-v1", total_timesteps=3_000, label_budget=16, seed=0,
                  render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=True,
-                 lockstep_rounds=3, eval_episodes=1, lockstep_fit_lag=2)
+                 lockstep_rounds=3, eval_episodes=1,
+                 experimental=Experimental(lockstep_fit_lag=2))
     with Workbench(cfg, path) as wb:
         wb.start()
         wb.teach(PerfectTeacher())
@@ -209,7 +215,7 @@ def test_a_fit_pending_when_a_lagged_session_stops_is_made_again_when_it_resumes
 def test_lockstep_fit_lag_must_be_a_whole_number_of_rollouts() -> None:
     for bad in (-1, 1.5, True, "2"):
         with pytest.raises(ValueError, match="lockstep_fit_lag"):
-            Config(lockstep_fit_lag=bad)  # type: ignore[arg-type]
+            Experimental(lockstep_fit_lag=bad)  # type: ignore[arg-type]
 
 
 def test_a_last_fit_that_fails_as_training_ends_is_the_sessions_error_and_the_policy_is_saved(
@@ -225,7 +231,8 @@ def test_a_last_fit_that_fails_as_training_ends_is_the_sessions_error_and_the_po
     monkeypatch.setattr(RewardFitter, "finish_fit", broken)
     cfg = Config(env_id="CartPole-v1", total_timesteps=1_500, label_budget=12, seed=0,
                  render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=True,
-                 lockstep_rounds=1, eval_episodes=1, lockstep_fit_lag=100)
+                 lockstep_rounds=1, eval_episodes=1,
+                 experimental=Experimental(lockstep_fit_lag=100))
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         wb.teach(PerfectTeacher())
@@ -241,7 +248,8 @@ def test_an_agent_that_explores_first_is_asked_about_only_after_it_has(
 ) -> None:
     # Exploring to 1,000 steps takes four rollouts of 256: the initial labels are asked,
     # and the first fit made, at the fifth (1,024 steps), not before the agent moves.
-    a = run_lockstep(tmp_path / "a.sqlite", 3, PerfectTeacher(), explore_steps=1_000)
+    a = run_lockstep(tmp_path / "a.sqlite", 3, PerfectTeacher(),
+                     experimental=Experimental(explore_steps=1_000))
     plain = run_lockstep(tmp_path / "c.sqlite", 3, PerfectTeacher())
     assert a["fit_timesteps"][0] == 1_024 and plain["fit_timesteps"][0] == 0
     assert a["labels"] == 16 and a["fit_labels"] == plain["fit_labels"]
@@ -253,7 +261,8 @@ def concurrent_explorer(explore_steps: int) -> Config:
     """A small CartPole session, labels asked concurrently, exploring its first steps."""
     return Config(env_id="CartPole-v1", total_timesteps=4_000, label_budget=10, seed=0,
                   render_clips=False, algorithm_kwargs=SMALL_PPO, lockstep=False,
-                  eval_episodes=1, explore_steps=explore_steps)
+                  eval_episodes=1,
+                  experimental=Experimental(explore_steps=explore_steps))
 
 
 def test_while_the_agent_explores_nothing_is_asked_and_the_status_says_so(
@@ -277,10 +286,13 @@ def test_while_the_agent_explores_nothing_is_asked_and_the_status_says_so(
 
 
 def test_explore_steps_must_leave_time_for_the_labels() -> None:
-    for bad in (-1, True, 1.5, 45_000):
+    for bad in (-1, True, 1.5):
         with pytest.raises(ValueError, match="explore_steps must be a whole number"):
-            Config(total_timesteps=50_000, explore_steps=bad)  # type: ignore[arg-type]
-    assert Config(total_timesteps=50_000, explore_steps=44_999).explore_steps == 44_999
+            Experimental(explore_steps=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="explore_steps must leave time to ask the labels"):
+        Config(total_timesteps=50_000, experimental=Experimental(explore_steps=45_000))
+    assert Config(total_timesteps=50_000, experimental=Experimental(explore_steps=44_999)
+                  ).experimental.explore_steps == 44_999
 
 
 def test_a_session_stopped_while_exploring_explores_on_when_it_resumes(

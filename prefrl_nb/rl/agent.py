@@ -19,7 +19,8 @@ from stable_baselines3.common.vec_env.util import dict_to_obs
 from torch import nn
 
 from prefrl_nb.config import Config
-from prefrl_nb.envs.make import hold_steps, is_image_space, make_session_env
+from prefrl_nb.envs.make import is_image_space
+from prefrl_nb.envs.session_env import hold_steps, make_session_env
 from prefrl_nb.rl.learned_reward import LearnedRewardBuffer, LearnedRewardVecEnv
 from prefrl_nb.rl.rollouts import RolloutBuffer
 
@@ -105,8 +106,8 @@ def build_vec_env(
         venv, buffer, on_episode, failure_flag=failure_flag,
         absorbing=config.termination == "absorb", scale_returns=config.scale_agent_reward,
         absorbing_floor=config.agent_absorbing_floor,
-        absorbing_value=config.agent_absorbing_value,
-        absorbing_ceiling=config.agent_absorbing_ceiling,
+        absorbing_value=config.experimental.agent_absorbing_value,
+        absorbing_ceiling=config.experimental.agent_absorbing_ceiling,
     )
     return venv, wrapper
 

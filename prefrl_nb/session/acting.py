@@ -318,7 +318,7 @@ class Actor:
         self.turns.open()
         evaluations = Evaluations(cfg, self.state.add_eval, self.remote_eval, self.state.fail)
         try:
-            if int(model.num_timesteps) < cfg.explore_steps:
+            if int(model.num_timesteps) < cfg.experimental.explore_steps:
                 # The labels wait until the agent has explored: asked on its clips.
                 wrapper.set_exploring(True)
                 self.state.set_phase("exploring")
@@ -361,7 +361,7 @@ class Actor:
             predictor=self.turns.predictor, before_rollout=self._before_rollout,
             hold=self.hold, report=self.state.report_timesteps,
             evaluate=evaluations.submit, checkpoint=self._checkpoint,
-            explored=self._begin_learning, explore_until=cfg.explore_steps,
+            explored=self._begin_learning, explore_until=cfg.experimental.explore_steps,
             eval_every=cfg.eval_every or max(1, cfg.total_timesteps // 10),
             checkpoint_every=cfg.checkpoint_every,
         )

@@ -133,7 +133,7 @@ class RewardFitter:
             False when there were fewer than two trainable labels or ``stop`` came first.
         """
         ensemble = self._ensure_ensemble()
-        on_labels = self.config.normalize_on == "labels"
+        on_labels = self.config.experimental.normalize_on == "labels"
         normalization = None if on_labels else self._normalization_steps(buffer)
         if self.config.child_processes:
             fitted = self._fit_in_child(ensemble, normalization, stop, patience)
@@ -204,7 +204,7 @@ class RewardFitter:
         ensemble = self._ensure_ensemble()
         ensemble.load_state_dict(result.state)
         self._rng.bit_generator.state = result.rng_state
-        if self.config.normalize_on != "labels":
+        if self.config.experimental.normalize_on != "labels":
             steps = self._normalization_steps(buffer)
             if steps is not None:
                 ensemble.update_normalization(*steps)
@@ -213,7 +213,7 @@ class RewardFitter:
 
     def refresh_normalization(self, buffer: RolloutBuffer | None) -> bool:
         """Keep r̂'s scale tied to what the agent does now (between fits)."""
-        if self.config.normalize_on == "labels":
+        if self.config.experimental.normalize_on == "labels":
             return False  # the labelled steps change only with the labels: set at each fit
         if buffer is not None and buffer.total_steps - self._norm_at < self._norm_every:
             return False
@@ -335,7 +335,7 @@ class RewardFitter:
     def _adopt(self, report: FitReport, labels: int) -> None:
         """Publish, report and checkpoint the model a fit on ``labels`` labels gave."""
         ensemble = self._ensure_ensemble()
-        if self.config.normalize_on == "labels":
+        if self.config.experimental.normalize_on == "labels":
             self._normalize_on_labels(ensemble)
         self.db.set_meta(RNG_KEY, self._rng.bit_generator.state)
         # Published first: an agent waiting for the initial fit starts on this model.
@@ -383,7 +383,7 @@ class RewardFitter:
         obs, act, absorbing = recent
         if self.flag:
             obs = with_flag(obs, absorbing)
-        if self.config.normalize_on != "recent+labels":
+        if self.config.experimental.normalize_on != "recent+labels":
             return obs, act
         labelled = self._labelled_steps()
         if labelled is None:

@@ -34,15 +34,16 @@ def queries_allowed(
     (25, 63)
     >>> queries_allowed(cfg, 10_000, rl_started=True)
     100
+    >>> from prefrl_nb.config import Experimental
     >>> explore = Config(total_timesteps=10_000, label_budget=100, labels_done_at=1.0,
-    ...                  explore_steps=2_000)
+    ...                  experimental=Experimental(explore_steps=2_000))
     >>> [queries_allowed(explore, t, rl_started=True) for t in (2_000, 4_000, 10_000)]
     [25, 63, 100]
     """
     initial = config.initial_labels
     if not rl_started:
         return initial if collected else 0
-    explored = config.explore_steps
+    explored = config.experimental.explore_steps
     horizon = config.labels_done_at * config.total_timesteps - explored
     frac = min(1.0, math.sqrt(max(timesteps - explored, 0) / horizon))
     return min(config.label_budget, initial + math.ceil((config.label_budget - initial) * frac))

@@ -91,7 +91,7 @@ class Lockstep(_Shared):
     def __init__(self, config: Config, db: PreferenceDB, state: SessionState,
                  asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer) -> None:
         super().__init__(config, db, state, asker, fitter, buffer)
-        self.lag = self.config.lockstep_fit_lag
+        self.lag = self.config.experimental.lockstep_fit_lag
         self._rollouts = 0
         self._pending: PendingFit | None = None
         self._stop: threading.Event | None = None
@@ -157,7 +157,7 @@ class Lockstep(_Shared):
             # The first fit runs in full; later ones start from the last model, and with
             # lockstep_early_stopping stop once the held-out loss stops improving.
             later = self.fitter.fitted_labels > 0
-            early = self.config.lockstep_early_stopping and later
+            early = self.config.experimental.lockstep_early_stopping and later
             patience = self.config.fit_patience if early else None
             if self.lag > 0 and later:
                 self._pending = self.fitter.start_fit(stop, patience=patience)

@@ -92,7 +92,8 @@ def clip_pair_seconds(args: argparse.Namespace) -> dict[str, float]:
     """Replay and encode one pair of 25-step clips from recorded steps (median of 5)."""
     from prefrl_nb import Config
     from prefrl_nb.data.segments import Segment
-    from prefrl_nb.envs.make import INFO_PRE_STATE, make_session_env
+    from prefrl_nb.envs.info import INFO_PRE_STATE
+    from prefrl_nb.envs.session_env import make_session_env
     from prefrl_nb.media.pair import render_pair
     from prefrl_nb.media.render import ClipRenderer
 
@@ -143,7 +144,8 @@ def main() -> None:
 
     from bench.results import append_row, commit, machine, versions
     from prefrl_nb import Config
-    from prefrl_nb.envs.make import make_env, step_nbytes
+    from prefrl_nb.envs.make import make_env
+    from prefrl_nb.envs.session_env import step_nbytes
 
     env = make_env(Config(env_id=args.env_id))
     env.reset(seed=0)

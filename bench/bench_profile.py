@@ -137,7 +137,7 @@ def install(timers: Timers) -> None:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from prefrl_nb import evaluation
-    from prefrl_nb.envs.make import SessionEnv
+    from prefrl_nb.envs.session_env import SessionEnv
     from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv
     from prefrl_nb.rl.rollouts import RolloutBuffer
     from prefrl_nb.session import acting

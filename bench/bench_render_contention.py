@@ -27,7 +27,7 @@ def main() -> None:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from prefrl_nb.envs.make import SessionEnv
+    from prefrl_nb.envs.session_env import SessionEnv
     from prefrl_nb.media.pair import render_pair
     from prefrl_nb.media.render import ClipRenderer
     from prefrl_nb.rl.rollouts import RolloutBuffer

@@ -27,7 +27,7 @@ from prefrl_nb.analysis import (
 )
 from prefrl_nb.data.segments import Segment
 from prefrl_nb.data.store import PreferenceDB
-from prefrl_nb.envs.make import INFO_ABSORBING
+from prefrl_nb.envs.info import INFO_ABSORBING
 from prefrl_nb.reward.ensemble import RewardEnsemble, stack_segments
 from prefrl_nb.reward.features import reward_observation_space, segment_features
 from prefrl_nb.teachers import PerfectTeacher

@@ -13,13 +13,9 @@ import torch
 
 from prefrl_nb import Config, Workbench
 from prefrl_nb.data.segments import Segment
-from prefrl_nb.envs.make import (
-    INFO_PRE_STATE,
-    UnsupportedEnvError,
-    make_env,
-    make_session_env,
-    step_nbytes,
-)
+from prefrl_nb.envs.info import INFO_PRE_STATE
+from prefrl_nb.envs.make import UnsupportedEnvError, make_env
+from prefrl_nb.envs.session_env import make_session_env, step_nbytes
 from prefrl_nb.media.mp4 import decode_mp4
 from prefrl_nb.media.render import ClipRenderer
 from prefrl_nb.reward.ensemble import RewardEnsemble

@@ -19,7 +19,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb import Config, Workbench
 from prefrl_nb.data.store import PreferenceDB
-from prefrl_nb.envs.make import SessionEnv, UnsupportedEnvError
+from prefrl_nb.envs.make import UnsupportedEnvError
+from prefrl_nb.envs.session_env import SessionEnv
 from prefrl_nb.rl.agent import build_agent
 from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv
 from prefrl_nb.rl.rollouts import RolloutBuffer

@@ -2,4 +2,4 @@
 
 from prefrl_nb._lazy import namespace
 
-__getattr__, __dir__ = namespace(__name__, ("make",))
+__getattr__, __dir__ = namespace(__name__, ("info", "make", "session_env"))

@@ -1,112 +1,19 @@
-"""Building the task's env, recording what segments need, and how failures are treated.
+"""Making the task's env: a gymnasium id, an Atari game or the config's ``env_factory``.
 
-Early termination leaks the reward (an episode that ends early is implicitly worth 0 from
-then on, so with a learned reward of either sign the agent learns "live on" or "die
-early" without any label saying so) and starves segment sampling (a random Hopper falls
-within fifty steps). With ``termination="absorb"`` a failure leads to an *absorbing
-state* instead, whose worth the labels decide:
-
-- the agent's episode ends at the failure, and its last reward is followed by the
-  absorbing state's value if it lasted forever, γ·r̂_abs/(1−γ) (see
-  :class:`prefrl_nb.reward_wrapper.LearnedRewardVecEnv`). That return equals the one of
-  a fixed-horizon stream held in the final state, so termination carries no reward of its
-  own, and no agent step is spent in a frozen state (holding the env for real cost the
-  agent two thirds of its Hopper return at 300k steps, even on the true reward);
-- for segments, :class:`prefrl_nb.rollouts.RolloutBuffer` appends ``absorb_steps``
-  steps of the frozen final state (true reward 0, flagged), so clips show the fall and
-  what follows, and the reward model learns r̂_abs from labels.
+Also what the session needs to know of an env: whether its spaces can be read by the
+reward model, its time limit and the default segment length, and the simulator state a
+clip is re-rendered from (MuJoCo's ``qpos``/``qvel``, the Atari emulator's state).
 """
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping
-from typing import Any, SupportsFloat
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from prefrl_nb.config import Config
-
-INFO_TRUE_REWARD = "true_reward"
-"""``info`` key of the env's own reward for the step (the agent sees r̂ instead)."""
-INFO_FAILED = "prefrl_failed"
-"""``info`` key: the task has failed at or before this step."""
-INFO_ABSORBING = "prefrl_absorbing"
-"""Segment ``infos`` key: 1.0 on the frozen steps after a failure, else 0.0; a teacher's
-``reward_fn`` scores those steps 0, as the true reward does."""
-INFO_EPISODE_RETURN = "prefrl_episode_true_return"
-"""``info`` key present on the last step of an episode: its true return."""
-INFO_PRE_QPOS = "prefrl_qpos"
-INFO_PRE_QVEL = "prefrl_qvel"
-INFO_PRE_STATE = "prefrl_state"
-"""``info`` key of the restorable simulator state before the step: classic control's
-``state`` (float64) or the Atari emulator's serialized state (uint8 bytes, see
-:func:`ale_state`)."""
-FINAL = "_final"
-"""Suffix of the ``info`` keys of the state after a failing step (``prefrl_qpos_final``)."""
-
-
-_SKIP_INFO = {
-    INFO_TRUE_REWARD, INFO_FAILED, INFO_PRE_QPOS, INFO_PRE_QVEL, INFO_PRE_STATE,
-    "terminal_observation", "TimeLimit.truncated", "episode",
-}
-
-
-def numeric_info(info: Mapping[str, Any]) -> dict[str, float | np.ndarray]:
-    """The numeric entries of an ``info`` dict (what a ``reward_fn`` may read)."""
-    out: dict[str, float | np.ndarray] = {}
-    for key, scalar in info_plan(info):
-        value = info[key]
-        if scalar and isinstance(value, bool | int | float | np.number):
-            out[key] = float(value)
-        elif not scalar and _small_numeric_array(value):
-            out[key] = value.astype(np.float64, copy=True)
-        else:  # this key changed kind: decide again for this step
-            return _numeric_info_slow(info)
-    return out
-
-
-def info_plan(info: Mapping[str, Any]) -> tuple[tuple[str, bool], ...]:
-    """(key, is a scalar) of the entries of ``info`` that :func:`numeric_info` keeps,
-    worked out once per set of keys (an env's infos have the same few sets, step after
-    step)."""
-    keys = tuple(info)
-    plan = _INFO_PLANS.get(keys)
-    if plan is None:
-        plan = _info_plan(info)
-        if len(_INFO_PLANS) < 64:
-            _INFO_PLANS[keys] = plan
-    return plan
-
-
-def _small_numeric_array(value: Any) -> bool:
-    return isinstance(value, np.ndarray) and value.dtype.kind in "biuf" and value.size <= 16
-
-
-def _info_plan(info: Mapping[str, Any]) -> tuple[tuple[str, bool], ...]:
-    """(key, is a scalar) of the entries :func:`numeric_info` keeps."""
-    plan = []
-    for key, value in info.items():
-        if key in _SKIP_INFO or (key.startswith("prefrl_") and key != INFO_ABSORBING):
-            continue
-        if isinstance(value, bool | int | float | np.number):
-            plan.append((key, True))
-        elif _small_numeric_array(value):
-            plan.append((key, False))
-    return tuple(plan)
-
-
-def _numeric_info_slow(info: Mapping[str, Any]) -> dict[str, float | np.ndarray]:
-    out: dict[str, float | np.ndarray] = {}
-    for key, scalar in _info_plan(info):
-        value = info[key]
-        out[key] = float(value) if scalar else value.astype(np.float64, copy=True)
-    return out
-
-
-_INFO_PLANS: dict[tuple[str, ...], tuple[tuple[str, bool], ...]] = {}
-
 
 ATARI_FRAME_SKIP = 4
 """Emulator frames per agent step on Atari (the paper's, and SB3's, frame skip)."""
@@ -134,7 +41,7 @@ def make_atari_env(env_id: str, *, render_mode: str | None = None, **kwargs: Any
     uint8. The env's score is kept unclipped (it is the true reward, for plots and
     evaluation only: the agent never sees it), and losing a life does not end the
     episode, which would tell the agent the score without a label (see
-    :mod:`prefrl_nb.envs.make`'s notes on termination); game over does.
+    :mod:`prefrl_nb.envs.session_env`'s notes on termination); game over does.
 
     Args:
         env_id: An ALE id, e.g. ``"ALE/Pong-v5"``.
@@ -301,92 +208,3 @@ def ale_state_bytes(state: np.ndarray) -> bytes:
     """Inverse of :func:`ale_state`: the serialized emulator state."""
     n = int(np.frombuffer(np.ascontiguousarray(state[:4]).tobytes(), dtype=np.uint32)[0])
     return np.ascontiguousarray(state[4:4 + n]).tobytes()
-
-
-class StepInfo(dict[str, Any]):
-    """One step's ``info``: a new dict with new arrays every step, so a copy may share them.
-
-    SB3's ``DummyVecEnv`` deep-copies every step's infos (for envs that reuse theirs);
-    with the simulator state in them that copy cost about half as much as Hopper's own
-    step. A shallow copy is as safe here and costs next to nothing.
-    """
-
-    __slots__ = ()
-
-    def __deepcopy__(self, memo: dict[int, Any]) -> StepInfo:
-        return StepInfo(self)
-
-
-class SessionEnv(gym.Wrapper[Any, Any, Any, Any]):
-    """Puts what segments need into ``info``.
-
-    ``info`` of every step gets the true reward, a failure flag (the env terminated), the
-    simulator state *before* the step (MuJoCo ``qpos``/``qvel`` or classic control's
-    ``state``, or the Atari emulator's state, :func:`ale_state`) and, on a failure, the
-    final state after it, so that clips can be re-rendered later without keeping frames.
-    """
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self._return = 0.0
-        self._ale = _ale(env)
-        self._has_state = hasattr(env.unwrapped, "state") and _physics(env) is None
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        self._return = 0.0
-        return obs, info
-
-    def _state(self, suffix: str = "") -> dict[str, np.ndarray]:
-        data = _physics(self.env)
-        if data is not None:
-            return {INFO_PRE_QPOS + suffix: data.qpos.copy(),
-                    INFO_PRE_QVEL + suffix: data.qvel.copy()}
-        if self._ale is not None:
-            return {INFO_PRE_STATE + suffix: ale_state(self._ale)}
-        if self._has_state:
-            state = self.env.unwrapped.state  # type: ignore[attr-defined]
-            if state is not None:
-                return {INFO_PRE_STATE + suffix: np.array(state, dtype=np.float64)}
-        return {}
-
-    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        pre = self._state()
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        r = float(reward)
-        self._return += r
-        info = StepInfo(info)
-        info[INFO_TRUE_REWARD] = r
-        info[INFO_FAILED] = bool(terminated)
-        info[INFO_ABSORBING] = 0.0
-        info.update(pre)
-        if terminated:
-            info.update(self._state(FINAL))
-        if terminated or truncated:
-            info[INFO_EPISODE_RETURN] = self._return
-        return obs, reward, terminated, truncated, info
-
-
-def step_nbytes(env: gym.Env) -> int:
-    """About how much memory one recorded step of ``env`` takes: its observation (kept
-    once, see :class:`prefrl_nb.rollouts.RolloutBuffer`) and the emulator state on Atari."""
-    space = env.observation_space
-    obs = int(np.prod(space.shape or ())) * np.dtype(space.dtype or np.float32).itemsize
-    ale = _ale(env)
-    return obs + (len(ale_state(ale)) if ale is not None else 0) + 512
-
-
-def hold_steps(config: Config, segment_length: int) -> int | None:
-    """Frozen steps appended after a failure for segments; None with the env's termination."""
-    if config.termination != "absorb":
-        return None
-    # A whole segment: some windows then lie mostly in the absorbing state, and their labels
-    # pin r̂_abs down against living states. The agent's value of failing is r̂_abs/(1−γ),
-    # so a weakly identified r̂_abs (a hold of a quarter segment on Hopper) taught it to dive
-    # forward and fall.
-    return config.absorb_steps if config.absorb_steps is not None else segment_length
-
-
-def make_session_env(config: Config) -> gym.Env:
-    """The env the agent acts in: the task wrapped in :class:`SessionEnv`."""
-    return SessionEnv(make_env(config))

@@ -50,13 +50,8 @@ import numpy as np
 from gymnasium.envs.registration import load_env_creator
 
 from prefrl_nb.data.segments import Segment
-from prefrl_nb.envs.make import (
-    ATARI_FRAME_SKIP,
-    INFO_ABSORBING,
-    ale_state_bytes,
-    is_atari,
-    make_atari_env,
-)
+from prefrl_nb.envs.info import INFO_ABSORBING
+from prefrl_nb.envs.make import ATARI_FRAME_SKIP, ale_state_bytes, is_atari, make_atari_env
 from prefrl_nb.media.frames import fit_frame, mark_failed, observation_frame
 
 ATARI_SCREEN = (160, 210)

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from prefrl_nb.data.segments import Segment
-from prefrl_nb.envs.make import INFO_ABSORBING
+from prefrl_nb.envs.info import INFO_ABSORBING
 
 
 def uses_failure_flag(termination: str, observation_space: gym.Space) -> bool:

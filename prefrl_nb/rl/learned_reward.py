@@ -11,7 +11,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from prefrl_nb.envs.make import INFO_EPISODE_RETURN, INFO_FAILED
+from prefrl_nb.envs.info import INFO_EPISODE_RETURN, INFO_FAILED
 from prefrl_nb.reward.features import with_flag
 from prefrl_nb.rl.rollouts import RolloutBuffer
 
@@ -77,7 +77,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     With ``absorbing``, a step on which the env failed is followed by the absorbing
     state's value if it lasted forever, γ·r̂_abs/(1−γ), with r̂_abs the reward of the
     frozen final observation (flagged absorbing, zero action): ending the episode then
-    carries no reward of its own (see :mod:`prefrl_nb.envs.make`). With ``failure_flag`` the
+    carries no reward of its own (see :mod:`prefrl_nb.envs.session_env`). With ``failure_flag`` the
     predictor reads each observation with the absorbing-state flag appended (see
     :mod:`prefrl_nb.reward.features`): 0 on the agent's steps, 1 for the tail.
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from prefrl_nb.data.segments import Segment
-from prefrl_nb.envs.make import (
+from prefrl_nb.envs.info import (
     FINAL,
     INFO_ABSORBING,
     INFO_FAILED,
@@ -223,7 +223,7 @@ class RolloutBuffer:
     a step writes one row, and cutting a segment copies slices (no object per step). With
     ``hold_steps``, an episode that ends in failure gets that many steps of its frozen final
     state appended (true reward 0, flagged absorbing), so that segments show the failure
-    and what follows it (see :mod:`prefrl_nb.envs.make`).
+    and what follows it (see :mod:`prefrl_nb.envs.session_env`).
     """
 
     def __init__(

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 
 from prefrl_nb.data.segments import Comparison, Label, Query, Segment, check_labeller
-from prefrl_nb.envs.make import INFO_ABSORBING
+from prefrl_nb.envs.info import INFO_ABSORBING
 
 if TYPE_CHECKING:  # only for annotations: judging needs no database
     from prefrl_nb.data.store import PreferenceDB

@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     import numpy as np
 
     from prefrl_nb import Config
-    from prefrl_nb.data.store import decode_segment, encode_segment
+    from prefrl_nb.data.codec import decode_segment, encode_segment
     from prefrl_nb.envs.make import ATARI_SEGMENT_LENGTH
     from prefrl_nb.rl.agent import build_vec_env, make_rollout_buffer
 

@@ -38,8 +38,9 @@ from typing import Any
 import numpy as np
 
 from prefrl_nb.config import Config
+from prefrl_nb.data.codec import encode_segment
 from prefrl_nb.data.segments import Comparison, Segment, Step, label_to_mu
-from prefrl_nb.data.store import PreferenceDB, encode_segment
+from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.envs.info import INFO_ABSORBING, numeric_info
 from prefrl_nb.envs.make import make_env
 from prefrl_nb.reward.ensemble import RewardEnsemble, stack_segments

@@ -5,4 +5,7 @@ Nothing here imports torch, SB3 or gymnasium.
 
 from prefrl_nb._lazy import namespace
 
-__getattr__, __dir__ = namespace(__name__, ("segments", "store"))
+__getattr__, __dir__ = namespace(
+    __name__,
+    ("segments", "errors", "codec", "cache", "schema", "connections", "store", "transfer"),
+)

@@ -42,8 +42,8 @@ import numpy as np
 import traitlets
 
 from prefrl_nb.config import AUTO_TEACHER_ENV
+from prefrl_nb.data.errors import AlreadyAnsweredError
 from prefrl_nb.data.segments import LABELS, label_to_mu
-from prefrl_nb.data.store import AlreadyAnsweredError
 from prefrl_nb.teachers.simulated import SimulatedTeacher, make_teacher
 from prefrl_nb.ui.plots import render_plots
 

@@ -1,0 +1,36 @@
+"""The errors the preference database raises, one class per thing that can be wrong.
+
+Every one is a :class:`DatabaseError`; those that are also a built-in kind of error
+(a lookup, a bad value) subclass that too, so ``except LookupError`` still catches a
+missing row.
+"""
+
+from __future__ import annotations
+
+
+class DatabaseError(Exception):
+    """Base class of every error the preference database raises about a database file."""
+
+
+class NotADatabaseError(DatabaseError):
+    """The file is not a preference database (a text file, or another program's SQLite file)."""
+
+
+class SchemaTooNewError(DatabaseError):
+    """The file was written by a newer version of prefrl-nb than the one running."""
+
+
+class CorruptDatabaseError(DatabaseError):
+    """The file is a preference database but parts of it are damaged."""
+
+
+class AlreadyAnsweredError(DatabaseError):
+    """The query already has an answer; undo that comparison before answering again."""
+
+
+class NotFoundError(DatabaseError, LookupError):
+    """No row with the requested id."""
+
+
+class ExportFormatError(DatabaseError, ValueError):
+    """An export directory is incomplete or inconsistent."""

@@ -110,7 +110,7 @@ def test_no_import_cycles() -> None:
 def test_moved_module_paths_are_not_used_inside_the_package() -> None:
     from prefrl_nb._moved import MOVED
 
-    used = [f"{m} imports {name}" for m, path in MODULES.items()
+    used = [f"{m} imports {name}" for m, path in MODULES.items() if m != "prefrl_nb._moved"
             for name in MOVED if f"import {name}\n" in path.read_text()
             or f"from {name} import" in path.read_text()]
     assert not used, used

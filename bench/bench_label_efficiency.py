@@ -45,7 +45,7 @@ def main() -> None:
     from bench.memory import PeakMemory
     from prefrl_nb.cli import run_session
     from prefrl_nb.config import Config
-    from prefrl_nb.rl.evaluation import train_on_true_reward
+    from prefrl_nb.rl.baseline import train_on_true_reward
     from prefrl_nb.teachers import PerfectTeacher
 
     torch.set_num_threads(1)
@@ -89,7 +89,7 @@ def main() -> None:
             print(json.dumps(row), flush=True)
         if not args.no_baseline:
             t0 = time.monotonic()
-            _, base = train_on_true_reward(cfg, eval_episodes=args.eval_episodes)
+            base = train_on_true_reward(cfg, final_episodes=args.eval_episodes).final_return
             base_row = {"env": args.env_id, "timesteps": args.timesteps, "seed": seed,
                         "mode": "true-reward", "final": base,
                         "seconds": round(time.monotonic() - t0), "commit": commit(),

@@ -39,7 +39,7 @@ def input_leverage(ensemble: Any, agent_segments: list[Any], still_segments: lis
                    ) -> list[float]:
     """Change of mean r̂ per step of the agent's steps when observation entry i is set to
     the still behaviour's first value, for each i (normalized units)."""
-    from prefrl_nb.reward.ensemble import stack_segments
+    from prefrl_nb.reward.encoding import stack_segments
     from prefrl_nb.reward.features import segment_features
 
     flag = ensemble.absorbing_flag
@@ -70,9 +70,9 @@ def main() -> None:
     import gymnasium as gym
     import torch
 
+    from bench.baselines import train_baseline
     from bench.results import record
     from prefrl_nb.analysis import play_segments, rank_behaviours
-    from prefrl_nb.rl.evaluation import train_baseline
     from prefrl_nb.workbench import Workbench
 
     torch.set_num_threads(1)

@@ -23,7 +23,7 @@ class Variant:
     kind: Literal["prefrl", "ppo-default", "ppo-tuned", "imitation"]
     """``prefrl``: a session with a PerfectTeacher; ``ppo-default``: the session's
     algorithm with SB3's defaults on the true reward; ``ppo-tuned``: PPO with the
-    published tuned hyperparameters (``prefrl_nb.evaluation.TUNED_PPO``);
+    published tuned hyperparameters (``prefrl_nb.rl.hyperparameters.TUNED_PPO``);
     ``imitation``: the imitation library's PreferenceComparisons with synthetic labels,
     in its own virtual environment (``bench/vs_imitation.py``)."""
     doc: str
@@ -69,7 +69,8 @@ class Variant:
         Raises:
             ValueError: the zoo publishes none for that task.
         """
-        from prefrl_nb.rl.evaluation import paper_ppo_hyperparameters, tuned_ppo_hyperparameters
+        from bench.baselines import paper_ppo_hyperparameters
+        from prefrl_nb.rl.hyperparameters import tuned_ppo_hyperparameters
 
         if self.kind != "ppo-tuned":
             return None
@@ -417,7 +418,7 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
     fields = {**overrides, **v.overrides}
     fields["env_kwargs"] = {**base_kwargs, **v.env_kwargs}
     if v.agent_settings == "zoo":
-        from prefrl_nb.rl.agent import zoo_agent
+        from prefrl_nb.rl.hyperparameters import zoo_agent
 
         # The zoo's hyperparameters; whether observations are normalized is the variant's.
         fields["algorithm_kwargs"] = {**zoo_agent(row.env)["algorithm_kwargs"],
@@ -534,7 +535,7 @@ def validate(rows: Sequence[Row], overrides: dict[str, Any]) -> None:
     import gymnasium as gym
 
     from prefrl_nb.config import Config
-    from prefrl_nb.rl.evaluation import tuned_ppo_hyperparameters
+    from prefrl_nb.rl.hyperparameters import tuned_ppo_hyperparameters
 
     if not rows:
         raise GridError("the grid has no rows: give at least one env, seed and variant")

@@ -137,7 +137,7 @@ def run_row(row: Row, *, final_episodes: int, overrides: dict[str, Any], out: Pa
 
 
 def _run_baseline(v: Variant, config: Any, final_episodes: int) -> dict[str, Any]:
-    from prefrl_nb.rl.evaluation import train_baseline
+    from bench.baselines import train_baseline
 
     hp = v.ppo_hyperparameters(config.env_id)
     print(f"progress: training {v.name} on the true reward", flush=True)

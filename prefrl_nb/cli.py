@@ -15,9 +15,12 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, get_args
+from typing import TYPE_CHECKING, Any, get_args
 
 from prefrl_nb.config import ALGORITHMS, QuerySelection, Termination
+
+if TYPE_CHECKING:
+    from prefrl_nb.teachers.simulated import SimulatedTeacher
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -27,11 +30,15 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a headless session with a synthetic teacher")
     run.add_argument("env_id", help="gymnasium env id, e.g. CartPole-v1 or Hopper-v5")
-    run.add_argument("--teacher", default="perfect",
-                     help="synthetic teacher kind: perfect, boltzmann, stochastic, myopic, "
-                          "mistake, skip, equal (default: perfect)")
+    run.add_argument("--teacher", default="perfect", metavar="SPEC",
+                     help="synthetic teacher: a kind (perfect, boltzmann, stochastic, myopic, "
+                          "mistake, skip, equal), then its parameters after a colon, e.g. "
+                          "mistake:eps=0.1 or myopic:gamma=0.9,seed=3, as PREFRL_AUTO_TEACHER "
+                          "takes it (default: perfect; seeded with --seed unless the spec "
+                          "gives seed=)")
     run.add_argument("--teacher-param", action="append", default=[], metavar="NAME=VALUE",
-                     help="teacher parameter, e.g. --teacher-param eps=0.1 (repeatable)")
+                     help="a parameter of --teacher, written apart: --teacher mistake "
+                          "--teacher-param eps=0.1 is --teacher mistake:eps=0.1 (repeatable)")
     run.add_argument("--labels", type=int, default=100, help="label budget (default 100)")
     run.add_argument("--timesteps", type=int, default=50_000, help="RL timesteps (default 50k)")
     run.add_argument("--seed", type=int, default=0)
@@ -47,17 +54,30 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def _teacher_params(items: Sequence[str]) -> dict[str, float]:
-    params: dict[str, float] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--teacher-param {item!r} must look like NAME=VALUE, e.g. eps=0.1")
-        try:
-            params[name] = float(value)
-        except ValueError:
-            raise ValueError(f"--teacher-param {item!r}: {value!r} is not a number") from None
-    return params
+def teacher_spec(teacher: str, params: Sequence[str] = ()) -> str:
+    """The one teacher spec that ``--teacher`` and its ``--teacher-param`` values write.
+
+    >>> teacher_spec("mistake", ["eps=0.1"])
+    'mistake:eps=0.1'
+    >>> teacher_spec("myopic:gamma=0.9", ["seed=3"])
+    'myopic:gamma=0.9,seed=3'
+    """
+    kind, _, written = teacher.partition(":")
+    parts = [p.strip() for p in (written, *params) if p.strip()]
+    return kind + (":" + ",".join(parts) if parts else "")
+
+
+def teacher_from_args(args: argparse.Namespace) -> SimulatedTeacher:
+    """The synthetic teacher that ``--teacher`` (and ``--teacher-param``) name, seeded with
+    ``--seed`` unless the spec gives its own seed.
+
+    Raises:
+        ValueError: the spec is not one :func:`prefrl_nb.teachers.spec.teacher_from_spec`
+            accepts; the message says what to write instead.
+    """
+    from prefrl_nb.teachers.spec import teacher_from_spec
+
+    return teacher_from_spec(teacher_spec(args.teacher, args.teacher_param), seed=args.seed)
 
 
 def run_session(
@@ -78,7 +98,7 @@ def run_session(
     """
     from tqdm import tqdm
 
-    from prefrl_nb.rl.evaluation import train_on_true_reward
+    from prefrl_nb.rl.baseline import train_on_true_reward
     from prefrl_nb.workbench import Workbench, WorkbenchError
 
     out.mkdir(parents=True, exist_ok=True)
@@ -126,14 +146,13 @@ def run_session(
     }
     if baseline:
         t1 = time.monotonic()
-        base_returns, base_final = train_on_true_reward(
-            config, eval_episodes=eval_episodes, progress=progress
-        )
+        base = train_on_true_reward(config, final_episodes=eval_episodes, progress=progress)
         metrics["baseline"] = {
-            "returns": [list(x) for x in base_returns], "final_eval_return": base_final,
+            "returns": [list(x) for x in base.returns], "final_eval_return": base.final_return,
+            "eval_returns": [list(x) for x in base.eval_returns],
             "seconds": time.monotonic() - t1,
         }
-        metrics["return_ratio"] = _ratio(final, base_final)
+        metrics["return_ratio"] = _ratio(final, base.final_return)
     _write_report(out, metrics)
     return metrics
 
@@ -181,15 +200,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     from prefrl_nb.config import Config
     from prefrl_nb.envs.make import UnsupportedEnvError
-    from prefrl_nb.teachers.simulated import make_teacher
 
     try:
+        teacher = teacher_from_args(args)
         config = Config(
             env_id=args.env_id, total_timesteps=args.timesteps, label_budget=args.labels,
             seed=args.seed, algorithm=args.algorithm, segment_length=args.segment_length,
             query_selection=args.selection, termination=args.termination, render_clips=False,
         )
-        teacher = make_teacher(args.teacher, seed=args.seed, **_teacher_params(args.teacher_param))
         metrics = run_session(config, teacher, args.out, baseline=args.baseline,
                               progress=not args.no_progress)
     except (ValueError, UnsupportedEnvError, FileExistsError) as err:

@@ -447,7 +447,7 @@ class Workbench:
     def panel(self, **kwargs: Any) -> Any:
         """The labelling panel for this session (a Jupyter widget).
 
-        Keyword arguments go to :class:`prefrl_nb.panel.Panel`, over
+        Keyword arguments go to :class:`prefrl_nb.ui.panel.Panel`, over
         ``Config.panel_defaults``.
         """
         from prefrl_nb.ui.panel import Panel
@@ -518,7 +518,7 @@ class Workbench:
             NoPolicyError: the session has not saved a policy yet.
             prefrl_nb.media.render.ClipsUnavailable: the env cannot render images here.
         """
-        from prefrl_nb.rl.evaluation import record_video
+        from prefrl_nb.rl.video import record_video
 
         model = self.agent()
         try:

@@ -10,7 +10,7 @@ import pytest
 from prefrl_nb import Config, Workbench
 from prefrl_nb.media.mp4 import decode_mp4
 from prefrl_nb.media.render import ClipsUnavailable
-from prefrl_nb.rl.evaluation import record_video
+from prefrl_nb.rl.video import record_video
 from prefrl_nb.session.checkpoints import NoPolicyError
 from prefrl_nb.teachers import PerfectTeacher
 

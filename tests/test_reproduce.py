@@ -28,6 +28,7 @@ from bench.report import (
     BEGIN,
     END,
     aliases,
+    commands,
     denominators,
     labelled,
     panels,
@@ -278,6 +279,81 @@ def test_the_report_replaces_only_its_own_section(tmp_path: Path) -> None:
     assert str(png) in written and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     write_report(results, docs)  # a second report leaves the file as it was
     assert docs.read_text() == text
+
+
+def test_the_summary_gives_every_seed_of_a_setting_apart_by_machine_and_counts_crashes(
+    tmp_path: Path,
+) -> None:
+    def on(machine: str, row: dict[str, Any]) -> dict[str, Any]:
+        return {**row, "machine": {"cores": 2, "cpu_model": machine}}
+
+    crash = {"env": "CartPole-v1", "steps": 50_000, "labels": 100, "seed": 3,
+             "variant": "prefrl", "error": "RuntimeError: the fit process died",
+             "machine": {"cores": 2, "cpu_model": "Test CPU"}}
+    grid = [
+        # Returns 100, 200, 600: mean 300, sample sd 264.6, lowest 100, n 3; seed 3 crashed.
+        synthetic("prefrl", 0, 100.0, labels=100), synthetic("prefrl", 1, 200.0, labels=100),
+        synthetic("prefrl", 2, 600.0, labels=100), crash,
+        # The same seed on another CPU is a setting of its own, not a fourth seed.
+        on("Other CPU", synthetic("prefrl", 0, 450.0, labels=100)),
+        synthetic("random-queries", 0, 300.0, labels=100),
+        *[synthetic("ppo-default", seed, 200.0) for seed in range(4)],
+    ]
+    # PPO for 1M steps, in another file: the converged reference, matched by env and seed.
+    converged = [synthetic("ppo-paper-1M", seed, 1000.0, steps=1_000_000) for seed in (0, 1)]
+    results = tmp_path / "docs" / "results"
+    results.mkdir(parents=True)
+    for name, rows in (("grid", grid), ("long", converged)):
+        (results / f"{name}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    docs = tmp_path / "docs" / "benchmarks.md"
+    docs.write_text("# Benchmarks\n\nHand-written.\n")
+    write_report(results, docs)
+    text = docs.read_text()
+    assert text.startswith("# Benchmarks\n\nHand-written.\n\n" + BEGIN)
+    default = text.split("#### The default method")[1].split("####")[0]
+    # ÷ PPO at the same steps: 100/200, 200/200, 600/200 = 0.5, 1, 3; ÷ converged PPO:
+    # seeds 0 and 1 only, 0.1 and 0.2, from the other file.
+    assert ("| CartPole-v1 | 50k | 100 | Test CPU | `grid` | 0–2 | 3 | 1 (seed 3) "
+            "| 300 ± 265 | 100 | 1.50 ± 1.32, lowest 0.50 vs ppo-default "
+            "| 0.15 ± 0.07, lowest 0.10, 2 of 3 seeds vs ppo-paper-1M in `long` |") in default
+    assert ("| CartPole-v1 | 50k | 100 | Other CPU | `grid` | 0 | 1 | 0 | 450 | 450 "
+            "| 2.25 vs ppo-default † | 0.45 vs ppo-paper-1M in `long` † |") in default
+    assert "random-queries" not in default
+    options = text.split("#### Options and other methods")[1].split("####")[0]
+    assert ("| CartPole-v1 | 50k | 100 | random-queries | Test CPU | `grid` | 0 | 1 | 0 | 300 "
+            "| 300 | 1.50 vs ppo-default | 0.30 vs ppo-paper-1M in `long` |") in options
+    baselines = text.split("#### Baselines on the true reward")[1].split("###")[0]
+    assert "| CartPole-v1 | 50k | ppo-default | Test CPU | `grid` | 0–3 | 4 | 0 | 200 ± 0 " \
+        in baselines
+    # The file's own table counts the crash with its setting, and says where it ran.
+    assert "| prefrl | Test CPU | 3, crashed: 1 (seed 3) | 300 ± 265 | 100 |" in text
+    assert "10 runs (1 crashed)" in text
+    # Without converged rows for a task, the summary says so.
+    assert "no converged rows yet" in summary_of([synthetic("prefrl", 0, 1.0, labels=5)])
+
+
+def summary_of(rows: list[dict[str, Any]]) -> str:
+    from bench.report import summary
+
+    return summary([("one", rows)])
+
+
+def test_the_report_gives_the_commands_that_run_a_files_rows_again() -> None:
+    rows = [
+        synthetic("prefrl", 0, 1.0, labels=100), synthetic("prefrl", 1, 1.0, labels=100),
+        synthetic("prefrl", 0, 1.0, labels=50), synthetic("prefrl", 1, 1.0, labels=50),
+        synthetic("random-queries", 0, 1.0, labels=100),
+        synthetic("ppo-default", 0, 1.0), synthetic("ppo-default", 1, 1.0),
+        {**synthetic("prefrl", 2, 1.0, labels=100), "variant": "prefrl [n_members=5]"},
+    ]
+    runs, older = commands("grid", rows)
+    assert runs == [
+        "python -m bench.reproduce run --name grid --env CartPole-v1 --steps 50000 "
+        "--labels 50 100 --seeds 0 1 --variants prefrl ppo-default",
+        "python -m bench.reproduce run --name grid --env CartPole-v1 --steps 50000 "
+        "--labels 100 --seeds 0 --variants random-queries",
+    ]
+    assert older == 1
 
 
 # --------------------------------------------------------------------------- imitation
@@ -603,7 +679,7 @@ def test_a_row_whose_default_segment_length_differs_from_todays_is_an_older_meth
 
 def test_agent_zoo_gives_the_session_the_zoos_agent_without_its_vecnormalize() -> None:
     from bench.grid import validate
-    from prefrl_nb.rl.evaluation import TUNED_PPO
+    from prefrl_nb.rl.hyperparameters import TUNED_PPO
 
     train, _ = build_row_config(make_row("HalfCheetah-v5", 300_000, 700, 10, "agent-zoo"), {})
     zoo = TUNED_PPO["HalfCheetah"]

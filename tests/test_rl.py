@@ -11,10 +11,10 @@ import pytest
 import torch
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from bench.baselines import train_baseline
 from prefrl_nb import Config
 from prefrl_nb.envs.make import make_env
 from prefrl_nb.rl.agent import SessionVecEnv, build_agent, load_agent
-from prefrl_nb.rl.evaluation import train_baseline
 
 TINY_PPO = {"n_steps": 64, "batch_size": 32, "n_epochs": 1}
 
@@ -100,35 +100,6 @@ def test_the_session_vecenv_returns_what_sb3s_returns_as_arrays_of_its_own(env_i
     assert len({id(seen) for seen, _ in previous}) == len(previous)
 
 
-def test_the_agent_takes_hyperparameters_in_the_zoos_notation() -> None:
-    from prefrl_nb.rl.evaluation import TUNED_PPO
-
-    zoo = {k: v for k, v in TUNED_PPO["Hopper"].items() if k not in ("n_envs", "normalize")}
-    cfg = Config(env_id="Hopper-v5", algorithm_kwargs={**zoo, "clip_range": "lin_0.2"})
-    model = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
-    assert (model.n_steps, model.batch_size, model.gamma) == (512, 32, 0.999)
-    assert model.clip_range(1.0) == pytest.approx(0.2) and model.clip_range(0.5) == 0.1
-    policy = model.policy
-    assert policy.activation_fn is torch.nn.ReLU and not policy.ortho_init
-    assert float(policy.log_std.detach().mean()) == pytest.approx(-2.0)
-    assert cfg.to_dict()["algorithm_kwargs"]["policy_kwargs"]["activation_fn"] == "relu"
-    with pytest.raises(ValueError, match=r"\['n_envs', 'normalize'\].*leave them out"):
-        build_agent(Config(env_id="Hopper-v5", algorithm_kwargs=TUNED_PPO["Hopper"]),
-                    DummyVecEnv([lambda: make_env(cfg)]))
-
-
-def test_algorithm_kwargs_in_sb3s_own_form_pass_and_bad_notation_is_named() -> None:
-    cfg = Config(env_id="CartPole-v1", algorithm_kwargs={
-        "n_steps": 64, "batch_size": 32, "policy_kwargs": {"activation_fn": torch.nn.ReLU}})
-    model = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
-    assert model.policy.activation_fn is torch.nn.ReLU
-    for bad, match in (({"learning_rate": "lin_fast"}, r"learning_rate='lin_fast'.*lin_<start>"),
-                       ({"policy_kwargs": {"activation_fn": "gelu"}}, r"'gelu'.*'relu', 'tanh'")):
-        with pytest.raises(ValueError, match=match):
-            build_agent(Config(env_id="CartPole-v1", algorithm_kwargs=bad),
-                        DummyVecEnv([lambda: make_env(cfg)]))
-
-
 def test_the_observation_normalizer_keeps_running_moments_as_sb3s_and_reads_raw_inputs() -> None:
     from stable_baselines3.common.running_mean_std import RunningMeanStd
 
@@ -166,23 +137,6 @@ def test_the_observation_normalizer_keeps_running_moments_as_sb3s_and_reads_raw_
     image = Config(env_id="Square-v0", env_factory=make_square_env, normalize_observations=True)
     with pytest.raises(ValueError, match="normalize_observations.*vector observations"):
         build_agent(image, DummyVecEnv([make_square_env]))
-
-
-def test_zoo_agent_gives_the_zoos_ppo_with_its_observation_normalization() -> None:
-    from prefrl_nb.rl.agent import observation_normalizers, zoo_agent
-    from prefrl_nb.rl.evaluation import TUNED_PPO
-
-    fields = zoo_agent("HalfCheetah-v5")
-    assert fields["normalize_observations"] is True
-    assert "n_envs" not in fields["algorithm_kwargs"]
-    assert "normalize" not in fields["algorithm_kwargs"]
-    assert fields["algorithm_kwargs"]["n_steps"] == TUNED_PPO["HalfCheetah"]["n_steps"]
-    cfg = Config(env_id="HalfCheetah-v5", **fields)
-    model = build_agent(cfg, DummyVecEnv([lambda: make_env(cfg)]))
-    assert (model.n_steps, model.n_epochs, model.gamma) == (512, 20, 0.98)
-    assert len(observation_normalizers(model)) == 1
-    with pytest.raises(ValueError, match="no tuned PPO hyperparameters for 'Pong"):
-        zoo_agent("Pong-v5")
 
 
 def test_a_workbench_refuses_bad_agent_settings_when_made_not_later_in_a_thread(

@@ -1,8 +1,10 @@
-"""The agent layer: an SB3 agent that trains on r̂, its rollouts, and evaluating a policy.
+"""The agent layer: an SB3 agent that trains on r̂, its rollouts, and measuring a policy.
 
-``load_agent(config, path, env)`` loads an agent a session saved.
+``load_agent(config, path, env)`` loads an agent a session saved; ``zoo_agent(env_id)``
+gives ``Config`` fields for rl-baselines3-zoo's tuned PPO.
 """
 
 from prefrl_nb._lazy import namespace
 
-__getattr__, __dir__ = namespace(__name__, ("agent", "learned_reward", "rollouts", "evaluation"))
+__getattr__, __dir__ = namespace(__name__, (
+    "agent", "hyperparameters", "learned_reward", "rollouts", "evaluation", "episodes", "video"))

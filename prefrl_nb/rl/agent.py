@@ -21,6 +21,7 @@ from torch import nn
 from prefrl_nb.config import Config
 from prefrl_nb.envs.make import is_image_space
 from prefrl_nb.envs.session_env import hold_steps, make_session_env
+from prefrl_nb.rl.hyperparameters import agent_kwargs
 from prefrl_nb.rl.learned_reward import LearnedRewardBuffer, LearnedRewardVecEnv
 from prefrl_nb.rl.rollouts import RolloutBuffer
 
@@ -240,51 +241,6 @@ def check_agent_settings(config: Config, observation_space: gym.Space) -> None:
         )
     if config.normalize_observations:
         _normalizing(observation_space, kwargs.get("policy_kwargs"))
-
-
-def agent_kwargs(algorithm_kwargs: dict[str, Any]) -> dict[str, Any]:
-    """``Config.algorithm_kwargs`` as SB3 arguments. They may be written as
-    rl-baselines3-zoo writes its hyperparameters, so that they stay JSON-ready:
-    ``"lin_<x>"`` for a step size or clip range going linearly from x to 0, and
-    ``policy_kwargs.activation_fn`` as ``"relu"`` or ``"tanh"``.
-
-    Raises:
-        ValueError: a zoo setting of the env rather than the agent (``n_envs``,
-            ``normalize``), which a session does not apply.
-    """
-    from prefrl_nb.rl.evaluation import ENV_SETTINGS, ppo_kwargs
-
-    env_settings = sorted(set(ENV_SETTINGS) & set(algorithm_kwargs))
-    if env_settings:
-        raise ValueError(
-            f"algorithm_kwargs {env_settings}: these set up the env, not the agent; a session's "
-            "agent steps one env, its observations are standardized with "
-            "Config.normalize_observations=True and r̂'s scale is "
-            "Config.scale_agent_reward's: leave them out"
-        )
-    return ppo_kwargs(algorithm_kwargs)
-
-
-def zoo_agent(env_id: str) -> dict[str, Any]:
-    """``Config`` fields that give a session's agent rl-baselines3-zoo's tuned PPO for the
-    task: its hyperparameters as ``algorithm_kwargs``, and ``normalize_observations`` where
-    the zoo trains behind ``VecNormalize`` (its ``n_envs`` is left out: a session steps one
-    env; r̂'s scale stays ``Config.scale_agent_reward``'s). Use as
-    ``Config(env_id="HalfCheetah-v5", **zoo_agent("HalfCheetah-v5"))``.
-
-    On HalfCheetah-v5 (300k steps, 700 labels, seeds 10 and 11) a session's agent reached
-    4,260 and 4,414 this way, against 885 and 1,496 with SB3's defaults and 733 and 1,073 with
-    the zoo's hyperparameters on raw observations (``docs/benchmarks.md``). On Hopper the
-    zoo's entry is weak on the true reward too (~1,000 at 1M steps).
-
-    Raises:
-        ValueError: the zoo publishes no PPO settings for that task.
-    """
-    from prefrl_nb.rl.evaluation import ENV_SETTINGS, tuned_ppo_hyperparameters
-
-    zoo = tuned_ppo_hyperparameters(env_id)
-    return {"algorithm_kwargs": {k: v for k, v in zoo.items() if k not in ENV_SETTINGS},
-            "normalize_observations": bool(zoo.get("normalize", False))}
 
 
 def policy_name(observation_space: gym.Space) -> str:

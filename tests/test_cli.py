@@ -1,12 +1,16 @@
-"""prefrl_nb.cli.run_session: a benchmark's session that stalls is given up."""
+"""prefrl_nb.cli: the teacher a command line names, and a benchmark's session that stalls
+is given up."""
 
 from __future__ import annotations
 
+import doctest
 from pathlib import Path
 
 import pytest
 
-from prefrl_nb.cli import run_session
+from prefrl_nb import cli
+from prefrl_nb.cli import main, parse_args, run_session, teacher_from_args, teacher_spec
+from prefrl_nb.teachers.spec import teacher_from_spec
 from prefrl_nb.workbench import WorkbenchError
 from tests.test_workbench import line_config
 
@@ -16,3 +20,42 @@ def test_a_session_with_no_labeller_is_given_up_after_the_stall_bound(tmp_path: 
     with pytest.raises(WorkbenchError, match=r"no progress for 1 s .* 0 labels; error: None"):
         run_session(line_config(child_processes=False), None, tmp_path / "out",
                     progress=False, stall_timeout=1.0)
+
+
+def args(*teacher: str) -> list[str]:
+    return ["run", "CartPole-v1", "--out", "unused", "--seed", "7", *teacher]
+
+
+def test_the_teacher_option_takes_the_spec_grammar_and_its_older_form() -> None:
+    assert teacher_spec("perfect") == "perfect"
+    assert teacher_spec("mistake", ["eps=0.1"]) == "mistake:eps=0.1"
+    assert teacher_spec("myopic:gamma=0.9", ["seed=3"]) == "myopic:gamma=0.9,seed=3"
+    assert teacher_spec("skip:", [" threshold=2 ", ""]) == "skip:threshold=2"
+    spec = teacher_from_args(parse_args(args("--teacher", "mistake:eps=0.1")))
+    old = teacher_from_args(parse_args(args("--teacher", "mistake", "--teacher-param", "eps=0.1")))
+    want = teacher_from_spec("mistake:eps=0.1")
+    for t in (spec, old):
+        assert (type(t), t.labeller, t.eps, t.seed) == (type(want), want.labeller, 0.1, 7)
+    default = teacher_from_args(parse_args(args()))
+    assert default.labeller == "teacher:perfect" and default.seed == 7  # seeded by --seed
+    own_seed = teacher_from_args(parse_args(
+        args("--teacher", "boltzmann", "--teacher-param", "beta=2", "--teacher-param", "seed=3")))
+    assert own_seed.labeller == "teacher:boltzmann(beta=2)" and own_seed.seed == 3
+    assert doctest.testmod(cli).failed == 0
+
+
+@pytest.mark.parametrize(("teacher", "says"), [
+    (["--teacher", "mistak:eps=0.1"], "unknown teacher kind 'mistak' (did you mean 'mistake'?)"),
+    (["--teacher", "mistake", "--teacher-param", "eps"],
+     "parameter 'eps' should look like name=value, e.g. 'mistake:eps=0.1'"),
+    (["--teacher", "mistake"], "teacher kind 'mistake' needs eps (for example 'mistake:eps=0.1')"),
+    (["--teacher", "perfect", "--teacher-param", "eps=0.1"], "got unknown parameter(s) eps"),
+])
+def test_a_bad_teacher_is_an_error_that_says_what_to_write(
+    teacher: list[str], says: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = tmp_path / "out"
+    assert main(["run", "CartPole-v1", "--out", str(out), *teacher]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("prefrl-nb: error: teacher spec ") and says in err, err
+    assert not out.exists()  # nothing was started

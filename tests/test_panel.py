@@ -20,7 +20,6 @@ from prefrl_nb.ui.panel import (
     ClipPair,
     Panel,
     plot_delay,
-    teacher_from_spec,
     widget_files,
 )
 from prefrl_nb.ui.plots import plot_figure
@@ -387,18 +386,6 @@ def test_the_text_fallback_says_when_the_front_end_did_not_load(
     data = data[0] if isinstance(data, tuple) else data
     assert "application/vnd.jupyter.widget-view+json" in data
     assert "did not load the widget" in data["text/plain"]
-
-
-def test_teacher_specs() -> None:
-    assert teacher_from_spec("perfect").labeller == "teacher:perfect"
-    assert teacher_from_spec(" mistake:eps=0.1 ").labeller == "teacher:mistake(eps=0.1)"
-    assert teacher_from_spec("myopic:gamma=0.5,seed=3").seed == 3
-    with pytest.raises(ValueError, match="name=value"):
-        teacher_from_spec("mistake:0.1")
-    with pytest.raises(ValueError, match="unknown teacher kind"):
-        teacher_from_spec("oracle")
-    with pytest.raises(ValueError, match="needs a number"):
-        teacher_from_spec("mistake:eps=lots")
 
 
 def test_a_panel_needs_a_human_labeller(tmp_path: Path) -> None:

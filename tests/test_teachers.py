@@ -13,7 +13,6 @@ import pytest
 from prefrl_nb.data.segments import Segment
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.teachers import (
-    TEACHER_KINDS,
     BoltzmannTeacher,
     EqualTeacher,
     MistakeTeacher,
@@ -223,40 +222,11 @@ def test_labeller_ids() -> None:
     assert PerfectTeacher(name="oracle").labeller == "teacher:oracle"
 
 
-def test_make_teacher_builds_every_kind() -> None:
-    params: dict[str, dict[str, Any]] = {
-        "boltzmann": {"beta": 1}, "stochastic": {"beta": 1}, "myopic": {"gamma": 0.9},
-        "mistake": {"eps": "0.1"}, "skip": {"threshold": 1}, "equal": {"threshold": 1},
-    }
-    for kind in TEACHER_KINDS:
-        t = make_teacher(kind, seed=3, **params.get(kind, {}))
-        assert isinstance(t, SimulatedTeacher)
-        assert t.judge(_seg([1.0]), _seg([5.0])) in {"left", "right"}
-    assert make_teacher("mistake", eps="0.1").eps == 0.1
-
-
-def test_make_teacher_unknown_kind_lists_choices() -> None:
-    with pytest.raises(ValueError, match="unknown teacher kind 'oracle'.*perfect, boltzmann"):
-        make_teacher("oracle")
-
-
-def test_make_teacher_bad_parameters() -> None:
-    with pytest.raises(ValueError, match="needs eps"):
-        make_teacher("mistake")
-    with pytest.raises(ValueError, match="takes beta, reward_fn, seed, name.*gamma"):
-        make_teacher("boltzmann", beta=1.0, gamma=0.5)
-    with pytest.raises(ValueError, match="beta must be > 0"):
-        make_teacher("boltzmann", beta=0)
+def test_teacher_parameters_out_of_range() -> None:
     with pytest.raises(ValueError, match="beta must be > 0"):
         BoltzmannTeacher(beta=float("nan"))
     with pytest.raises(ValueError, match=r"gamma must be in \(0, 1\]"):
-        make_teacher("myopic", gamma=1.5)
-    with pytest.raises(ValueError, match=r"gamma must be in \(0, 1\]"):
         MyopicTeacher(gamma=0.0)
-    with pytest.raises(ValueError, match=r"eps must be in \[0, 1\]"):
-        make_teacher("mistake", eps=-0.1)
-    with pytest.raises(ValueError, match="skip_threshold must be >= 0"):
-        make_teacher("skip", threshold=-1)
     with pytest.raises(ValueError, match="equal_threshold must be >= 0"):
         EqualTeacher(threshold=-0.5)
     with pytest.raises(TypeError, match="reward_fn must be a function"):

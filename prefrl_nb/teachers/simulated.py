@@ -9,6 +9,8 @@ Besides the perfect teacher and the Boltzmann-rational one, the kinds are B-Pref
 simulated teachers (Lee et al. 2021, "B-Pref: Benchmarking Preference-Based
 Reinforcement Learning"): stochastic (β), myopic (γ), mistake (ε), skip and equal. One
 class, :class:`SimulatedTeacher`, has every knob; the named classes fix the others.
+:mod:`prefrl_nb.teachers.spec` builds them by name (``make_teacher("mistake", eps=0.1)``) or
+from a spec such as ``"mistake:eps=0.1"``.
 
 A teacher is a labeller like a person: :meth:`SimulatedTeacher.answer_query` writes its
 answer through the same database call the labelling panel uses.
@@ -396,55 +398,3 @@ class EqualTeacher(SimulatedTeacher):
         name: str | None = None,
     ) -> None:
         super().__init__(equal_threshold=threshold, reward_fn=reward_fn, seed=seed, name=name)
-
-
-_COMMON = ("reward_fn", "seed", "name")
-_KINDS: dict[str, tuple[type[SimulatedTeacher], tuple[str, ...], str]] = {
-    # kind: (class, required parameters, example)
-    "perfect": (PerfectTeacher, (), "make_teacher('perfect')"),
-    "boltzmann": (BoltzmannTeacher, ("beta",), "make_teacher('boltzmann', beta=1.0)"),
-    "stochastic": (StochasticTeacher, ("beta",), "make_teacher('stochastic', beta=1.0)"),
-    "myopic": (MyopicTeacher, ("gamma",), "make_teacher('myopic', gamma=0.9)"),
-    "mistake": (MistakeTeacher, ("eps",), "make_teacher('mistake', eps=0.1)"),
-    "skip": (SkipTeacher, ("threshold",), "make_teacher('skip', threshold=1.0)"),
-    "equal": (EqualTeacher, ("threshold",), "make_teacher('equal', threshold=1.0)"),
-}
-TEACHER_KINDS: tuple[str, ...] = tuple(_KINDS)
-"""The kinds :func:`make_teacher` knows."""
-
-
-def make_teacher(kind: str, **params: Any) -> SimulatedTeacher:
-    """Build a teacher by name, as the command line does.
-
-    Args:
-        kind: one of :data:`TEACHER_KINDS`.
-        **params: the kind's parameter (``beta``, ``gamma``, ``eps`` or ``threshold``)
-            and optionally ``reward_fn``, ``seed``, ``name``.
-
-    Raises:
-        ValueError: unknown kind, a missing or unknown parameter, or a value out of range.
-
-    >>> make_teacher("mistake", eps=0.1).labeller
-    'teacher:mistake(eps=0.1)'
-    """
-    key = kind.strip().lower()
-    if key not in _KINDS:
-        raise ValueError(
-            f"unknown teacher kind {kind!r}: choose one of {', '.join(TEACHER_KINDS)}"
-        )
-    cls, required, example = _KINDS[key]
-    allowed = required + _COMMON
-    unknown = sorted(set(params) - set(allowed))
-    if unknown:
-        raise ValueError(
-            f"teacher kind {key!r} takes {', '.join(allowed)}; got unknown parameter(s) "
-            f"{', '.join(unknown)} (for example {example})"
-        )
-    missing = [p for p in required if p not in params]
-    if missing:
-        raise ValueError(
-            f"teacher kind {key!r} needs {', '.join(missing)} (for example {example})"
-        )
-    if key == "stochastic" and "name" not in params:
-        params["name"] = f"stochastic(beta={_fmt(float(params['beta']))})"
-    return cls(**params)

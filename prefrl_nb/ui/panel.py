@@ -18,9 +18,10 @@ a message handler, or in any of the workbench's workers is shown in the panel's 
 with its traceback.
 
 Unattended runs: when the environment variable ``PREFRL_AUTO_TEACHER`` is set (``perfect``,
-or a kind with parameters such as ``mistake:eps=0.1``, see :func:`teacher_from_spec`), the
-panel itself lets that synthetic teacher answer every pair through the same handler a
-click reaches, so a notebook that shows a panel runs to the end under nbmake.
+or a kind with parameters such as ``mistake:eps=0.1``, in the grammar of
+:func:`prefrl_nb.teachers.spec.teacher_from_spec` that the command line's ``--teacher``
+shares), the panel itself lets that synthetic teacher answer every pair through the same
+handler a click reaches, so a notebook that shows a panel runs to the end under nbmake.
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ import traitlets
 from prefrl_nb.config import AUTO_TEACHER_ENV
 from prefrl_nb.data.errors import AlreadyAnsweredError
 from prefrl_nb.data.segments import LABELS, label_to_mu
-from prefrl_nb.teachers.simulated import SimulatedTeacher, make_teacher
+from prefrl_nb.teachers.simulated import SimulatedTeacher
+from prefrl_nb.teachers.spec import teacher_from_spec
 from prefrl_nb.ui.plots import render_plots
 
 if TYPE_CHECKING:
@@ -134,34 +136,6 @@ class ClipPair(anywidget.AnyWidget):
     """Answers sooner than this after a pair appeared are ignored (double clicks)."""
     screen_size = traitlets.List(traitlets.Int(), [256, 256]).tag(sync=True)
     """Displayed size of each clip, (width, height) in CSS pixels."""
-
-
-# ------------------------------------------------------------------------------ teachers
-
-
-def teacher_from_spec(spec: str) -> SimulatedTeacher:
-    """A teacher from a short spec: ``"perfect"``, ``"mistake:eps=0.1"``, ``"myopic:gamma=0.9"``.
-
-    The part before ``:`` is a kind of :func:`prefrl_nb.teachers.make_teacher`; after it come
-    comma-separated ``name=value`` parameters (numbers, or ``seed=3``).
-
-    Raises:
-        ValueError: a malformed spec, or one ``make_teacher`` refuses.
-    """
-    kind, _, rest = spec.strip().partition(":")
-    params: dict[str, Any] = {}
-    for item in filter(None, (p.strip() for p in rest.split(","))):
-        name, eq, value = item.partition("=")
-        if not eq or not name.strip():
-            raise ValueError(
-                f"teacher spec {spec!r}: parameter {item!r} should look like name=value, "
-                "e.g. 'mistake:eps=0.1'"
-            )
-        try:
-            params[name.strip()] = int(value) if name.strip() == "seed" else float(value)
-        except ValueError:
-            raise ValueError(f"teacher spec {spec!r}: {item!r} needs a number") from None
-    return make_teacher(kind, **params)
 
 
 # --------------------------------------------------------------------------------- panel
@@ -285,7 +259,14 @@ class Panel(ipywidgets.VBox):
 
         spec = os.environ.get(AUTO_TEACHER_ENV, "") if auto_teacher is None else auto_teacher
         if spec.strip():
-            self.set_teacher(teacher_from_spec(spec))
+            try:
+                teacher = teacher_from_spec(spec)
+            except ValueError as err:
+                if auto_teacher is not None:
+                    raise
+                raise ValueError(f"the environment variable {AUTO_TEACHER_ENV} names no "
+                                 f"teacher: {err}") from None
+            self.set_teacher(teacher)
 
         # Clips are rendered for eyes only: from now on the next pairs get them.
         wb.add_viewer()

@@ -1,7 +1,9 @@
-"""What a researcher asks of finished labels: a label table, agreement, calibration,
-offline refits and cross-validation, and whether r̂ ranks behaviours as the true reward does.
+"""What a researcher asks of finished labels: a label table, agreement and copies compared
+(``labels``), calibration and predicted returns (``calibration``), offline refits and
+cross-validation (``refits``), and whether r̂ ranks behaviours as the true reward does
+(``behaviours``).
 """
 
 from prefrl_nb._lazy import namespace
 
-__getattr__, __dir__ = namespace(__name__, ("labels",))
+__getattr__, __dir__ = namespace(__name__, ("labels", "calibration", "refits", "behaviours"))

@@ -28,7 +28,7 @@ MOVED: dict[str, str] = {
     "prefrl_nb.child": "prefrl_nb.session.child",
     "prefrl_nb.fit_process": "prefrl_nb.session.fit_process",
     "prefrl_nb.clip_process": "prefrl_nb.session.clip_process",
-    "prefrl_nb.panel": "prefrl_nb.ui.panel",
+    "prefrl_nb.panel": "prefrl_nb.ui",
     "prefrl_nb.plots": "prefrl_nb.ui.plots",
 }
 """Old module path → where its names are now (``prefrl_nb.envs``, ``.rl``, ``.teachers`` and
@@ -42,11 +42,20 @@ class _MovedFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
             return None
         return importlib.util.spec_from_loader(fullname, self)
 
+    def __init__(self) -> None:
+        self._specs: dict[str, importlib.machinery.ModuleSpec | None] = {}
+
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> types.ModuleType:
-        return importlib.import_module(MOVED[spec.name])
+        module = importlib.import_module(MOVED[spec.name])
+        self._specs[module.__name__] = module.__spec__
+        return module
 
     def exec_module(self, module: types.ModuleType) -> None:
-        pass  # the module it stands for is already executed
+        # The module it stands for is already executed. The import machinery has just given
+        # it the old path's spec, which is no package's: give it its own back, or
+        # importlib.resources.files("prefrl_nb.ui") (the widget's files) fails once
+        # prefrl_nb.panel has been imported.
+        module.__spec__ = self._specs.pop(module.__name__, module.__spec__)
 
 
 def install() -> None:

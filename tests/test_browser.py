@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 
 from prefrl_nb.data.store import PreferenceDB
-from prefrl_nb.ui.panel import KEYMAP
+from prefrl_nb.ui.clip_pair import KEYMAP
 from tests.lab_browser import MISSING_CHROMIUM, LabSession, PanelPage, chromium_path
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"

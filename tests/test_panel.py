@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -13,17 +12,12 @@ import numpy as np
 import pytest
 
 from prefrl_nb import Config, Workbench
+from prefrl_nb.config import AUTO_TEACHER_ENV
+from prefrl_nb.session.views import History
 from prefrl_nb.teachers import PerfectTeacher
-from prefrl_nb.ui.panel import (
-    AUTO_TEACHER_ENV,
-    KEYMAP,
-    ClipPair,
-    Panel,
-    plot_delay,
-    widget_files,
-)
-from prefrl_nb.ui.plots import plot_figure
-from prefrl_nb.workbench import History
+from prefrl_nb.teachers.spec import teacher_from_spec
+from prefrl_nb.ui.clip_pair import KEYMAP
+from prefrl_nb.ui.panel import TEACHER_PRESETS, Panel, plot_delay
 from tests.envs_for_tests import LineEnv, make_line_env
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 2}
@@ -332,52 +326,6 @@ def test_a_costly_redraw_makes_the_live_plots_wait_longer(
     assert gaps.min() >= 1.8, gaps
 
 
-def test_plots_say_so_where_no_true_reward_exists() -> None:
-    empty = np.zeros((0, 2))
-    history = History(
-        returns=(), eval_returns=(), baseline_returns=(), labels=((0, 1), (100, 4)), fits=(),
-        segment_returns=np.array([[1.0, np.nan], [2.0, np.nan], [0.5, np.nan]]),
-        episode_rewards=np.array([[np.nan, 0.1], [np.nan, 0.3]]), has_true_reward=False,
-    )
-    titles = [ax.get_title() for ax in plot_figure(history).axes]
-    assert sum("no true reward" in t for t in titles) == 3
-    with_truth = History(
-        returns=((10, 1.0), (20, 3.0)), eval_returns=(), baseline_returns=((10, 2.0),),
-        labels=(), fits=(), segment_returns=np.array([[0.0, 0.0], [1.0, 2.0], [2.0, 3.0]]),
-        episode_rewards=empty, has_true_reward=True,
-    )
-    titles = [ax.get_title() for ax in plot_figure(with_truth).axes]
-    assert "r = 0.98" in titles[0] and not any("no true reward" in t for t in titles)
-
-
-def test_the_return_plot_marks_where_the_reward_model_was_refitted() -> None:
-    from prefrl_nb.reward.ensemble import FitReport
-
-    def fit(timesteps: int | None) -> FitReport:
-        return FitReport(train_loss=0.6, val_loss=0.7, val_accuracy=0.6, l2=(0.01,), epochs=5,
-                         seconds=0.1, n_train=8, n_val=2, return_correlation=None,
-                         timesteps=timesteps)
-
-    history = History(
-        returns=((100, 1.0), (900, 3.0)), eval_returns=(), baseline_returns=(), labels=(),
-        fits=((4, fit(0)), (8, fit(512)), (12, fit(None))), segment_returns=np.zeros((0, 2)),
-        episode_rewards=np.zeros((0, 2)), has_true_reward=True,
-    )
-    returns_ax = plot_figure(history).axes[2]
-    rug = [line for line in returns_ax.get_lines() if line.get_label() == "reward model refitted"]
-    # A fit from before fits knew their timestep (an older checkpoint) has no mark.
-    assert len(rug) == 1 and list(rug[0].get_xdata()) == [0, 512]
-
-
-def test_front_end_files_are_package_data_of_the_ui() -> None:
-    here = widget_files()
-    assert (here / "clip_pair.js").is_file() and (here / "clip_pair.css").is_file()
-    assert "prefrl-cant-tell" in ClipPair._esm and ".prefrl-undo" in ClipPair._css
-    # Inside the package (anywidget's static/ convention), so a wheel carries them as they are.
-    package = Path(importlib.import_module("prefrl_nb.ui").__file__ or "").parent
-    assert Path(str(here)) == package / "static"
-
-
 def test_the_text_fallback_says_when_the_front_end_did_not_load(
     session: Callable[..., Panel],
 ) -> None:
@@ -393,6 +341,28 @@ def test_a_panel_needs_a_human_labeller(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="human:<name>"):
         Panel(wb, labeller="teacher:perfect")
     wb.db.close()
+
+
+def test_a_bad_auto_teacher_spec_names_the_variable(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    wb = Workbench(line_config(), tmp_path / "s.sqlite")
+    try:
+        monkeypatch.setenv(AUTO_TEACHER_ENV, "mistak:eps=0.1")
+        with pytest.raises(ValueError, match=r"environment variable PREFRL_AUTO_TEACHER names no "
+                                             r"teacher: .*did you mean 'mistake'"):
+            Panel(wb, labeller="human:tester")
+        # A spec given as an argument is reported as it is.
+        with pytest.raises(ValueError, match=r"^teacher spec 'perfect:eps=1'"):
+            Panel(wb, labeller="human:tester", auto_teacher="perfect:eps=1")
+    finally:
+        wb.db.close()
+
+
+def test_every_teacher_the_controls_offer_is_a_spec() -> None:
+    assert TEACHER_PRESETS["perfect"] == "perfect"
+    for label, spec in TEACHER_PRESETS.items():
+        assert teacher_from_spec(spec).labeller.startswith("teacher:"), label
 
 
 def test_closing_the_panel_gives_its_unanswered_pairs_back(

@@ -6,10 +6,11 @@ records answers with ``wb.answer`` / ``wb.undo``, reads ``wb.status()`` and
 ``wb.history()`` for its status line and plots, and calls ``wb.pause`` / ``resume`` /
 ``stop``. It holds no training logic.
 
-The clip player runs in the browser (``ui/static/clip_pair.js``, an anywidget module). It
-keeps the next pair loaded, so after an answer the next pair is on screen at once while
-Python records the answer; the answer reaches Python as a custom message with the query
-id and the response time measured in the browser (from the moment both clips could play).
+The clip player is :class:`prefrl_nb.ui.clip_pair.ClipPair`, an anywidget that runs in the
+browser (``ui/static/clip_pair.js``). It keeps the next pair loaded, so after an answer the
+next pair is on screen at once while Python records the answer; the answer reaches Python
+as a custom message with the query id and the response time measured in the browser (from
+the moment both clips could play).
 
 A small daemon thread per panel takes pairs from the workbench's prefetch queue, refreshes
 the status line about twice a second and the plots every few seconds (only when their data
@@ -26,9 +27,6 @@ handler a click reaches, so a notebook that shows a panel runs to the end under 
 
 from __future__ import annotations
 
-import html
-import importlib.resources
-import math
 import os
 import threading
 import time
@@ -37,35 +35,21 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import anywidget
 import ipywidgets
-import numpy as np
-import traitlets
 
 from prefrl_nb.config import AUTO_TEACHER_ENV
 from prefrl_nb.data.errors import AlreadyAnsweredError
 from prefrl_nb.data.segments import LABELS, label_to_mu
 from prefrl_nb.teachers.simulated import SimulatedTeacher
 from prefrl_nb.teachers.spec import teacher_from_spec
-from prefrl_nb.ui.plots import render_plots
+from prefrl_nb.ui.clip_pair import WAITING, ClipPair, pair_payload
+from prefrl_nb.ui.plots import history_key, render_plots
+from prefrl_nb.ui.status import ErrorArea, status_html, waiting_text
 
 if TYPE_CHECKING:
-    from importlib.resources.abc import Traversable
-
-    from prefrl_nb.workbench import History, ReadyQuery, Status, Workbench
-
-
-KEYMAP: dict[str, str] = {
-    "ArrowLeft": "left",
-    "ArrowRight": "right",
-    "ArrowDown": "equal",
-    "ArrowUp": "cant_tell",
-    "u": "undo",
-    " ": "play_pause",
-    ",": "step_back",
-    ".": "step_forward",
-}
-"""Keys (``KeyboardEvent.key``, letters lower-case) → actions, shared with the browser."""
+    from prefrl_nb.session.pairs import ReadyQuery
+    from prefrl_nb.session.views import Status
+    from prefrl_nb.workbench import Workbench
 
 TEACHER_PRESETS: dict[str, str] = {
     "perfect": "perfect",
@@ -75,9 +59,6 @@ TEACHER_PRESETS: dict[str, str] = {
     "equal if |ΔR| < 1": "equal:threshold=1",
 }
 """Teachers offered by the panel's "let a teacher answer" control: label → spec."""
-
-WAITING = "preparing clips…"
-"""What the player says while no pair is ready."""
 
 _HOLD = 2
 """Pairs the panel keeps: the one on screen and the next, already loaded in the browser."""
@@ -95,50 +76,6 @@ def plot_delay(plot_every: float, cost_s: float) -> float:
     :data:`_PLOT_SHARE` of a core (3.5 s for a 0.35 s redraw)."""
     return max(plot_every, cost_s / _PLOT_SHARE)
 
-
-# --------------------------------------------------------------------------- front end
-
-
-def widget_files() -> Traversable:
-    """The folder holding ``clip_pair.js`` and ``clip_pair.css``: this package's ``static/``
-    (anywidget's convention), in a checkout and in a wheel alike."""
-    return importlib.resources.files("prefrl_nb.ui") / "static"
-
-
-_FILES = widget_files()
-
-
-class ClipPair(anywidget.AnyWidget):
-    """The clip-pair player and judgement buttons (browser side: ``clip_pair.js``).
-
-    It owns no data: the panel sets :attr:`pairs` and receives the browser's messages
-    (``{"type": "answer" | "key" | "undo", "query_id", "token", "response_time", ...}``).
-    """
-
-    _esm = (_FILES / "clip_pair.js").read_text(encoding="utf-8")
-    _css = (_FILES / "clip_pair.css").read_text(encoding="utf-8")
-
-    pairs = traitlets.List(traitlets.Dict()).tag(sync=True)
-    """Open pairs, the one to show first: ``token``, ``query_id``, ``left_clip``,
-    ``right_clip`` (MP4 bytes, sent as binary buffers), ``fps``, ``n_frames``,
-    ``clips_unavailable``, ``asked`` (why it was asked)."""
-    waiting_text = traitlets.Unicode(WAITING).tag(sync=True)
-    """Shown in place of the clips while no pair is open."""
-    can_undo = traitlets.Bool(False).tag(sync=True)
-    """Whether the Undo button is active."""
-    labelling = traitlets.Bool(True).tag(sync=True)
-    """Whether the session still wants answers. While it does, the panel takes the
-    keyboard's focus back when the page moves it without the person's doing (JupyterLab's
-    Run All focuses each cell it reaches), so the next key still answers."""
-    keymap = traitlets.Dict(KEYMAP).tag(sync=True)
-    """Key → action; the browser and :meth:`Panel.handle_message` both read it."""
-    min_dwell_ms = traitlets.Int(250).tag(sync=True)
-    """Answers sooner than this after a pair appeared are ignored (double clicks)."""
-    screen_size = traitlets.List(traitlets.Int(), [256, 256]).tag(sync=True)
-    """Displayed size of each clip, (width, height) in CSS pixels."""
-
-
-# --------------------------------------------------------------------------------- panel
 
 
 @dataclass(frozen=True)
@@ -203,7 +140,6 @@ class Panel(ipywidgets.VBox):
         self._answered_ids: set[int] = set()
         self._last: _Answer | None = None
         self._tokens = 0
-        self._errors: dict[str, str] = {}  # traceback text -> where it happened
         self._teacher: SimulatedTeacher | None = None
         self._teacher_left: int | None = None  # answers still to give; None: all
         self._teacher_pace = 0.0
@@ -219,8 +155,7 @@ class Panel(ipywidgets.VBox):
         self.status_line.add_class("prefrl-status")
         self.plots = ipywidgets.Image(format="png", layout=ipywidgets.Layout(max_width="100%"))
         self.plots.add_class("prefrl-plots")
-        self.errors = ipywidgets.HTML()
-        self.errors.add_class("prefrl-errors")
+        self.errors = ErrorArea()
 
         self.pause_button = ipywidgets.Button(description="Pause training", icon="pause")
         self.resume_button = ipywidgets.Button(description="Resume", icon="play")
@@ -316,7 +251,7 @@ class Panel(ipywidgets.VBox):
                 None if rt is None else float(rt), labeller or self.labeller,
             )
         except Exception:  # noqa: BLE001 - shown to the person, never swallowed
-            self._report("answering", traceback.format_exc())
+            self.errors.report("answering", traceback.format_exc())
 
     def _on_browser_msg(self, _widget: Any, content: Any, _buffers: Sequence[Any]) -> None:
         if isinstance(content, Mapping):
@@ -397,7 +332,7 @@ class Panel(ipywidgets.VBox):
             label = teacher.judge(query.left, query.right)
         except Exception:  # noqa: BLE001 - e.g. a task without true reward
             self.set_teacher(None)
-            self._report(f"the teacher {teacher.labeller}", traceback.format_exc())
+            self.errors.report(f"the teacher {teacher.labeller}", traceback.format_exc())
             return
         self.handle_message(
             {"type": "answer", "query_id": query.id, "label": label, "response_time": None},
@@ -438,7 +373,7 @@ class Panel(ipywidgets.VBox):
 
     def _push(self) -> None:
         """Send the held pairs to the browser (caller holds the lock)."""
-        self.clips.pairs = [_pair_payload(h) for h in self._held]
+        self.clips.pairs = [pair_payload(h.query, h.token) for h in self._held]
         self.clips.can_undo = self._last is not None
 
     # ------------------------------------------------------------- status and plots
@@ -448,15 +383,15 @@ class Panel(ipywidgets.VBox):
         status = self.wb.status()
         self._status = status
         if status.error:
-            self._report("a workbench worker", status.error)
+            self.errors.report("a workbench worker", status.error)
         with self._lock:
             teacher = self._teacher
             left = self._teacher_left
             held = len(self._held)
-        line = _status_html(status, held=held, teacher=teacher, teacher_left=left)
+        line = status_html(status, held=held, teacher=teacher, teacher_left=left)
         if line != self.status_line.value:
             self.status_line.value = line
-        waiting = _waiting_text(status)
+        waiting = waiting_text(status)
         if waiting != self.clips.waiting_text:
             self.clips.waiting_text = waiting
             self.clips.labelling = waiting == WAITING
@@ -469,7 +404,7 @@ class Panel(ipywidgets.VBox):
 
     def _refresh_plots(self) -> None:
         history = self.wb.history()
-        key = _history_key(history)
+        key = history_key(history)
         if key == self._plot_key:
             self._plot_cost = 0.0
             return  # same data: keep the image, no flicker and no work
@@ -478,24 +413,10 @@ class Panel(ipywidgets.VBox):
         self._plot_key = key
         self._plot_cost = time.thread_time() - started
 
-    def _report(self, where: str, text: str) -> None:
-        """Show an error with its traceback (each distinct one once)."""
-        with self._lock:
-            if text in self._errors:
-                return
-            self._errors[text] = where
-            # Set under the lock: two reports at once must not leave the older list shown.
-            self.errors.value = "".join(
-                f"<details open><summary>Error in {html.escape(w)}</summary>"
-                f"<pre>{html.escape(t)}</pre></details>"
-                for t, w in self._errors.items()
-            )
-
     @property
     def error_texts(self) -> list[str]:
         """The tracebacks shown in the error area, oldest first."""
-        with self._lock:
-            return list(self._errors)
+        return self.errors.texts
 
     def _stop_workbench(self) -> None:
         # wb.stop() joins the worker threads (seconds): not in the kernel's message loop.
@@ -503,7 +424,7 @@ class Panel(ipywidgets.VBox):
             try:
                 self.wb.stop()
             except Exception:  # noqa: BLE001
-                self._report("stopping the workbench", traceback.format_exc())
+                self.errors.report("stopping the workbench", traceback.format_exc())
 
         self.stop_button.disabled = True
         threading.Thread(target=stop, name="prefrl-panel-stop", daemon=True).start()
@@ -513,7 +434,7 @@ class Panel(ipywidgets.VBox):
             try:
                 action()
             except Exception:  # noqa: BLE001
-                self._report("a control", traceback.format_exc())
+                self.errors.report("a control", traceback.format_exc())
 
         return on_click
 
@@ -543,7 +464,7 @@ class Panel(ipywidgets.VBox):
                         self.refresh(plots=True)  # the final picture, then this thread ends
                         return
             except Exception:  # noqa: BLE001 - the person must see it
-                self._report("the panel's refresh thread", traceback.format_exc())
+                self.errors.report("the panel's refresh thread", traceback.format_exc())
                 if not self._workbench_alive():
                     return  # nothing more will change; the error stays on show
                 self._closed.wait(1.0)
@@ -609,89 +530,3 @@ def _default_labeller() -> str:
         name = ""
     name = "".join(c for c in name if c.isalnum() or c in "-_.") or "user"
     return f"human:{name}"
-
-
-def _pair_payload(held: _Held) -> dict[str, Any]:
-    q = held.query
-    if q.disagreement is None:
-        asked = f"Pair {q.id}: chosen at random (no reward model yet)."
-    else:
-        asked = (
-            f"Pair {q.id}: asked because the reward models disagree about it "
-            f"(ensemble disagreement {q.disagreement:.3g})."
-        )
-    return {
-        "token": held.token,
-        "query_id": q.id,
-        "left_clip": q.left_clip,
-        "right_clip": q.right_clip,
-        "fps": float(q.fps),
-        "n_frames": max(len(q.left), len(q.right)),
-        "clips_unavailable": q.clips_unavailable,
-        "asked": asked,
-    }
-
-
-def _waiting_text(status: Status) -> str:
-    if status.phase == "error":
-        return "The workbench stopped with an error: see below."
-    if status.phase in ("finished", "stopped"):
-        return f"Training {status.phase}: no more pairs to judge."
-    if status.phase == "created":
-        return "The workbench has not started yet: run wb.start()."
-    if status.phase == "exploring":
-        return ("The agent explores on its own first (Config.explore_steps): the first pairs "
-                "come when it has, from its clips.")
-    if status.clips_unavailable:
-        return f"{status.clips_unavailable} (the teacher controls are below)"
-    if status.labels >= status.label_budget:
-        return (f"Label budget reached ({status.labels} / {status.label_budget}): "
-                "training goes on with what you taught it.")
-    return WAITING
-
-
-def _fmt_pct(x: float | None) -> str:
-    return "–" if x is None or not math.isfinite(x) else f"{100 * x:.0f} %"
-
-
-def _status_html(
-    status: Status, *, held: int, teacher: SimulatedTeacher | None, teacher_left: int | None
-) -> str:
-    parts = [
-        f"<b>labels</b> {status.labels} / {status.label_budget}",
-        f"<b>ready</b> {status.queue_depth} queued + {held} here",
-        f"<b>RL</b> {status.timesteps:,} / {status.total_timesteps:,} steps "
-        f"({status.fps:,.0f} steps/s)",
-    ]
-    fit = status.fit
-    if fit is None:
-        parts.append("<b>reward model</b> not fitted yet")
-    else:
-        at = "" if fit.timesteps is None else f", refitted at step {fit.timesteps:,}"
-        parts.append(f"<b>reward model</b> val. accuracy {_fmt_pct(fit.val_accuracy)}{at}")
-    if status.human_agreement is not None:
-        parts.append(f"<b>your answers agree with the true reward</b> "
-                     f"{_fmt_pct(status.human_agreement)}")
-    if status.last_true_return is not None:
-        parts.append(f"<b>last true return</b> {status.last_true_return:.4g}")
-    phase = status.phase + (" (paused)" if status.paused and status.phase != "paused" else "")
-    parts.append(f"<b>phase</b> {html.escape(phase)}")
-    if teacher is not None:
-        left = "every pair" if teacher_left is None else f"{teacher_left} more"
-        parts.append(f"<b>teacher</b> {html.escape(teacher.labeller)} answers {left}")
-    return " · ".join(parts)
-
-
-def _history_key(history: History) -> tuple[Any, ...]:
-    """Changes whenever anything drawn changes; cheap next to drawing."""
-
-    def last(series: Sequence[Any]) -> Any:
-        return series[-1] if series else None
-
-    return (
-        len(history.returns), last(history.returns), len(history.eval_returns),
-        len(history.baseline_returns), len(history.fits), last(history.labels),
-        history.segment_returns.shape, float(np.nansum(history.segment_returns)),
-        history.episode_rewards.shape, float(np.nansum(history.episode_rewards)),
-        history.has_true_reward,
-    )

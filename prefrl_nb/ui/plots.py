@@ -13,7 +13,7 @@ from matplotlib.markers import TICKDOWN
 from prefrl_nb.reward.stats import correlation
 
 if TYPE_CHECKING:
-    from prefrl_nb.workbench import History
+    from prefrl_nb.session.views import History
 
 
 def _smooth(y: np.ndarray, n: int = 10) -> np.ndarray:
@@ -200,3 +200,19 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
                       loc="upper right")
 
     return fig
+
+
+def history_key(history: History) -> tuple[Any, ...]:
+    """Changes whenever anything :func:`render_plots` draws changes; cheap next to drawing
+    (the panel redraws only when it does)."""
+
+    def last(series: Sequence[Any]) -> Any:
+        return series[-1] if series else None
+
+    return (
+        len(history.returns), last(history.returns), len(history.eval_returns),
+        len(history.baseline_returns), len(history.fits), last(history.labels),
+        history.segment_returns.shape, float(np.nansum(history.segment_returns)),
+        history.episode_rewards.shape, float(np.nansum(history.episode_rewards)),
+        history.has_true_reward,
+    )

@@ -1,6 +1,6 @@
 // The clip-pair player of the labelling panel (an anywidget ES module).
 //
-// Python (prefrl_nb/panel.py, class ClipPair) owns the data: the synced trait `pairs`
+// Python (prefrl_nb/ui/clip_pair.py, class ClipPair) owns the data: the synced trait `pairs`
 // lists the open pairs, current first, each with its two MP4 clips as binary buffers.
 // This view shows the first pair not answered here yet and keeps the second one loaded
 // in a hidden set of <video> elements, so after an answer the next pair is on screen at

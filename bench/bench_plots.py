@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from bench.results import record
-from prefrl_nb.reward.ensemble import FitReport
+from prefrl_nb.reward.training import FitReport
 from prefrl_nb.session.views import History
 from prefrl_nb.ui.panel import plot_delay
 from prefrl_nb.ui.plots import plot_figure, render_plots

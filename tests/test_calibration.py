@@ -14,7 +14,8 @@ from prefrl_nb.analysis.calibration import (
     reliability,
     return_correlation,
 )
-from prefrl_nb.reward.ensemble import RewardEnsemble, stack_segments
+from prefrl_nb.reward.encoding import stack_segments
+from prefrl_nb.reward.ensemble import RewardEnsemble
 from prefrl_nb.reward.features import reward_observation_space, segment_features
 from tests.analysis_for_tests import ACT, OBS, K, segment
 

@@ -85,7 +85,7 @@ def test_selects_the_highest_variance_pairs() -> None:
     assert all(c.disagreement is not None for c in rand)
     # Returns scored beforehand (the query thread's one pass) choose the same pairs; the
     # wrong number of them is named.
-    from prefrl_nb.reward.ensemble import stack_segments
+    from prefrl_nb.reward.encoding import stack_segments
 
     member, _ = ens.segment_scores(*stack_segments(segs))
     again = select_pairs(segs, 4, ensemble=ens, oversampling=10, rng=np.random.default_rng(0),

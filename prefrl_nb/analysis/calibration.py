@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from prefrl_nb.data.segments import Segment, label_to_mu
-from prefrl_nb.reward.ensemble import RewardEnsemble, stack_segments
+from prefrl_nb.reward.encoding import stack_segments
+from prefrl_nb.reward.ensemble import RewardEnsemble
 from prefrl_nb.reward.features import segment_features
 from prefrl_nb.reward.stats import correlation
 

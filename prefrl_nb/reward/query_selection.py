@@ -18,7 +18,9 @@ from typing import Literal
 import numpy as np
 
 from prefrl_nb.data.segments import Segment
-from prefrl_nb.reward.ensemble import RewardEnsemble, preference_probability, stack_segments
+from prefrl_nb.reward.encoding import stack_segments
+from prefrl_nb.reward.ensemble import RewardEnsemble
+from prefrl_nb.reward.loss import preference_probability
 
 Method = Literal["disagreement", "random"]
 METHODS: tuple[Method, ...] = ("disagreement", "random")

@@ -91,7 +91,7 @@ class QueryMaker:
                              self._rng)
         if len(pool) < 2:
             return 0
-        from prefrl_nb.reward.ensemble import stack_segments
+        from prefrl_nb.reward.encoding import stack_segments
         from prefrl_nb.reward.query_selection import select_pairs
 
         ensemble = self.published()

@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from prefrl_nb.data.store import PreferenceDB
-from prefrl_nb.reward.ensemble import FitReport, RewardEnsemble
+from prefrl_nb.reward.ensemble import RewardEnsemble
 from prefrl_nb.reward.features import segment_features
+from prefrl_nb.reward.training import FitReport
 from prefrl_nb.session.child import Child
 
 

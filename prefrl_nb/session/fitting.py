@@ -34,7 +34,8 @@ from prefrl_nb.session.checkpoints import Checkpoints, session_rng
 from prefrl_nb.session.state import SessionState
 
 if TYPE_CHECKING:
-    from prefrl_nb.reward.ensemble import FitReport, RewardEnsemble
+    from prefrl_nb.reward.ensemble import RewardEnsemble
+    from prefrl_nb.reward.training import FitReport
     from prefrl_nb.session.fit_process import FitProcess, FitResult
 
 RNG_KEY = "fit_rng_state"

@@ -19,7 +19,7 @@ import numpy as np
 from prefrl_nb.reward.stats import correlation
 
 if TYPE_CHECKING:
-    from prefrl_nb.reward.ensemble import FitReport
+    from prefrl_nb.reward.training import FitReport
 
 RECENT_SEGMENTS = 300
 """Segments kept for the predicted-vs-true scatter."""
@@ -215,7 +215,7 @@ class SessionState:
     def fits_from_saved(saved: Iterable[tuple[int, dict[str, object]]]) -> list[
             tuple[int, FitReport]]:
         """The fit reports of :meth:`saved` read back (JSON lists become tuples)."""
-        from prefrl_nb.reward.ensemble import FitReport
+        from prefrl_nb.reward.training import FitReport
 
         out = []
         for n, fields in saved:

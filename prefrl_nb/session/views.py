@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from prefrl_nb.reward.ensemble import FitReport
+    from prefrl_nb.reward.training import FitReport
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -55,3 +56,38 @@ def test_a_state_carries_the_windows_reward_so_loading_computes_no_pass() -> Non
     del carried._raw
     carried.update_normalization(obs, act)
     assert np.array_equal(carried.member_predict(obs, act), recomputed.member_predict(obs, act))
+
+
+SAVED = (Path(__file__).parent / "data" / "saved-2026-12-23" / "session-2026-12-23.ckpt"
+         / "reward_latest.pt")
+"""A CartPole session's reward model (2 members, one hidden layer of 8, the absorbing flag),
+saved by the code of 2026-12-23 (``tests/data/saved-2026-12-23/make_session.py``)."""
+
+
+def same_state(a: object, b: object) -> bool:
+    """Same keys in the same order, same types, and tensors of one dtype and shape, equal to
+    the bit."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, dict):
+        assert isinstance(b, dict)
+        return list(a) == list(b) and all(same_state(a[k], b[k]) for k in a)
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor)
+        return a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
+    return a == b
+
+
+def test_a_state_saved_by_earlier_code_loads_and_saves_back_unchanged() -> None:
+    saved = torch.load(SAVED, weights_only=True)
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (5,), np.float32)
+    ens = RewardEnsemble(obs_space, gym.spaces.Discrete(2), n_members=2, hidden_sizes=(8,),
+                         absorbing_flag=True, seed=7)
+    assert not same_state(ens.state_dict(), saved)
+    ens.load_state_dict(saved)
+    assert same_state(ens.state_dict(), saved)
+    assert ens.version == saved["version"] == 6 and ens.l2 == (0.5, 0.5)
+    # The loaded net scores the saved window as the net that saved it did.
+    obs, act = saved["window_obs"].numpy(), saved["window_act"].numpy().argmax(1)
+    np.testing.assert_allclose(ens.raw_rewards(obs, act).numpy(), saved["window_raw"].numpy(),
+                               rtol=0, atol=1e-6)

@@ -23,7 +23,7 @@ MOVED: dict[str, str] = {
     "prefrl_nb.query_selection": "prefrl_nb.reward.query_selection",
     "prefrl_nb.reward_wrapper": "prefrl_nb.rl.learned_reward",
     "prefrl_nb.rollouts": "prefrl_nb.rl.rollouts",
-    "prefrl_nb.evaluation": "prefrl_nb.rl.evaluation",
+    "prefrl_nb.evaluation": "prefrl_nb.rl",
     "prefrl_nb.clips": "prefrl_nb.media",
     "prefrl_nb.child": "prefrl_nb.session.child",
     "prefrl_nb.fit_process": "prefrl_nb.session.fit_process",

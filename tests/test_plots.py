@@ -27,7 +27,7 @@ def test_plots_say_so_where_no_true_reward_exists() -> None:
 
 
 def test_the_return_plot_marks_where_the_reward_model_was_refitted() -> None:
-    from prefrl_nb.reward.ensemble import FitReport
+    from prefrl_nb.reward.training import FitReport
 
     def fit(timesteps: int | None) -> FitReport:
         return FitReport(train_loss=0.6, val_loss=0.7, val_accuracy=0.6, l2=(0.01,), epochs=5,

@@ -24,6 +24,7 @@ from prefrl_nb.data.segments import Segment, Step
 from prefrl_nb.envs.info import INFO_ABSORBING, numeric_info
 from prefrl_nb.envs.make import make_env
 from prefrl_nb.reward.stats import correlation
+from prefrl_nb.rl.episodes import play
 from prefrl_nb.teachers.simulated import RewardFn
 
 if TYPE_CHECKING:
@@ -77,29 +78,29 @@ def play_segments(
     env = make_env(config)
     env.action_space.seed(seed)
     out: list[Segment] = []
+
+    def cut(episode: int, steps: list[Step]) -> None:
+        out.extend(Segment.from_steps(steps[start:start + segment_length], env_id=config.env_id,
+                                      episode=episode, start=start)
+                   for start in range(0, len(steps) - segment_length + 1, segment_length))
+
+    steps: list[Step] = []
     try:
-        for episode in range(episodes):
-            obs, _ = env.reset(seed=seed + episode)
-            steps: list[Step] = []
-            done = False
-            while not done and (max_steps is None or len(steps) < max_steps):
-                action = env.action_space.sample() if policy is None else policy(obs)
-                nxt, reward, terminated, truncated, info = env.step(action)
-                live = numeric_info(info) | ({INFO_ABSORBING: 0.0} if hold else {})
-                if reward_fn is not None:
-                    reward = reward_fn(np.asarray(obs), np.asarray(action), np.asarray(nxt), live)
-                steps.append(Step(obs=np.asarray(obs), action=np.asarray(action),
-                                  next_obs=np.asarray(nxt), true_reward=float(reward),
-                                  info=live))
-                if terminated and hold:
-                    last = steps[-1]
-                    steps += [Step(obs=last.next_obs, action=np.zeros_like(last.action),
-                                   next_obs=last.next_obs, true_reward=0.0,
-                                   info={**last.info, INFO_ABSORBING: 1.0}, failed=True)] * hold
-                obs, done = nxt, terminated or truncated
-            out += [Segment.from_steps(steps[start:start + segment_length],
-                                       env_id=config.env_id, episode=episode, start=start)
-                    for start in range(0, len(steps) - segment_length + 1, segment_length)]
+        for t in play(env, policy, seeds=[seed + e for e in range(episodes)],
+                      max_steps=max_steps):
+            live = numeric_info(t.info) | ({INFO_ABSORBING: 0.0} if hold else {})
+            reward = t.reward if reward_fn is None else reward_fn(t.obs, t.action, t.next_obs,
+                                                                 live)
+            steps.append(Step(obs=t.obs, action=t.action, next_obs=t.next_obs,
+                              true_reward=float(reward), info=live))
+            if t.terminated and hold:
+                last = steps[-1]
+                steps += [Step(obs=last.next_obs, action=np.zeros_like(last.action),
+                               next_obs=last.next_obs, true_reward=0.0,
+                               info={**last.info, INFO_ABSORBING: 1.0}, failed=True)] * hold
+            if t.terminated or t.truncated:
+                cut(t.episode, steps)
+                steps = []
     finally:
         env.close()
     return out

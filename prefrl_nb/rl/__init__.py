@@ -7,4 +7,5 @@ gives ``Config`` fields for rl-baselines3-zoo's tuned PPO.
 from prefrl_nb._lazy import namespace
 
 __getattr__, __dir__ = namespace(__name__, (
-    "agent", "hyperparameters", "learned_reward", "rollouts", "evaluation", "episodes", "video"))
+    "agent", "hyperparameters", "learned_reward", "rollouts", "evaluation", "baseline", "episodes",
+    "video"))

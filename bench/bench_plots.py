@@ -4,12 +4,12 @@ Run from the repository root::
 
     .venv/bin/python -m bench.bench_plots
 
-The panel's refresh thread redraws the four live plots (:func:`prefrl_nb.plots.render_plots`)
+The panel's refresh thread redraws the four live plots (:func:`prefrl_nb.ui.plots.render_plots`)
 when the data changed, in the kernel's process, where the drawing holds the interpreter lock
 against the agent's loop. The history drawn here is the size of a session after 60k steps and
 50 labels (60 returns, 10 evaluations, 16 fits, 500 scored segments, a 1,000-step episode). The
 redraw's CPU time is the median over ``--repeats``; the cadence is
-:func:`prefrl_nb.panel.plot_delay` for it at the panel's default ``plot_every``. The last line
+:func:`prefrl_nb.ui.panel.plot_delay` for it at the panel's default ``plot_every``. The last line
 printed is one JSON object; each run is appended to ``docs/results/plots.jsonl``.
 """
 

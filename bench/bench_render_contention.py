@@ -2,7 +2,7 @@
 
 PPO trains on Hopper-v5 (true reward, one env) alone, then with a pair of clips rendered
 and encoded once a second in a thread of the same process, then in a
-:class:`prefrl_nb.clip_process.ClipProcess`. Prints the env steps/s of each.
+:class:`prefrl_nb.session.clip_process.ClipProcess`. Prints the env steps/s of each.
 
 Usage::
 

@@ -288,7 +288,7 @@ class Workbench:
             response_time: Seconds from showing the pair to the answer.
 
         Raises:
-            prefrl_nb.database.AlreadyAnsweredError: the query has an answer already.
+            prefrl_nb.data.errors.AlreadyAnsweredError: the query has an answer already.
         """
         label_to_mu(label)
         check_labeller(labeller)

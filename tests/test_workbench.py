@@ -148,7 +148,7 @@ def test_an_error_in_any_worker_surfaces_and_stops_the_session(
     expected = "injected failure"
     if worker == "fit":
         cfg = line_config(child_processes=False)
-        monkeypatch.setattr(prefrl_nb.reward_model.RewardEnsemble, "fit", boom)
+        monkeypatch.setattr(prefrl_nb.reward.ensemble.RewardEnsemble, "fit", boom)
     elif worker == "fit-process":
         # A real failure inside the child: a step size that overflows the weights.
         cfg = line_config(reward_lr=1e30)

@@ -72,7 +72,7 @@ def absorbing_steps(segment: Segment) -> np.ndarray:
 
 def step_features(steps: Segment, flag: bool) -> tuple[np.ndarray, np.ndarray]:
     """Observations and actions of a batch of steps (:meth:`RolloutBuffer.recent_episode
-    <prefrl_nb.rollouts.RolloutBuffer.recent_episode>`) as the reward model reads them,
+    <prefrl_nb.rl.rollouts.RolloutBuffer.recent_episode>`) as the reward model reads them,
     (N, ...)."""
     if not flag:
         return steps.obs, steps.actions

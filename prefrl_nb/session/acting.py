@@ -157,7 +157,7 @@ class SessionCallback(BaseCallback):
 
 
 Remote = Callable[[bytes, int, int, threading.Event], "float | None"]
-"""Evaluates a policy (:func:`prefrl_nb.evaluation.policy_bytes`, episodes, seed) in
+"""Evaluates a policy (:func:`prefrl_nb.rl.evaluation.policy_bytes`, episodes, seed) in
 another process; None where it cannot (or was stopped)."""
 
 

@@ -41,7 +41,7 @@ class ClipProcess:
 
         Raises:
             prefrl_nb.media.render.ClipsUnavailable: this environment cannot be rendered here.
-            prefrl_nb.child.ChildError: rendering failed otherwise, or the child died.
+            prefrl_nb.session.child.ChildError: rendering failed otherwise, or the child died.
         """
         from prefrl_nb.media.render import ClipsUnavailable
         from prefrl_nb.session.child import ChildError

@@ -139,7 +139,7 @@ class FitProcess:
             The result; None when ``stop`` was set first or there was too little data.
 
         Raises:
-            prefrl_nb.child.ChildError: the fit raised (with the child's traceback), or
+            prefrl_nb.session.child.ChildError: the fit raised (with the child's traceback), or
                 the child died.
         """
         with self._lock:
@@ -155,12 +155,12 @@ class FitProcess:
         self, policy: bytes, config: dict[str, Any], episodes: int, seed: int,
         stop: threading.Event,
     ) -> float | None:
-        """Mean true return of ``policy`` (:func:`prefrl_nb.evaluation.policy_bytes`) on
+        """Mean true return of ``policy`` (:func:`prefrl_nb.rl.evaluation.policy_bytes`) on
         the task of ``config`` (``Config.to_dict``), as ``evaluate_model`` gives it.
         Waits for a fit in progress. None when ``stop`` was set first.
 
         Raises:
-            prefrl_nb.child.ChildError: the evaluation raised, or the child died.
+            prefrl_nb.session.child.ChildError: the evaluation raised, or the child died.
         """
         with self._lock:
             done, payload = self._child.call(("evaluate", policy, config, episodes, seed), stop)

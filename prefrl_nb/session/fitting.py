@@ -7,7 +7,7 @@ publishes it for the agent and the query process once the first fit is done, kee
 normalization tied to what the agent does now, checkpoints, and saves its generator's
 state after every fit so a resumed session continues the same stream. A fit, a loaded
 state or a new normalization replaces the ensemble's published model in one assignment
-(:class:`~prefrl_nb.reward_model.RewardEnsemble` is made to be read while it changes), so
+(:class:`~prefrl_nb.reward.ensemble.RewardEnsemble` is made to be read while it changes), so
 whoever scores with it never sees a model half changed, and the agent's rollouts are each
 scored by the model published when they began (``RewardEnsemble.predictor``). No copy is
 made: a copy per fit and per normalization refresh cost the agent's interpreter ~110
@@ -76,7 +76,7 @@ class RewardFitter:
         db: The session's database (the labels).
         state: Where fits are reported.
         checkpoints: Where the fitted model is saved.
-        ensemble_kwargs: Arguments of :class:`prefrl_nb.reward_model.RewardEnsemble`.
+        ensemble_kwargs: Arguments of :class:`prefrl_nb.reward.ensemble.RewardEnsemble`.
         flag: Whether the reward model reads the absorbing-state flag.
     """
 
@@ -190,7 +190,7 @@ class RewardFitter:
             False when ``stop`` came first or there were fewer than two labels.
 
         Raises:
-            prefrl_nb.child.ChildError: the fit raised, or the fit process died.
+            prefrl_nb.session.child.ChildError: the fit raised, or the fit process died.
         """
         thread = pending.thread
         while thread is not None and thread.is_alive() and not stop.is_set():
@@ -300,7 +300,7 @@ class RewardFitter:
 
     def evaluate(self, policy: bytes, episodes: int, seed: int,
                  stop: threading.Event) -> float | None:
-        """Mean true return of ``policy`` (:func:`prefrl_nb.evaluation.policy_bytes`),
+        """Mean true return of ``policy`` (:func:`prefrl_nb.rl.evaluation.policy_bytes`),
         evaluated in the fit process between fits; None where it cannot be (not
         :attr:`evaluates`, or this run's fit process is not open) or ``stop`` was set."""
         from prefrl_nb.session.child import ChildError

@@ -190,7 +190,7 @@ class SessionState:
 
     def segment_correlation(self) -> float | None:
         """Correlation of predicted and true returns over the recent candidate segments
-        (:func:`prefrl_nb.stats.correlation`), computed again only when segments were added:
+        (:func:`prefrl_nb.reward.stats.correlation`), computed again only when segments were added:
         ``status()`` asks for it at every poll of a progress display."""
         with self._lock:
             added, value = self._correlation

@@ -7,8 +7,9 @@ step buffer keeps ``Config.buffer_steps`` steps (reached after that many steps) 
 database connection's segment cache is capped; what grows with the run is the labelled
 segments. So a short run with the labels of a long one comes near the long one's peak, but
 not all the way: on Hopper-v5 with 700 labels, 100k steps peaked at 940 MiB of summed Pss
-and 1M steps at 998 MiB (the fit process grew most; ``docs/benchmarks.md``, Memory). The
-run's length is given with the result.
+and 1M steps at 998 MiB (the fit process grew most; table ``session_memory`` in
+``docs/results/README.md``, and the archive's Memory section,
+``docs/archive/benchmarks-2026-12.md``). The run's length is given with the result.
 
 Usage::
 

@@ -4,8 +4,8 @@ The fits themselves run in the fit process, but the session's fit thread still s
 one the model's state, loads the result, publishes it, checkpoints it, and refreshes r̂'s
 normalization on the agent's recent steps between fits. torch's Python bindings release
 the interpreter lock around every call, so each of these calls is a moment the lock can
-pass from the agent's thread to this one and back (see the sixth round of the throughput
-benchmarks in docs/benchmarks.md). This counts them, with a dispatch mode active in the fit
+pass from the agent's thread to this one and back (docs/archive/benchmarks-2026-12.md,
+"Session ÷ plain PPO, sixth round"). This counts them, with a dispatch mode active in the fit
 thread only, over one asynchronous session (a perfect teacher, an answer every
 ``--interval`` seconds, no viewer). The counts do not depend on the machine's load.
 
@@ -13,7 +13,8 @@ Usage::
 
     python -m bench.bench_torch_calls Hopper-v5 --timesteps 20000 --labels 40
 
-The last line printed is one JSON object with every figure.
+The last line printed is one JSON object with every figure; ``--record`` appends it to
+``docs/results/torch_calls.jsonl`` (table ``torch_calls`` in docs/results/README.md).
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Runs the quick benchmarks one after another (a few minutes in all).
 
-The long ones are run on their own, with the arguments in docs/benchmarks.md:
-``bench.bench_label_efficiency`` (tens of minutes per env), ``bench.bench_throughput`` and
-``bench.bench_panel`` (needs Chromium); the reproduction grid (learned reward against PPO
+The long ones are run on their own: ``bench.bench_throughput`` and ``bench.bench_panel``
+(needs Chromium) with the arguments in docs/benchmarks.md, ``bench.bench_label_efficiency``
+(tens of minutes per env; superseded by the grid) with those in the Label efficiency section
+of docs/archive/benchmarks-2026-12.md; the reproduction grid (learned reward against PPO
 baselines over seeds) is ``bench.reproduce``.
 """
 

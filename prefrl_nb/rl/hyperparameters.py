@@ -160,8 +160,12 @@ def zoo_agent(env_id: str) -> dict[str, Any]:
 
     On HalfCheetah-v5 (300k steps, 700 labels, seeds 10 and 11) a session's agent reached
     4,260 and 4,414 this way, against 885 and 1,496 with SB3's defaults and 733 and 1,073 with
-    the zoo's hyperparameters on raw observations (``docs/benchmarks.md``). On Hopper the
-    zoo's entry is weak on the true reward too (~1,000 at 1M steps).
+    the zoo's hyperparameters on raw observations (docs/archive/benchmarks-2026-12.md,
+    "HalfCheetah with the zoo's agent reading normalized observations"; every seed now in
+    table ``halfcheetah`` of docs/results/README.md, variants ``agent-zoo-norm``,
+    ``prefrl``, ``agent-zoo``). On Hopper the zoo's entry is weak on the true reward too
+    (~1,000 at 1M steps: ``ppo-tuned-1M`` in docs/benchmarks.md, summary, Baselines on the
+    true reward).
 
     Raises:
         ValueError: the zoo publishes no PPO settings for that task.

@@ -7,7 +7,7 @@ Usage::
     python -m bench.reproduce run --grid mujoco --jobs 4
     python -m bench.reproduce run --name hopper --env Hopper-v5 --steps 300000 \\
         --labels 350 700 --seeds 0 1 2 --variants prefrl ppo-default ppo-tuned
-    python -m bench.reproduce report                     # tables, figures, docs/benchmarks.md
+    python -m bench.reproduce report    # docs/benchmarks.md, docs/results/README.md, figures
 
 Every finished run appends one line to ``docs/results/<name>.jsonl``; a run that fails or
 is interrupted leaves none. Rows already in the file are skipped, so a grid can be filled

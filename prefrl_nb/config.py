@@ -2,9 +2,10 @@
 the options still being measured.
 
 Each field says what it does; what it was measured to do, and where it pays, is in
-``docs/method.md`` (tables generated in ``docs/benchmarks.md``). Each rule about a value is
-checked once, where the value is defined: in ``Experimental`` for its own fields, in
-``Config.__post_init__`` for the rest and for rules that join the two.
+``docs/method.md`` (summary tables generated in ``docs/benchmarks.md``, every row in
+``docs/results/README.md``). Each rule about a value is checked once, where the value is
+defined: in ``Experimental`` for its own fields, in ``Config.__post_init__`` for the rest and
+for rules that join the two.
 """
 
 from __future__ import annotations

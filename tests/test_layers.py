@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 PACKAGE = Path(__file__).resolve().parent.parent / "prefrl_nb"
 
 LAYERS: dict[str, int] = {
@@ -133,3 +135,19 @@ def test_the_workbench_never_imports_the_ui() -> None:
             "if m in sys.modules]; print(bad); sys.exit(bool(bad))")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_a_layer_offers_the_names_of_its_modules_and_no_others() -> None:
+    import prefrl_nb.data
+    import prefrl_nb.reward
+    from prefrl_nb.data.store import PreferenceDB
+    from prefrl_nb.reward.ensemble import RewardEnsemble
+
+    assert prefrl_nb.data.PreferenceDB is PreferenceDB
+    assert prefrl_nb.reward.RewardEnsemble is RewardEnsemble
+    assert "PreferenceDB" in dir(prefrl_nb.data)
+    # What a module merely imports (pathlib's Path, numpy) is not the layer's to offer.
+    for name in ("Path", "np", "sqlite3", "_connect"):
+        assert name not in dir(prefrl_nb.data)
+        with pytest.raises(AttributeError, match=f"no attribute '{name}'"):
+            getattr(prefrl_nb.data, name)

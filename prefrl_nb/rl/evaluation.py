@@ -1,9 +1,8 @@
-"""Measuring a policy on the true reward, and the library's true-reward comparison.
+"""Measuring a policy on the true reward.
 
 :func:`evaluate_model` is the one measure of a policy (SB3's ``evaluate_policy`` on the
-standard task); :func:`train_on_true_reward` is the comparison ``prefrl-nb run --baseline``
-and notebook 03 show: the session's algorithm and settings on the env's own reward. The
-benchmark grid's baselines (tuned and converged agents) are in ``bench/baselines.py``.
+standard task); :class:`PolicyEvaluator` does the same in the fit process from
+:func:`policy_bytes`. The true-reward comparison is :mod:`prefrl_nb.rl.baseline`.
 """
 
 from __future__ import annotations

@@ -29,6 +29,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from bench.results import commit, machine  # noqa: E402
 from prefrl_nb import Config, Workbench  # noqa: E402
 from prefrl_nb.teachers import PerfectTeacher  # noqa: E402
 
@@ -65,6 +66,7 @@ def fingerprint(name: str) -> dict[str, Any]:
     """Run the named session in lockstep and return its fingerprint."""
     torch.set_num_threads(1)
     cfg = Config(lockstep=True, **CONFIGS[name])
+    started_at = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime())
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         wb = Workbench(cfg, db_path=Path(tmp) / "session.sqlite")
@@ -93,6 +95,7 @@ def fingerprint(name: str) -> dict[str, Any]:
             "reward_model_digest": _digest(reward_weights),
             "policy_digest": _digest(policy_weights),
             "wall_seconds": round(time.perf_counter() - started, 1),
+            "started_at": started_at, "machine": machine(), **commit(),
         }
         wb.close()
     return row

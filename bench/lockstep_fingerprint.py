@@ -88,7 +88,7 @@ def fingerprint(name: str) -> dict[str, Any]:
             "session": name,
             "finished": bool(finished),
             "labels": wb.num_labels(),
-            "final_return": final_return,
+            "final_return": final_return, "final_return_digits": repr(final_return),
             "eval_curve": [list(p) for p in history.eval_returns],
             "returns_digest": _digest([np.array(history.returns, dtype=float)]),
             "labels_digest": _digest(labels),

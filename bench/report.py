@@ -923,9 +923,10 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
         "--tag TAG`: a lockstep session's final return and digests of its training returns, "
         "labels, reward-model weights and policy weights; a refactor must leave them equal.",
         _simple(*_cols(("session", "session"), ("tag", "tag"),
-                       ("final return", "final_return"), ("labels", "labels"),
-                       ("returns", "returns_digest"), ("labels digest", "labels_digest"),
-                       ("reward model", "reward_model_digest"), ("policy", "policy_digest"),
+                       ("final return, every digit", "final_return_digits"),
+                       ("labels", "labels"), ("returns", "returns_digest"),
+                       ("labels digest", "labels_digest"), ("reward model", "reward_model_digest"),
+                       ("policy", "policy_digest"),
                        ("seconds", "wall_seconds")))),
     "session_memory": (
         "`bench.bench_session_memory --record`: peak memory of a whole session with a "

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -36,7 +37,9 @@ def namespace(package: str, modules: Sequence[str]) -> tuple[Callable[[str], Any
         for module in modules:
             found = importlib.import_module(f"{package}.{module}")
             if _offered(found, name):
-                return getattr(found, name)
+                value = getattr(found, name)
+                setattr(sys.modules[package], name, value)  # found once: no lookup next time
+                return value
         raise AttributeError(f"module {package!r} has no attribute {name!r}")
 
     def __dir__() -> list[str]:  # noqa: N807

@@ -91,13 +91,11 @@ class Experimental:
         if not _optional_number(self.reward_temporal_crop, lambda x: 0 < x <= 1):
             raise ValueError("reward_temporal_crop must be a fraction in (0, 1] (the shortest "
                              f"crop of a segment) or None, got {self.reward_temporal_crop!r}")
-        if not _optional_number(self.reward_val_fraction, lambda x: 0 < x < 1) or (
-                self.reward_val_fraction is None):
+        if not _number(self.reward_val_fraction, lambda x: 0 < x < 1):
             raise ValueError("reward_val_fraction must be the share of labels each member "
                              "holds out, in (0, 1) (the paper's 1/e ≈ 0.37), "
                              f"got {self.reward_val_fraction!r}")
-        if not (_optional_number(self.reward_l2_max, lambda x: 1e-6 <= x < math.inf)
-                and self.reward_l2_max is not None):
+        if not _number(self.reward_l2_max, lambda x: 1e-6 <= x < math.inf):
             raise ValueError(f"reward_l2_max must be a number >= 1e-6, got {self.reward_l2_max}")
         if not isinstance(self.reward_l2_adapt, bool):
             raise ValueError(
@@ -439,6 +437,11 @@ def flat(data: dict[str, Any]) -> dict[str, Any]:
 def _whole(value: Any, ok: Callable[[int], bool]) -> bool:
     """Whether ``value`` is an int (not a bool) for which ``ok`` holds."""
     return isinstance(value, int) and not isinstance(value, bool) and bool(ok(value))
+
+
+def _number(value: Any, ok: Callable[[float], bool]) -> bool:
+    """Whether ``value`` is a real number (not a bool, not None) for which ``ok`` holds."""
+    return value is not None and _optional_number(value, ok)
 
 
 def _optional_number(value: Any, ok: Callable[[float], bool]) -> bool:

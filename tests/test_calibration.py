@@ -75,3 +75,10 @@ def test_return_correlation_needs_true_rewards() -> None:
     ens = RewardEnsemble(OBS, ACT, n_members=1, hidden_sizes=(4,), seed=0)
     assert math.isnan(return_correlation(ens, [segment(None), segment(None, seed=1)]))
     assert math.isnan(return_correlation(ens, [segment([1.0] * K), segment([1.0] * K, seed=1)]))
+
+
+def test_scoring_without_a_reward_model_says_why() -> None:
+    from prefrl_nb.analysis.calibration import predicted_returns
+
+    with pytest.raises(ValueError, match="has not fitted one yet"):
+        predicted_returns(None, [])  # type: ignore[arg-type]

@@ -30,6 +30,10 @@ def _inputs(
     ensemble: RewardEnsemble, segments: Sequence[Segment],
 ) -> tuple[np.ndarray, np.ndarray]:
     """Stacked (obs, actions) of stored segments as ``ensemble`` reads them: (S, k, ...)."""
+    if ensemble is None:
+        raise ValueError("no reward model to score segments with: the session has not fitted "
+                         "one yet (it stopped before its first fit); give it more labels and "
+                         "wait for a fit (wb.status().fit), or pass a fitted RewardEnsemble")
     return stack_segments(segment_features(segments, ensemble.absorbing_flag))
 
 

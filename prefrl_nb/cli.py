@@ -51,6 +51,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                      help="also train on the true reward with the same settings and report "
                           "the ratio")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
+                     help="write TensorBoard runs to DIR/<out folder name>/session (and "
+                          "/baseline with --baseline)")
     return parser.parse_args(argv)
 
 
@@ -112,7 +115,7 @@ def run_session(
         wb.start()
         wb.teach(teacher)
         last, since = None, time.monotonic()
-        while not wb.wait(finished=True, timeout=0.5):  # raises a worker's error
+        while not wb.wait(finished=True, timeout=0.5, progress=False):  # raises a worker's error
             s = wb.status()
             if s.phase in ("stopped", "error"):
                 break
@@ -146,7 +149,10 @@ def run_session(
     }
     if baseline:
         t1 = time.monotonic()
-        base = train_on_true_reward(config, final_episodes=eval_episodes, progress=progress)
+        base = train_on_true_reward(
+            config, final_episodes=eval_episodes, progress=progress,
+            tensorboard=None if config.tensorboard_log is None
+            else Path(config.tensorboard_log) / "baseline")
         metrics["baseline"] = {
             "returns": [list(x) for x in base.returns], "final_eval_return": base.final_return,
             "eval_returns": [list(x) for x in base.eval_returns],
@@ -207,10 +213,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             env_id=args.env_id, total_timesteps=args.timesteps, label_budget=args.labels,
             seed=args.seed, algorithm=args.algorithm, segment_length=args.segment_length,
             query_selection=args.selection, termination=args.termination, render_clips=False,
+            tensorboard_log=None if args.tensorboard is None
+            else str(args.tensorboard / args.out.resolve().name),
         )
         metrics = run_session(config, teacher, args.out, baseline=args.baseline,
                               progress=not args.no_progress)
-    except (ValueError, UnsupportedEnvError, FileExistsError) as err:
+    except (ValueError, UnsupportedEnvError, FileExistsError, ImportError) as err:
         print(f"prefrl-nb: error: {err}", file=sys.stderr)
         return 2
     print(f"final true return (deterministic eval): {metrics['final_eval_return']:.1f}")

@@ -229,6 +229,10 @@ class Config:
     """Episodes per evaluation."""
     checkpoint_every: float = 120.0
     """Seconds between checkpoints (and one on stop)."""
+    tensorboard_log: str | None = None
+    """A folder for TensorBoard: the session writes its run to ``<folder>/<database name>``
+    (the agent's SB3 scalars, labels, fits, evaluations); None: no log. Needs the
+    ``tensorboard`` package."""
     panel_defaults: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments for :meth:`Workbench.panel` (e.g. ``clip_scale``); not saved."""
 

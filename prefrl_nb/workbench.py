@@ -47,7 +47,7 @@ from prefrl_nb.reward.settings import ensemble_kwargs
 from prefrl_nb.rl.agent import check_agent_settings, make_rollout_buffer
 from prefrl_nb.session.acting import Actor
 from prefrl_nb.session.asking import QueryMaker
-from prefrl_nb.session.blocking import in_kernel, ui_polling
+from prefrl_nb.session.blocking import WaitProgress, in_kernel, ui_polling
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
 from prefrl_nb.session.labellers import TeacherThread
@@ -55,6 +55,7 @@ from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.runner_lock import RunnerLock, SessionBusyError
 from prefrl_nb.session.schedule import queries_allowed
 from prefrl_nb.session.state import RECENT_SEGMENTS, SessionState
+from prefrl_nb.session.tensorboard import TensorBoardLog, require_tensorboard, run_folder
 from prefrl_nb.session.turns import Concurrent, Lockstep
 from prefrl_nb.session.views import History, Status
 from prefrl_nb.session.workers import Workers
@@ -93,6 +94,11 @@ class Workbench:
     def __init__(self, config: Config, db_path: str | os.PathLike[str], *, _resume: bool = False):
         self.config = config
         self.db_path = Path(db_path)
+        self.tensorboard_folder: Path | None = None
+        """The session's TensorBoard run (``Config.tensorboard_log``), or None."""
+        if config.tensorboard_log is not None:
+            require_tensorboard()  # now, not in a worker
+            self.tensorboard_folder = run_folder(config.tensorboard_log, self.db_path)
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
         probe = make_env(config)
         try:
@@ -151,6 +157,7 @@ class Workbench:
             ),
             clips_from_observations=self._observation_clips,
         )
+        self._tensorboard: TensorBoardLog | None = None
         self._actor: Actor | None = None  # this run's agent (made by start())
         self._workers: Workers | None = None
         self._paused = threading.Event()
@@ -235,10 +242,16 @@ class Workbench:
         actor = Actor(cfg, self._state, self.checkpoints, buffer,
                       segment_length=self.segment_length, flag=self._flag, turns=turns,
                       hold=self._hold_rl,
-                      remote_eval=self._fitter.evaluate if self._fitter.evaluates else None)
+                      remote_eval=self._fitter.evaluate if self._fitter.evaluates else None,
+                      tensorboard=self.tensorboard_folder)
         self._actor = actor
         workers = Workers(self._state.fail)
         self._workers = workers
+        if self.tensorboard_folder is not None:
+            self._tensorboard = TensorBoardLog(
+                self.tensorboard_folder, self._state, self._pairs.depth,
+                true_reward=cfg.true_reward, config=cfg.to_dict())
+            workers.spawn("tensorboard", self._tensorboard.run)
         if not self.lockstep:
             workers.spawn("fit", lambda stop: self._fitter.run(
                 stop, actor.buffer,
@@ -341,12 +354,17 @@ class Workbench:
 
     def wait(
         self, *, labels: int | None = None, timesteps: int | None = None,
-        timeout: float | None = None, finished: bool = False,
+        timeout: float | None = None, finished: bool = False, progress: bool = True,
     ) -> bool:
         """Block until ``labels`` answers, ``timesteps`` RL steps, or the run finished.
 
         In a notebook the labelling panel stays live meanwhile: you can label while this
         cell runs (the kernel keeps handling the panel's messages).
+
+        Args:
+            progress: Show the agent's steps and the labels as progress bars (widgets in
+                a notebook, text in a terminal), against ``timesteps`` and ``labels`` or
+                the session's budgets.
 
         Returns:
             True when the condition was met, False on timeout or when the session ended
@@ -359,24 +377,32 @@ class Workbench:
         # In a kernel the panel's clicks are handled at each poll, so often; elsewhere
         # rarely: every wake-up takes the interpreter lock from the agent for a moment.
         interval = 0.05 if in_kernel() else 0.25
-        with ui_polling() as poll:
-            while True:
-                p = self._state.progress()
-                if p.error is not None:
-                    raise WorkbenchError(f"the session stopped with an error:\n{p.error}")
-                done = (
-                    (labels is None or p.labels >= labels)
-                    and (timesteps is None or p.timesteps >= timesteps)
-                    and (not finished or p.phase == "finished")
-                )
-                if done:
-                    return True
-                if p.phase in ("finished", "stopped"):
-                    return False
-                if deadline is not None and time.monotonic() > deadline:
-                    return False
-                poll()
-                time.sleep(interval)
+        bars = WaitProgress(steps=timesteps or self.config.total_timesteps,
+                            labels=labels or self.config.label_budget, enabled=progress)
+        p = self._state.progress()
+        try:
+            with ui_polling() as poll:
+                while True:
+                    p = self._state.progress()
+                    if p.error is not None:
+                        raise WorkbenchError(f"the session stopped with an error:\n{p.error}")
+                    bars.update(p.timesteps, p.labels, p.phase)
+                    done = (
+                        (labels is None or p.labels >= labels)
+                        and (timesteps is None or p.timesteps >= timesteps)
+                        and (not finished or p.phase == "finished")
+                    )
+                    if done:
+                        return True
+                    if p.phase in ("finished", "stopped"):
+                        return False
+                    if deadline is not None and time.monotonic() > deadline:
+                        return False
+                    poll()
+                    time.sleep(interval)
+        finally:
+            bars.update(p.timesteps, p.labels, p.phase, force=True)
+            bars.close()
 
     def pause(self) -> None:
         """Pause RL (labelling and reward fitting go on)."""
@@ -396,6 +422,9 @@ class Workbench:
                 raise RuntimeError(f"worker threads did not stop within {timeout} s: {alive}")
         if self._state.phase not in ("error", "finished", "created"):
             self._state.set_phase("stopped")
+        if self._tensorboard is not None:
+            self._tensorboard.close()  # everything reported until the workers stopped
+            self._tensorboard = None
         if self._lock.held:
             self._fitter.save()  # the latest normalization statistics, too
             self.checkpoints.save_progress(self._state.saved())

@@ -59,3 +59,23 @@ def test_a_bad_teacher_is_an_error_that_says_what_to_write(
     err = capsys.readouterr().err
     assert err.startswith("prefrl-nb: error: teacher spec ") and says in err, err
     assert not out.exists()  # nothing was started
+
+
+def test_tensorboard_gets_a_run_for_the_session_and_one_for_its_baseline(
+    tmp_path: Path,
+) -> None:
+    from tests.test_tensorboard import scalars
+
+    out, tb = tmp_path / "cartpole-7", tmp_path / "tb"
+    assert main(["run", "CartPole-v1", "--timesteps", "2500", "--labels", "12", "--seed", "7",
+                 "--out", str(out), "--baseline", "--tensorboard", str(tb),
+                 "--no-progress"]) == 0
+    session, baseline = scalars(tb / "cartpole-7" / "session"), scalars(tb / "cartpole-7" /
+                                                                       "baseline")
+    assert session["session/labels"][-1][1] == 12
+    assert "train/value_loss" in session and "fit/val_accuracy" in session
+    # The true-reward agent's run: SB3's scalars and the same evaluation tag.
+    assert "train/value_loss" in baseline and "rollout/ep_rew_mean" in baseline
+    assert [t for t, _ in baseline["eval/true_return"]] == sorted(
+        t for t, _ in baseline["eval/true_return"])
+    assert len(baseline["eval/true_return"]) >= 1

@@ -113,11 +113,15 @@ def build_vec_env(
     return venv, wrapper
 
 
-def build_agent(config: Config, env: Any) -> BaseAlgorithm:
+def build_agent(config: Config, env: Any, *, tensorboard: Path | None = None) -> BaseAlgorithm:
     """A fresh agent with the algorithm's usual hyperparameters (SB3's defaults).
 
     On a :class:`LearnedRewardVecEnv`, the agent's rollout buffer adds the rollout's r̂
     in one batch.
+
+    Args:
+        tensorboard: A folder for SB3's own training scalars (TensorBoard event files);
+            None: none are written.
     """
     cls = algorithm_class(config.algorithm)
     kwargs: dict[str, Any] = {"seed": config.seed, "verbose": 0, "device": config.torch_device}
@@ -127,7 +131,7 @@ def build_agent(config: Config, env: Any) -> BaseAlgorithm:
     if config.normalize_observations:
         kwargs["policy_kwargs"] = _normalizing(env.observation_space,
                                                kwargs.get("policy_kwargs"))
-    return _attach(cls(policy_name(env.observation_space), env, **kwargs), env)
+    return _attach(cls(policy_name(env.observation_space), env, **kwargs), env, tensorboard)
 
 
 class ObservationNormalizer(BaseFeaturesExtractor):
@@ -259,10 +263,12 @@ def policy_name(observation_space: gym.Space) -> str:
     return "CnnPolicy" if min(h, w) >= 36 else "MlpPolicy"
 
 
-def load_agent(config: Config, path: Path, env: Any) -> BaseAlgorithm:
-    """An agent saved by a session, attached to ``env``."""
+def load_agent(config: Config, path: Path, env: Any, *,
+               tensorboard: Path | None = None) -> BaseAlgorithm:
+    """An agent saved by a session, attached to ``env`` (``tensorboard``: as
+    :func:`build_agent`'s)."""
     cls = algorithm_class(config.algorithm)
-    return _attach(cls.load(path, env=env, device=config.torch_device), env)
+    return _attach(cls.load(path, env=env, device=config.torch_device), env, tensorboard)
 
 
 _training_log: list[KVWriter] = []
@@ -276,22 +282,27 @@ def set_training_log(writer: KVWriter | None) -> None:
     _training_log[:] = [] if writer is None else [writer]
 
 
-def silent_logger(model: BaseAlgorithm) -> BaseAlgorithm:
-    """Give ``model`` a logger with no outputs (but :func:`set_training_log`'s), and
-    return it.
+def silent_logger(model: BaseAlgorithm, tensorboard: Path | None = None) -> BaseAlgorithm:
+    """Give ``model`` a logger with no outputs but TensorBoard's in ``tensorboard`` (if
+    given) and :func:`set_training_log`'s, and return it.
 
     SB3's default logger makes a new, empty folder ``/tmp/SB3-<date>`` at every
     ``learn()`` (hundreds over a day of benchmarks); nothing here reads it: values are
     returned by our own functions, not fished out of a logger.
     """
-    model.set_logger(Logger(folder=None, output_formats=list(_training_log)))
+    outputs = list(_training_log)
+    if tensorboard is not None:
+        from stable_baselines3.common.logger import TensorBoardOutputFormat
+
+        outputs.append(TensorBoardOutputFormat(str(tensorboard)))
+    model.set_logger(Logger(folder=None, output_formats=outputs))
     return model
 
 
-def _attach(model: BaseAlgorithm, env: Any) -> BaseAlgorithm:
+def _attach(model: BaseAlgorithm, env: Any, tensorboard: Path | None = None) -> BaseAlgorithm:
     # Loaded only to act (evaluation), an agent needs no scorer; training it without one
     # raises a clear error in LearnedRewardBuffer.
     buffer = getattr(model, "rollout_buffer", None)
     if isinstance(buffer, LearnedRewardBuffer) and isinstance(env, LearnedRewardVecEnv):
         buffer.scorer = env.score_rollout
-    return silent_logger(model)
+    return silent_logger(model, tensorboard)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -46,6 +47,7 @@ class BaselineRun:
 
 def train_on_true_reward(
     config: Config, *, final_episodes: int = 10, progress: bool = False,
+    tensorboard: Path | None = None,
 ) -> BaselineRun:
     """Train the session's algorithm, with its settings (``build_agent``: SB3's defaults
     plus ``config.algorithm_kwargs``) and seed, on the env's own reward.
@@ -55,13 +57,15 @@ def train_on_true_reward(
             ``eval_episodes``: the curve is evaluated where a session's is).
         final_episodes: Episodes of the final evaluation.
         progress: Show a progress bar (tqdm).
+        tensorboard: A TensorBoard run folder for SB3's scalars and the evaluations
+            (``eval/true_return``, the tag a session's run uses); None: no log.
     """
     from tqdm.auto import tqdm
 
     monitor = Monitor(make_env(config))
     venv = DummyVecEnv([lambda: monitor])
     venv.seed(config.seed)
-    model = build_agent(config, venv)
+    model = build_agent(config, venv, tensorboard=tensorboard)
     curve = EvalCurve(config, None)
     bar = tqdm(total=config.total_timesteps, unit="step", disable=not progress,
                desc=f"{config.env_id} on the true reward", dynamic_ncols=True)
@@ -116,6 +120,8 @@ class EvalCurve(BaseCallback):
         if self.num_timesteps >= self._next:
             self._next += self.every
             self.points.append((self.num_timesteps, self._evaluate()))
+            # Into SB3's log (written with its next dump, where one is configured).
+            self.logger.record("eval/true_return", self.points[-1][1])
         return True
 
     def _evaluate(self) -> float:

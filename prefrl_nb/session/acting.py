@@ -18,6 +18,7 @@ import traceback
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -274,12 +275,15 @@ class Actor:
         hold: Whether RL must wait now (paused, or the labeller too far behind).
         remote_eval: Evaluates the policy in another process (see :class:`Evaluations`);
             None: in the agent's thread.
+        tensorboard: The session's TensorBoard run folder, for SB3's own scalars; None:
+            none are written.
     """
 
     def __init__(
         self, config: Config, state: SessionState, checkpoints: Checkpoints,
         buffer: RolloutBuffer, *, segment_length: int, flag: bool, turns: Turns,
         hold: Callable[[], bool], remote_eval: Remote | None = None,
+        tensorboard: Path | None = None,
     ) -> None:
         self.config = config
         self.state = state
@@ -290,6 +294,7 @@ class Actor:
         self.turns = turns
         self.hold = hold
         self.remote_eval = remote_eval
+        self.tensorboard = tensorboard
         self._wrapper: LearnedRewardVecEnv | None = None
         self.rollouts = 0
         """Rollouts started on r̂ in this run (each takes the newest published model)."""
@@ -309,12 +314,12 @@ class Actor:
         path = self.checkpoints.policy_path()
         saved_scale = self.checkpoints.db.get_meta(RETURN_STATS_KEY)
         if path is not None:
-            model = load_agent(cfg, path, wrapper)
+            model = load_agent(cfg, path, wrapper, tensorboard=self.tensorboard)
             if saved_scale is not None:
                 wrapper.load_scale_state(saved_scale)
             self.state.report_timesteps(int(model.num_timesteps))
         else:
-            model = build_agent(cfg, wrapper)
+            model = build_agent(cfg, wrapper, tensorboard=self.tensorboard)
         self.turns.open()
         evaluations = Evaluations(cfg, self.state.add_eval, self.remote_eval, self.state.fail)
         try:

@@ -57,6 +57,35 @@ class Series:
     """(N, 2): predicted and true return of recent segments."""
 
 
+@dataclass(frozen=True)
+class Cursor:
+    """How much of the series a reader has seen (:meth:`SessionState.news`)."""
+
+    labels: int = 0
+    """Entries of the label history."""
+    evals: int = 0
+    """Evaluations."""
+    fits: int = 0
+    """Fit reports."""
+    return_step: int = -1
+    """Timestep of the last training episode's return (the returns keep only the latest
+    10,000, so they are counted by time; one env ends at most one episode a step)."""
+
+
+@dataclass(frozen=True)
+class News:
+    """What was reported since a :class:`Cursor`."""
+
+    timesteps: int
+    fps: float
+    queries_made: int
+    labels: tuple[tuple[int, int], ...]
+    """(timestep, labels so far)."""
+    eval_returns: tuple[tuple[int, float], ...]
+    fits: tuple[tuple[int, FitReport], ...]
+    returns: tuple[tuple[int, float], ...]
+
+
 class SessionState:
     """What several threads report and the person reads, behind one lock.
 
@@ -187,6 +216,29 @@ class SessionState:
                 last_true_return=self._returns[-1][1] if self._returns else None,
                 human_agreement=human, last_fit=self._fits[-1][1] if self._fits else None,
             )
+
+    def news(self, cursor: Cursor) -> tuple[News, Cursor]:
+        """The entries reported since ``cursor``, and the cursor after them: a log reads
+        only what is new, and holds the lock for as long as copying that takes."""
+        with self._lock:
+            returns = []
+            for t, r in reversed(self._returns):
+                if t <= cursor.return_step:
+                    break
+                returns.append((t, r))
+            returns.reverse()
+            news = News(
+                timesteps=self._timesteps, fps=self._fps, queries_made=self._queries_made,
+                labels=tuple(self._label_history[cursor.labels:]),
+                eval_returns=tuple(self._eval_returns[cursor.evals:]),
+                fits=tuple(self._fits[cursor.fits:]), returns=tuple(returns),
+            )
+            after = Cursor(
+                labels=len(self._label_history), evals=len(self._eval_returns),
+                fits=len(self._fits),
+                return_step=returns[-1][0] if returns else cursor.return_step,
+            )
+        return news, after
 
     def segment_correlation(self) -> float | None:
         """Correlation of predicted and true returns over the recent candidate segments

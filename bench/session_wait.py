@@ -61,7 +61,7 @@ def wait_until_finished(
     last, since = None, time.monotonic()
     while True:
         try:
-            if wb.wait(finished=True, timeout=poll):
+            if wb.wait(finished=True, timeout=poll, progress=False):
                 return wb.status()
         except WorkbenchError as err:  # a worker failed: wait() says so
             raise SessionWaitError(str(err)) from err

@@ -10,9 +10,12 @@ Outside a kernel (scripts, tests) it does nothing.
 from __future__ import annotations
 
 import contextlib
+import math
 import sys
+import time
 import warnings
 from collections.abc import Callable, Iterator
+from typing import Any
 
 
 def in_kernel() -> bool:
@@ -47,3 +50,53 @@ def ui_polling() -> Iterator[Callable[[], None]]:
 
     with ui_events() as poll:
         yield lambda: poll(20)
+
+
+class WaitProgress:
+    """The bars a wait shows: the agent's steps and the labels, against their targets
+    (``tqdm.auto``: widgets in a notebook, text on a terminal's stderr).
+
+    Redrawn at most every ``every`` seconds and only when a count moved: in a notebook each
+    redraw is a widget message the kernel sends beside the training agent.
+
+    Args:
+        steps: The steps the wait is for (or the session's total).
+        labels: The labels the wait is for (or the label budget).
+        enabled: False: no bars (every method does nothing).
+    """
+
+    def __init__(self, *, steps: int, labels: int, enabled: bool = True,
+                 every: float = 0.5) -> None:
+        self._bars: tuple[Any, Any] | None = None
+        self._every = every
+        self._shown: tuple[int, int, str] | None = None
+        self._at = -math.inf
+        if enabled:
+            from tqdm.auto import tqdm
+
+            self._bars = (
+                tqdm(total=steps, desc="steps", unit="step", dynamic_ncols=True, position=0),
+                tqdm(total=labels, desc="labels", unit="label", dynamic_ncols=True,
+                     position=1),
+            )
+
+    def update(self, timesteps: int, labels: int, phase: str, *, force: bool = False) -> None:
+        """Show these counts (now if ``force``, else if ``every`` seconds have passed)."""
+        if self._bars is None or (timesteps, labels, phase) == self._shown:
+            return
+        now = time.monotonic()
+        if not force and now - self._at < self._every:
+            return
+        self._at, self._shown = now, (timesteps, labels, phase)
+        steps_bar, labels_bar = self._bars
+        steps_bar.n = min(timesteps, steps_bar.total)
+        steps_bar.set_postfix_str(phase, refresh=False)
+        labels_bar.n = min(labels, labels_bar.total)
+        for bar in self._bars:
+            bar.refresh()
+
+    def close(self) -> None:
+        if self._bars is not None:
+            for bar in self._bars:
+                bar.close()
+            self._bars = None

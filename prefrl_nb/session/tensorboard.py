@@ -1,7 +1,7 @@
 """The session's TensorBoard run (``Config.tensorboard_log``): what it reports, as scalars.
 
 One run folder per session, ``<tensorboard_log>/<database name>``. Two writers share it:
-the agent's SB3 logger (``train/*``, ``time/*``, and ``reward/*``, the r̂ of each rollout;
+the agent's SB3 logger (``train/*``, ``time/fps``, and ``reward/*``, the r̂ of each rollout;
 see :func:`prefrl_nb.rl.agent.build_agent`) and this module's :class:`TensorBoardLog`,
 which a thread of the session calls every few seconds with what the session reported
 since the last call (:meth:`prefrl_nb.session.state.SessionState.news`). It reads; it
@@ -9,29 +9,9 @@ never waits on the agent, so a lockstep session repeats to the last digit with o
 a log. A resumed session writes new event files into the same folder, continuing at its
 own timesteps: TensorBoard shows one run.
 
-Every scalar's step is the agent's timestep at which it happened:
-
-=================================  ========================================================
-tag                                value
-=================================  ========================================================
-``session/labels``                 answers in the database (each answer or undo)
-``session/queries_asked``          pairs asked so far
-``session/steps_per_second``       the agent's recent environment steps per second
-``session/queue_depth``            pairs ready to be shown
-``session/segment_correlation``    r̂ against the true return over the agent's recent
-                                   segments, most of them never labelled
-``fit/train_loss``                 each published fit's loss on its training pairs
-``fit/val_loss``                   … on its held-out pairs
-``fit/val_accuracy``               … share of held-out pairs ordered as the labeller did
-``fit/return_correlation``         r̂ against the true return of the fitted segments
-``fit/seconds``                    the fit's wall time
-``fit/labels``                     the labels it was fitted on
-``eval/true_return``               deterministic evaluations' mean true return
-``episode/true_return``            each training episode's true return
-=================================  ========================================================
-
-The true-reward tags are left out where the task's reward is not the task
-(``Config.true_reward=False``).
+Every scalar's step is the agent's timestep at which it happened; the tags are listed in
+``docs/tensorboard.md``. The true-reward tags are left out where the task's reward is not the
+task (``Config.true_reward=False``).
 """
 
 from __future__ import annotations

@@ -77,3 +77,31 @@ def step_features(steps: Segment, flag: bool) -> tuple[np.ndarray, np.ndarray]:
     if not flag:
         return steps.obs, steps.actions
     return with_flag(steps.obs, absorbing_steps(steps)), steps.actions
+
+
+def agent_absorbing_reward(
+    scored: np.ndarray, *, floor: float | None = None, ceiling: float | None = None,
+    value: float | None = None,
+) -> np.ndarray:
+    """r̂_abs as the agent takes it after a failure, from r̂_abs as scored, shape ``(K,)``.
+
+    Args:
+        scored: r̂ of the absorbing state (normalized: in standard deviations of r̂).
+        floor: B: at least −B (``Config.agent_absorbing_floor``); the labels do not bound
+            how much worse failing is, and on CartPole r̂_abs sinks to about −10³.
+        ceiling: C: at most −C, after the floor (``Experimental.agent_absorbing_ceiling``).
+        value: This value instead, whatever was scored (``Experimental.agent_absorbing_value``,
+            an ablation).
+
+    >>> agent_absorbing_reward(np.array([-900.0, -2.0, 1.0]), floor=5.0).tolist()
+    [-5.0, -2.0, 1.0]
+    >>> agent_absorbing_reward(np.array([-900.0, 1.0]), floor=5.0, ceiling=3.0).tolist()
+    [-5.0, -3.0]
+    """
+    if value is not None:
+        return np.full_like(scored, value)
+    if floor is not None:
+        scored = np.maximum(scored, -floor)
+    if ceiling is not None:
+        scored = np.minimum(scored, -ceiling)
+    return scored

@@ -12,7 +12,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from prefrl_nb.envs.info import INFO_EPISODE_RETURN, INFO_FAILED
-from prefrl_nb.reward.features import with_flag
+from prefrl_nb.reward.features import agent_absorbing_reward, with_flag
 from prefrl_nb.rl.rollouts import RolloutBuffer
 
 Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -63,7 +63,35 @@ def novelty(obs: np.ndarray, k: int = EXPLORE_NEIGHBOURS) -> np.ndarray:
     return (dist / mean).astype(np.float32)
 
 
-class LearnedRewardVecEnv(VecEnvWrapper):
+class StepInputsWrapper(VecEnvWrapper):
+    """A VecEnv wrapper that knows the inputs of each step's reward: the observations the
+    agent acted on and its actions (``step_wait`` calls :meth:`step_inputs`)."""
+
+    def __init__(self, venv: VecEnv) -> None:
+        super().__init__(venv)
+        self._obs: np.ndarray | None = None
+        self._actions: np.ndarray | None = None
+
+    def reset(self) -> Any:
+        obs = self.venv.reset()
+        self._obs = np.asarray(obs)
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+        self.venv.step_async(actions)
+
+    def step_inputs(self, obs: Any) -> tuple[np.ndarray, np.ndarray]:
+        """o_t ``(n_envs, *obs_shape)`` and a_t ``(n_envs, *act_shape)`` of the step just
+        taken; ``obs``, what it returned, is the next step's o_t."""
+        if self._obs is None or self._actions is None:
+            raise RuntimeError(f"{type(self).__name__}: a step before reset and step_async")
+        inputs = self._obs, self._actions
+        self._obs = np.asarray(obs)
+        return inputs
+
+
+class LearnedRewardVecEnv(StepInputsWrapper):
     """Replaces the reward with r̂(o, a) and records every step for segment sampling.
 
     The env's own reward never reaches the agent: it is kept in ``info["true_reward"]``
@@ -145,8 +173,6 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self._rollout_predictor: Predictor | None = None
         self._exploring = False
         self._rollout_exploring = False
-        self._obs: np.ndarray | None = None
-        self._actions: np.ndarray | None = None
         self._inputs: list[tuple[np.ndarray, np.ndarray]] = []
         self._dones: list[np.ndarray] = []
         # (step index in the rollout, env index, final observation, zero action)
@@ -216,13 +242,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             low = float(values.min())
             self.lowest_absorbing = low if self.lowest_absorbing is None else min(
                 low, self.lowest_absorbing)
-        if self.absorbing_value is not None:
-            values = np.full_like(values, self.absorbing_value)
-        else:
-            if self.absorbing_floor is not None:
-                values = np.maximum(values, -self.absorbing_floor)
-            if self.absorbing_ceiling is not None:
-                values = np.minimum(values, -self.absorbing_ceiling)
+        values = agent_absorbing_reward(values, floor=self.absorbing_floor,
+                                        ceiling=self.absorbing_ceiling,
+                                        value=self.absorbing_value)
         for (t, i, _, _), value in zip(tails, values, strict=True):
             rewards[t - first, i] += gamma * value / (1.0 - gamma)
         if self.scale_returns == "auto" and tails:
@@ -266,18 +288,11 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         # The episodes in progress end here: no segment may run across a reset.
         self.buffer.cut()
         self._returns[:] = 0.0
-        obs = self.venv.reset()
-        self._obs = np.asarray(obs)
-        return obs
-
-    def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions)
-        self.venv.step_async(actions)
+        return super().reset()
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, _true_reward, dones, infos = self.venv.step_wait()
-        assert self._obs is not None and self._actions is not None, "step before reset"
-        prev_obs, actions = self._obs, self._actions
+        prev_obs, actions = self.step_inputs(obs)
         # The agent only acts in live states (flagged when scored); the absorbing state
         # comes in the tail of a failed episode.
         if self.absorbing and dones.any():
@@ -296,7 +311,6 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             for info in infos:
                 if INFO_EPISODE_RETURN in info:
                     self.on_episode(float(info[INFO_EPISODE_RETURN]))
-        self._obs = np.asarray(obs)
         return obs, np.zeros(len(dones), dtype=np.float32), dones, infos
 
 

@@ -1,11 +1,12 @@
 """The agent layer: an SB3 agent that trains on r̂, its rollouts, and measuring a policy.
 
 ``load_agent(config, path, env)`` loads an agent a session saved; ``zoo_agent(env_id)``
-gives ``Config`` fields for rl-baselines3-zoo's tuned PPO.
+gives ``Config`` fields for rl-baselines3-zoo's tuned PPO; ``LearnedReward`` and
+``LearnedRewardVecWrapper`` give any agent's env a session's r̂.
 """
 
 from prefrl_nb._lazy import namespace
 
 __getattr__, __dir__ = namespace(__name__, (
     "agent", "hyperparameters", "learned_reward", "rollouts", "evaluation", "baseline", "episodes",
-    "video"))
+    "video", "reward_wrappers"))

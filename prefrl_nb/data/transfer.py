@@ -47,10 +47,24 @@ class ImportResult:
     (same labeller, answer and time, on segments of the same content)."""
 
 
-def export_db(db: PreferenceDB, out_dir: str | os.PathLike[str]) -> Path:
-    """Write ``db``'s comparisons and their segments to ``out_dir``: see
-    :meth:`PreferenceDB.export <prefrl_nb.data.store.PreferenceDB.export>`."""
-    out = Path(out_dir)
+@dataclasses.dataclass(frozen=True)
+class Exported:
+    """What an export holds, whatever its file format: the answers, the segments they
+    use and the run config. Also what an import adds (:func:`add_exported`)."""
+
+    comparisons: list[tuple[Comparison, float | None]]
+    """Each comparison (with its ids as exported) and the time its query was made, or
+    ``None`` where it answered no query; ordered by id."""
+    segments: dict[int, Segment]
+    """The segments the comparisons use, by exported id, in id order."""
+    config: dict[str, Any] | None
+    """The run configuration, or ``None`` where none was stored."""
+
+
+def snapshot(db: PreferenceDB) -> Exported:
+    """Every comparison of ``db`` and the segments it uses, read from one snapshot.
+
+    Pending queries, and the segments only they use, are left out."""
     with db._connections.read(snapshot=True) as con:
         rows = con.execute(
             f"SELECT {', '.join('c.' + c for c in _COMPARISON_COLUMNS.split(', '))}, "
@@ -59,7 +73,19 @@ def export_db(db: PreferenceDB, out_dir: str | os.PathLike[str]) -> Path:
         ).fetchall()
         config_row = con.execute("SELECT value FROM config WHERE id = 1").fetchone()
     seg_ids = sorted({r[2] for r in rows} | {r[3] for r in rows})
-    segs = db.get_segments(seg_ids)
+    return Exported(
+        comparisons=[(_comparison_from_row(r[:10]), r[10]) for r in rows],
+        segments=dict(zip(seg_ids, db.get_segments(seg_ids), strict=True)),
+        config=None if config_row is None else json.loads(config_row[0]),
+    )
+
+
+def export_db(db: PreferenceDB, out_dir: str | os.PathLike[str]) -> Path:
+    """Write ``db``'s comparisons and their segments to ``out_dir``: see
+    :meth:`PreferenceDB.export <prefrl_nb.data.store.PreferenceDB.export>`."""
+    out = Path(out_dir)
+    exported = snapshot(db)
+    seg_ids, segs = list(exported.segments), list(exported.segments.values())
 
     # Stacking per group keeps the archive to a few arrays: numpy spends ~0.2 ms on
     # each array it loads, which made one array per segment field take minutes.
@@ -89,21 +115,20 @@ def export_db(db: PreferenceDB, out_dir: str | os.PathLike[str]) -> Path:
             } for sid, seg in members],
         })
     lines = []
-    for r in rows:
-        comp = _comparison_from_row(r[:10])
+    for comp, query_created_at in exported.comparisons:
         record = dataclasses.asdict(comp)
         del record["query_id"]
         record["query"] = None if comp.query_id is None else {
-            "id": comp.query_id, "created_at": r[10]
+            "id": comp.query_id, "created_at": query_created_at
         }
         lines.append(json.dumps(record) + "\n")
     manifest = {
         "format": EXPORT_FORMAT, "version": EXPORT_VERSION, "exported_at": time.time(),
         # The database's file name only: an export is made to be shared, and the folder
         # it came from says where on someone's disk it lived.
-        "source": db.path.name, "num_comparisons": len(rows),
+        "source": db.path.name, "num_comparisons": len(lines),
         "num_segments": len(seg_ids),
-        "config": None if config_row is None else json.loads(config_row[0]),
+        "config": exported.config,
         "groups": group_meta,
     }
 
@@ -175,16 +200,36 @@ def import_into(db: PreferenceDB, export_dir: str | os.PathLike[str]) -> ImportR
         for rec in records:
             rec = dict(rec)
             query = rec.pop("query")
-            comps.append((Comparison(**rec), query))
+            comp = Comparison(**rec)
+            if query is not None:
+                comp = dataclasses.replace(comp, query_id=int(query["id"]))
+            comps.append((comp, None if query is None else float(query["created_at"])))
     except (KeyError, TypeError, ValueError) as e:
         raise ExportFormatError(f"{src} is inconsistent: {type(e).__name__}: {e}") from None
+    return add_exported(db, Exported(comps, segs, manifest.get("config")),
+                        f"{src}: comparisons refer to segments {{}} missing from segments.npz")
+
+
+def add_exported(db: PreferenceDB, exported: Exported, missing: str) -> ImportResult:
+    """Add ``exported`` to ``db`` in one transaction, with new ids, leaving out the
+    comparisons already here (same labeller, answer and time, on segments of the same
+    content). The config is not imported.
+
+    Args:
+        db: The database to add to.
+        exported: What an export file held, its ids as exported.
+        missing: The error message, with ``{}`` for the ids, for comparisons that refer to
+            segments ``exported`` lacks.
+
+    Raises:
+        ExportFormatError: a comparison refers to a segment that is missing.
+    """
+    comps, segs = exported.comparisons, exported.segments
     unknown = sorted(
         ({c.left_id for c, _ in comps} | {c.right_id for c, _ in comps}) - segs.keys()
     )
     if unknown:
-        raise ExportFormatError(
-            f"{src}: comparisons refer to segments {unknown[:10]} missing from segments.npz"
-        )
+        raise ExportFormatError(missing.format(unknown[:10]))
 
     blobs = {sid: encode_segment(seg) for sid, seg in segs.items()}
     now = time.time()
@@ -227,13 +272,13 @@ def import_into(db: PreferenceDB, export_dir: str | os.PathLike[str]) -> ImportR
         for comp, query in comps:
             left, right = seg_map[comp.left_id], seg_map[comp.right_id]
             qid = None
-            if query is not None:
+            if comp.query_id is not None:
                 qid = con.execute(
                     "INSERT INTO queries (left_id, right_id, disagreement, timestep, "
                     "created_at) VALUES (?, ?, ?, ?, ?)",
-                    (left, right, comp.disagreement, comp.timestep, query["created_at"]),
+                    (left, right, comp.disagreement, comp.timestep, query),
                 ).lastrowid
-                query_map[int(query["id"])] = cast(int, qid)
+                query_map[comp.query_id] = cast(int, qid)
             new = _insert_comparison(con, dataclasses.replace(
                 comp, left_id=left, right_id=right, query_id=qid, id=None,
             ))

@@ -7,5 +7,6 @@ from prefrl_nb._lazy import namespace
 
 __getattr__, __dir__ = namespace(
     __name__,
-    ("segments", "errors", "codec", "cache", "schema", "connections", "store", "transfer"),
+    ("segments", "errors", "codec", "cache", "schema", "connections", "store", "transfer",
+     "parquet"),
 )

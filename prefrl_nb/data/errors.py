@@ -33,4 +33,5 @@ class NotFoundError(DatabaseError, LookupError):
 
 
 class ExportFormatError(DatabaseError, ValueError):
-    """An export directory is incomplete or inconsistent."""
+    """An export (a directory, or a Parquet labels file) is incomplete, inconsistent, not
+    one, or of a newer version."""

@@ -54,6 +54,7 @@ from prefrl_nb.data.cache import SegmentCache
 from prefrl_nb.data.codec import decode_segment, encode_segment
 from prefrl_nb.data.connections import Connections
 from prefrl_nb.data.errors import AlreadyAnsweredError, CorruptDatabaseError, NotFoundError
+from prefrl_nb.data.parquet import export_parquet, import_parquet
 from prefrl_nb.data.schema import (
     _CANT_TELL,
     _COMPARISON_COLUMNS,
@@ -563,6 +564,32 @@ class PreferenceDB:
             ExportFormatError: the directory is not a complete, consistent export.
         """
         return import_into(self, export_dir)
+
+    def export_parquet(self, path: str | os.PathLike[str]) -> Path:
+        """Write every comparison, with both its segments, to one Parquet file.
+
+        One row per comparison: the answer (``label``, ``mu``), ``labeller``, times, query
+        id, and each segment's arrays as list columns (``left_obs``, ``right_actions``, …);
+        the run config is in the file's metadata. The layout is ``docs/labels_format.md``;
+        pandas, Hugging Face ``datasets`` and imitation (through
+        :func:`prefrl_nb.data.labels_format.to_preference_dataset`) read it. Pending
+        queries are not exported. Needs pyarrow (``pip install 'prefrl-nb[parquet]'``).
+
+        Returns:
+            ``path`` as a :class:`Path`.
+        """
+        return export_parquet(self, path)
+
+    def import_parquet(self, path: str | os.PathLike[str]) -> ImportResult:
+        """Add the comparisons of an :meth:`export_parquet` file to this database, as
+        :meth:`import_from` adds an export's: new ids, one transaction, and comparisons
+        already here not added again.
+
+        Raises:
+            ExportFormatError: the file is not a labels file, is of a newer version, or is
+                inconsistent.
+        """
+        return import_parquet(self, path)
 
     @classmethod
     def import_export(

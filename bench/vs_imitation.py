@@ -36,6 +36,10 @@ REQUIREMENTS = (
     "stable-baselines3==2.2.1", "mujoco==4.0.1",
     # gymnasium 0.29's env checker uses np.bool8, which numpy 2 removed.
     "numpy==1.26.4",
+    # imitation's HF datasets would pick pyarrow 26, which needs numpy 2 and fails to
+    # import; 21 is the oldest datasets takes, and it loads beside numpy 1.26 (labels
+    # files read into imitation: prefrl_nb/data/labels_format.py).
+    "pyarrow==21.0.0",
 )
 """The rest, installed on top (imitation would pick the same gymnasium and SB3)."""
 _MARKER = "prefrl-requirements.txt"

@@ -15,7 +15,7 @@ demo: setup
 	$(VENV)/python -m prefrl_nb.demo
 
 lint: setup
-	$(VENV)/ruff check prefrl_nb tests bench
+	$(VENV)/ruff check prefrl_nb tests bench examples
 
 typecheck: setup
 	$(VENV)/mypy

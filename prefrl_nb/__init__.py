@@ -24,6 +24,11 @@ _LAZY = {
     "RewardEnsemble": "prefrl_nb.reward.ensemble",
     "Segment": "prefrl_nb.data.segments",
     "Comparison": "prefrl_nb.data.segments",
+    # A session's learned reward, for any agent (docs/learned_reward.md).
+    "load_reward": "prefrl_nb.reward.portable",
+    "RewardModel": "prefrl_nb.reward.portable",
+    "LearnedReward": "prefrl_nb.rl.reward_wrappers",
+    "LearnedRewardVecWrapper": "prefrl_nb.rl.reward_wrappers",
 }
 
 __all__ = sorted(_LAZY)

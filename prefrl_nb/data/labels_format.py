@@ -96,7 +96,8 @@ def steps_column(arrays: Sequence[np.ndarray | None], name: str) -> pa.Array:
             )
     if dtype.kind == "c":
         raise ValueError(f"column {name!r} is complex ({dtype}): Arrow has no complex type")
-    flat = np.concatenate([a.reshape(-1) for a in present]).astype(dtype.newbyteorder("="))
+    flat = np.concatenate([a.reshape(-1) for a in present]).astype(
+        dtype.newbyteorder("="), copy=False)
     values: pa.Array = pa.array(flat)
     for size in reversed(shape):
         values = pa.FixedSizeListArray.from_arrays(values, size)

@@ -346,7 +346,7 @@ class RewardEnsemble:
     def fit(
         self, left: Sequence[Segment], right: Sequence[Segment], mu: np.ndarray | Sequence[float],
         *, epochs: int = 10, rng: np.random.Generator | None = None, warm_start: bool = True,
-        patience: int | None = None,
+        patience: int | None = None, cancelled: Callable[[], bool] | None = None,
     ) -> FitReport:
         """Fit every member to the comparisons (σ_left, σ_right, μ) and publish the result.
 
@@ -367,6 +367,8 @@ class RewardEnsemble:
             patience: Stop early once the held-out loss (mean over members) has not
                 improved for this many epochs in a row; ``None``: run all ``epochs``. A
                 warm refit on a few new labels then costs a few epochs, not ``epochs``.
+            cancelled: Asked before every gradient step; True ends the fit with
+                :class:`~prefrl_nb.reward.training.FitCancelled`, nothing published.
 
         Returns:
             A :class:`FitReport`.
@@ -375,6 +377,7 @@ class RewardEnsemble:
             ValueError: no comparisons, mismatched counts or shapes, μ outside [0, 1] or NaN,
                 or NaN/inf in the segments.
             FloatingPointError: the loss became NaN or inf; the published model is unchanged.
+            FitCancelled: ``cancelled()`` said so; the published model is unchanged.
         """
         start = time.perf_counter()
         if epochs < 1:
@@ -395,7 +398,8 @@ class RewardEnsemble:
                     torch.cat([pairs.obs_l, pairs.obs_r]).reshape(-1, *pairs.obs_l.shape[2:]),
                     torch.cat([pairs.act_l, pairs.act_r]).reshape(-1, pairs.act_l.shape[-1]))
             trained = train_members(net, pairs, train, val, self._l2, self.fitting, epochs, rng,
-                                    patience, device=self.device, chunk=self._chunk_steps)
+                                    patience, device=self.device, chunk=self._chunk_steps,
+                                    cancelled=cancelled)
             segments = unique_segments(left, right)
             with self._state_lock:
                 self._l2 = trained.l2

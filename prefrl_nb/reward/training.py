@@ -31,6 +31,16 @@ ABSORBING_LR_SCALE = 10.0
 """Step size of the absorbing state's reward relative to the net's (see :func:`train_members`)."""
 
 
+class FitCancelled(Exception):
+    """A fit was asked to stop before it finished (``cancelled``); it changed nothing that
+    anyone reads: the published model is the one before it."""
+
+
+def _check(cancelled: Callable[[], bool] | None) -> None:
+    if cancelled is not None and cancelled():
+        raise FitCancelled("the fit was stopped before it finished")
+
+
 @dataclass(frozen=True)
 class FitReport:
     """What one call of :meth:`RewardEnsemble.fit` did. Losses are means over pairs."""
@@ -133,7 +143,7 @@ class Training:
 def train_members(
     net: EnsembleNet, pairs: Pairs, train: np.ndarray, val: np.ndarray, l2: np.ndarray,
     settings: FitSettings, epochs: int, rng: np.random.Generator, patience: int | None = None,
-    *, device: torch.device, chunk: int,
+    *, device: torch.device, chunk: int, cancelled: Callable[[], bool] | None = None,
 ) -> Training:
     """Train every member of ``net`` in place on its own pairs; adapt λ after every epoch.
 
@@ -150,12 +160,15 @@ def train_members(
             epochs (None, or nothing held out: all ``epochs``).
         device: Where the net computes.
         chunk: The most steps in one forward pass when evaluating.
+        cancelled: Asked before every gradient step and every evaluated chunk; True
+            ends the fit (a session that stops does not wait for a long fit).
 
     Returns:
         λ and the losses after the last epoch, as a :class:`Training`.
 
     Raises:
         FloatingPointError: the loss became NaN or inf.
+        FitCancelled: ``cancelled()`` said so.
     """
     net.requires_grad_(True)
     dropout_gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
@@ -176,6 +189,7 @@ def train_members(
         order = rng.permuted(train, axis=1)  # each member shuffles its own resample
         l2_t = torch.as_tensor(l2, dtype=torch.float32, device=device)
         for s in range(0, order.shape[1], settings.batch_size):
+            _check(cancelled)
             idx = torch.from_numpy(order[:, s:s + settings.batch_size])  # (M, B)
             crop = None if crop_gen is None else crop_masks(
                 idx.shape, pairs.obs_l.shape[1], settings.temporal_crop, crop_gen)
@@ -195,8 +209,8 @@ def train_members(
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-        on_train = evaluate(net, pairs, train, settings.noise, chunk)
-        on_val = evaluate(net, pairs, val, settings.noise, chunk)
+        on_train = evaluate(net, pairs, train, settings.noise, chunk, cancelled)
+        on_val = evaluate(net, pairs, val, settings.noise, chunk, cancelled)
         if val.shape[1] > 0:
             if settings.l2_adaptive:
                 l2 = adapt_l2(l2, on_train[0], on_val[0], bounds=(L2_MIN, settings.l2_max))
@@ -248,9 +262,11 @@ def pair_returns(
 
 def evaluate(
     net: EnsembleNet, pairs: Pairs, idx: np.ndarray, noise: float, chunk_steps: int,
+    cancelled: Callable[[], bool] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-member mean loss and accuracy on pairs ``idx`` ``(M, n)``: two ``(M,)`` arrays,
-    without gradients, ``chunk_steps`` steps at most in one forward pass.
+    without gradients, ``chunk_steps`` steps at most in one forward pass (``cancelled``:
+    as :func:`train_members`', asked before each).
 
     Accuracy counts the non-tie pairs whose predicted return difference has the sign of
     the answer (an exact 0 counts as wrong); NaN where a member has no such pair.
@@ -260,13 +276,11 @@ def evaluate(
         return np.full(m, np.nan), np.full(m, np.nan)
     chunk = max(1, chunk_steps // (2 * pairs.obs_l.shape[1]))
     with torch.no_grad():
-        d = torch.cat(
-            [
-                torch.sub(*pair_returns(net, pairs, torch.from_numpy(part), None)).cpu()
-                for part in np.array_split(idx, range(chunk, n, chunk), axis=1)
-            ],
-            dim=1,
-        )  # (M, n)
+        parts = []
+        for part in np.array_split(idx, range(chunk, n, chunk), axis=1):
+            _check(cancelled)
+            parts.append(torch.sub(*pair_returns(net, pairs, torch.from_numpy(part), None)).cpu())
+        d = torch.cat(parts, dim=1)  # (M, n)
     mu = pairs.mu[torch.from_numpy(idx)]
     loss = preference_loss(d, torch.zeros_like(d), mu, noise=noise, reduction="none")
     correct = ((d > 0) & (mu > 0.5)) | ((d < 0) & (mu < 0.5))

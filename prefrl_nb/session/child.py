@@ -229,6 +229,8 @@ class Child:
         """
         if self._released:
             raise ChildError(f"the {self.what} process was closed")
+        if self._busy and not self._drain(stop):
+            return False, None  # still on a request given up on, and stopped meanwhile
         try:
             self._out.send(request)
         except (BrokenPipeError, OSError) as err:
@@ -248,6 +250,27 @@ class Child:
         if kind == "error":
             raise ChildError(f"{self.what} failed (in its own process):\n{payload}")
         return True, payload
+
+    def _drain(self, stop: threading.Event | None) -> bool:
+        """Wait for, and drop, the reply to a request whose caller gave up on it (``stop``):
+        sent now, a new request would sit in the pipe behind the child's work, and its
+        caller would take the old reply for its own. False when ``stop`` is set first.
+
+        Raises:
+            ChildError: the child died.
+        """
+        while not self._in.poll(_POLL_S):
+            if stop is not None and stop.is_set():
+                return False
+            if not self.alive():
+                raise self._died()
+        try:
+            self._in.recv()
+        except (EOFError, OSError) as err:
+            raise self._died() from err
+        self._busy = False
+        self._answered = True
+        return True
 
     def _died(self) -> ChildError:
         self._busy = False

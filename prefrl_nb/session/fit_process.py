@@ -51,19 +51,23 @@ class FitResult:
 def fit_from_db(
     ensemble: RewardEnsemble, db: PreferenceDB, flag: bool, rng: np.random.Generator,
     normalization: tuple[np.ndarray, np.ndarray] | None, patience: int | None = None,
+    cancelled: Callable[[], bool] | None = None,
 ) -> tuple[FitReport, int] | None:
     """Fit ``ensemble`` to every trainable comparison in ``db``; None if fewer than two.
 
     ``normalization``: recent steps (obs, actions) as the reward model reads them, for
-    the normalization statistics after the fit. ``patience``: early stopping (see
-    :meth:`RewardEnsemble.fit`).
+    the normalization statistics after the fit. ``patience`` and ``cancelled``: early
+    stopping, and stopping on request (see :meth:`RewardEnsemble.fit`).
+
+    Raises:
+        prefrl_nb.reward.training.FitCancelled: ``cancelled()`` said so.
     """
     left, right, mu = db.training_set()
     if len(mu) < 2:
         return None
     report = ensemble.fit(
         segment_features(left, flag), segment_features(right, flag), mu,
-        epochs=fit_epochs(len(mu)), rng=rng, patience=patience,
+        epochs=fit_epochs(len(mu)), rng=rng, patience=patience, cancelled=cancelled,
     )
     if normalization is not None:
         ensemble.update_normalization(*normalization)
@@ -73,14 +77,14 @@ def fit_from_db(
 def fit_from_state(
     ensemble: RewardEnsemble, db: PreferenceDB, flag: bool, state: dict[str, Any],
     rng_state: Mapping[str, Any], normalization: tuple[np.ndarray, np.ndarray] | None,
-    patience: int | None = None,
+    patience: int | None = None, cancelled: Callable[[], bool] | None = None,
 ) -> FitResult | None:
     """:func:`fit_from_db` from a given model and generator state, as the fit process
     fits: ``ensemble`` is loaded with ``state`` first (and left fitted)."""
     ensemble.load_state_dict(state)
     rng = np.random.default_rng()
     rng.bit_generator.state = rng_state
-    out = fit_from_db(ensemble, db, flag, rng, normalization, patience)
+    out = fit_from_db(ensemble, db, flag, rng, normalization, patience, cancelled)
     if out is None:
         return None
     report, labels = out

@@ -139,10 +139,14 @@ class RewardFitter:
         if self.config.child_processes:
             fitted = self._fit_in_child(ensemble, normalization, stop, patience)
         else:
+            from prefrl_nb.reward.training import FitCancelled
             from prefrl_nb.session.fit_process import fit_from_db
 
-            fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization,
-                                 patience)
+            try:
+                fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization,
+                                     patience, stop.is_set)
+            except FitCancelled:
+                return False  # stopped: nothing was published
         if fitted is None:
             return False
         self._adopt(*fitted)
@@ -160,11 +164,15 @@ class RewardFitter:
         ensemble = self._ensure_ensemble()
         pending = PendingFit()
         if not self.config.child_processes:
+            from prefrl_nb.reward.training import FitCancelled
             from prefrl_nb.session.fit_process import fit_from_state
 
-            pending.result = fit_from_state(self.new_ensemble(), self.db, self.flag,
-                                            ensemble.state_dict(), self._rng.bit_generator.state,
-                                            None, patience)
+            try:
+                pending.result = fit_from_state(
+                    self.new_ensemble(), self.db, self.flag, ensemble.state_dict(),
+                    self._rng.bit_generator.state, None, patience, stop.is_set)
+            except FitCancelled:
+                pass  # stopped: finish_fit takes nothing up
             return pending
         self.open()
         process = self._process

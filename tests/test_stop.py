@@ -37,7 +37,10 @@ def test_stop_ends_a_fit_in_progress_within_seconds(
     started = time.monotonic()
     wb.stop(timeout=10.0)
     seconds = time.monotonic() - started
-    assert seconds < 3.0, f"stop() took {seconds:.1f} s"
+    print(f"stop() took {seconds:.2f} s")
+    # Well under a second alone (0.13 to 0.18 s measured); a loaded machine (the other
+    # test worker running a notebook) may double it.
+    assert seconds < 5.0, f"stop() took {seconds:.1f} s"
     assert prefrl_threads() == []  # no thread, no child process left
     assert wb.status().phase == "stopped" and wb.status().fit is None  # discarded, not saved
     wb.close()

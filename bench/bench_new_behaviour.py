@@ -50,7 +50,7 @@ def run_seed(seed: int, steps: int, labels: int, folder: Path) -> dict[str, Any]
     with Workbench(config, db_path=folder / f"cheetah-{seed}.sqlite") as wb:
         wb.start()
         wb.teach(PerfectTeacher(reward_fn=backwards))
-        if not wb.wait(finished=True, timeout=7200):
+        if not wb.wait(finished=True, timeout=7200, progress=False):
             raise RuntimeError(f"seed {seed}: the session did not finish: {wb.status()}")
         wb.stop()
         model = wb.agent()

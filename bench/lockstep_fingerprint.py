@@ -72,7 +72,7 @@ def fingerprint(name: str) -> dict[str, Any]:
         wb = Workbench(cfg, db_path=Path(tmp) / "session.sqlite")
         wb.start()
         wb.teach(PerfectTeacher())
-        finished = wb.wait(finished=True, timeout=3600)
+        finished = wb.wait(finished=True, timeout=3600, progress=False)
         wb.stop()
         history = wb.history()
         final_return = wb.evaluate(episodes=10)

@@ -22,12 +22,14 @@ from typing import Any, Literal
 
 import gymnasium as gym
 
-Algorithm = Literal["ppo", "a2c", "trpo"]
+Algorithm = Literal["ppo", "a2c", "trpo", "sac", "td3"]
 Termination = Literal["absorb", "env"]
 QuerySelection = Literal["disagreement", "random"]
 NormalizeOn = Literal["recent", "recent+labels", "labels"]
 
-ALGORITHMS: tuple[str, ...] = ("ppo", "a2c", "trpo")
+ALGORITHMS: tuple[str, ...] = ("ppo", "a2c", "trpo", "sac", "td3")
+OFF_POLICY: tuple[str, ...] = ("sac", "td3")
+"""The algorithms that learn from a replay buffer, scored when sampled."""
 _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?|mps")
 
 AUTO_TEACHER_ENV = "PREFRL_AUTO_TEACHER"
@@ -145,7 +147,8 @@ class Config:
 
     # --- the agent
     algorithm: Algorithm = "ppo"
-    """RL algorithm trained on the learned reward: ``ppo``, ``a2c`` or ``trpo`` (sb3-contrib)."""
+    """RL algorithm trained on the learned reward: ``ppo``, ``a2c``, ``trpo`` (sb3-contrib),
+    or off-policy ``sac`` or ``td3`` (Box actions; rewards scored when replayed)."""
     algorithm_kwargs: dict[str, Any] = field(default_factory=dict)
     """SB3 constructor arguments overriding the algorithm's defaults, as JSON values
     (``"lin_<x>"`` schedules, ``"relu"``/``"tanh"``: ``prefrl_nb.rl.agent_kwargs``)."""
@@ -156,7 +159,8 @@ class Config:
     ``VecNormalize(norm_obs=True)``), kept inside the policy. Vector observations only."""
     scale_agent_reward: bool | Literal["auto"] = "auto"
     """Divide the agent's reward by the running std of its discounted return (as
-    ``VecNormalize(norm_reward=True)``). ``auto``: from the first rollout with a failure."""
+    ``VecNormalize(norm_reward=True)``). ``auto``: from the first rollout with a failure.
+    On-policy agents only: SAC and TD3 take r̂ as normalized (``auto`` is off for them)."""
     agent_absorbing_floor: float | None = 5.0
     """After a failure, the agent's r̂ of the absorbing state is at least −B, B this (in
     standard deviations of r̂); r̂ itself is unchanged. None: as fitted."""
@@ -307,6 +311,8 @@ class Config:
                              f"Experimental), got {type(self.experimental).__name__}")
         # Rules that join a Config field and an Experimental one.
         exp = self.experimental
+        if self.algorithm in OFF_POLICY:
+            _check_off_policy(self)
         if exp.explore_steps >= self.labels_done_at * self.total_timesteps:
             raise ValueError(
                 "explore_steps must leave time to ask the labels: below labels_done_at × "
@@ -446,6 +452,22 @@ def _whole(value: Any, ok: Callable[[int], bool]) -> bool:
 def _number(value: Any, ok: Callable[[float], bool]) -> bool:
     """Whether ``value`` is a real number (not a bool, not None) for which ``ok`` holds."""
     return value is not None and _optional_number(value, ok)
+
+
+def _check_off_policy(config: Config) -> None:
+    """What an off-policy agent (SAC, TD3) does not do yet, said before it starts."""
+    name = config.algorithm
+    if config.scale_agent_reward is True:
+        raise ValueError(
+            f"scale_agent_reward=True divides by the running std of the return, which "
+            f"{name} replays long after: set scale_agent_reward='auto' (off for {name}) or "
+            "False; r̂ reaches the agent normalized (docs/method.md, 'Off-policy agents')")
+    if config.normalize_observations:
+        raise ValueError(f"normalize_observations is for on-policy agents; {name} reads raw "
+                         "observations: set normalize_observations=False")
+    if config.experimental.explore_steps:
+        raise ValueError(f"explore_steps trains on-policy agents on novelty; {name} does "
+                         "not explore so yet: set Experimental(explore_steps=0)")
 
 
 def _optional_number(value: Any, ok: Callable[[float], bool]) -> bool:

@@ -111,7 +111,8 @@ class Workbench:
                 )
             self.observation_space = probe.observation_space
             self.action_space = probe.action_space
-            check_agent_settings(config, probe.observation_space)  # not later, in a thread
+            # Not later, in a thread.
+            check_agent_settings(config, probe.observation_space, probe.action_space)
             flag = uses_failure_flag(config.termination, probe.observation_space)
             can_render = "rgb_array" in probe.metadata.get("render_modes", [])
             probe.reset(seed=config.seed)

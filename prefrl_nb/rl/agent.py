@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
@@ -10,7 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3 import A2C, PPO
+from stable_baselines3 import A2C, PPO, SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -18,25 +19,31 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from stable_baselines3.common.vec_env.util import dict_to_obs
 from torch import nn
 
-from prefrl_nb.config import Config
+from prefrl_nb.config import OFF_POLICY, Config
 from prefrl_nb.envs.make import is_image_space
 from prefrl_nb.envs.session_env import hold_steps, make_session_env
 from prefrl_nb.rl.hyperparameters import agent_kwargs
 from prefrl_nb.rl.learned_reward import LearnedRewardBuffer, LearnedRewardVecEnv
+from prefrl_nb.rl.replay import ScoredReplayBuffer
 from prefrl_nb.rl.rollouts import RolloutBuffer
 
 
 def algorithm_class(name: str) -> type[BaseAlgorithm]:
-    """The SB3 class of ``ppo``, ``a2c`` or ``trpo`` (the paper's choice on MuJoCo)."""
+    """The SB3 class of ``ppo``, ``a2c``, ``trpo`` (the paper's choice on MuJoCo), or of
+    the off-policy ``sac`` and ``td3``."""
     if name == "ppo":
         return PPO
     if name == "a2c":
         return A2C
+    if name == "sac":
+        return SAC
+    if name == "td3":
+        return TD3
     if name == "trpo":
         from sb3_contrib import TRPO
 
         return TRPO
-    raise ValueError(f"unknown algorithm {name!r}: use 'ppo', 'a2c' or 'trpo'")
+    raise ValueError(f"unknown algorithm {name!r}: use 'ppo', 'a2c', 'trpo', 'sac' or 'td3'")
 
 
 N_ENVS = 1
@@ -105,7 +112,9 @@ def build_vec_env(
     venv.seed(config.seed)
     wrapper = LearnedRewardVecEnv(
         venv, buffer, on_episode, failure_flag=failure_flag,
-        absorbing=config.termination == "absorb", scale_returns=config.scale_agent_reward,
+        absorbing=config.termination == "absorb",
+        # Off-policy agents replay r̂ as normalized (Config.scale_agent_reward).
+        scale_returns=config.scale_agent_reward if config.algorithm not in OFF_POLICY else False,
         absorbing_floor=config.agent_absorbing_floor,
         absorbing_value=config.experimental.agent_absorbing_value,
         absorbing_ceiling=config.experimental.agent_absorbing_ceiling,
@@ -116,8 +125,10 @@ def build_vec_env(
 def build_agent(config: Config, env: Any, *, tensorboard: Path | None = None) -> BaseAlgorithm:
     """A fresh agent with the algorithm's usual hyperparameters (SB3's defaults).
 
-    On a :class:`LearnedRewardVecEnv`, the agent's rollout buffer adds the rollout's r̂
-    in one batch.
+    On a :class:`LearnedRewardVecEnv`, an on-policy agent's rollout buffer adds the
+    rollout's r̂ in one batch; an off-policy agent's replay buffer
+    (:class:`~prefrl_nb.rl.replay.ScoredReplayBuffer`) scores each sampled batch with the
+    model of the current rollout.
 
     Args:
         tensorboard: A folder for SB3's own training scalars (TensorBoard event files);
@@ -126,7 +137,10 @@ def build_agent(config: Config, env: Any, *, tensorboard: Path | None = None) ->
     cls = algorithm_class(config.algorithm)
     kwargs: dict[str, Any] = {"seed": config.seed, "verbose": 0, "device": config.torch_device}
     if isinstance(env, LearnedRewardVecEnv):
-        kwargs["rollout_buffer_class"] = LearnedRewardBuffer
+        if config.algorithm in OFF_POLICY:
+            kwargs["replay_buffer_class"] = ScoredReplayBuffer
+        else:
+            kwargs["rollout_buffer_class"] = LearnedRewardBuffer
     kwargs.update(agent_kwargs(config.algorithm_kwargs))
     if config.normalize_observations:
         kwargs["policy_kwargs"] = _normalizing(env.observation_space,
@@ -224,10 +238,12 @@ def _normalizing(space: gym.Space, policy_kwargs: dict[str, Any] | None) -> dict
     return out
 
 
-def check_agent_settings(config: Config, observation_space: gym.Space) -> None:
+def check_agent_settings(config: Config, observation_space: gym.Space,
+                         action_space: gym.Space | None = None) -> None:
     """Raise now, naming the setting, what :func:`build_agent` would raise later in the
-    agent's thread: ``algorithm_kwargs`` the algorithm does not take or cannot read, and
-    ``normalize_observations`` on observations it cannot standardize.
+    agent's thread: ``algorithm_kwargs`` the algorithm does not take or cannot read,
+    ``normalize_observations`` on observations it cannot standardize, and an off-policy
+    agent on actions that are not a Box.
 
     Raises:
         ValueError: which setting is wrong and what to do.
@@ -245,6 +261,15 @@ def check_agent_settings(config: Config, observation_space: gym.Space) -> None:
         )
     if config.normalize_observations:
         _normalizing(observation_space, kwargs.get("policy_kwargs"))
+    if (config.algorithm in OFF_POLICY and action_space is not None
+            and not isinstance(action_space, gym.spaces.Box)):
+        raise ValueError(
+            f"algorithm {config.algorithm!r} acts in continuous (Box) action spaces; this "
+            f"env's actions are {action_space}: use algorithm='ppo'")
+    if kwargs.get("optimize_memory_usage") and config.algorithm in OFF_POLICY:
+        raise ValueError("algorithm_kwargs optimize_memory_usage: a session's replay buffer "
+                         "keeps each step's next observation (a failure's final one): "
+                         "leave it out")
 
 
 def policy_name(observation_space: gym.Space) -> str:
@@ -264,11 +289,19 @@ def policy_name(observation_space: gym.Space) -> str:
 
 
 def load_agent(config: Config, path: Path, env: Any, *,
-               tensorboard: Path | None = None) -> BaseAlgorithm:
+               tensorboard: Path | None = None, replay: Path | None = None) -> BaseAlgorithm:
     """An agent saved by a session, attached to ``env`` (``tensorboard``: as
-    :func:`build_agent`'s)."""
+    :func:`build_agent`'s).
+
+    Args:
+        replay: An off-policy agent's replay buffer saved beside it
+            (``save_replay_buffer``), to train on; None: an empty one.
+    """
     cls = algorithm_class(config.algorithm)
-    return _attach(cls.load(path, env=env, device=config.torch_device), env, tensorboard)
+    model = cls.load(path, env=env, device=config.torch_device)
+    if replay is not None:
+        model.load_replay_buffer(replay)  # type: ignore[attr-defined]
+    return _attach(model, env, tensorboard)
 
 
 _training_log: list[KVWriter] = []
@@ -305,4 +338,14 @@ def _attach(model: BaseAlgorithm, env: Any, tensorboard: Path | None = None) -> 
     buffer = getattr(model, "rollout_buffer", None)
     if isinstance(buffer, LearnedRewardBuffer) and isinstance(env, LearnedRewardVecEnv):
         buffer.scorer = env.score_rollout
+    replay = getattr(model, "replay_buffer", None)
+    if isinstance(replay, ScoredReplayBuffer) and isinstance(env, LearnedRewardVecEnv):
+        gamma = float(model.gamma)  # type: ignore[attr-defined]
+        replay.scorer = functools.partial(_score_transitions, env, gamma)
     return silent_logger(model, tensorboard)
+
+
+def _score_transitions(env: LearnedRewardVecEnv, gamma: float, obs: np.ndarray,
+                       actions: np.ndarray, next_obs: np.ndarray,
+                       failed: np.ndarray) -> np.ndarray:
+    return env.score_transitions(obs, actions, next_obs, failed, gamma)

@@ -148,7 +148,9 @@ def agent_kwargs(algorithm_kwargs: dict[str, Any]) -> dict[str, Any]:
             "Config.normalize_observations=True and r̂'s scale is "
             "Config.scale_agent_reward's: leave them out"
         )
-    return ppo_kwargs(algorithm_kwargs)
+    # A copy: SB3's off-policy agents write into their policy_kwargs (use_sde), which
+    # would change the Config's own dict for every agent built from it after.
+    return ppo_kwargs(copy.deepcopy(algorithm_kwargs))
 
 
 def zoo_agent(env_id: str) -> dict[str, Any]:

@@ -230,13 +230,64 @@ class LearnedRewardVecEnv(StepInputsWrapper):
         if tails:
             obs = np.concatenate([obs, np.stack([o for _, _, o, _ in tails])])
             act = np.concatenate([act, np.stack([a for _, _, _, a in tails])])
+        scored, values = self._scored_steps(predictor, obs, act, n_steps * self.num_envs)
+        rewards = scored.reshape(n_steps, self.num_envs)
+        for (t, i, _, _), value in zip(tails, values, strict=True):
+            rewards[t - first, i] += gamma * value / (1.0 - gamma)
+        if self.scale_returns == "auto" and tails:
+            self.scaling = True
+        if self.scale_returns:
+            rewards = self._scaled(rewards, dones, gamma)
+        return rewards
+
+    def score_transitions(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray,
+                          failed: np.ndarray, gamma: float) -> np.ndarray:
+        """The rewards of an off-policy agent's sampled transitions, scored now by the
+        predictor taken at the last :meth:`begin_rollout` (see
+        :class:`prefrl_nb.rl.replay.ScoredReplayBuffer`), shape (B,).
+
+        As :meth:`score_rollout` scores a rollout: r̂(o, a), and with ``absorbing`` a
+        failing step followed by γ·r̂_abs/(1−γ), r̂_abs of its final observation
+        (``next_obs``, flagged absorbing) with a zero action, floored and capped as the
+        agent takes it. Never divided by the return's std (``scale_returns`` is for
+        on-policy agents; docs/method.md, "Off-policy agents"). 0 before any model.
+
+        Args:
+            obs: o_t, shape (B, *obs_shape).
+            actions: a_t as the env took them, shape (B, *act_shape).
+            next_obs: o_{t+1}, the final observation on a failure, shape (B, *obs_shape).
+            failed: Whether step t was a failure (the env terminated), shape (B,).
+            gamma: The agent's discount.
+        """
+        if self._rollout_exploring:
+            raise ValueError("an off-policy agent does not explore on novelty: "
+                             "set Config(explore_steps=0)")
+        n = len(obs)
+        predictor = self._rollout_predictor
+        if predictor is None:
+            return np.zeros(n, dtype=np.float32)
+        tails = np.flatnonzero(failed) if self.absorbing else np.zeros(0, dtype=np.int64)
+        if self.failure_flag:  # the agent only acts in live states: flag 0
+            obs = with_flag(obs, np.zeros(n, dtype=bool))
+        if len(tails):
+            final = next_obs[tails]
+            if self.failure_flag:
+                final = with_flag(final, np.ones(len(tails), dtype=bool))
+            obs = np.concatenate([obs, final])
+            actions = np.concatenate([actions, np.zeros_like(actions[tails])])
+        rewards, values = self._scored_steps(predictor, obs, actions, n)
+        rewards[tails] += gamma * values / (1.0 - gamma)
+        return rewards
+
+    def _scored_steps(self, predictor: Predictor, obs: np.ndarray, act: np.ndarray,
+                      n: int) -> tuple[np.ndarray, np.ndarray]:
+        """r̂ of the first ``n`` of ``obs``/``act`` (the agent's steps), (n,), and r̂_abs
+        of the rest (absorbing states) as the agent takes it, (K,)."""
         scored = np.asarray(predictor(obs, act), dtype=np.float32)
         if scored.shape != (len(obs),):
             raise ValueError(
                 f"reward predictor returned shape {scored.shape}, expected ({len(obs)},)"
             )
-        n = n_steps * self.num_envs
-        rewards = scored[:n].reshape(n_steps, self.num_envs)
         values = scored[n:]
         if len(values):
             low = float(values.min())
@@ -245,13 +296,7 @@ class LearnedRewardVecEnv(StepInputsWrapper):
         values = agent_absorbing_reward(values, floor=self.absorbing_floor,
                                         ceiling=self.absorbing_ceiling,
                                         value=self.absorbing_value)
-        for (t, i, _, _), value in zip(tails, values, strict=True):
-            rewards[t - first, i] += gamma * value / (1.0 - gamma)
-        if self.scale_returns == "auto" and tails:
-            self.scaling = True
-        if self.scale_returns:
-            rewards = self._scaled(rewards, dones, gamma)
-        return rewards
+        return scored[:n], values
 
     def scale_state(self) -> dict[str, float | None]:
         """The running return statistics (``scale_returns``) and :attr:`lowest_absorbing`,

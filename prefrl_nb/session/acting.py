@@ -94,9 +94,11 @@ class SessionCallback(BaseCallback):
         self._trained_on: Any = None  # the last rollout's observations, for normalizers
         self._normalizes = False  # the policy standardizes its observations
         self._exploring = False  # rollouts are scored by novelty (Config.explore_steps)
+        self._off_policy = False  # the agent replays steps (SAC, TD3)
 
     def _on_training_start(self) -> None:
         self._normalizes = bool(observation_normalizers(self.model))
+        self._off_policy = hasattr(self.model, "replay_buffer")
         self._n0 = self.num_timesteps
         self._t0 = time.monotonic()
         self._exploring = self.num_timesteps < self.hooks.explore_until
@@ -143,10 +145,15 @@ class SessionCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         self._report()  # the steps since the last report: the count is exact between rollouts
-        if self._normalizes:
+        if self._off_policy:
+            # An off-policy agent trains now, on replayed steps that its buffer scores when
+            # sampled: with the model published now, never an older one.
+            self.wrapper.set_predictor(self.hooks.predictor())
+            self.wrapper.begin_rollout()
+        elif self._normalizes:
             # SB3 gives the next rollout new arrays: this one stays as it is.
             self._trained_on = self.model.rollout_buffer.observations  # type: ignore[attr-defined]
-        if self.logger.output_formats:  # only with rl.set_training_log
+        if self.logger.output_formats and not self._off_policy:  # only with a training log
             # The rewards PPO trains on (r̂, scaled, with SB3's time-limit bootstraps).
             rewards = self.model.rollout_buffer.rewards  # type: ignore[attr-defined]
             for name, value in (("mean", rewards.mean()), ("std", rewards.std()),
@@ -314,7 +321,8 @@ class Actor:
         path = self.checkpoints.policy_path()
         saved_scale = self.checkpoints.db.get_meta(RETURN_STATS_KEY)
         if path is not None:
-            model = load_agent(cfg, path, wrapper, tensorboard=self.tensorboard)
+            model = load_agent(cfg, path, wrapper, tensorboard=self.tensorboard,
+                               replay=self.checkpoints.replay_path())
             if saved_scale is not None:
                 wrapper.load_scale_state(saved_scale)
             self.state.report_timesteps(int(model.num_timesteps))
@@ -396,6 +404,7 @@ class Actor:
     def _checkpoint(self, model: BaseAlgorithm) -> None:
         if self._wrapper is not None and self._wrapper.scale_returns:
             self.checkpoints.db.set_meta(RETURN_STATS_KEY, self._wrapper.scale_state())
+        self.checkpoints.save_replay(model)  # before the policy it goes with
         self.checkpoints.save_policy(model)
         # The agent reports its timesteps every few steps: saved with its own count, a
         # resumed session's status starts where the policy does.

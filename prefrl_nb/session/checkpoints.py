@@ -64,12 +64,27 @@ class Checkpoints:
         return state
 
     def save_policy(self, model: Any) -> None:
+        self._save_agent("policy", "zip", model.save, int(model.num_timesteps))
+
+    def _save_agent(self, kind: str, suffix: str, save: Any, timesteps: int) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
-        path = self.folder / "policy_latest.zip"
-        tmp = self.folder / "policy_tmp.zip"
-        model.save(tmp)
-        os.replace(tmp, path)
-        self.db.add_checkpoint("policy", self._relative(path), int(model.num_timesteps))
+        path = self.folder / f"{kind}_latest.{suffix}"
+        tmp = self.folder / f"{kind}_tmp.{suffix}"
+        save(tmp)
+        os.replace(tmp, path)  # a crash mid-write never leaves a half file as "latest"
+        self.db.add_checkpoint(kind, self._relative(path), timesteps)
+
+    def save_replay(self, model: Any) -> None:
+        """An off-policy agent's replay buffer (its filled steps; nothing for PPO), beside
+        the policy: a resumed agent trains on what it collected before."""
+        if getattr(model, "replay_buffer", None) is not None:
+            self._save_agent("replay", "pkl", model.save_replay_buffer,
+                             int(model.num_timesteps))
+
+    def replay_path(self) -> Path | None:
+        """The latest saved replay buffer, or None (none saved, or an on-policy agent)."""
+        ref = self.db.latest_checkpoint("replay")
+        return None if ref is None else self.resolve(ref["path"])
 
     def policy_path(self) -> Path | None:
         """The latest saved policy (an SB3 zip), or None before the first."""

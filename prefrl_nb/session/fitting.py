@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from prefrl_nb.config import Config
+from prefrl_nb.config import OFF_POLICY, Config
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.reward.features import with_flag
 from prefrl_nb.rl.rollouts import RolloutBuffer
@@ -49,6 +49,10 @@ IMAGE_NORMALIZATION_STEPS = 512
 agent steps: a CNN pass over 4,096 frames per rollout held A2C on Pong (5-step rollouts,
 lockstep) at ~3 steps/s on a CPU core where it runs ~80 alone."""
 IMAGE_NORMALIZE_EVERY = 2048
+OFF_POLICY_NORMALIZE_EVERY = 2048
+"""Agent steps between refreshes of r̂'s normalization beside an off-policy agent, whose
+every step is a rollout: PPO's default rollout, where a refresh at every step held a
+lockstep SAC session on Pendulum at ~30 steps/s."""
 REFIT_WAIT_S = 5.0
 """Longest wait, after a fit beside the agent, for the agent to take that model up (its
 next rollout) before the next fit (see :meth:`RewardFitter.run`)."""
@@ -101,7 +105,8 @@ class RewardFitter:
 
         image = is_image_space(ensemble_kwargs["observation_space"])
         self._norm_steps = IMAGE_NORMALIZATION_STEPS if image else NORMALIZATION_STEPS
-        self._norm_every = IMAGE_NORMALIZE_EVERY if image else 0
+        self._norm_every = (IMAGE_NORMALIZE_EVERY if image else
+                            OFF_POLICY_NORMALIZE_EVERY if config.algorithm in OFF_POLICY else 0)
         self._norm_at = -IMAGE_NORMALIZE_EVERY  # buffer.total_steps at the last refresh
         saved_state = checkpoints.latest_reward()
         if saved_state is not None:

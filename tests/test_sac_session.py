@@ -1,0 +1,225 @@
+"""Off-policy sessions: SAC on a replay buffer whose rewards are scored when sampled."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from prefrl_nb import Config, Workbench
+from prefrl_nb.cli import parse_args, run_session
+from prefrl_nb.envs.session_env import SessionEnv
+from prefrl_nb.rl.agent import build_agent
+from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv
+from prefrl_nb.rl.replay import ScoredReplayBuffer
+from prefrl_nb.rl.rollouts import RolloutBuffer
+from prefrl_nb.teachers import PerfectTeacher
+from tests.test_turns import digest
+
+TINY_SAC = {"policy_kwargs": {"net_arch": [16]}, "learning_starts": 100, "buffer_size": 5000,
+            "batch_size": 32}
+
+
+def sac_config(**kw: Any) -> Config:
+    base: dict[str, Any] = dict(
+        env_id="Pendulum-v1", algorithm="sac", total_timesteps=800, label_budget=6, seed=0,
+        render_clips=False, lockstep_rounds=1, eval_episodes=1, eval_every=400,
+        n_members=2, reward_hidden_sizes=(16,), algorithm_kwargs={**TINY_SAC, "train_freq": 4},
+        child_processes=False)
+    base.update(kw)
+    return Config(**base)
+
+
+def wrapped(env: gym.Env, **kw: Any) -> LearnedRewardVecEnv:
+    venv = DummyVecEnv([lambda: SessionEnv(env)])
+    venv.seed(0)
+    return LearnedRewardVecEnv(venv, RolloutBuffer(1, max_steps=5000, env_id="Pendulum-v1"),
+                               **kw)
+
+
+def sample(model: Any, n: int, seed: int = 0) -> tuple[Any, dict[str, np.ndarray]]:
+    """A batch of ``n`` replayed transitions, drawn as SAC draws them, and its arrays."""
+    np.random.seed(seed)  # noqa: NPY002 - SB3 samples from numpy's global generator
+    batch = model.replay_buffer.sample(n)
+    return batch, {k: getattr(batch, k).numpy() for k in
+                   ("observations", "actions", "next_observations", "dones", "rewards")}
+
+
+@pytest.mark.parametrize("algorithm", ["sac", "td3"])
+def test_replayed_rewards_are_the_current_models_and_change_when_a_new_one_is_published(
+    algorithm: str,
+) -> None:
+    torch.set_num_threads(1)
+    wrapper = wrapped(gym.make("Pendulum-v1"))
+    model: Any = build_agent(Config(env_id="Pendulum-v1", algorithm=algorithm,
+                                    algorithm_kwargs={**TINY_SAC, "learning_starts": 300}),
+                             wrapper)
+    assert isinstance(model.replay_buffer, ScoredReplayBuffer)
+    model.learn(300)  # random actions only: nothing trained, 300 steps stored
+    space = wrapper.action_space
+    assert isinstance(space, gym.spaces.Box)
+    low, high = space.low, space.high
+    assert high[0] == 2.0  # Pendulum's torque: stored scaled to [-1, 1], scored as taken
+
+    def first(obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        return (obs[:, 0] + 3.0 * act[:, 0]).astype(np.float32)
+
+    def second(obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        return (-obs[:, 1] * act[:, 0]).astype(np.float32)
+
+    wrapper.begin_rollout()  # no model published yet: reward 0
+    _, b = sample(model, 64)
+    assert not b["rewards"].any()
+    for predictor in (first, second):
+        wrapper.set_predictor(predictor)
+        wrapper.begin_rollout()  # the session swaps the model in at a rollout's start
+        _, b = sample(model, 64)
+        taken = low + 0.5 * (b["actions"] + 1.0) * (high - low)
+        np.testing.assert_array_equal(b["rewards"][:, 0],
+                                      predictor(b["observations"], taken))
+        assert np.abs(taken).max() > 1.0, "the env's torque, not the stored [-1, 1]"
+    _, again = sample(model, 64)
+    np.testing.assert_array_equal(again["rewards"], b["rewards"])
+    assert not np.array_equal(again["rewards"][:, 0],
+                              first(again["observations"], taken))  # the newest model
+
+
+def test_a_failure_is_worth_the_absorbing_state_in_the_target_and_a_time_limit_is_not() -> None:
+    # InvertedPendulum fails within a few dozen random steps; a time limit of 6 steps
+    # ends the episodes that have not failed by then.
+    torch.set_num_threads(1)
+    env = gym.wrappers.TimeLimit(gym.make("InvertedPendulum-v5").unwrapped,
+                                 max_episode_steps=6)
+    wrapper = wrapped(env, absorbing=True, failure_flag=True, absorbing_floor=5.0)
+    model: Any = build_agent(Config(env_id="InvertedPendulum-v5", algorithm="sac",
+                                    algorithm_kwargs={**TINY_SAC, "learning_starts": 600}),
+                             wrapper)
+    model.learn(600)
+    buf = model.replay_buffer
+    failed, timeouts = buf.failed[:buf.pos, 0], buf.timeouts[:buf.pos, 0].astype(bool)
+    assert failed.sum() >= 10 and timeouts.sum() >= 10, "both kinds of episode end"
+    assert not (failed & timeouts).any()
+    # Live steps 2; the absorbing state (flag 1, zero action) −3, or below the floor −5.
+    for absorbing, taken in ((-3.0, -3.0), (-50.0, -5.0)):
+        wrapper.set_predictor(lambda obs, act, a=absorbing: np.where(  # type: ignore[misc]
+            obs[:, -1] > 0.5, a, 2.0).astype(np.float32))
+        wrapper.begin_rollout()
+        np.random.seed(1)  # noqa: NPY002 - the indices SB3 draws next
+        inds = np.random.randint(0, buf.pos, size=256)  # noqa: NPY002
+        np.random.seed(1)  # noqa: NPY002
+        b = buf.sample(256)
+        rewards, dones = b.rewards.numpy()[:, 0], b.dones.numpy()[:, 0]
+        gamma = model.gamma
+        # SAC's target is r + γ(1 − done)·Q': on a failure done=1 and r carries the
+        # absorbing state forever, r̂ + γ·r̂_abs/(1−γ); at a time limit SAC bootstraps.
+        np.testing.assert_allclose(rewards[failed[inds]],
+                                   2.0 + gamma * taken / (1 - gamma), rtol=1e-5)
+        np.testing.assert_array_equal(dones[failed[inds]], 1.0)
+        np.testing.assert_array_equal(rewards[~failed[inds]], 2.0)
+        np.testing.assert_array_equal(dones[timeouts[inds]], 0.0)
+        assert failed[inds].any() and timeouts[inds].any()
+    assert wrapper.lowest_absorbing == -50.0
+
+
+def run_lockstep(path: Path, seed: int = 0) -> dict[str, Any]:
+    with Workbench(sac_config(lockstep=True, seed=seed), path) as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        wb.stop()
+        agent = wb.agent()
+        reward = wb.reward_model
+        assert reward is not None
+        return {
+            "policy": digest(*(p.detach().numpy() for p in agent.policy.parameters())),
+            "reward": digest(*(v.numpy() for _, v in sorted(reward.state_dict().items())
+                               if hasattr(v, "numpy"))),
+            "comparisons": [(c.label, c.left_id, c.right_id) for c in wb.db.comparisons()],
+            "evals": wb.history().eval_returns, "timesteps": agent.num_timesteps,
+        }
+
+
+def test_a_lockstep_sac_session_repeats_to_the_last_digit_and_resumes_with_its_replay(
+    tmp_path: Path,
+) -> None:
+    a = run_lockstep(tmp_path / "a.sqlite")
+    b = run_lockstep(tmp_path / "b.sqlite")
+    assert a == b
+    assert a["timesteps"] == 800 and len(a["comparisons"]) == 6 and len(a["evals"]) == 2
+    replay = tmp_path / "a.ckpt" / "replay_latest.pkl"
+    assert replay.exists()
+    # Resumed with more steps: the agent goes on from its policy and its replay buffer.
+    with Workbench.open(tmp_path / "a.sqlite", total_timesteps=1_000) as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        wb.stop()
+        agent = wb.agent()
+        assert agent.num_timesteps == 1_000
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    saved = load_from_pkl(replay)
+    # 1,000 steps in one buffer: the first run's 800 were loaded, not collected anew.
+    assert saved.pos == 1_000 and not saved.full and saved.scorer is None
+    assert saved.observations.shape[0] == 5_000
+
+
+def test_a_concurrent_sac_session_takes_a_persons_answers_and_finishes(tmp_path: Path) -> None:
+    cfg = sac_config(lockstep=False, total_timesteps=600, label_budget=4,
+                     child_processes=True)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        answered = 0
+        teacher = PerfectTeacher()
+        stop = threading.Event()
+        while answered < 4 and not stop.wait(0.05):
+            query = wb.next_query(timeout=1.0)
+            if query is None:
+                continue
+            wb.answer(query.id, teacher.judge(query.left, query.right))  # as the panel does
+            answered += 1
+        assert wb.wait(finished=True, timeout=120), wb.status()
+        assert wb.status().error is None
+        assert wb.num_labels() == 4 and wb.history().fits
+        video = wb.video(tmp_path / "agent.mp4", size=(64, 64))
+    assert video.stat().st_size > 0
+
+
+def test_the_command_line_runs_a_sac_session_and_its_true_reward_baseline(
+    tmp_path: Path,
+) -> None:
+    args = parse_args(["run", "Pendulum-v1", "--algorithm", "sac", "--baseline",
+                       "--out", str(tmp_path / "unused")])
+    assert args.algorithm == "sac" and args.baseline
+    # What main() runs with those arguments, at a test's size.
+    config = sac_config(total_timesteps=300, label_budget=4, lockstep=True, eval_every=150)
+    metrics = run_session(config,
+                          PerfectTeacher(), tmp_path / "out", baseline=True, progress=False,
+                          eval_episodes=1)
+    assert metrics["algorithm"] == "sac" and metrics["timesteps"] == 300
+    assert [t for t, _ in metrics["baseline"]["eval_returns"]] == [150, 300]
+    assert metrics["return_ratio"] is None or np.isfinite(metrics["return_ratio"])
+
+
+@pytest.mark.parametrize(("change", "says"), [
+    ({"scale_agent_reward": True}, "scale_agent_reward=True divides"),
+    ({"normalize_observations": True}, "normalize_observations is for on-policy"),
+])
+def test_what_an_off_policy_agent_does_not_do_is_said_before_it_starts(
+    change: dict[str, Any], says: str,
+) -> None:
+    with pytest.raises(ValueError, match=says):
+        Config(algorithm="sac", **change)
+
+
+def test_an_off_policy_agent_on_discrete_actions_is_refused_before_it_starts(
+    tmp_path: Path,
+) -> None:
+    with pytest.raises(ValueError, match="continuous"):
+        Workbench(Config(env_id="CartPole-v1", algorithm="sac"), tmp_path / "s.sqlite")

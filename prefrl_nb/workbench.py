@@ -414,7 +414,12 @@ class Workbench:
         self._paused.clear()
 
     def stop(self, timeout: float = 10.0) -> None:
-        """Stop every thread (joined within ``timeout`` s), checkpoint, release the session."""
+        """Stop every thread (joined within ``timeout`` s), checkpoint, release the session.
+
+        A reward fit in progress is ended, in its child process or in a thread, and what it
+        had not finished is discarded: the published model stays the last one fitted, and
+        every acknowledged answer is in the database. It returns within a second or so.
+        """
         self._stop_teacher()
         self._paused.clear()
         if self._workers is not None:

@@ -928,6 +928,18 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
                        ("labels digest", "labels_digest"), ("reward model", "reward_model_digest"),
                        ("policy", "policy_digest"),
                        ("seconds", "wall_seconds")))),
+    "sac_session": (
+        "`bench.bench_sac_session`: steps per second of an asynchronous SAC session ÷ plain "
+        "SAC on the true reward, alternating in one process, and what its replayed rewards "
+        "cost: a batch scored when sampled, against relabelling the whole buffer.",
+        _simple(*_cols(("task", "env_id"), ("steps", "timesteps"), ("labels", "labels"),
+                       ("SAC settings", "settings"), ("session steps/s", "session_fps"),
+                       ("plain steps/s", "plain_fps"), ("ratio", "ratio"),
+                       ("batch scored, ms", "score_batch_ms"),
+                       ("buffer relabelled, s", "relabel_s"),
+                       ("buffer steps", "relabel_steps"),
+                       ("buffer saved, MiB", "replay_mib"), ("saved in, s", "replay_save_s"),
+                       ("loaded in, s", "replay_load_s")))),
     "session_memory": (
         "`bench.bench_session_memory --record`: peak memory of a whole session with a "
         "viewer open, MiB.", _simple(*_cols(

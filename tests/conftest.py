@@ -21,6 +21,7 @@ _LONGEST_FIRST = (
     "test_notebook_runs_unattended[01_quickstart]",  # 145
     "test_notebook_runs_unattended[06_research_session]",  # 143
     "test_notebook_runs_unattended[04_new_behaviour]",  # 138
+    "test_notebook_runs_unattended[07_take_it_elsewhere]",  # 118 alone (2026-12-23)
     "test_cartpole_learns_from_a_perfect_teacher",  # 59
     "test_browser_run_all.py",  # 39 and 38
     "test_a_killed_session_resumes_with_every_acknowledged_label",  # 36
@@ -30,6 +31,8 @@ _LONGEST_FIRST = (
     "test_lockstep_fits_can_stop_early_and_stay_reproducible",  # 29
     "test_an_atari_session_runs_end_to_end_and_resumes",  # 29
     "test_a_script_without_a_main_guard_can_run_a_session",  # 24
+    "test_tensorboard_gets_a_run_for_the_session_and_one_for_its_baseline",  # 32 alone
+    "test_a_log_changes_nothing_a_lockstep_session_computes",  # 25 alone
     "test_notebook_runs_unattended[02_bradley_terry]",  # 22
     "test_evaluations_in_the_fit_process_equal_those",  # 19 and 13
     "test_a_row_is_recorded_in_full_and_a_second_invocation_skips_it",  # 16

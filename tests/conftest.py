@@ -8,6 +8,9 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
+# `postgres` (a throwaway server) and `new_db` (each test on SQLite and on PostgreSQL).
+pytest_plugins = ["tests.postgres_for_tests"]
+
 # The longest tests run first, longest first, and `make test` hands them out one at a time
 # (`--dist load --maxschedchunk 1`): each worker takes the next one when it is free, so the
 # notebooks are shared between the workers and none is left running alone at the end. (With

@@ -1,10 +1,12 @@
-"""The preference database's API on real SQLite files: segments, queries, answers, undo,
-config, meta and checkpoints."""
+"""The preference database's API on real SQLite files and on a real PostgreSQL server (each
+test that takes ``new_db`` runs on both): segments, queries, answers, undo, config, meta
+and checkpoints."""
 
 from __future__ import annotations
 
 import sqlite3
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,7 @@ from prefrl_nb.data.errors import (
 )
 from prefrl_nb.data.segments import Segment
 from prefrl_nb.data.store import PreferenceDB
+from tests.postgres_for_tests import Server
 from tests.segments_for_tests import (
     assert_same_segment,
     cid,
@@ -27,8 +30,8 @@ from tests.segments_for_tests import (
 )
 
 
-def test_every_field_survives_reopening(tmp_path: Path) -> None:
-    path = tmp_path / "s.db"
+def test_every_field_survives_reopening(new_db: Callable[[str], str]) -> None:
+    path = new_db("s.db")
     segs = [full_segment(), sparse_segment(), tiny_segment(1.5)]
     with PreferenceDB(path) as db:
         ids = db.add_segments(segs)
@@ -65,8 +68,8 @@ def test_every_field_survives_reopening(tmp_path: Path) -> None:
         assert db.latest_checkpoint("nothing") is None
 
 
-def test_cant_tell_stored_but_not_trained_and_ties_give_half(tmp_path: Path) -> None:
-    with PreferenceDB(tmp_path / "s.db") as db:
+def test_cant_tell_stored_but_not_trained_and_ties_give_half(new_db: Callable[[str], str]) -> None:
+    with PreferenceDB(new_db("s.db")) as db:
         s = db.add_segments([tiny_segment(float(i)) for i in range(4)])
         labels = ["left", "cant_tell", "equal", "right"]
         queries = [db.add_query(s[i], s[(i + 1) % 4], 0.1 * i, i) for i in range(4)]
@@ -85,14 +88,14 @@ def test_cant_tell_stored_but_not_trained_and_ties_give_half(tmp_path: Path) -> 
         assert lid.dtype == np.int64 and mu2.tolist() == mu.tolist()
 
 
-def test_empty_training_set(tmp_path: Path) -> None:
-    with PreferenceDB(tmp_path / "s.db") as db:
+def test_empty_training_set(new_db: Callable[[str], str]) -> None:
+    with PreferenceDB(new_db("s.db")) as db:
         left, right, mu = db.training_set()
         assert left == [] and right == [] and mu.shape == (0,)
 
 
-def test_double_answer_raises_and_undo_reopens_exactly_one(tmp_path: Path) -> None:
-    with PreferenceDB(tmp_path / "s.db") as db:
+def test_double_answer_raises_and_undo_reopens_exactly_one(new_db: Callable[[str], str]) -> None:
+    with PreferenceDB(new_db("s.db")) as db:
         a, b = db.add_segments([tiny_segment(0.0), tiny_segment(1.0)])
         q1 = db.add_query(a, b, 0.3, 10)
         q2 = db.add_query(b, a, 0.2, 11)
@@ -114,8 +117,8 @@ def test_double_answer_raises_and_undo_reopens_exactly_one(tmp_path: Path) -> No
         assert [c.label for c in db.comparisons()] == ["right", "right"]
 
 
-def test_two_threads_answering_one_query_record_one_answer(tmp_path: Path) -> None:
-    with PreferenceDB(tmp_path / "s.db") as db:
+def test_two_threads_answering_one_query_record_one_answer(new_db: Callable[[str], str]) -> None:
+    with PreferenceDB(new_db("s.db")) as db:
         a, b = db.add_segments([tiny_segment(0.0), tiny_segment(1.0)])
         queries = [db.add_query(a, b, None, 0) for _ in range(10)]
         outcomes: list[str] = []
@@ -139,8 +142,8 @@ def test_two_threads_answering_one_query_record_one_answer(tmp_path: Path) -> No
         assert db.num_comparisons() == 10 and db.pending_queries() == []
 
 
-def test_bad_input_gives_clear_errors(tmp_path: Path) -> None:
-    with PreferenceDB(tmp_path / "s.db") as db:
+def test_bad_input_gives_clear_errors(new_db: Callable[[str], str]) -> None:
+    with PreferenceDB(new_db("s.db")) as db:
         a, b = db.add_segments([tiny_segment(0.0), tiny_segment(1.0)])
         q = db.add_query(a, b, None, 0)
         with pytest.raises(ValueError, match="unknown answer 'better'"):
@@ -192,8 +195,8 @@ def test_damaged_segment_blob_is_reported(tmp_path: Path) -> None:
             db.get_segment(sid)
 
 
-def test_add_pairs_stores_segments_queries_and_meta_together(tmp_path: Path) -> None:
-    with PreferenceDB(tmp_path / "p.sqlite") as db:
+def test_add_pairs_stores_segments_queries_and_meta_together(new_db: Callable[[str], str]) -> None:
+    with PreferenceDB(new_db("p.sqlite")) as db:
         pairs = [(tiny_segment(1.0), tiny_segment(2.0), 0.5, 10),
                  (tiny_segment(3.0), tiny_segment(4.0), None, 20)]
         queries = db.add_pairs(pairs, meta={"rng": {"state": 7}})
@@ -215,3 +218,48 @@ def test_add_pairs_stores_segments_queries_and_meta_together(tmp_path: Path) -> 
             db.add_pairs([(tiny_segment(5.0), tiny_segment(6.0), float("nan"), 30)])
         assert db.num_queries() == 2 and db.num_segments() == 4
         assert db.add_pairs([], meta={"rng": 1}) == [] and db.get_meta("rng") == 1
+
+
+def test_damaged_segment_blob_on_a_server_is_reported(postgres: Server) -> None:
+    import psycopg
+
+    url = postgres.url()
+    with PreferenceDB(url) as db:
+        sid = db.add_segment(full_segment())
+        schema = f"prefrl_{db.name}"
+    with psycopg.connect(postgres.base_url, autocommit=True) as con:
+        blob = bytearray(con.execute(f"SELECT data FROM {schema}.segments").fetchone()[0])
+        blob[-3] ^= 0xFF  # the server checks its pages, not the bytes we stored
+        con.execute(f"UPDATE {schema}.segments SET data = %s", (bytes(blob),))
+    with PreferenceDB(url) as db:
+        with pytest.raises(CorruptDatabaseError, match=f"segment {sid} .*checksum mismatch"):
+            db.get_segment(sid)
+
+
+def test_two_processes_answering_one_query_on_a_server_record_one_answer(
+    postgres: Server,
+) -> None:
+    import subprocess
+    import sys
+
+    url = postgres.url()
+    with PreferenceDB(url) as db:
+        a, b = db.add_segments([tiny_segment(0.0), tiny_segment(1.0)])
+        ids = [db.add_query(a, b, None, 0).id for _ in range(30)]
+    script = (
+        "import sys\n"
+        "from prefrl_nb.data.errors import AlreadyAnsweredError\n"
+        "from prefrl_nb.data.store import PreferenceDB\n"
+        "db = PreferenceDB(sys.argv[1]); ok = 0\n"
+        f"for q in {ids}:\n"
+        "    try: db.answer(q, 'left', sys.argv[2]); ok += 1\n"
+        "    except AlreadyAnsweredError: pass\n"
+        "print(ok)\n"
+    )
+    procs = [subprocess.Popen([sys.executable, "-c", script, url, f"human:p{i}"],
+                              stdout=subprocess.PIPE, text=True) for i in range(3)]
+    counts = [int(p.communicate(timeout=60)[0]) for p in procs]
+    assert sum(counts) == 30
+    with PreferenceDB(url) as db:
+        assert db.num_comparisons() == 30 and db.pending_queries() == []
+        assert sorted(c.query_id or 0 for c in db.comparisons()) == ids

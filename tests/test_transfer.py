@@ -1,9 +1,11 @@
-"""Export and import: a round trip into a database that has rows, a broken export that
-changes nothing, and an export imported twice that keeps one copy of each label."""
+"""Export and import: a round trip into a database that has rows (between the two engines,
+each way), a broken export that changes nothing, and an export imported twice that keeps
+one copy of each label (on both engines)."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +22,12 @@ from tests.segments_for_tests import (
 )
 
 
-def test_export_import_round_trip(tmp_path: Path) -> None:
-    src_path = tmp_path / "src.db"
-    with PreferenceDB(src_path) as src:
+def test_export_import_round_trip(
+    two_dbs: tuple[Callable[[str], str], Callable[[str], str]], tmp_path: Path,
+) -> None:
+    src_db, dst_db = two_dbs
+    with PreferenceDB(src_db("src.db")) as src:
+        src_name = src.name
         ids = src.add_segments([full_segment(seed=1), sparse_segment(), tiny_segment(3.0),
                                 tiny_segment(4.0), tiny_segment(5.0, k=3)])
         q = src.add_query(ids[0], ids[1], 0.125, 500)
@@ -46,7 +51,7 @@ def test_export_import_round_trip(tmp_path: Path) -> None:
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["num_segments"] == 4  # the pending query's segment 4 is not used
     assert manifest["config"] == {"env_id": "Hopper-v5"}
-    assert manifest["source"] == src_path.name  # no folder of the exporter's disk
+    assert manifest["source"] == src_name  # no folder of the exporter's disk
     # Three different layouts (fields, dtypes, shapes): three groups of stacked arrays.
     assert [[m["id"] for m in g["segments"]] for g in manifest["groups"]] == [[1], [2], [3, 5]]
     assert manifest["groups"][0]["infos"] == ["x_velocity", "contact", "flag", "count"]
@@ -56,7 +61,7 @@ def test_export_import_round_trip(tmp_path: Path) -> None:
         assert npz["g2/obs"].shape == (2 + 3, 2)
 
     # Into an existing database that already has rows: every id moves.
-    dst_path = tmp_path / "dst.db"
+    dst_path = dst_db("dst.db")
     with PreferenceDB(dst_path) as dst:
         dst.add_segments([tiny_segment(9.0)] * 5)
         dst.add_comparison(1, 2, "left", "human:bo")
@@ -84,7 +89,7 @@ def test_export_import_round_trip(tmp_path: Path) -> None:
         assert dst.num_comparisons(trainable_only=True) == 4  # 1 old + 3 imported
 
     # Into a new file, via the class method; a second export of it is identical in content.
-    with PreferenceDB.import_export(out, tmp_path / "new.db") as fresh:
+    with PreferenceDB.import_export(out, dst_db("new.db")) as fresh:
         assert [c.label for c in fresh.comparisons()] == ["left", "cant_tell", "equal", "right"]
         again = fresh.export(tmp_path / "export2")
     lines2 = (again / "comparisons.jsonl").read_text().splitlines()
@@ -95,15 +100,17 @@ def test_export_import_round_trip(tmp_path: Path) -> None:
     assert strip == strip2
 
 
-def test_import_of_a_broken_export_changes_nothing(tmp_path: Path) -> None:
-    with PreferenceDB(tmp_path / "src.db") as src:
+def test_import_of_a_broken_export_changes_nothing(
+    new_db: Callable[[str], str], tmp_path: Path,
+) -> None:
+    with PreferenceDB(new_db("src.db")) as src:
         a, b = src.add_segments([tiny_segment(0.0), tiny_segment(1.0)])
         src.add_comparison(a, b, "left", "human:ana")
         out = src.export(tmp_path / "export")
     lines = (out / "comparisons.jsonl").read_text()
     (out / "comparisons.jsonl").write_text(lines + lines.replace(f'"left_id": {a}',
                                                                  '"left_id": 77'))
-    with PreferenceDB(tmp_path / "dst.db") as dst:
+    with PreferenceDB(new_db("dst.db")) as dst:
         with pytest.raises(ExportFormatError, match=r"segments \[77\] missing"):
             dst.import_from(out)
         (out / "comparisons.jsonl").write_text(lines.replace('"left"', '"sideways"'))
@@ -114,15 +121,17 @@ def test_import_of_a_broken_export_changes_nothing(tmp_path: Path) -> None:
         assert dst.num_segments() == 0 and dst.num_comparisons() == 0
 
 
-def test_importing_an_export_twice_keeps_one_copy_of_each_label(tmp_path: Path) -> None:
-    with PreferenceDB(tmp_path / "src.db") as src:
+def test_importing_an_export_twice_keeps_one_copy_of_each_label(
+    new_db: Callable[[str], str], tmp_path: Path,
+) -> None:
+    with PreferenceDB(new_db("src.db")) as src:
         a, b, c = src.add_segments([tiny_segment(0.0), tiny_segment(1.0), tiny_segment(2.0)])
         first = src.add_comparison(a, b, "left", "human:ana")
         src.add_comparison(b, c, "equal", "teacher:perfect")
         out = src.export(tmp_path / "export")
         src.add_comparison(a, c, "right", "human:ana")
         later = src.export(tmp_path / "export-later")  # overlaps the first export
-    with PreferenceDB(tmp_path / "dst.db") as dst:
+    with PreferenceDB(new_db("dst.db")) as dst:
         once = dst.import_from(out)
         assert len(once.comparison_ids) == 2 and once.already_here == {}
         twice = dst.import_from(out)

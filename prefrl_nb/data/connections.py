@@ -15,12 +15,33 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, Protocol
 
 from prefrl_nb.data.errors import CorruptDatabaseError, DatabaseError
 from prefrl_nb.data.schema import _create_tables, _validate_existing
 
 _BUSY_TIMEOUT_S = 10.0
 _MAX_IDLE_READERS = 4
+
+
+class Cursor(Protocol):
+    """What a statement gives back: rows, and the id an ``INSERT`` made."""
+
+    @property
+    def lastrowid(self) -> int | None: ...
+
+    def fetchone(self) -> Any: ...
+
+    def fetchall(self) -> list[Any]: ...
+
+    def __iter__(self) -> Iterator[Any]: ...
+
+
+class Connection(Protocol):
+    """A connection the store's statements run on: an ``sqlite3.Connection``, or a
+    :class:`prefrl_nb.data.postgres.PgConnection` on a server."""
+
+    def execute(self, sql: str, parameters: Any = ..., /) -> Cursor: ...
 
 
 def _translate(path: Path, e: sqlite3.Error) -> DatabaseError:

@@ -87,7 +87,7 @@ def export_parquet(db: PreferenceDB, path: str | os.PathLike[str]) -> Path:
 
     out = Path(path)
     # The database's file name only: the file is made to be shared.
-    table = labels_table(snapshot(db), source=db.path.name)
+    table = labels_table(snapshot(db), source=db.name)
     out.parent.mkdir(parents=True, exist_ok=True)
     part = out.with_name(out.name + ".partial")  # never a half-written file at ``path``
     pq.write_table(table, part)

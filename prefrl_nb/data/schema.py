@@ -17,12 +17,15 @@ import os
 import sqlite3
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from prefrl_nb.data.errors import CorruptDatabaseError, NotADatabaseError, SchemaTooNewError
 from prefrl_nb.data.segments import LABELS, Comparison, Query, label_to_mu
+
+if TYPE_CHECKING:
+    from prefrl_nb.data.connections import Connection
 
 SCHEMA_VERSION = 1
 """Version of the file layout, stored as ``PRAGMA user_version``. Bump it (and add a
@@ -266,7 +269,7 @@ def _query_from_row(row: Sequence[Any]) -> Query:
                  created_at=created)
 
 
-def _insert_comparison(con: sqlite3.Connection, comp: Comparison) -> Comparison:
+def _insert_comparison(con: Connection, comp: Comparison) -> Comparison:
     cid = con.execute(
         "INSERT INTO comparisons (query_id, left_id, right_id, label, labeller, created_at, "
         "response_time, disagreement, timestep) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",

@@ -1,4 +1,4 @@
-"""The preference database: one SQLite file per session.
+"""The preference database: one SQLite file per session, or one session on a PostgreSQL server.
 
 The file holds everything a session needs to be resumed or shared: the segments shown to
 labellers (their arrays as compact blobs), the queries made about pairs of them, every
@@ -22,7 +22,9 @@ Three promises shape the implementation:
 The parts of the database each have their module: the segment blob in
 :mod:`prefrl_nb.data.codec`, the cache of decoded segments in :mod:`prefrl_nb.data.cache`,
 the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`, the writer
-and the pool of readers in :mod:`prefrl_nb.data.connections`, export and import in
+and the pool of readers in :mod:`prefrl_nb.data.connections`, the PostgreSQL engine (a URL
+where a path goes: several labellers on one session) in :mod:`prefrl_nb.data.postgres`,
+handing pairs out to them in :mod:`prefrl_nb.data.handout`, export and import in
 :mod:`prefrl_nb.data.transfer`, the errors in :mod:`prefrl_nb.data.errors`.
 
 Example:
@@ -40,7 +42,6 @@ from __future__ import annotations
 
 import json
 import os
-import sqlite3
 import struct
 import time
 import zlib
@@ -52,9 +53,10 @@ import numpy as np
 
 from prefrl_nb.data.cache import SegmentCache
 from prefrl_nb.data.codec import decode_segment, encode_segment
-from prefrl_nb.data.connections import Connections
+from prefrl_nb.data.connections import Connection, Connections
 from prefrl_nb.data.errors import AlreadyAnsweredError, CorruptDatabaseError, NotFoundError
 from prefrl_nb.data.parquet import export_parquet, import_parquet
+from prefrl_nb.data.postgres import PgConnections, is_url
 from prefrl_nb.data.schema import (
     _CANT_TELL,
     _COMPARISON_COLUMNS,
@@ -85,26 +87,60 @@ class PreferenceDB:
     thousands of segments never delays an answer being recorded, and each read sees a
     consistent snapshot (WAL mode).
 
+    On a PostgreSQL server (``path`` a URL, :mod:`prefrl_nb.data.postgres`) the same
+    tables live in the session's schema and every connection comes from a pool: the
+    server, not a lock here, keeps writers apart, so several processes on several machines
+    (the runner, labellers who joined) share the session.
+
     Args:
-        path: The database file; created (with its parent directories) if missing.
+        path: The database file, created (with its parent directories) if missing; or a
+            session on a PostgreSQL server, ``postgresql://…/dbname?session=NAME``, created
+            if missing unless ``create`` is false.
         cache_bytes: Memory budget of the cache of decoded segments (0 disables it). A
             reward fit that reads more segments than fit re-decodes them.
         verify: Run SQLite's quick integrity check when opening an existing file (reads
-            the whole file once).
+            the whole file once). The server checks its own pages.
+        create: On a server, create the session if it does not exist (a file is always
+            created).
 
     Raises:
-        NotADatabaseError: the file is not a preference database.
+        NotADatabaseError: the file (or the schema) is not a preference database.
         SchemaTooNewError: the file was written by a newer prefrl-nb.
         CorruptDatabaseError: the file is damaged.
+        DatabaseError: the server cannot be reached or refuses the login, or holds no
+            such session (``create=False``).
     """
 
     def __init__(
         self, path: str | os.PathLike[str], *, cache_bytes: int = 256 * 2**20,
-        verify: bool = True,
+        verify: bool = True, create: bool = True,
     ) -> None:
-        self.path = Path(path)
         self._cache = SegmentCache(cache_bytes)
-        self._connections = Connections(self.path, verify=verify)
+        self._connections: Connections | PgConnections
+        if is_url(path):
+            pg = PgConnections(str(path), create=create)
+            self._connections = pg
+            self.path: Path | None = None
+            """The database file; None for a session on a server."""
+            self.source = pg.url
+            """What the database was opened with (a path, or a URL with its password)."""
+            self.location = pg.shown
+            """Where it is, for messages: the path, or the URL without its password."""
+            self.name = pg.session
+            """The file's name, or the session's name on a server."""
+        else:
+            self.path = Path(path)
+            self.source = self.location = str(self.path)
+            self.name = self.path.name
+            self._connections = Connections(self.path, verify=verify)
+        # Row locks are the server's way to keep two answers to one query apart; SQLite's
+        # single writer already does (and has no FOR UPDATE).
+        self._for_update = " FOR UPDATE" if self.engine == "postgresql" else ""
+
+    @property
+    def engine(self) -> str:
+        """``"sqlite"`` or ``"postgresql"``."""
+        return "postgresql" if isinstance(self._connections, PgConnections) else "sqlite"
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -119,7 +155,7 @@ class PreferenceDB:
         self.close()
 
     def __repr__(self) -> str:
-        return f"PreferenceDB({str(self.path)!r}{', closed' if self._connections.closed else ''})"
+        return f"PreferenceDB({self.location!r}{', closed' if self._connections.closed else ''})"
 
     # -- segments -------------------------------------------------------------------------
 
@@ -174,7 +210,7 @@ class PreferenceDB:
         return rows
 
     @staticmethod
-    def _insert_segments(con: sqlite3.Connection, rows: Sequence[tuple[Any, ...]]) -> list[int]:
+    def _insert_segments(con: Connection, rows: Sequence[tuple[Any, ...]]) -> list[int]:
         return [
             cast(int, con.execute(
                 "INSERT INTO segments (env_id, timestep, episode, start, length, "
@@ -213,7 +249,7 @@ class PreferenceDB:
             if absent:
                 raise NotFoundError(
                     f"no segment with id {', '.join(map(str, absent[:10]))}"
-                    f"{' …' if len(absent) > 10 else ''} in {self.path}"
+                    f"{' …' if len(absent) > 10 else ''} in {self.location}"
                 )
         return [found[i] for i in wanted]
 
@@ -221,7 +257,7 @@ class PreferenceDB:
         sid, env_id, timestep, episode, start, checksum, blob = row
         if zlib.crc32(blob) != checksum:
             raise CorruptDatabaseError(
-                f"segment {sid} in {self.path} is damaged (checksum mismatch); "
+                f"segment {sid} in {self.location} is damaged (checksum mismatch); "
                 "restore the file from a backup or an export"
             )
         try:
@@ -230,14 +266,14 @@ class PreferenceDB:
             )
         except (ValueError, KeyError, TypeError, struct.error) as e:
             raise CorruptDatabaseError(
-                f"segment {sid} in {self.path} cannot be decoded: {e}"
+                f"segment {sid} in {self.location} cannot be decoded: {e}"
             ) from e
 
     def num_segments(self) -> int:
         with self._connections.read() as con:
             return int(con.execute("SELECT count(*) FROM segments").fetchone()[0])
 
-    def _require_segments(self, con: sqlite3.Connection, ids: Iterable[int]) -> None:
+    def _require_segments(self, con: Connection, ids: Iterable[int]) -> None:
         need = sorted(set(ids))
         have = {
             r[0] for r in con.execute(
@@ -247,7 +283,7 @@ class PreferenceDB:
         absent = [i for i in need if i not in have]
         if absent:
             raise NotFoundError(
-                f"no segment with id {', '.join(map(str, absent))} in {self.path}; "
+                f"no segment with id {', '.join(map(str, absent))} in {self.location}; "
                 "store segments with add_segment before referring to them"
             )
 
@@ -276,7 +312,7 @@ class PreferenceDB:
             return self._insert_queries(con, rows)
 
     @staticmethod
-    def _insert_queries(con: sqlite3.Connection, rows: Sequence[tuple[Any, ...]]) -> list[Query]:
+    def _insert_queries(con: Connection, rows: Sequence[tuple[Any, ...]]) -> list[Query]:
         out = []
         for row in rows:
             qid = con.execute(
@@ -293,7 +329,7 @@ class PreferenceDB:
                 f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id = ?", (qid,)
             ).fetchone()
         if row is None:
-            raise NotFoundError(f"no query with id {qid} in {self.path}")
+            raise NotFoundError(f"no query with id {qid} in {self.location}")
         return _query_from_row(row)
 
     def pending_queries(self) -> list[Query]:
@@ -340,10 +376,10 @@ class PreferenceDB:
         now = time.time()
         with self._connections.write() as con:
             row = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id = ?", (qid,)
+                f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id = ?{self._for_update}", (qid,)
             ).fetchone()
             if row is None:
-                raise NotFoundError(f"no query with id {qid} in {self.path}")
+                raise NotFoundError(f"no query with id {qid} in {self.location}")
             query = _query_from_row(row)
             prior = con.execute(
                 "SELECT id, label, labeller FROM comparisons WHERE query_id = ?", (qid,)
@@ -397,7 +433,7 @@ class PreferenceDB:
                 f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE id = ?", (cid,)
             ).fetchone()
         if row is None:
-            raise NotFoundError(f"no comparison with id {cid} in {self.path}")
+            raise NotFoundError(f"no comparison with id {cid} in {self.location}")
         return _comparison_from_row(row)
 
     def undo(self, comparison_id: int) -> Query | None:
@@ -412,7 +448,7 @@ class PreferenceDB:
                 "SELECT query_id FROM comparisons WHERE id = ?", (cid,)
             ).fetchone()
             if row is None:
-                raise NotFoundError(f"no comparison with id {cid} in {self.path} to undo")
+                raise NotFoundError(f"no comparison with id {cid} in {self.location} to undo")
             con.execute("DELETE FROM comparisons WHERE id = ?", (cid,))
             if row[0] is None:
                 return None
@@ -492,7 +528,7 @@ class PreferenceDB:
             self._put_meta(con, key, text)
 
     @staticmethod
-    def _put_meta(con: sqlite3.Connection, key: str, text: str) -> None:
+    def _put_meta(con: Connection, key: str, text: str) -> None:
         con.execute(
             "INSERT INTO meta (key, value) VALUES (?, ?) "
             "ON CONFLICT(key) DO UPDATE SET value = excluded.value", (key, text),

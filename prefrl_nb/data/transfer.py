@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import sqlite3
 import time
 import zlib
 from pathlib import Path
@@ -26,6 +25,7 @@ from prefrl_nb.data.schema import _COMPARISON_COLUMNS, _comparison_from_row, _in
 from prefrl_nb.data.segments import Comparison, Segment
 
 if TYPE_CHECKING:
+    from prefrl_nb.data.connections import Connection
     from prefrl_nb.data.store import PreferenceDB
 
 EXPORT_FORMAT = "prefrl-nb-preferences"
@@ -126,7 +126,7 @@ def export_db(db: PreferenceDB, out_dir: str | os.PathLike[str]) -> Path:
         "format": EXPORT_FORMAT, "version": EXPORT_VERSION, "exported_at": time.time(),
         # The database's file name only: an export is made to be shared, and the folder
         # it came from says where on someone's disk it lived.
-        "source": db.path.name, "num_comparisons": len(lines),
+        "source": db.name, "num_comparisons": len(lines),
         "num_segments": len(seg_ids),
         "config": exported.config,
         "groups": group_meta,
@@ -288,6 +288,6 @@ def add_exported(db: PreferenceDB, exported: Exported, missing: str) -> ImportRe
                         already_here=here)
 
 
-def _blob(con: sqlite3.Connection, segment_id: int) -> bytes | None:
+def _blob(con: Connection, segment_id: int) -> bytes | None:
     row = con.execute("SELECT data FROM segments WHERE id = ?", (segment_id,)).fetchone()
     return None if row is None else bytes(row[0])

@@ -303,7 +303,7 @@ class RewardFitter:
         if self.config.child_processes and self._process is None:
             from prefrl_nb.session.fit_process import FitProcess
 
-            self._process = FitProcess(str(self.db.path), self.ensemble_kwargs, self.flag)
+            self._process = FitProcess(self.db.source, self.ensemble_kwargs, self.flag)
 
     @property
     def evaluates(self) -> bool:

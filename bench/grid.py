@@ -293,9 +293,14 @@ def method_differences(row: dict[str, Any]) -> dict[str, Any]:
     name = row["variant"]
     if name not in VARIANTS or "config" not in row:
         return {}
-    today, _ = build_row_config(Row(env=row["env"], steps=int(row["steps"]),
-                                    labels=int(row["labels"]), seed=int(row["seed"]),
-                                    variant=name), row.get("overrides", {}))
+    try:
+        today, _ = build_row_config(Row(env=row["env"], steps=int(row["steps"]),
+                                        labels=int(row["labels"]), seed=int(row["seed"]),
+                                        variant=name), row.get("overrides", {}))
+    except (TypeError, ValueError):
+        if crashed(row):
+            return {}  # a crash of a config today's code refuses too: the same run
+        raise
     now = flat(today.to_dict())
     saved = flat(row["config"])
     kind = VARIANTS[name].kind
@@ -447,12 +452,27 @@ def runs_default(row: dict[str, Any]) -> bool:
             and "config" in row and not method_differences({**row, "variant": "prefrl"}))
 
 
-def done_keys(rows: Sequence[dict[str, Any]]) -> set[tuple[str, int, int, int, str]]:
+def crashed(row: dict[str, Any]) -> bool:
+    """A run that ended in an error (its row has an ``error``, ``"<type>: <message>"``):
+    a failure of its setting, counted as one."""
+    return bool(row.get("error"))
+
+
+def done_keys(rows: Sequence[dict[str, Any]], *, with_crashes: bool = True,
+              ) -> set[tuple[str, int, int, int, str]]:
     """The keys of the rows that ran today's method (see :func:`method_differences`),
     and the ``prefrl`` key of every row that ran today's default (:func:`runs_default`),
-    as the report counts them."""
+    as the report counts them.
+
+    Args:
+        rows: A results file's rows.
+        with_crashes: A crashed run's row makes its key done (the crash is that seed's
+            result); False: only finished runs do, so that the runner tries it again.
+    """
     keys = set()
     for r in rows:
+        if crashed(r) and not with_crashes:
+            continue
         if not method_differences(r):
             keys.add(row_key(r))
             if runs_default(r):

@@ -55,6 +55,7 @@ import numpy as np
 from bench.grid import (
     CONVERGED_STEPS,
     VARIANTS,
+    crashed,
     method_differences,
     runs_default,
     steps_text,
@@ -95,11 +96,6 @@ def machine_of(row: dict[str, Any]) -> str:
     for word in ("(R)", "(TM)", " Processor"):
         model = model.replace(word, "")
     return " ".join(model.split()) or "?"
-
-
-def crashed(row: dict[str, Any]) -> bool:
-    """A run that ended in an error (its row has an ``error``): a failure of its setting."""
-    return bool(row.get("error"))
 
 
 def _is_baseline(variant: str) -> bool:

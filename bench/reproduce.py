@@ -9,8 +9,11 @@ Usage::
         --labels 350 700 --seeds 0 1 2 --variants prefrl ppo-default ppo-tuned
     python -m bench.reproduce report    # docs/benchmarks.md, docs/results/README.md, figures
 
-Every finished run appends one line to ``docs/results/<name>.jsonl``; a run that fails or
-is interrupted leaves none. Rows already in the file are skipped, so a grid can be filled
+Every finished run appends one line to ``docs/results/<name>.jsonl``, and so does every run
+that crashes: a line with its ``error`` (see below), written by the row's process when the
+run raises and by the runner when that process dies without one; only an interrupted run
+(Ctrl-C, the runner stopped) leaves none. Rows already in the file are skipped, crashed ones
+included (``--retry-crashed`` runs those again, beside their crash), so a grid can be filled
 by several invocations, one after another or at the same time (a row being run by another
 invocation is skipped too). Each row runs in a fresh process with one torch thread, so its
 peak memory and its wall time are its own; ``--jobs N`` runs N rows at once.
@@ -34,6 +37,13 @@ A row (``SCHEMA`` 1) holds:
 - ``overrides`` (``--set``), ``config`` (the whole ``Config``), ``commit`` and ``dirty``
   (code outside ``docs/`` differs from it), ``machine`` (cores, CPU model, memory, load),
   ``versions``, ``jobs`` (rows running at once), ``started_at`` (UTC).
+
+A crashed run's row holds the key, ``error`` (``"<type>: <message>"``, e.g.
+``"RuntimeError: the imitation worker failed (exit code 1): ValueError: …"``, or
+``"ChildProcessError: …"`` when the row's process died), ``attempt`` (the run's folder
+under ``--work-dir``, one per invocation), ``log``, ``overrides``, ``final_episodes``,
+``config`` (where it could be built), ``commit``, ``dirty``, ``machine``, ``versions``,
+``jobs``, ``started_at`` and ``wall_seconds``; no ``final_return``.
 
 Rows of the ``imitation-*`` variants (the imitation library's PreferenceComparisons,
 ``bench/vs_imitation.py``, run by ``bench/imitation_worker.py`` in a virtual environment
@@ -218,18 +228,62 @@ def _run_session(config: Any, task: Any, final_episodes: int, out: Path) -> dict
     }
 
 
+def crash_row(row: Row, spec: dict[str, Any], error: str, *, started: datetime.datetime,
+              wall_seconds: float) -> dict[str, Any]:
+    """The line of a run that crashed: what identifies it, and its error.
+
+    Args:
+        row: The run.
+        spec: What its process was given (``run_grid``).
+        error: ``"<type>: <message>"``.
+        started: When the run started (UTC).
+        wall_seconds: How long it ran before it crashed.
+    """
+    line: dict[str, Any] = {
+        "schema": SCHEMA, "env": row.env, "steps": row.steps, "labels": row.labels,
+        "seed": row.seed, "variant": row.variant, "error": error,
+        "attempt": Path(spec["out"]).name, "log": str(Path(spec["out"]) / "log.txt"),
+        "overrides": spec["overrides"], "final_episodes": spec["final_episodes"],
+    }
+    try:
+        line["config"] = build_row_config(row, spec["overrides"])[0].to_dict()
+    except Exception:  # noqa: BLE001 - a config that cannot be built is what crashed
+        pass
+    return {**line, **commit(), "machine": machine(), "versions": package_versions(),
+            "jobs": spec["jobs"], "started_at": started.isoformat(timespec="seconds"),
+            "wall_seconds": round(wall_seconds, 1)}
+
+
+def error_text(err: BaseException) -> str:
+    """``"<type>: <message>"``, the message on one line."""
+    message = " ".join(str(err).split())
+    return f"{type(err).__name__}: {message}" if message else type(err).__name__
+
+
 def row_main(spec_json: str) -> int:
-    """Entry of a row process: run the row unless it is done or running elsewhere."""
+    """Entry of a row process: run the row unless it is done or running elsewhere.
+
+    A run that raises writes its crash's line (:func:`crash_row`) and re-raises, so its
+    log ends with the traceback; one that is interrupted writes none.
+    """
     spec = json.loads(spec_json)
     row, results = Row(**spec["row"]), Path(spec["results"])
     with row_lock(results, row) as mine:
         if not mine:
             return _BUSY
-        if row.key in done_keys(read_rows(results)):
+        if row.key in done_keys(read_rows(results),
+                                with_crashes=not spec.get("retry_crashed", False)):
             return _DONE
-        line = run_row(row, final_episodes=spec["final_episodes"],
-                       overrides=spec["overrides"], out=Path(spec["out"]), jobs=spec["jobs"])
-        # Written only now: a run that fails or is interrupted leaves no line.
+        started = datetime.datetime.now(datetime.timezone.utc)
+        t0 = time.monotonic()
+        try:
+            line = run_row(row, final_episodes=spec["final_episodes"],
+                           overrides=spec["overrides"], out=Path(spec["out"]),
+                           jobs=spec["jobs"])
+        except Exception as err:
+            append_row(results, crash_row(row, spec, error_text(err), started=started,
+                                          wall_seconds=time.monotonic() - t0))
+            raise
         append_row(results, line)
     print(f"progress: done, final return {line['final_return']:.1f}", flush=True)
     return 0
@@ -243,15 +297,25 @@ class _Running:
     log: Path
     log_file: IO[bytes]
     number: int
+    spec: dict[str, Any]
+    """What its process was given."""
     t0: float = field(default_factory=time.monotonic)
+    started: datetime.datetime = field(
+        default_factory=lambda: datetime.datetime.now(datetime.timezone.utc))
 
 
 def run_grid(
     rows: Sequence[Row], results: Path, *, jobs: int = 1, final_episodes: int = 10,
     overrides: dict[str, Any] | None = None, work_dir: Path = WORK_DIR,
-    progress_every: float = 60.0,
+    progress_every: float = 60.0, retry_crashed: bool = False,
 ) -> dict[str, Any]:
     """Run the rows not yet in ``results``, ``jobs`` at a time, each in its own process.
+
+    A row that crashes appends its crash's line (:func:`crash_row`): its process does when
+    the run raises, this runner when the process dies without having written one.
+
+    Args:
+        retry_crashed: Run rows whose only line is a crash again (the crash's line stays).
 
     Returns:
         Counts of rows run, skipped and failed, and the failures' logs.
@@ -262,7 +326,7 @@ def run_grid(
     settings = {"overrides": overrides, "final_episodes": final_episodes}
     existing = read_rows(results)
     check_settings(existing, settings, results)
-    done = done_keys(existing)
+    done = done_keys(existing, with_crashes=not retry_crashed)
     todo = [r for r in rows if r.key not in done]
     print(f"{results}: {len(rows)} rows, {len(rows) - len(todo)} done already, "
           f"{len(todo)} to run, {jobs} at a time", flush=True)
@@ -287,7 +351,7 @@ def run_grid(
                 out.mkdir(parents=True, exist_ok=True)
                 spec = {"row": dataclasses.asdict(row), "results": str(results),
                         "final_episodes": final_episodes, "overrides": overrides,
-                        "out": str(out), "jobs": jobs}
+                        "out": str(out), "jobs": jobs, "retry_crashed": retry_crashed}
                 log = out / "log.txt"
                 log_file = open(log, "wb")
                 proc = subprocess.Popen(
@@ -295,7 +359,7 @@ def run_grid(
                     cwd=REPO, env=env, stdin=subprocess.DEVNULL, stdout=log_file,
                     stderr=subprocess.STDOUT,
                 )
-                running.append(_Running(row, proc, log, log_file, number))
+                running.append(_Running(row, proc, log, log_file, number, spec))
                 print(f"[{number}/{len(todo)}] start {row.describe()} (log {log})", flush=True)
             time.sleep(0.2)
             for r in [r for r in running if r.proc.poll() is not None]:
@@ -340,6 +404,18 @@ def _finished(r: _Running, total: int, results: Path, counts: dict[str, Any]) ->
     else:
         counts["failed"].append({"row": r.row.describe(), "exit_code": code, "log": str(r.log)})
         tail = r.log.read_text(errors="replace").splitlines()[-15:]
+        attempt = Path(r.spec["out"]).name
+        if not any(row_key(x) == r.row.key and x.get("attempt") == attempt
+                   for x in read_rows(results)):
+            # The process died before it could say why (killed, out of memory, a crash of
+            # the interpreter): the runner writes its crash's line.
+            how = (f"killed by {signal.Signals(-code).name}" if code < 0 and
+                   -code in signal.valid_signals() else f"exit code {code}")
+            last = next((x.strip() for x in reversed(tail) if x.strip()), "no output")
+            append_row(results, crash_row(
+                r.row, r.spec, f"ChildProcessError: the row's process ended ({how}) without "
+                f"writing its row; its log's last line: {last}", started=r.started,
+                wall_seconds=time.monotonic() - r.t0))
         print(f"{head} FAILED {r.row.describe()} (exit code {code}), log {r.log}:\n  "
               + "\n  ".join(tail), file=sys.stderr, flush=True)
 
@@ -381,7 +457,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     run.add_argument("--steps", type=int, nargs="+", default=[], help="training steps, one "
                      "for all envs or one per env")
     run.add_argument("--labels", type=int, nargs="+", default=[100], help="label budgets")
-    run.add_argument("--seeds", type=int, nargs="+", help="seeds (default: the grid's, or 0)")
+    run.add_argument("--seeds", nargs="+", metavar="SEED", help="seeds, each a number or a "
+                     "range, e.g. 20-24 (default: the grid's, or 0)")
     run.add_argument("--variants", nargs="+", help="variants (default: the grid's, or prefrl)")
     run.add_argument("--jobs", type=int, default=1, help="rows at once, one process each")
     run.add_argument("--eval-episodes", type=int, default=10,
@@ -394,6 +471,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                      help="sessions' databases and logs (default runs/reproduce)")
     run.add_argument("--progress-every", type=float, default=60.0,
                      help="seconds between progress lines of running rows")
+    run.add_argument("--retry-crashed", action="store_true",
+                     help="run rows whose only line is a crash again (the crash stays)")
     run.add_argument("--dry-run", action="store_true", help="list the rows to run, run none")
     rep = sub.add_parser("report", help="tables, figures and the docs section from results")
     rep.add_argument("--results-dir", type=Path, default=RESULTS_DIR)
@@ -403,16 +482,31 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def parse_seeds(items: Sequence[str]) -> list[int]:
+    """``["20-24", "30"]`` → ``[20, 21, 22, 23, 24, 30]``: numbers and inclusive ranges,
+    each seed once, in the order given."""
+    seeds: list[int] = []
+    for item in items:
+        match = re.fullmatch(r"(\d+)(?:-(\d+))?", item.strip())
+        if match is None:
+            raise GridError(f"--seeds {item!r}: give numbers or ranges, e.g. 20-24 30")
+        first, last = int(match[1]), int(match[2] or match[1])
+        if last < first:
+            raise GridError(f"--seeds {item!r}: a range runs upwards, e.g. 20-24")
+        seeds += [s for s in range(first, last + 1) if s not in seeds]
+    return seeds
+
+
 def _grid_rows(args: argparse.Namespace) -> tuple[str, list[Row]]:
+    seeds = parse_seeds(args.seeds) if args.seeds else None
     if args.grid and args.env:
         raise GridError("give --grid or --env, not both")
     if args.grid:
         g = GRIDS[args.grid]
-        seeds = tuple(args.seeds) if args.seeds else g.seeds
         variants = tuple(args.variants) if args.variants else g.variants
         for v in variants:
             variant_named(v)
-        return args.name or g.name, expand(g.settings, seeds, variants)
+        return args.name or g.name, expand(g.settings, seeds or g.seeds, variants)
     if not args.env:
         raise GridError("give a named --grid (see `grids`) or --env with --steps")
     if not args.name:
@@ -426,7 +520,7 @@ def _grid_rows(args: argparse.Namespace) -> tuple[str, list[Row]]:
     for v in names:
         variant_named(v)
     settings = [(e, s, tuple(args.labels)) for e, s in zip(args.env, steps, strict=True)]
-    return args.name, expand(settings, args.seeds or [0], names)
+    return args.name, expand(settings, seeds or [0], names)
 
 
 def _list_grids() -> None:
@@ -479,7 +573,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise GridError(f"cannot make imitation's virtual environment: {err}") from None
         counts = run_grid(rows, results, jobs=args.jobs, final_episodes=args.eval_episodes,
                           overrides=overrides, work_dir=args.work_dir,
-                          progress_every=args.progress_every)
+                          progress_every=args.progress_every,
+                          retry_crashed=args.retry_crashed)
     except GridError as err:
         print(f"bench.reproduce: error: {err}", file=sys.stderr)
         return 2

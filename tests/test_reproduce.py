@@ -108,7 +108,7 @@ def test_a_row_is_recorded_in_full_and_a_second_invocation_skips_it(
     assert "holds rows made with" in capsys.readouterr().err
 
 
-def test_a_row_held_by_another_invocation_or_failing_writes_no_line(
+def test_a_row_held_by_another_invocation_writes_no_line_and_a_crash_writes_its_error(
     tmp_path: Path, capsys: pytest.CaptureFixture[str],
 ) -> None:
     results = tmp_path / "results" / "smoke.jsonl"
@@ -119,12 +119,78 @@ def test_a_row_held_by_another_invocation_or_failing_writes_no_line(
     assert "running in another invocation" in out
     assert last_json(out)["skipped"] == 1 and not results.exists()
     # The config is valid, but the session refuses a segment longer than an episode:
-    # the row's process fails after it started.
-    assert main(smoke(tmp_path, "--set", "segment_length=600")) == 1
+    # the row's process fails after it started, and its row says why.
+    crash = ["--set", "segment_length=600"]
+    assert main(smoke(tmp_path, *crash)) == 1
     captured = capsys.readouterr()
     assert "FAILED" in captured.err and "segment_length 600" in captured.err
     assert len(last_json(captured.out)["failed"]) == 1
-    assert not results.exists() or results.read_text() == ""
+    (row,) = [json.loads(x) for x in results.read_text().splitlines()]
+    assert (row["env"], row["steps"], row["labels"], row["seed"], row["variant"]) == (
+        "CartPole-v1", 2000, 6, 0, "prefrl")
+    assert row["error"].startswith("ValueError: ") and "segment_length 600" in row["error"]
+    assert "final_return" not in row and row["config"]["segment_length"] == 600
+    assert row["overrides"]["segment_length"] == 600 and row["commit"] and row["machine"]
+    assert Path(row["log"]).exists() and row["attempt"] == Path(row["log"]).parent.name
+    # The crash is that seed's result: a second invocation skips it, --retry-crashed
+    # runs it again beside it.
+    assert main(smoke(tmp_path, *crash)) == 0
+    assert last_json(capsys.readouterr().out)["skipped"] == 1
+    assert main(smoke(tmp_path, *crash, "--retry-crashed")) == 1
+    capsys.readouterr()
+    assert [bool(json.loads(x).get("error")) for x in results.read_text().splitlines()] == [
+        True, True]
+    # The report counts both with their setting and lists them with their error.
+    docs = tmp_path / "benchmarks.md"
+    write_report(results.parent, docs)
+    text = docs.read_text()
+    assert "| `smoke` | — | 0 | 2 (seeds 0, 0) | — | — |" in text
+
+
+def test_a_row_whose_process_dies_without_a_word_gets_its_crash_written_by_the_runner(
+    tmp_path: Path,
+) -> None:
+    from bench.reproduce import _finished, _Running
+
+    results = tmp_path / "grid.jsonl"
+    row = make_row("Hopper-v5", 300_000, 700, 20, "prefrl")
+    out = tmp_path / "work" / f"{row.slug}-20261224-000000"
+    out.mkdir(parents=True)
+    log = out / "log.txt"
+    spec = {"row": {}, "results": str(results), "final_episodes": 10, "overrides": {},
+            "out": str(out), "jobs": 1}
+    with open(log, "wb") as log_file:
+        # A process killed from outside (as the kernel's OOM killer does) writes nothing.
+        proc = subprocess.Popen([sys.executable, "-c", "import os, signal; print('progress: "
+                                 "training', flush=True); os.kill(os.getpid(), signal.SIGKILL)"],
+                                stdout=log_file, stderr=subprocess.STDOUT)
+        proc.wait()
+    counts: dict[str, Any] = {"ran": 0, "skipped": 0, "failed": []}
+    _finished(_Running(row, proc, log, log_file, 1, spec), 1, results, counts)
+    (line,) = [json.loads(x) for x in results.read_text().splitlines()]
+    assert line["error"] == ("ChildProcessError: the row's process ended (killed by SIGKILL) "
+                             "without writing its row; its log's last line: progress: training")
+    assert (line["env"], line["seed"], line["labels"], line["variant"]) == (
+        "Hopper-v5", 20, 700, "prefrl")
+    assert line["config"]["env_id"] == "Hopper-v5" and line["attempt"] == out.name
+    assert len(counts["failed"]) == 1
+    # A process that wrote its own crash's line gets no second one.
+    _finished(_Running(row, proc, log, log_file, 1, spec), 1, results, counts)
+    assert len(results.read_text().splitlines()) == 1
+
+
+def test_seeds_are_numbers_or_ranges(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.reproduce import parse_seeds
+
+    assert parse_seeds(["20-24", "22", "30"]) == [20, 21, 22, 23, 24, 30]
+    with pytest.raises(GridError, match="a range runs upwards"):
+        parse_seeds(["24-20"])
+    args = smoke(tmp_path)
+    i = args.index("--seeds")
+    args[i + 1:i + 2] = ["20-21", "25"]
+    assert main([*args, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert [x.split()[-2] for x in out.splitlines()] == ["20", "21", "25"]
 
 
 @pytest.mark.parametrize(("extra", "message"), [

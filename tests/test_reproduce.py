@@ -145,6 +145,9 @@ def test_a_row_held_by_another_invocation_writes_no_line_and_a_crash_writes_its_
     write_report(results.parent, docs)
     text = docs.read_text()
     assert "| `smoke` | — | 0 | 2 (seeds 0, 0) | — | — |" in text
+    listed = text.split("#### Crashed runs")[1].split("####")[0]
+    assert listed.count("- `smoke`: CartPole-v1 2k, 6 labels, seed 0, prefrl") == 2
+    assert listed.count("ValueError: ") == 2
 
 
 def test_a_row_whose_process_dies_without_a_word_gets_its_crash_written_by_the_runner(

@@ -537,6 +537,22 @@ def test_imitations_tasks_are_the_v4_and_seals_counterparts() -> None:
         vs_imitation.imitation_envs("Reacher-v5", fixed_horizon=True)
 
 
+def test_the_side_by_side_with_imitation_can_run_both_on_hopper_v4(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    # The same env version on both sides: imitation trains and scores Hopper-v4 as given.
+    envs = vs_imitation.imitation_envs("Hopper-v4", fixed_horizon=False)
+    assert (envs.train, envs.score, envs.note) == ("Hopper-v4", "Hopper-v4", "")
+    # The fresh-seed grid's command for it (docs/benchmarks.md) is a valid grid.
+    args = ["run", "--name", "fresh-imitation-hopper-v4", "--env", "Hopper-v4", "--steps",
+            "300000", "--labels", "700", "--seeds", "20-24", "--set", "device=cpu", "--jobs",
+            "1", "--variants", "prefrl", "imitation-basic", "imitation-ensemble",
+            "ppo-default", "--results-dir", str(tmp_path), "--dry-run"]
+    assert main(args) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 20 and out[0] == "to run Hopper-v4 300k 700 labels seed 20 prefrl"
+
+
 @pytest.mark.parametrize(("steps", "n_steps", "rounds"), [
     (50_000, 2048, 20), (300_000, 2048, 20), (2000, 256, 20), (1000, 2048, 20),
     (1_000_000, 2048, 20), (4096, 2048, 1),

@@ -387,6 +387,10 @@ class Versus:
     """Per seed: our wall time ÷ theirs."""
     trained_on: str
     """imitation's env ids for this task (its ``env_note``), or ``""``."""
+    crashed_ours: tuple[int, ...] = ()
+    """The seeds of our variant's runs at this task, steps and labels that crashed."""
+    crashed_theirs: tuple[int, ...] = ()
+    """The same for imitation's variant."""
 
 
 def _dedupe(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -403,8 +407,14 @@ def _dedupe(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def versus_imitation(rows: Sequence[dict[str, Any]]) -> list[Versus]:
     """prefrl-nb ÷ imitation from one file: each imitation row against the row of every
-    variant in its ``versus`` with the same env, steps, labels and seed (crashed runs have
-    no return to divide: the main table counts them)."""
+    variant in its ``versus`` with the same env, steps, labels and seed. Crashed runs have
+    no return to divide: each side's are counted beside the ratios (and in the main
+    table)."""
+    crashes: dict[tuple[str, int, int, str], list[int]] = defaultdict(list)
+    for r in rows:
+        if crashed(r):
+            crashes[(r["env"], int(r["steps"]), int(r["labels"]), r["variant"])].append(
+                int(r["seed"]))
     rows = _dedupe([r for r in rows if not crashed(r)])
     by_key = {(r["env"], int(r["steps"]), int(r["labels"]), int(r["seed"]), r["variant"]): r
               for r in rows}
@@ -439,6 +449,8 @@ def versus_imitation(rows: Sequence[dict[str, Any]]) -> list[Versus]:
             wall_ratio=Stat.of([float(o["wall_seconds"]) / float(t["wall_seconds"])
                                 for o, t in group]),  # type: ignore[arg-type]
             trained_on="; ".join(n for n in notes if n),
+            crashed_ours=tuple(sorted(crashes.get((env, steps, labels, ours_name), []))),
+            crashed_theirs=tuple(sorted(crashes.get((env, steps, labels, theirs_name), []))),
         ))
     out.sort(key=lambda x: (x.env, x.steps, x.labels, _rank(x.ours), _rank(x.theirs)))
     return out
@@ -448,15 +460,22 @@ def versus_table(entries: Sequence[Versus]) -> str:
     """A markdown table of prefrl-nb ÷ imitation."""
     lines = [
         "| task | steps | labels | prefrl-nb | imitation | n | prefrl-nb return "
-        "| imitation return | return ÷ imitation | wall time ÷ imitation | imitation's task |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| imitation return | return ÷ imitation | wall time ÷ imitation | imitation's task "
+        "| crashed, prefrl-nb / imitation |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def seeds(failed: tuple[int, ...]) -> str:
+        return f"{len(failed)}" + (f" (seed{'s' * (len(failed) > 1)} "
+                                   f"{', '.join(map(str, failed))})" if failed else "")
+
     for x in entries:
         lines.append(
             f"| {x.env} | {steps_text(x.steps)} | {x.labels} | {x.ours} | {x.theirs} "
             f"| {x.ours_final.n} | {_stat(x.ours_final)} | {_stat(x.theirs_final)} "
             f"| {_stat(x.return_ratio, decimals=2, of=x.ours_final.n)} "
-            f"| {_stat(x.wall_ratio, decimals=2)} | {x.trained_on or 'the same'} |"
+            f"| {_stat(x.wall_ratio, decimals=2)} | {x.trained_on or 'the same'} "
+            f"| {seeds(x.crashed_ours)} / {seeds(x.crashed_theirs)} |"
         )
     return "\n".join(lines)
 

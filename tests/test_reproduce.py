@@ -658,6 +658,11 @@ def test_the_report_divides_prefrl_by_imitation_at_the_same_seed() -> None:
         imitation_row("imitation-basic", 7, 1.0, 1.0),
         # Zero return: no return ratio, but a wall-time ratio.
         imitation_row("imitation-ensemble", 0, 0.0, 240.0),
+        # A crash has no return to divide: it is counted beside the ratios.
+        {**{k: v for k, v in synthetic("imitation-basic", 2, 0.0, labels=100).items()
+            if k not in ("final_return", "eval_curve")},
+         "error": "RuntimeError: the imitation worker failed (exit code 1): ValueError: No "
+                  "trajectories are long enough for the desired fragment length of 60."},
     ]
     (basic, ensemble) = versus_imitation(rows)
     assert (basic.ours, basic.theirs, basic.seeds) == ("prefrl", "imitation-basic", (0, 1))
@@ -668,8 +673,9 @@ def test_the_report_divides_prefrl_by_imitation_at_the_same_seed() -> None:
     assert ensemble.wall_ratio.mean == pytest.approx(0.25)
     text = versus_table([basic, ensemble])
     assert "| CartPole-v1 | 50k | 100 | prefrl | imitation-basic | 2 | 385 ± 92 | 350 ± 71 " \
-           "| 1.15 ± 0.49 | 1.25 ± 1.06 | the same |" in text
-    assert "| prefrl | imitation-ensemble | 1 | 450 | 0.0 | — | 0.25 | the same |" in text
+           "| 1.15 ± 0.49 | 1.25 ± 1.06 | the same | 0 / 1 (seed 2) |" in text
+    assert "| prefrl | imitation-ensemble | 1 | 450 | 0.0 | — | 0.25 | the same | 0 / 0 |" \
+        in text
     # The main table lists imitation rows too, with their ratio to PPO of the same seed.
     settings = {s.variant: s for s in summarize(rows)}
     ppo = settings["imitation-basic"].ratios["ppo-default"]

@@ -29,6 +29,9 @@ _LAZY = {
     "RewardModel": "prefrl_nb.reward.portable",
     "LearnedReward": "prefrl_nb.rl.reward_wrappers",
     "LearnedRewardVecWrapper": "prefrl_nb.rl.reward_wrappers",
+    # Label a session that runs elsewhere, on a PostgreSQL server (docs/many_labellers.md).
+    "join": "prefrl_nb.joining",
+    "Labeller": "prefrl_nb.joining",
 }
 
 __all__ = sorted(_LAZY)

@@ -199,7 +199,13 @@ class Config:
     """None: render the next pairs a viewer (the panel) will show, when one is open;
     True: every pair; False: never."""
     prefetch: int = 2
-    """Pairs kept ready ahead of the labeller."""
+    """Pairs kept ready ahead of the labeller (on a shared session: free in the pool)."""
+    overlap: float = 0.0
+    """Share of pairs asked twice, of two labellers, to measure their agreement; only on a
+    session on a PostgreSQL server (a file has one labeller: there it asks nothing twice)."""
+    lease_seconds: float = 120.0
+    """On a shared session, how long a pair handed to a labeller stays theirs unanswered
+    while their kernel stops renewing it (a closed laptop) before it goes to another."""
 
     # --- the reward model
     n_members: int = 3
@@ -296,6 +302,11 @@ class Config:
             raise ValueError(f"n_members must be at least 1, got {self.n_members}")
         if self.lockstep_rounds < 1:
             raise ValueError(f"lockstep_rounds must be at least 1, got {self.lockstep_rounds}")
+        if not 0.0 <= self.overlap <= 1.0:
+            raise ValueError(f"overlap must be a share in [0, 1] (0.1: one pair in ten is "
+                             f"asked of two labellers), got {self.overlap!r}")
+        if not (self.lease_seconds > 0 and math.isfinite(self.lease_seconds)):
+            raise ValueError(f"lease_seconds must be a positive number, got {self.lease_seconds!r}")
         if self.lockstep not in (None, True, False):
             raise ValueError(f"lockstep must be True, False or None, got {self.lockstep!r}")
         if not isinstance(self.device, str) or not _DEVICE.fullmatch(self.device):

@@ -28,6 +28,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from prefrl_nb.config import Config
+from prefrl_nb.data import handout
+from prefrl_nb.data.postgres import is_url, parse_url
 from prefrl_nb.data.segments import Comparison, check_labeller, label_to_mu
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.envs.make import (
@@ -52,7 +54,7 @@ from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
 from prefrl_nb.session.labellers import TeacherThread
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
-from prefrl_nb.session.runner_lock import RunnerLock, SessionBusyError
+from prefrl_nb.session.runner_lock import RunnerLock, ServerRunnerLock, SessionBusyError
 from prefrl_nb.session.schedule import queries_allowed
 from prefrl_nb.session.state import RECENT_SEGMENTS, SessionState
 from prefrl_nb.session.tensorboard import TensorBoardLog, require_tensorboard, run_folder
@@ -84,7 +86,10 @@ class Workbench:
     Args:
         config: The session's settings.
         db_path: The session's database file (created if missing). Checkpoints go to a
-            folder beside it, ``<name>.ckpt``.
+            folder beside it, ``<name>.ckpt``. Or a session on a PostgreSQL server,
+            ``postgresql://user:password@host/dbname?session=NAME``, that other kernels
+            join to label (:func:`prefrl_nb.join`); its checkpoints go to ``NAME.ckpt`` in
+            the working folder.
 
     Example:
         >>> wb = Workbench(Config(env_id="CartPole-v1"), db_path="runs/cartpole.sqlite")
@@ -93,7 +98,15 @@ class Workbench:
 
     def __init__(self, config: Config, db_path: str | os.PathLike[str], *, _resume: bool = False):
         self.config = config
-        self.db_path = Path(db_path)
+        shared = is_url(db_path)
+        if shared:
+            _, session, self.location = parse_url(str(db_path))
+            self.db_path = Path.cwd() / session
+        else:
+            self.db_path = Path(db_path)
+            self.location = str(self.db_path)
+        """The database file, or for a session on a server ``<working folder>/NAME``, from
+        which its local files (checkpoints, TensorBoard run) are named."""
         self.tensorboard_folder: Path | None = None
         """The session's TensorBoard run (``Config.tensorboard_log``), or None."""
         if config.tensorboard_log is not None:
@@ -119,19 +132,24 @@ class Workbench:
             self._step_nbytes = step_nbytes(probe)
         finally:
             probe.close()
-        self.db = PreferenceDB(self.db_path)
+        self.db = PreferenceDB(db_path if shared else self.db_path)
         saved = self.db.get_config()
         if saved is None:
             self.db.set_config(config.to_dict())
         elif not _resume:
             self.db.close()
             raise ValueError(
-                f"{self.db_path} already holds a session; continue it with "
-                f"Workbench.open({str(self.db_path)!r}) or choose a new db_path"
+                f"{self.location} already holds a session; continue it with "
+                f"Workbench.open({self.location!r}) or choose a new "
+                + ("session name" if shared else "db_path")
             )
         self.ckpt_dir = self.db_path.with_suffix(".ckpt")
-        self.checkpoints = Checkpoints(self.db, self.db_path)
-        self._lock = RunnerLock(self.ckpt_dir / "runner.lock", self.db_path)
+        # A server session's checkpoints are on this machine, not beside the database:
+        # their paths are kept whole, so a runner started elsewhere finds them or says so.
+        self.checkpoints = Checkpoints(self.db, self.db_path, relative=not shared)
+        self._lock: RunnerLock | ServerRunnerLock = (
+            ServerRunnerLock(self.db) if shared
+            else RunnerLock(self.ckpt_dir / "runner.lock", self.db_path))
         self._state = SessionState(
             labels=self.db.num_comparisons(), queries_made=self.db.num_queries(),
             timesteps=int(self.db.get_meta("timesteps", 0)),
@@ -177,6 +195,12 @@ class Workbench:
             **overrides: Config fields to change (e.g. ``env_factory=...``, which is not
                 saved, or a larger ``total_timesteps``).
         """
+        if is_url(db_path):
+            with PreferenceDB(db_path, create=False) as db:
+                saved, where = db.get_config(), db.location
+            if saved is None:
+                raise ValueError(f"{where} is a preference database without a session config")
+            return cls(Config.from_dict(saved, **overrides), db_path, _resume=True)
         path = Path(db_path)
         if not path.exists():
             raise FileNotFoundError(f"no session at {path}: check the path")
@@ -268,6 +292,7 @@ class Workbench:
 
     def next_query(
         self, timeout: float | None = 0.0, *, with_clips: bool = False,
+        labeller: str = "human:user",
     ) -> ReadyQuery | None:
         """The next pair to judge, waiting up to ``timeout`` seconds; ``None`` if none.
 
@@ -276,8 +301,31 @@ class Workbench:
             with_clips: Only a pair whose clips are rendered, or cannot be (what a viewer
                 shows). Clips are rendered only while a viewer is open
                 (:meth:`add_viewer`) or with ``Config(render_clips=True)``.
+            labeller: Who will judge it. On a shared session the pair is leased to them
+                (``Config.lease_seconds``, renewed while held here), and a pair they
+                answered already (the other copy of a second opinion) goes to others.
         """
-        return self._pairs.take(timeout, viewable=with_clips)
+        if not self._asker.shared:
+            return self._pairs.take(timeout, viewable=with_clips)
+        return self._take_leased(timeout, with_clips, labeller)
+
+    def _take_leased(
+        self, timeout: float | None, with_clips: bool, labeller: str,
+    ) -> ReadyQuery | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        passed: list[int] = []  # pairs this labeller may not have: left for others
+        try:
+            while True:
+                left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                q = self._pairs.take(left, viewable=with_clips)
+                if q is None:
+                    return None
+                if handout.claim(self.db, labeller, q.id, self.config.lease_seconds):
+                    return q
+                passed.append(q.id)
+        finally:
+            for qid in passed:
+                self._pairs.give_back(qid)
 
     def add_viewer(self) -> None:
         """Say that a view showing clips is open (the panel does): from now on the next
@@ -331,6 +379,8 @@ class Workbench:
         Returns:
             True if the pair was held and is queued again.
         """
+        if self._asker.shared:
+            handout.release(self.db, None, [query_id])
         return self._pairs.give_back(query_id)
 
     def teach(
@@ -347,8 +397,10 @@ class Workbench:
         self._stop_teacher()
         if teacher is None:
             return
+        who = teacher.labeller
         self._teacher = TeacherThread(
-            teacher, take=self.next_query, answer=self.answer, n=n, interval=interval,
+            teacher, take=lambda t: self.next_query(t, labeller=who), answer=self.answer,
+            n=n, interval=interval,
             running=lambda: self._workers is not None and not self._workers.stop_event.is_set(),
             on_error=self._on_teacher_error,
         )

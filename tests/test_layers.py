@@ -16,7 +16,7 @@ LAYERS: dict[str, int] = {
     "reward": 1, "teachers": 1,
     "rl": 2, "media": 2,
     "session": 3,
-    "workbench": 4, "analysis": 4,
+    "workbench": 4, "analysis": 4, "joining": 4,
     "ui": 5, "cli": 5, "demo": 5,
 }
 """Layer of each folder (or top-level module): data → reward → agent and media → session →
@@ -24,7 +24,8 @@ workbench and analysis → UI. A module may import its own layer and those below
 or lazily inside a function; imports only for type checking may point anywhere."""
 
 CONVENIENCES = {("prefrl_nb.workbench", "prefrl_nb.ui.panel"),
-                ("prefrl_nb.workbench", "prefrl_nb.ui.plots")}
+                ("prefrl_nb.workbench", "prefrl_nb.ui.plots"),
+                ("prefrl_nb.joining", "prefrl_nb.ui.panel")}
 """``wb.panel()`` and ``wb.plot()`` import the UI when called, never before (see
 :func:`test_the_workbench_never_imports_the_ui`)."""
 

@@ -390,6 +390,21 @@ class PgConnections:
                 con.execute("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ, READ ONLY")
                 yield PgConnection(con)
 
+    def dedicated(self, application_name: str = "prefrl-nb") -> psycopg.Connection[Any]:
+        """A connection of its own, outside the pool (autocommit, the session's schema),
+        for a hold that lasts as long as the connection: the caller closes it."""
+        import psycopg
+
+        self._check_open()
+        try:
+            con = psycopg.connect(self.conninfo, autocommit=True,
+                                  connect_timeout=_CONNECT_TIMEOUT_S,
+                                  application_name=application_name)
+        except psycopg.Error as e:
+            raise DatabaseError(_describe(e, self.shown)) from None
+        self._configure(con)
+        return con
+
     @contextmanager
     def raw(self) -> Iterator[psycopg.Connection[Any]]:
         """A pooled psycopg connection of its own (autocommit), for what only PostgreSQL

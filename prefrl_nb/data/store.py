@@ -173,22 +173,29 @@ class PreferenceDB:
 
     def add_pairs(
         self, pairs: Sequence[tuple[Segment, Segment, float | None, int]],
-        meta: Mapping[str, Any] | None = None,
+        meta: Mapping[str, Any] | None = None, *, second_opinions: Sequence[bool] = (),
     ) -> list[Query]:
         """Store each pair's two segments and its query, ``(left, right, disagreement,
         timestep)``, and the ``meta`` values, all in one transaction: the chosen pairs and
         the state of what chose them (e.g. its random generator) are saved together or
-        not at all. Returns the queries in order."""
+        not at all. Returns the queries in order.
+
+        Args:
+            second_opinions: For each pair, whether to ask it twice: a second query on the
+                same two segments, returned right after the first (``Config.overlap``; on
+                a shared session two labellers answer them)."""
         segs = [seg for left, right, _, _ in pairs for seg in (left, right)]
         rows = self._segment_rows(segs)
         texts = {key: _meta_text(key, value) for key, value in (meta or {}).items()}
         now = time.time()
         with self._connections.write() as con:
             ids = self._insert_segments(con, rows)
+            twice = list(second_opinions) + [False] * (len(pairs) - len(second_opinions))
             queries = self._insert_queries(con, [
-                (ids[2 * i], ids[2 * i + 1], _opt_float(dis, "disagreement"),
-                 _index(ts, "timestep"), now)
+                row
                 for i, (_, _, dis, ts) in enumerate(pairs)
+                for row in [(ids[2 * i], ids[2 * i + 1], _opt_float(dis, "disagreement"),
+                             _index(ts, "timestep"), now)] * (2 if twice[i] else 1)
             ])
             for key, text in texts.items():
                 self._put_meta(con, key, text)
@@ -394,6 +401,8 @@ class PreferenceDB:
                 labeller=labeller, created_at=now, response_time=rt,
                 disagreement=query.disagreement, timestep=query.timestep, query_id=qid,
             )
+            if self.engine == "postgresql":  # the pair's lease ends with its answer
+                con.execute("DELETE FROM leases WHERE query_id = ?", (qid,))
             return _insert_comparison(con, comp)
 
     def add_comparison(

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -36,6 +37,10 @@ MAX_POOL = 200
 """Candidate segments cut per round at most."""
 IDLE_WAIT_S = 0.25
 """Longest wait between rounds when no query is due."""
+LIVE_KEY = "live"
+"""``meta`` key where a shared session's runner says how it is doing, for labellers."""
+SYNC_S = 0.5
+"""On a shared session, seconds between two looks at what labellers elsewhere did."""
 
 
 class QueryMaker:
@@ -76,6 +81,10 @@ class QueryMaker:
         self._viewers_lock = threading.Lock()
         self._rng = session_rng(db, config.seed, 0, RNG_KEY)
         self._renderer: Any = None
+        # A session on a server is shared: labellers elsewhere take pairs from its pool.
+        self.shared = db.engine == "postgresql"
+        self._pairs_asked = state.queries_made
+        self._next_sync = 0.0
 
     # ------------------------------------------------------------------ one round
     def ask(self, buffer: RolloutBuffer, want: int, stop: threading.Event) -> int:
@@ -110,14 +119,29 @@ class QueryMaker:
         # beside a training agent takes the interpreter lock from it a few times.
         pairs = [(pool[c.left], pool[c.right], c.disagreement,
                   max(pool[c.left].timestep, pool[c.right].timestep)) for c in choices]
-        queries = self.db.add_pairs(pairs, meta={RNG_KEY: self._rng.bit_generator.state})
-        for query, (left, right, dis, _) in zip(queries, pairs, strict=True):
-            self.state.query_asked()
-            self._queue(query.id, left, right, dis)
-        return len(choices)
+        twice = self._second_opinions(len(pairs)) if self.shared else [False] * len(pairs)
+        queries = iter(self.db.add_pairs(pairs, meta={RNG_KEY: self._rng.bit_generator.state},
+                                         second_opinions=twice))
+        asked = 0
+        for (left, right, dis, _), again in zip(pairs, twice, strict=True):
+            for _ in range(2 if again else 1):
+                self.state.query_asked()
+                self._queue(next(queries).id, left, right, dis)
+                asked += 1
+        return asked
+
+    def _second_opinions(self, n: int) -> list[bool]:
+        """Which of the next ``n`` pairs go to two labellers: a share ``Config.overlap``,
+        spread evenly (by count, not by chance: the query generator is not touched)."""
+        share, first = self.config.overlap, self._pairs_asked
+        self._pairs_asked += n
+        return [math.floor((j + 1) * share) > math.floor(j * share)
+                for j in range(first, first + n)]
 
     def render_pending(self, stop: threading.Event) -> None:
         """Render again the pairs asked before a stop (or undone long ago), first."""
+        if self.shared:
+            self.sync_shared()
         while not stop.is_set():
             qid = self.pairs.next_to_render_again()
             if qid is None:
@@ -125,6 +149,32 @@ class QueryMaker:
             query = self.db.get_query(qid)
             left, right = self.db.get_segments([query.left_id, query.right_id])
             self._queue(qid, left, right, query.disagreement)
+
+    def sync_shared(self) -> None:
+        """On a shared session, take in what labellers elsewhere did (at most every
+        :data:`SYNC_S` s): pairs they answered or hold leave the queue here, pairs whose
+        lease expired come back to it, the leases of pairs held here are renewed, their
+        answers count in the label schedule, and the runner's progress is posted for them."""
+        from prefrl_nb.data import handout
+
+        now = time.monotonic()
+        if now < self._next_sync:
+            return
+        self._next_sync = now + SYNC_S
+        free = handout.free_ids(self.db)
+        waiting, held = self.pairs.waiting_ids(), self.pairs.held_ids()
+        self.pairs.discard(waiting - free)
+        for qid in sorted(free - waiting - held):
+            self.pairs.render_again(qid)
+        handout.renew(self.db, None, held, self.config.lease_seconds)
+        labels = self.db.num_comparisons()
+        if labels != self.state.labels:
+            self.state.labels_changed(labels)
+        p = self.state.progress()
+        self.db.set_meta(LIVE_KEY, {
+            "phase": p.phase, "timesteps": p.timesteps, "fps": p.fps, "labels": labels,
+            "queries": p.queries_made, "at": time.time(),
+        })
 
     # ------------------------------------------------------------------ clips for eyes
     def viewer_opened(self) -> None:

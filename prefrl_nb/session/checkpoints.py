@@ -25,12 +25,15 @@ class Checkpoints:
         db: The session's database (holds the index of checkpoints).
         db_path: Its file; checkpoints go to ``<name>.ckpt/`` beside it, and paths in the
             index are relative to its folder, so a session folder can be moved whole.
+        relative: Index paths relative to the folder (False: whole paths, for a session
+            on a server, whose checkpoints are on the runner's machine).
     """
 
-    def __init__(self, db: PreferenceDB, db_path: Path) -> None:
+    def __init__(self, db: PreferenceDB, db_path: Path, *, relative: bool = True) -> None:
         self.db = db
         self.db_path = db_path
         self.folder = db_path.with_suffix(".ckpt")
+        self._relative_paths = relative
 
     def resolve(self, path: str) -> Path:
         """A checkpoint path from the database (relative to the database's folder)."""
@@ -38,6 +41,8 @@ class Checkpoints:
         return p if p.is_absolute() else self.db_path.parent / p
 
     def _relative(self, path: Path) -> str:
+        if not self._relative_paths:
+            return str(path.resolve())
         try:
             return str(path.relative_to(self.db_path.parent))
         except ValueError:

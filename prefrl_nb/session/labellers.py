@@ -61,6 +61,12 @@ class TeacherThread:
         except BaseException:  # noqa: BLE001 - a teacher's error must reach the person
             self._on_error(traceback.format_exc())
 
+    @property
+    def alive(self) -> bool:
+        """Whether it still answers (it ends after ``n`` answers, or once no pair comes and
+        the session does not run)."""
+        return self._thread.is_alive()
+
     def stop(self, timeout: float = 5.0) -> None:
         self._stop.set()
         if self._thread is not threading.current_thread():

@@ -148,6 +148,30 @@ class PairQueue:
         with self._cond:
             return self._rerender.popleft() if self._rerender else None
 
+    def waiting_ids(self) -> set[int]:
+        """Pairs waiting to be taken, or to be rendered again."""
+        with self._cond:
+            return ({q.id for q in self._ready} | {q.id for q in self._returned}
+                    | set(self._rerender))
+
+    def held_ids(self) -> set[int]:
+        """Pairs a labeller took and has not answered or given back."""
+        with self._cond:
+            return set(self._outstanding)
+
+    def discard(self, query_ids: set[int]) -> None:
+        """Forget waiting pairs that are no longer to be shown here (on a shared session:
+        answered or held by a labeller elsewhere) and pairs taken here but not kept."""
+        if not query_ids:
+            return
+        with self._cond:
+            self._ready = deque(q for q in self._ready if q.id not in query_ids)
+            self._returned = deque(q for q in self._returned if q.id not in query_ids)
+            self._rerender = deque(i for i in self._rerender if i not in query_ids)
+            for qid in query_ids:
+                self._outstanding.pop(qid, None)
+            self._cond.notify_all()
+
     def depth(self) -> int:
         """Pairs ready to be shown."""
         with self._cond:

@@ -5,14 +5,20 @@ an exclusive ``flock`` on ``<name>.ckpt/runner.lock``: the operating system rele
 when its holder closes it or dies (SIGKILL included), so a crash never leaves a session
 locked. ``flock`` locks belong to an open file, so a second workbench in the same
 process (a re-run notebook cell) is refused as well. Reading a running session (its
-labels, status or an export) needs no hold.
+labels, status or an export) needs no hold. A session on a PostgreSQL server is held by
+an advisory lock on the server instead (:class:`ServerRunnerLock`), which also keeps
+runners on different machines apart.
 """
 
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
+
+from prefrl_nb.data.postgres import PgConnections
+from prefrl_nb.data.store import PreferenceDB
 
 
 class SessionBusyError(RuntimeError):
@@ -68,3 +74,73 @@ class RunnerLock:
             "may train a session; you can still read it here (labels, status, export) "
             "without calling start()."
         )
+
+
+_ADVISORY_KEY = 0x50524546  # "PREF": our advisory locks, apart from other programs' ones
+
+
+class ServerRunnerLock:
+    """The exclusive right to run a session on a PostgreSQL server: a session-level
+    advisory lock, held on a connection of its own while the session runs. The server
+    releases it when that connection ends (the runner stopped, its process died, or its
+    machine went away), so a crash never leaves the session locked, and runners on
+    different machines are kept apart."""
+
+    def __init__(self, db: PreferenceDB) -> None:
+        self.db = db
+        self._con: Any = None
+
+    @property
+    def held(self) -> bool:
+        return self._con is not None
+
+    def acquire(self) -> None:
+        """Take the hold, or raise :class:`SessionBusyError` naming who has it."""
+        if self._con is not None:
+            return
+        server = _server(self.db)
+        name = f"prefrl-nb runner {os.getpid()}@{socket.gethostname()}"[:63]
+        con = server.dedicated(application_name=name)
+        try:
+            got = con.execute("SELECT pg_try_advisory_lock(%s, hashtext(%s))",
+                              (_ADVISORY_KEY, server.schema)).fetchone()
+            if not (got and got[0]):
+                holder = con.execute(
+                    "SELECT a.application_name FROM pg_locks l JOIN pg_stat_activity a "
+                    "ON a.pid = l.pid WHERE " + _RUNNER_LOCK, (_ADVISORY_KEY, server.schema),
+                ).fetchone()
+                raise SessionBusyError(
+                    f"the session {self.db.location} is already running in "
+                    f"{(holder and holder[0]) or 'another process'} (stop it there with "
+                    "wb.stop(), or end that process). Only one runner may train a session; "
+                    "you can still read it here, or label it with prefrl_nb.join(url)."
+                )
+        except BaseException:
+            con.close()
+            raise
+        self._con = con
+
+    def release(self) -> None:
+        con, self._con = self._con, None
+        if con is not None:
+            con.close()  # the session's end releases the advisory lock
+
+
+_RUNNER_LOCK = ("l.locktype = 'advisory' AND l.granted AND l.classid = %s "
+                "AND l.objid = (hashtext(%s)::bigint & 4294967295)::oid AND l.objsubid = 2")
+
+
+def runner_running(db: PreferenceDB) -> bool:
+    """Whether a runner holds the session on its server now."""
+    server = _server(db)
+    with server.raw() as con:
+        row = con.execute(f"SELECT count(*) FROM pg_locks l WHERE {_RUNNER_LOCK}",
+                          (_ADVISORY_KEY, server.schema)).fetchone()
+    return bool(row and row[0])
+
+
+def _server(db: PreferenceDB) -> PgConnections:
+    connections = db._connections
+    if not isinstance(connections, PgConnections):
+        raise ValueError(f"{db.location} is not a session on a PostgreSQL server")
+    return connections

@@ -41,6 +41,8 @@ class Status:
     clips_unavailable: str | None
     lockstep: bool = False
     """Whether the processes take turns (reproducible) rather than run at once."""
+    own_labels: int | None = None
+    """A labeller who joined a shared session: their own answers (None for the runner)."""
 
 
 @dataclass(frozen=True)

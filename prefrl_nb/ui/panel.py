@@ -47,6 +47,7 @@ from prefrl_nb.ui.plots import history_key, render_plots
 from prefrl_nb.ui.status import ErrorArea, status_html, waiting_text
 
 if TYPE_CHECKING:
+    from prefrl_nb.joining import Labeller
     from prefrl_nb.session.pairs import ReadyQuery
     from prefrl_nb.session.views import Status
     from prefrl_nb.workbench import Workbench
@@ -117,7 +118,7 @@ class Panel(ipywidgets.VBox):
 
     def __init__(
         self,
-        wb: Workbench,
+        wb: Workbench | Labeller,
         *,
         labeller: str | None = None,
         plot_every: float = 2.5,
@@ -186,6 +187,9 @@ class Panel(ipywidgets.VBox):
             self.teacher_button, self.teacher_stop_button,
         ], layout=ipywidgets.Layout(flex_flow="row wrap", align_items="center"))
 
+        if not getattr(wb, "runs_training", True):  # a labeller who joined: no RL here
+            for button in (self.pause_button, self.resume_button, self.stop_button):
+                button.layout.display = "none"
         super().__init__(
             [self.clips, self.status_line, controls, self.errors, self.plots],
             layout=ipywidgets.Layout(padding="4px"),
@@ -359,7 +363,8 @@ class Panel(ipywidgets.VBox):
                 if len(self._held) >= _HOLD:
                     return
             # Outside the lock: waiting here must not hold up an answer.
-            query = self.wb.next_query(timeout=timeout, with_clips=True)
+            query = self.wb.next_query(timeout=timeout, with_clips=True,
+                                       labeller=self.labeller)
             if query is None:
                 return
             timeout = 0.0

@@ -25,6 +25,9 @@ def waiting_text(status: Status) -> str:
         return f"Training {status.phase}: no more pairs to judge."
     if status.phase == "created":
         return "The workbench has not started yet: run wb.start()."
+    if status.phase == "runner_away":
+        return ("The session's runner is not running: pairs asked already can still be "
+                "judged here; new ones come once it starts again.")
     if status.phase == "exploring":
         return ("The agent explores on its own first (Config.explore_steps): the first pairs "
                 "come when it has, from its clips.")
@@ -53,7 +56,8 @@ def status_html(
         teacher_left: Answers it still gives; None: every pair.
     """
     parts = [
-        f"<b>labels</b> {status.labels} / {status.label_budget}",
+        f"<b>labels</b> {status.labels} / {status.label_budget}"
+        + ("" if status.own_labels is None else f" ({status.own_labels} yours)"),
         f"<b>ready</b> {status.queue_depth} queued + {held} here",
         f"<b>RL</b> {status.timesteps:,} / {status.total_timesteps:,} steps "
         f"({status.fps:,.0f} steps/s)",

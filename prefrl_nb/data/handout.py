@@ -1,0 +1,172 @@
+"""Handing pairs out to several labellers of one session on a PostgreSQL server.
+
+Every labeller (the runner's own panel or teacher, and each kernel that joined) takes a
+pair by *leasing* it: a row in ``leases`` says who holds which pending query until when.
+A pair is leased to one labeller at a time; an expired lease (a closed laptop, a killed
+kernel) is as good as none, so the pair goes back to the pool by itself. A labeller that
+keeps a pair on screen renews its lease. Answering deletes the lease in the answer's own
+transaction; the answer itself stays guarded by ``UNIQUE (query_id)`` and the row lock of
+:meth:`PreferenceDB.answer <prefrl_nb.data.store.PreferenceDB.answer>`, so a pair that
+was handed out twice after a lease expired is still answered once.
+
+A *second opinion* (``Config.overlap``) is a second query on the same two segments. The
+pool never hands a labeller a pair it has answered or holds already, so the two copies go
+to two labellers, and their answers measure agreement.
+
+Choosing the next pair is one statement, ``SELECT … FOR UPDATE SKIP LOCKED``: labellers
+asking at the same moment each lock a different query and never wait for each other.
+Times are the server's clock, so labellers on machines whose clocks differ agree on
+when a lease ends.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
+
+from prefrl_nb.data.schema import _QUERY_COLUMNS, _index, _query_from_row
+from prefrl_nb.data.segments import Query, check_labeller
+
+if TYPE_CHECKING:
+    from prefrl_nb.data.postgres import PgConnections
+    from prefrl_nb.data.store import PreferenceDB
+
+_NOW = "extract(epoch FROM clock_timestamp())"
+
+# A query ``q`` that may be handed to labeller %(me)s: unanswered, not leased to anyone
+# now, and not a pair this labeller has answered or holds (a second opinion's first copy).
+_FREE = f"""
+    NOT EXISTS (SELECT 1 FROM comparisons c WHERE c.query_id = q.id)
+    AND NOT EXISTS (SELECT 1 FROM leases l WHERE l.query_id = q.id AND l.expires_at > {_NOW})
+    AND NOT EXISTS (SELECT 1 FROM comparisons c WHERE c.left_id = q.left_id
+                    AND c.right_id = q.right_id AND c.labeller = %(me)s)
+    AND NOT EXISTS (SELECT 1 FROM leases l JOIN queries o ON o.id = l.query_id
+                    WHERE o.left_id = q.left_id AND o.right_id = q.right_id
+                    AND l.labeller = %(me)s AND l.expires_at > {_NOW})
+"""
+
+_LEASE = f"""
+    INSERT INTO leases (query_id, labeller, expires_at) VALUES (%(id)s, %(me)s, {_NOW} + %(s)s)
+    ON CONFLICT (query_id) DO UPDATE SET labeller = excluded.labeller,
+        expires_at = excluded.expires_at
+    WHERE leases.expires_at <= {_NOW} OR leases.labeller = excluded.labeller
+    RETURNING query_id
+"""
+# The WHERE is checked against the newest committed lease: a labeller whose snapshot was
+# taken just before another's lease committed finds the row taken here, not twice.
+_TRIES = 5
+
+
+def _server(db: PreferenceDB) -> PgConnections:
+    from prefrl_nb.data.postgres import PgConnections
+
+    connections = db._connections
+    if not isinstance(connections, PgConnections):
+        raise ValueError(
+            f"{db.location} is an SQLite file: pairs are handed out to several labellers "
+            "only on a session on a PostgreSQL server (see docs/many_labellers.md)"
+        )
+    return connections
+
+
+def _seconds(seconds: float) -> float:
+    s = float(seconds)
+    if not s > 0:
+        raise ValueError(f"a lease must last more than 0 seconds, got {seconds!r}")
+    return s
+
+
+def lease_next(
+    db: PreferenceDB, labeller: str, seconds: float, *, skip: Sequence[int] = (),
+) -> Query | None:
+    """Lease the oldest pair ``labeller`` may take, for ``seconds``; None if none is free.
+
+    Args:
+        skip: Query ids not to take (e.g. those the caller holds already).
+    """
+    check_labeller(labeller)
+    skipped = [_index(i, "query id") for i in skip]
+    params: dict[str, object] = {"me": labeller, "s": _seconds(seconds)}
+    for _ in range(_TRIES):
+        params["skip"] = skipped
+        with _server(db).raw() as con, con.transaction():
+            row = con.execute(
+                f"SELECT {_QUERY_COLUMNS} FROM queries q WHERE {_FREE} "
+                "AND NOT (q.id = ANY(%(skip)s)) ORDER BY q.id LIMIT 1 FOR UPDATE SKIP LOCKED",
+                params,
+            ).fetchone()
+            if row is None:
+                return None
+            if con.execute(_LEASE, {**params, "id": row[0]}).fetchone() is not None:
+                return _query_from_row(row)
+        skipped = [*skipped, int(row[0])]  # taken a moment ago: try the next
+    return None
+
+
+def claim(db: PreferenceDB, labeller: str, query_id: int, seconds: float) -> bool:
+    """Lease this one pair to ``labeller`` if it may have it now (see :func:`lease_next`);
+    True if it does. A pair this labeller holds already is renewed."""
+    check_labeller(labeller)
+    qid = _index(query_id, "query id")
+    params = {"me": labeller, "s": _seconds(seconds), "id": qid}
+    with _server(db).raw() as con, con.transaction():
+        mine = con.execute(
+            f"UPDATE leases SET expires_at = {_NOW} + %(s)s WHERE query_id = %(id)s "
+            f"AND labeller = %(me)s AND expires_at > {_NOW} RETURNING query_id", params,
+        ).fetchone()
+        if mine is not None:
+            return True
+        row = con.execute(
+            f"SELECT q.id FROM queries q WHERE q.id = %(id)s AND {_FREE} "
+            "FOR UPDATE SKIP LOCKED", params,
+        ).fetchone()
+        return row is not None and con.execute(_LEASE, params).fetchone() is not None
+
+
+def renew(
+    db: PreferenceDB, labeller: str | None, query_ids: Iterable[int], seconds: float,
+) -> set[int]:
+    """Extend ``labeller``'s leases of ``query_ids`` by ``seconds`` from now; returns the
+    ids it still holds (a lease that expired and went to someone else is not renewed).
+    ``labeller`` None: whoever holds them (the runner, for its panel and teacher)."""
+    ids = [_index(i, "query id") for i in query_ids]
+    if not ids:
+        return set()
+    with _server(db).raw() as con:
+        rows = con.execute(
+            f"UPDATE leases SET expires_at = {_NOW} + %s WHERE "
+            "(labeller = %s OR %s::text IS NULL) AND query_id = ANY(%s) RETURNING query_id",
+            (_seconds(seconds), labeller, labeller, ids),
+        ).fetchall()
+    return {int(r[0]) for r in rows}
+
+
+def release(db: PreferenceDB, labeller: str | None, query_ids: Iterable[int]) -> None:
+    """Give pairs back to the pool unanswered (a closed panel); ``labeller`` None:
+    whoever holds them."""
+    ids = [_index(i, "query id") for i in query_ids]
+    if ids:
+        with _server(db).raw() as con:
+            con.execute("DELETE FROM leases WHERE (labeller = %s OR %s::text IS NULL) "
+                        "AND query_id = ANY(%s)", (labeller, labeller, ids))
+
+
+def free_ids(db: PreferenceDB) -> set[int]:
+    """Pending queries that nobody holds now (any labeller may take some of them)."""
+    with _server(db).raw() as con:
+        rows = con.execute(
+            "SELECT q.id FROM queries q WHERE NOT EXISTS (SELECT 1 FROM comparisons c "
+            "WHERE c.query_id = q.id) AND NOT EXISTS (SELECT 1 FROM leases l WHERE "
+            f"l.query_id = q.id AND l.expires_at > {_NOW})"
+        ).fetchall()
+    return {int(r[0]) for r in rows}
+
+
+def leases(db: PreferenceDB) -> dict[int, tuple[str, float]]:
+    """Every lease in force: query id → (labeller, seconds left)."""
+    with _server(db).raw() as con:
+        rows = con.execute(
+            f"SELECT query_id, labeller, expires_at - {_NOW} FROM leases "
+            f"WHERE expires_at > {_NOW} ORDER BY query_id"
+        ).fetchall()
+    return {int(q): (str(who), float(left)) for q, who, left in rows}

@@ -1,0 +1,204 @@
+"""A session on a PostgreSQL server shared by several labellers: pairs handed out once (twice
+for a second opinion), leases that run out, kernels that join, and a runner that counts
+everyone's answers. Every test runs against a real throwaway server."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+import prefrl_nb
+from prefrl_nb import Config, Workbench
+from prefrl_nb.data import handout
+from prefrl_nb.data.errors import AlreadyAnsweredError, DatabaseError
+from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.session.runner_lock import SessionBusyError
+from prefrl_nb.teachers import PerfectTeacher
+from tests.postgres_for_tests import Server
+from tests.segments_for_tests import tiny_segment
+
+TINY = dict(
+    env_id="CartPole-v1", total_timesteps=3_072, label_budget=20, segment_length=10,
+    algorithm_kwargs={"n_steps": 256, "batch_size": 64, "n_epochs": 2}, n_members=1,
+    reward_hidden_sizes=(8,), child_processes=False, lockstep=False, eval_episodes=1,
+    seed=0,
+)
+
+
+def a_session(url: str, pairs: int, **config: object) -> list[int]:
+    """A session with ``pairs`` pending queries and no runner; returns their ids."""
+    with PreferenceDB(url) as db:
+        db.set_config(Config(**{**TINY, **config}).to_dict())  # type: ignore[arg-type]
+        segs = [(tiny_segment(float(i)), tiny_segment(float(i) + 0.5), None, i)
+                for i in range(pairs)]
+        return [q.id for q in db.add_pairs(segs)]
+
+
+def test_a_lease_hands_a_pair_to_one_labeller_until_it_runs_out(postgres: Server) -> None:
+    url = postgres.url()
+    q1, q2, q3 = a_session(url, 3)
+    with PreferenceDB(url) as db:
+        first = handout.lease_next(db, "human:ana", 0.5)
+        assert first is not None and first.id == q1
+        second = handout.lease_next(db, "human:bo", 60)
+        assert second is not None and second.id == q2  # q1 is ana's
+        assert set(handout.leases(db)) == {q1, q2} and handout.free_ids(db) == {q3}
+        assert not handout.claim(db, "human:bo", q1, 60)
+        time.sleep(0.7)  # ana's lease runs out: a closed laptop
+        assert handout.claim(db, "human:bo", q1, 60)
+        assert handout.renew(db, "human:ana", [q1], 60) == set()  # bo's now
+        # Ana answers anyway, before bo: it counts, and bo's answer is refused.
+        db.answer(q1, "left", "human:ana")
+        with pytest.raises(AlreadyAnsweredError):
+            db.answer(q1, "right", "human:bo")
+        assert q1 not in handout.leases(db)  # an answer ends its lease
+        handout.release(db, "human:bo", [q2])
+        assert handout.free_ids(db) == {q2, q3}
+
+
+def test_a_second_opinion_goes_to_two_different_labellers(postgres: Server) -> None:
+    url = postgres.url()
+    with PreferenceDB(url) as db:
+        db.set_config(Config(**TINY).to_dict())  # type: ignore[arg-type]
+        a, b = tiny_segment(0.0), tiny_segment(1.0)
+        copy1, copy2 = db.add_pairs([(a, b, 0.5, 0)], second_opinions=[True])
+        assert (copy1.left_id, copy1.right_id) == (copy2.left_id, copy2.right_id)
+        got = handout.lease_next(db, "human:ana", 60)
+        assert got is not None and got.id == copy1.id
+        assert handout.lease_next(db, "human:ana", 60) is None  # its twin is not for ana
+        db.answer(copy1.id, "left", "human:ana")
+        assert handout.lease_next(db, "human:ana", 60) is None  # answered it once already
+        twin = handout.lease_next(db, "human:bo", 60)
+        assert twin is not None and twin.id == copy2.id
+
+
+def test_labellers_asking_at_once_each_get_pairs_of_their_own(postgres: Server) -> None:
+    import threading
+
+    url = postgres.url()
+    ids = a_session(url, 40)
+    taken: dict[str, list[int]] = defaultdict(list)
+    with PreferenceDB(url) as db:
+        def take(who: str) -> None:
+            while (q := handout.lease_next(db, who, 60)) is not None:
+                taken[who].append(q.id)
+
+        threads = [threading.Thread(target=take, args=(f"human:p{i}",)) for i in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    every = [q for qs in taken.values() for q in qs]
+    assert sorted(every) == ids  # each pair to exactly one labeller
+
+
+def test_a_killed_labellers_pairs_go_to_another_once_their_lease_ends(
+    postgres: Server,
+) -> None:
+    url = postgres.url()
+    ids = a_session(url, 4, lease_seconds=1.5)
+    script = textwrap.dedent(f"""
+        import time, prefrl_nb
+        lab = prefrl_nb.join({url!r}, labeller="human:ana")
+        first = lab.next_query(timeout=20)
+        lab.answer(first.id, "left")
+        print(first.id, flush=True)
+        time.sleep(600)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        answered = int(proc.stdout.readline())  # type: ignore[union-attr]
+        deadline = time.monotonic() + 20
+        with PreferenceDB(url) as db:
+            while len(handout.leases(db)) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)  # ana's kernel keeps two pairs ready
+            held = set(handout.leases(db))
+            assert len(held) == 2 and all(w == "human:ana" for w, _ in
+                                          handout.leases(db).values())
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)  # a closed laptop, mid-session
+        proc.wait()
+    started = time.monotonic()
+    with prefrl_nb.join(url, labeller="human:bo") as bo:
+        got = []
+        while len(got) < 3 and time.monotonic() - started < 20:
+            q = bo.next_query(timeout=0.5)
+            if q is not None:
+                got.append(q.id)
+                bo.answer(q.id, "right")
+        waited = time.monotonic() - started
+        assert sorted(got) == sorted(set(ids) - {answered})  # ana's two included
+        assert waited > 1.0  # not before ana's leases ran out
+        print(f"ana's pairs went to bo {waited:.1f} s after her kernel died (lease 1.5 s)")
+    with PreferenceDB(url) as db:
+        assert db.pending_queries() == [] and handout.leases(db) == {}
+        assert sorted(c.labeller for c in db.comparisons()) == ["human:ana"] + ["human:bo"] * 3
+
+
+def test_two_joined_labellers_and_the_runner_share_one_session(
+    postgres: Server, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.chdir(tmp_path)  # the runner's checkpoints go to the working folder
+    url = postgres.url()
+    cfg = Config(**{**TINY, "overlap": 0.25, "prefetch": 4})  # type: ignore[arg-type]
+    started = time.monotonic()
+    with Workbench(cfg, url) as wb:
+        wb.start()
+        with Workbench.open(url) as second, pytest.raises(SessionBusyError,
+                                                          match="already running"):
+            second.start()  # a second runner, on a connection of its own
+        ana = prefrl_nb.join(url, labeller="teacher:ana")
+        bo = prefrl_nb.join(url, labeller="teacher:bo")
+        ana.teach(PerfectTeacher(), interval=0.05)
+        bo.teach(PerfectTeacher(), interval=0.05)
+        wb.teach(PerfectTeacher(), n=2, interval=0.3)  # the lecturer labels too
+        try:
+            # RL starts after the first 5 labels: the runner's 2 alone would never do.
+            assert wb.wait(finished=True, timeout=120, progress=False)
+            assert wb.status().timesteps == cfg.total_timesteps
+            status = ana.status()
+            assert status.own_labels == ana.my_answers() > 0
+        finally:
+            ana.close()
+            bo.close()
+        wb.stop()
+        comps = wb.db.comparisons()
+        queries = {q: wb.db.get_query(q) for q in {c.query_id for c in comps}}
+    took = time.monotonic() - started
+    assert list(tmp_path.glob("*.ckpt/policy_latest.zip"))
+    by_query = defaultdict(list)
+    by_pair = defaultdict(list)
+    for c in comps:
+        by_query[c.query_id].append(c.labeller)
+        by_pair[(c.left_id, c.right_id)].append(c.labeller)
+    assert all(len(who) == 1 for who in by_query.values())  # no query answered twice
+    assert all(len(who) <= 2 and len(set(who)) == len(who) for who in by_pair.values())
+    twice = [p for p, who in by_pair.items() if len(who) == 2]
+    assert twice  # second opinions, each from two labellers
+    who = {c.labeller for c in comps}
+    assert {"teacher:ana", "teacher:bo", "teacher:perfect"} <= who
+    assert all(queries[c.query_id].timestep == c.timestep for c in comps)
+    print(f"{len(comps)} answers ({len(twice)} pairs twice) by {sorted(who)} in {took:.1f} s")
+
+
+def test_clear_errors_for_a_url_that_leads_nowhere(postgres: Server) -> None:
+    with pytest.raises(ValueError, match=r"names no session: add \?session=NAME"):
+        PreferenceDB(postgres.base_url)
+    with pytest.raises(ValueError, match="session name 'Bad-Name'"):
+        PreferenceDB(postgres.base_url + "?session=Bad-Name")
+    with pytest.raises(DatabaseError, match="no session 'nobody' .*check session="):
+        prefrl_nb.join(postgres.url("nobody"), labeller="human:ana")
+    with pytest.raises(DatabaseError, match="create the database first"):
+        PreferenceDB(postgres.base_url.replace("/postgres", "/nodb") + "?session=s")
+    with pytest.raises(DatabaseError, match="cannot reach the PostgreSQL server"):
+        PreferenceDB("postgresql://prefrl@127.0.0.1:1/postgres?session=s")
+    with pytest.raises(ValueError, match="join takes the URL of a session on a PostgreSQL"):
+        prefrl_nb.join("runs/s.sqlite", labeller="human:ana")

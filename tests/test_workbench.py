@@ -260,7 +260,11 @@ def test_open_continues_a_stopped_session_with_its_labels_and_models(tmp_path: P
         wb.stop()
         labels = wb.num_labels()
         fits = [(n, r.train_loss, r.timesteps) for n, r in wb.history().fits]
-        assert fits and all(t is not None and 0 <= t <= 3_000 for *_, t in fits)
+        # A fit records the agent's steps when it was made: at most where training stopped,
+        # which is past 3,000 when the last rollout ends beyond it (12 × 256 = 3,072).
+        steps = wb.status().timesteps
+        assert 3_000 <= steps < 3_000 + 256
+        assert fits and all(t is not None and 0 <= t <= steps for *_, t in fits), (fits, steps)
         assert wb.reward_model is not None
         before = wb.reward_model.predict(np.array([[1.0, 0.0], [-1.0, 0.0]], dtype=np.float32),
                                        np.array([0, 0]))

@@ -84,3 +84,28 @@ def train_baseline(
         returns=training_returns(monitors), eval_returns=tuple(curve.points),
         final_return=final, hyperparameters=hp, model=model, normalization=normalization,
     )
+
+
+class RandomPolicy:
+    """Uniformly random actions, seeded, behind SB3's ``predict``: the floor of a normalized
+    score, (R − R_random) ÷ (R_PPO − R_random), on tasks whose returns are negative."""
+
+    def __init__(self, action_space: Any, seed: int) -> None:
+        self.action_space = copy.deepcopy(action_space)
+        self.action_space.seed(seed)
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = False) -> tuple[Any, None]:
+        import numpy as np
+
+        n = len(observation) if isinstance(observation, np.ndarray) else 1
+        return np.stack([self.action_space.sample() for _ in range(n)]), None
+
+
+def random_policy_return(config: Config, *, final_episodes: int = 10) -> float:
+    """Mean true return of uniformly random actions on the standard task, evaluated as
+    every agent's final return is (:func:`evaluate_model`, the same reset seeds)."""
+    env = make_env(config)
+    space = env.action_space
+    env.close()
+    return evaluate_model(RandomPolicy(space, config.seed), config, episodes=final_episodes)

@@ -20,12 +20,13 @@ class Variant:
     """How one row is trained: a learned-reward session, or PPO on the true reward."""
 
     name: str
-    kind: Literal["prefrl", "ppo-default", "ppo-tuned", "imitation"]
+    kind: Literal["prefrl", "ppo-default", "ppo-tuned", "imitation", "random"]
     """``prefrl``: a session with a PerfectTeacher; ``ppo-default``: the session's
     algorithm with SB3's defaults on the true reward; ``ppo-tuned``: PPO with the
     published tuned hyperparameters (``prefrl_nb.rl.hyperparameters.TUNED_PPO``);
     ``imitation``: the imitation library's PreferenceComparisons with synthetic labels,
-    in its own virtual environment (``bench/vs_imitation.py``)."""
+    in its own virtual environment (``bench/vs_imitation.py``); ``random``: uniformly random
+    actions, trained on nothing (a normalized score's floor)."""
     doc: str
     """One line for ``grids`` and the report."""
     overrides: dict[str, Any] = field(default_factory=dict)
@@ -54,8 +55,8 @@ class Variant:
 
     @property
     def is_baseline(self) -> bool:
-        """Trained on the true reward: uses no labels."""
-        return self.kind in ("ppo-default", "ppo-tuned")
+        """Trained on the true reward, or on nothing: uses no labels."""
+        return self.kind in ("ppo-default", "ppo-tuned", "random")
 
     @property
     def own_fields(self) -> set[str]:
@@ -203,6 +204,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             families=_MUJOCO),
     Variant("ppo-paper-1M", "ppo-tuned", "ppo-paper for 1M steps: the converged reference",
             ppo_settings="paper", families=_MUJOCO, steps=CONVERGED_STEPS),
+    Variant("random-policy", "random", "uniformly random actions, no training: the floor "
+            "of a normalized score, (R − R_random) ÷ (R_PPO − R_random), where returns are "
+            "negative (Reacher)"),
     Variant("imitation-basic", "imitation", "imitation's PreferenceComparisons: one reward "
             "net, random fragment pairs", imitation_setting="basic",
             versus=("prefrl", "fit-lag-3")),

@@ -37,6 +37,9 @@ SAME_STEPS = ("ppo-default", "ppo-tuned", "ppo-paper")
 denominator (the harder one)."""
 CONVERGED = ("ppo-tuned-1M", "ppo-paper-1M")
 """Own converged references: PPO for 1M steps."""
+RANDOM = ("random-policy",)
+"""Uniformly random actions: where returns are negative (Reacher's), the same-steps column
+is the normalized score (R − R_random) ÷ (R_PPO − R_random), per seed."""
 NOT_TODAYS_METHOD: dict[str, str] = {
     "reacher-seg50": "50-step segments, the default before segments were cut at half an "
                      "episode; its row predates the field that records the length used, so "
@@ -116,7 +119,7 @@ Table = dict[tuple[int, str], float]
 def baseline_tables(files: Sequence[tuple[str, Sequence[dict[str, Any]]]]
                     ) -> dict[tuple[str, int, str], Table]:
     """Every baseline on the true reward, by (env, steps, variant)."""
-    runs, _ = pool(files, lambda v: v in SAME_STEPS or v in CONVERGED)
+    runs, _ = pool(files, lambda v: v in SAME_STEPS or v in CONVERGED or v in RANDOM)
     out: dict[tuple[str, int, str], Table] = {}
     for (env, steps, _, variant), group in runs.items():
         finals: dict[tuple[int, str], list[float]] = defaultdict(list)
@@ -139,18 +142,33 @@ def strongest(tables: dict[tuple[str, int, str], Table], env: str, steps: int | 
     return name, table
 
 
+def _same_seed(run: Run, table: Table) -> tuple[float, bool] | None:
+    """The table's return for the run's seed on its machine, else the mean of that seed's
+    on other machines (True: another machine's); None: the seed has none."""
+    if (run.seed, run.machine) in table:
+        return table[(run.seed, run.machine)], False
+    others = [v for (seed, _), v in table.items() if seed == run.seed]
+    return (float(np.mean(others)), True) if others else None
+
+
 def ratio(run: Run, table: Table) -> tuple[float, bool] | None:
     """The run's final return ÷ the baseline's run of the same seed on its machine, else
     on another (True: another machine's), where that return is positive."""
     assert run.final is not None
-    base = table.get((run.seed, run.machine))
-    crossed = False
-    if base is None:
-        others = [v for (seed, _), v in table.items() if seed == run.seed]
-        if not others:
-            return None
-        base, crossed = float(np.mean(others)), True
-    return (run.final / base, crossed) if base > 0 else None
+    got = _same_seed(run, table)
+    if got is None or got[0] <= 0:
+        return None
+    return run.final / got[0], got[1]
+
+
+def normalized(run: Run, table: Table, floor: Table) -> tuple[float, bool] | None:
+    """(R − R_random) ÷ (R_base − R_random), each of the run's seed (:func:`_same_seed`),
+    where the baseline is above the random policy."""
+    assert run.final is not None
+    base, low = _same_seed(run, table), _same_seed(run, floor)
+    if base is None or low is None or base[0] <= low[0]:
+        return None
+    return (run.final - low[0]) / (base[0] - low[0]), base[1] or low[1]
 
 
 def zoo_scores(results_dir: Path) -> dict[str, Any]:
@@ -227,15 +245,20 @@ def lines(runs: dict[tuple[Any, ...], list[Run]], tables: dict[tuple[str, int, s
         n_crashed = len(group) - len(done)
         finals = [float(r.final) for r in done if r.final is not None]
         same = strongest(tables, env, steps, SAME_STEPS)
+        floor = strongest(tables, env, None, RANDOM)
         ratios: list[float] = []
         crossed = False
+        negative = same is not None and np.mean(list(same[1].values())) <= 0
         if same is not None:
             for r in done:
-                got = ratio(r, same[1])
+                got = (normalized(r, same[1], floor[1]) if negative and floor is not None
+                       else ratio(r, same[1]))
                 if got is not None:
                     ratios.append(got[0])
                     crossed = crossed or got[1]
         at_steps = _stat_cell(ratios, len(done), same[0] if same else "", crossed)
+        if negative and ratios:
+            at_steps = "normalized " + at_steps
         # A crashed run reaches no share of anything: it counts in every denominator.
         shares = [f"{sum(x >= t for x in ratios)} of {len(ratios) + n_crashed}"
                   if ratios else "—" for t in THRESHOLDS]
@@ -298,10 +321,20 @@ def denominator_notes(runs: dict[tuple[Any, ...], list[Run]],
                        if e == env and s == steps and name in SAME_STEPS and t]
             parts.append(f"÷ PPO at {steps_text(steps)} steps against **{same[0]}**, the "
                          f"strongest of {', '.join(offered)}")
-            if np.mean(list(same[1].values())) <= 0:
+            floor = strongest(tables, env, None, RANDOM)
+            if np.mean(list(same[1].values())) <= 0 and floor is None:
                 parts.append("its returns are negative, so no ratio is taken; a normalized "
                              "score, (R − R_random) ÷ (R_PPO − R_random), needs a random "
-                             "policy's return, which no row records yet")
+                             "policy's return (variant `random-policy`), which no row "
+                             "records yet")
+            elif np.mean(list(same[1].values())) <= 0 and floor is not None:
+                seeds = sorted({s for s, _ in floor[1]})
+                parts.append(
+                    "its returns are negative, so the column is the normalized score "
+                    "(R − R_random) ÷ (R_PPO − R_random) of each run's seed, R_random "
+                    f"from `random-policy` ({_num(float(np.mean(list(floor[1].values()))))} "
+                    f"over {len(floor[1])} runs, seeds {', '.join(map(str, seeds))}), and "
+                    "the shares are of that score")
         conv = strongest(tables, env, None, CONVERGED)
         if conv is None:
             parts.append("÷ own PPO 1M blank: no run of PPO for 1M steps yet")
@@ -350,12 +383,13 @@ INTRO = (
     "chosen before any run), other. Final return: mean ± sd over the finished runs and the "
     "lowest. ÷ PPO, same steps: per run against the same seed's run (on its machine where "
     "there is one, else another's, †) of the strongest PPO on the true reward at the same "
-    "steps over all files, named in the cell; ≥ 0.6 / 0.8 / 0.9: how many runs reach that "
-    "share of it. ÷ own PPO 1M: the same against our own PPO runs of 1M steps (the "
-    "converged reference), where a run of the same seed exists. ÷ zoo PPO / SAC 1M: each "
-    "run's final return ÷ rl-baselines3-zoo's published score after 1M steps (one trained "
-    "agent; source below). —: no such reference, or returns that are not positive "
-    "(Reacher's).")
+    "steps over all files, named in the cell (where returns are negative, as Reacher's: "
+    "the normalized score against a random policy, named so); ≥ 0.6 / 0.8 / 0.9: how "
+    "many runs reach that share of it. ÷ own PPO 1M: the same against our own PPO runs "
+    "of 1M steps (the converged reference), where a run of the same seed exists. ÷ zoo "
+    "PPO / SAC 1M: each run's final return ÷ rl-baselines3-zoo's published score after 1M "
+    "steps (one trained agent; source below). —: no such reference, or returns that are "
+    "not positive.")
 
 
 def section(files: Sequence[tuple[str, Sequence[dict[str, Any]]]], results_dir: Path,

@@ -85,7 +85,7 @@ _ORDER = ("prefrl", "agent-zoo", "scale-reward", "unscaled", "normalize-labels",
           "offline-labels", "segments-2", "env-termination", "no-early-termination",
           "imitation-basic", "imitation-ensemble", "imitation-basic-seals",
           "imitation-ensemble-seals", "ppo-default", "ppo-tuned", "ppo-paper", "ppo-tuned-1M",
-          "ppo-paper-1M")
+          "ppo-paper-1M", "random-policy")
 
 
 def machine_of(row: dict[str, Any]) -> str:
@@ -98,8 +98,13 @@ def machine_of(row: dict[str, Any]) -> str:
     return " ".join(model.split()) or "?"
 
 
+REFERENCES = ("random-policy",)
+"""Runs on no labels that are not baselines to divide by: uniformly random actions, the
+floor of a normalized score where returns are negative (``bench.headline``)."""
+
+
 def _is_baseline(variant: str) -> bool:
-    return any(variant in names for names in BASELINES.values())
+    return any(variant in names for names in BASELINES.values()) or variant in REFERENCES
 
 
 @dataclass(frozen=True)

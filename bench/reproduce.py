@@ -125,7 +125,9 @@ def run_row(row: Row, *, final_episodes: int, overrides: dict[str, Any], out: Pa
     t0 = time.monotonic()
     memory = PeakMemory()
     v = variant_named(row.variant)
-    if v.is_baseline:
+    if v.kind == "random":
+        measured = _run_random(train, final_episodes)
+    elif v.is_baseline:
         measured = _run_baseline(v, train, final_episodes)
     elif v.kind == "imitation":
         # Its worker's own peak memory and package versions replace this process's.
@@ -159,6 +161,15 @@ def _run_baseline(v: Variant, config: Any, final_episodes: int) -> dict[str, Any
         "train_seconds": round(time.monotonic() - t0, 1),
         "hyperparameters": run.hyperparameters,
     }
+
+
+def _run_random(config: Any, final_episodes: int) -> dict[str, Any]:
+    from bench.baselines import random_policy_return
+
+    t0 = time.monotonic()
+    final = random_policy_return(config, final_episodes=final_episodes)
+    return {"final_return": final, "eval_curve": [], "labels_used": 0, "timesteps": 0,
+            "train_seconds": round(time.monotonic() - t0, 1)}
 
 
 def _run_imitation(row: Row, v: Variant, config: Any, final_episodes: int,

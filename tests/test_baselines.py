@@ -10,7 +10,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from bench.baselines import paper_ppo_hyperparameters, train_baseline
+from bench.baselines import paper_ppo_hyperparameters, random_policy_return, train_baseline
 from prefrl_nb.config import Config
 from prefrl_nb.envs.make import make_env
 from prefrl_nb.rl.agent import build_agent
@@ -72,3 +72,11 @@ def test_the_tuned_baseline_steps_its_envs_together_behind_vecnormalize() -> Non
     assert run.hyperparameters["normalize"] is True
     assert [t for t, _ in run.eval_returns] == list(range(32, 321, 32))
     assert 1 <= run.final_return <= 1000
+
+
+def test_a_random_policy_is_evaluated_as_every_agent_is_and_repeats_with_its_seed() -> None:
+    config = Config(env_id="CartPole-v1", seed=3)
+    first = random_policy_return(config, final_episodes=5)
+    # CartPole's random policy falls within a few dozen steps.
+    assert 8 <= first <= 60
+    assert random_policy_return(config, final_episodes=5) == first

@@ -103,3 +103,19 @@ def test_throughput_and_memory_quote_every_repeat() -> None:
             "repeats (2 days, ?), lowest 0.80, 2 of 3 at least the target 0.9.") in text
     assert ("summed Pss 1,000 ± 141 MiB over all 2 runs, highest 1,100, 1 of 2 within the "
             "1 GiB target (1 of them 1M steps long: 1,100 MiB)") in text
+
+
+def test_where_returns_are_negative_the_column_is_the_score_normalized_by_a_random_policy(
+    tmp_path: Path,
+) -> None:
+    rows = [{**run("prefrl", 20, -13.0), "env": "Reacher-v5"},
+            {**run("prefrl", 21, -25.0), "env": "Reacher-v5"},
+            {**run("prefrl", 22, None), "env": "Reacher-v5"},
+            *[{**run(v, seed, final), "env": "Reacher-v5"} for v, final in (
+                ("ppo-paper", -5.0), ("random-policy", -45.0)) for seed in (20, 21)]]
+    text = "\n".join(section([("a", rows)], tmp_path, {}))
+    # (−13 + 45) / (−5 + 45) = 0.8 and (−25 + 45) / 40 = 0.5: 0.65 ± 0.21; with the
+    # crash, ≥ 0.6 and ≥ 0.8: 1 of 3, ≥ 0.9: 0 of 3.
+    assert ("| -19.0 ± 8.5 | -25.0 | normalized 0.65 ± 0.21, lowest 0.50 vs ppo-paper "
+            "| 1 of 3 | 1 of 3 | 0 of 3 |") in text
+    assert "R_random from `random-policy` (-45.0 over 2 runs, seeds 20, 21)" in text

@@ -848,3 +848,19 @@ def test_the_report_draws_its_figure(tmp_path: Path) -> None:
     assert plot(summarize(ROWS), path, "test") and path.stat().st_size > 1000
     assert not plot(summarize([synthetic("ppo-tuned-1M", 0, 1.0, steps=1_000_000)]),
                     tmp_path / "none.png", "nothing")
+
+
+def test_a_random_policy_row_trains_nothing_and_is_scored_on_the_standard_task(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    args = ["run", "--name", "floor", "--env", "Reacher-v5", "--steps", "300000", "--seeds",
+            "20", "--variants", "random-policy", "--eval-episodes", "2",
+            "--results-dir", str(tmp_path / "results"), "--work-dir", str(tmp_path / "work")]
+    assert main(args) == 0
+    capsys.readouterr()
+    (row,) = [json.loads(x) for x in (tmp_path / "results" / "floor.jsonl").read_text()
+              .splitlines()]
+    assert (row["labels"], row["timesteps"], row["eval_curve"]) == (0, 0, [])
+    # Random reaching: about −43 an episode (the distance term and the control cost).
+    assert -80 < row["final_return"] < -20
+    assert done_keys([row]) == {row_key(row)}

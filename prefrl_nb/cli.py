@@ -47,6 +47,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     run.add_argument("--selection", default="disagreement", choices=get_args(QuerySelection))
     run.add_argument("--termination", default="absorb", choices=get_args(Termination))
     run.add_argument("--out", type=Path, required=True, help="output folder")
+    run.add_argument("--db", default=None, metavar="PATH_OR_URL",
+                     help="the session's database: a file (default: OUT/session.sqlite), or "
+                          "a session on a PostgreSQL server that others join to label, "
+                          "postgresql://user:password@host/dbname?session=NAME")
     run.add_argument("--baseline", action="store_true",
                      help="also train on the true reward with the same settings and report "
                           "the ratio")
@@ -85,11 +89,13 @@ def teacher_from_args(args: argparse.Namespace) -> SimulatedTeacher:
 
 def run_session(
     config: Any, teacher: Any, out: Path, *, baseline: bool = False, progress: bool = True,
-    eval_episodes: int = 5, stall_timeout: float | None = None,
+    eval_episodes: int = 5, stall_timeout: float | None = None, db: str | None = None,
 ) -> dict[str, Any]:
     """Run a whole session with ``teacher`` answering, then write the report to ``out``.
 
     Args:
+        db: The session's database, a path or a PostgreSQL URL (default
+            ``out/session.sqlite``); it must not hold a session yet.
         stall_timeout: Give up when neither the steps nor the labels moved for this many
             seconds (benchmarks); None: wait as long as it takes (a person labelling).
 
@@ -101,13 +107,16 @@ def run_session(
     """
     from tqdm import tqdm
 
+    from prefrl_nb.data.postgres import is_url
     from prefrl_nb.rl.baseline import train_on_true_reward
     from prefrl_nb.workbench import Workbench, WorkbenchError
 
     out.mkdir(parents=True, exist_ok=True)
-    db_path = out / "session.sqlite"
-    if db_path.exists():
-        raise FileExistsError(f"{db_path} exists: choose a new --out folder or delete it")
+    db_path: str | Path = (db if db is not None and is_url(db)
+                           else Path(db or out / "session.sqlite"))
+    if isinstance(db_path, Path) and db_path.exists():
+        raise FileExistsError(f"{db_path} exists: choose a new --out folder (or --db) or "
+                              "delete it")
     t0 = time.monotonic()
     bar = tqdm(total=config.total_timesteps, unit="step", disable=not progress,
                desc=f"{config.env_id} on r̂", dynamic_ncols=True)
@@ -205,6 +214,7 @@ def _write_report(out: Path, metrics: dict[str, Any]) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     from prefrl_nb.config import Config
+    from prefrl_nb.data.errors import DatabaseError
     from prefrl_nb.envs.make import UnsupportedEnvError
 
     try:
@@ -217,8 +227,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             else str(args.tensorboard / args.out.resolve().name),
         )
         metrics = run_session(config, teacher, args.out, baseline=args.baseline,
-                              progress=not args.no_progress)
-    except (ValueError, UnsupportedEnvError, FileExistsError, ImportError) as err:
+                              progress=not args.no_progress, db=args.db)
+    except (ValueError, UnsupportedEnvError, FileExistsError, ImportError,
+            DatabaseError) as err:
         print(f"prefrl-nb: error: {err}", file=sys.stderr)
         return 2
     print(f"final true return (deterministic eval): {metrics['final_eval_return']:.1f}")

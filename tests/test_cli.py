@@ -12,6 +12,7 @@ from prefrl_nb import cli
 from prefrl_nb.cli import main, parse_args, run_session, teacher_from_args, teacher_spec
 from prefrl_nb.teachers.spec import teacher_from_spec
 from prefrl_nb.workbench import WorkbenchError
+from tests.postgres_for_tests import Server
 from tests.test_workbench import line_config
 
 
@@ -79,3 +80,23 @@ def test_tensorboard_gets_a_run_for_the_session_and_one_for_its_baseline(
     assert [t for t, _ in baseline["eval/true_return"]] == sorted(
         t for t, _ in baseline["eval/true_return"])
     assert len(baseline["eval/true_return"]) >= 1
+
+
+def test_db_puts_the_session_on_a_postgresql_server(
+    postgres: Server, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from prefrl_nb.data.store import PreferenceDB
+
+    monkeypatch.chdir(tmp_path)
+    url = postgres.url("clirun")
+    assert main(["run", "CartPole-v1", "--timesteps", "1024", "--labels", "8", "--out",
+                 str(tmp_path / "out"), "--db", url, "--no-progress"]) == 0
+    with PreferenceDB(url, create=False) as db:
+        assert db.num_comparisons() == 8 and db.get_config() is not None
+    assert (tmp_path / "out" / "metrics.json").is_file()
+    assert (tmp_path / "clirun.ckpt" / "policy_latest.zip").is_file()
+    wrong = "postgresql://prefrl:secret@127.0.0.1:1/postgres?session=x"
+    assert main(["run", "CartPole-v1", "--out", str(tmp_path / "o2"), "--db", wrong]) == 2
+    err = capsys.readouterr().err
+    assert "cannot reach the PostgreSQL server" in err and "secret" not in err

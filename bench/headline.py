@@ -22,7 +22,17 @@ from typing import Any
 
 import numpy as np
 
-from bench.grid import CONVERGED_STEPS, VARIANTS, crashed, steps_text
+from bench.grid import CONVERGED_STEPS, VARIANTS, crashed, family, steps_text
+from bench.report import (
+    THROUGHPUT_TARGETS,
+    Stat,
+    _date,
+    _fill,
+    _num,
+    _seed_list,
+    _stat,
+    machine_of,
+)
 
 FRESH_SEEDS = range(20, 30)
 """Seeds no run had used when they were chosen for the final table (issue 34)."""
@@ -68,12 +78,6 @@ def seed_kind(seed: int) -> str:
     return "fresh" if seed in FRESH_SEEDS else "tuning" if seed in TUNING_SEEDS else "other"
 
 
-def _machine(row: dict[str, Any]) -> str:
-    from bench.report import machine_of
-
-    return machine_of(row)
-
-
 def pool(files: Sequence[tuple[str, Sequence[dict[str, Any]]]],
          keep: Callable[[str], bool]) -> tuple[dict[tuple[Any, ...], list[Run]], list[str]]:
     """Every run of the variants ``keep`` accepts, by (env, steps, labels, variant), each
@@ -96,7 +100,7 @@ def pool(files: Sequence[tuple[str, Sequence[dict[str, Any]]]],
                 left_out[f"`{name}`: its code differed from its commit (`dirty`)"] += 1
                 continue
             key = (r["env"], int(r["steps"]), int(r["labels"]), r["variant"])
-            machine = _machine(r)
+            machine = machine_of(r)
             if crashed(r):
                 ident: tuple[Any, ...] = (*key, int(r["seed"]), machine, "crash", r["error"],
                                           r.get("attempt") or r.get("started_at"))
@@ -178,7 +182,6 @@ def zoo_scores(results_dir: Path) -> dict[str, Any]:
 
 
 def zoo_score(zoo: dict[str, Any], env: str, algo: str) -> dict[str, Any] | None:
-    from bench.grid import family
 
     return next((s for s in zoo.get("scores", []) if s["algo"] == algo
                  and s["family"] == family(env)), None)
@@ -186,7 +189,6 @@ def zoo_score(zoo: dict[str, Any], env: str, algo: str) -> dict[str, Any] | None
 
 # --------------------------------------------------------------------------- cells
 def _stat_cell(values: Sequence[float], of: int, against: str, crossed: bool) -> str:
-    from bench.report import Stat, _stat
 
     if not values:
         return "—"
@@ -197,7 +199,6 @@ def _stat_cell(values: Sequence[float], of: int, against: str, crossed: bool) ->
 
 
 def _seeds_cell(runs: Sequence[Run]) -> str:
-    from bench.report import _seed_list
 
     by_kind: dict[str, set[int]] = defaultdict(set)
     for run in runs:
@@ -237,8 +238,6 @@ def lines(runs: dict[tuple[Any, ...], list[Run]], tables: dict[tuple[str, int, s
     """A line per setting: n, crashes, seeds, machines, final return, lowest, ÷ the
     strongest same-steps baseline with the shares reaching :data:`THRESHOLDS`, ÷ own
     converged PPO, ÷ the zoo's published PPO and SAC."""
-    from bench.report import Stat, _num, _stat
-
     out = []
     for (env, steps, labels, variant), group in sorted(runs.items()):
         done = [r for r in group if r.final is not None]
@@ -260,8 +259,9 @@ def lines(runs: dict[tuple[Any, ...], list[Run]], tables: dict[tuple[str, int, s
         if negative and ratios:
             at_steps = "normalized " + at_steps
         # A crashed run reaches no share of anything: it counts in every denominator.
+        divisible = same is not None and (floor is not None or not negative)
         shares = [f"{sum(x >= t for x in ratios)} of {len(ratios) + n_crashed}"
-                  if ratios else "—" for t in THRESHOLDS]
+                  if ratios or (divisible and n_crashed) else "—" for t in THRESHOLDS]
         far = "—"
         if steps < CONVERGED_STEPS and (conv := strongest(tables, env, None, CONVERGED)):
             got_all = [g for r in done if (g := ratio(r, conv[1])) is not None]
@@ -306,7 +306,6 @@ def denominator_notes(runs: dict[tuple[Any, ...], list[Run]],
                       ) -> list[str]:
     """Per task of ``runs``: which baseline each ratio column divided by, over how many of
     its runs and with what mean; where a column has none, that it has none."""
-    from bench.report import _num
 
     out = []
     for env in sorted({k[0] for k in runs}):
@@ -345,7 +344,6 @@ def denominator_notes(runs: dict[tuple[Any, ...], list[Run]],
                          f"{len(conv[1])} run{'s' * (len(conv[1]) > 1)} (seeds "
                          f"{', '.join(map(str, seeds))}); runs of other seeds have none")
         found = [s for algo in ("ppo", "sac") if (s := zoo_score(zoo, env, algo))]
-        from bench.grid import family
 
         if found:
             parts.append("÷ zoo " + ", ".join(
@@ -360,7 +358,6 @@ def denominator_notes(runs: dict[tuple[Any, ...], list[Run]],
 
 def crash_list(files: Sequence[tuple[str, Sequence[dict[str, Any]]]]) -> list[str]:
     """A line per crashed run of any grid file, with its error."""
-    from bench.report import _date
 
     out = []
     for name, rows in files:
@@ -368,7 +365,7 @@ def crash_list(files: Sequence[tuple[str, Sequence[dict[str, Any]]]]) -> list[st
             if crashed(r):
                 labels = f", {r['labels']} labels" if int(r["labels"]) else ""
                 out.append(f"- `{name}`: {r['env']} {steps_text(int(r['steps']))}{labels}, "
-                           f"seed {r['seed']}, {r['variant']} ({_machine(r)}, "
+                           f"seed {r['seed']}, {r['variant']} ({machine_of(r)}, "
                            f"{(r.get('commit') or '?')[:7]}, {_date(r)[:10]}): "
                            f"`{str(r['error']).replace('`', chr(39))}`")
     return sorted(out)
@@ -402,7 +399,6 @@ def section(files: Sequence[tuple[str, Sequence[dict[str, Any]]]], results_dir: 
         results_dir: Where the zoo's scores lie.
         others: The other benchmarks' rows, by file name.
     """
-    from bench.report import _fill
 
     zoo = zoo_scores(results_dir)
     tables = baseline_tables(files)
@@ -412,9 +408,9 @@ def section(files: Sequence[tuple[str, Sequence[dict[str, Any]]]], results_dir: 
     fresh = sum(x.fresh for x in default_lines)
     out = ["#### The default, every run", "", _fill(INTRO), "",
            *_table(default_lines, with_variant=False), ""]
-    out += [_fill(f"Fresh seeds among the default's finished runs: {fresh}"
-                  + (" — every figure above comes from seeds that tuned the method or chose "
-                     "among its options." if not fresh else ".")), ""]
+    out += [_fill(f"Finished runs of the default on fresh seeds: {fresh}"
+                  + (", so no figure above comes from a seed that chose nothing." if not fresh
+                     else ".")), ""]
     out += ["Denominators:", "", *denominator_notes(default, tables, zoo), ""]
     source = zoo.get("source")
     if source:
@@ -440,7 +436,6 @@ def section(files: Sequence[tuple[str, Sequence[dict[str, Any]]]], results_dir: 
 # --------------------------------------------------------------------------- other benchmarks
 def distributions(others: dict[str, Sequence[dict[str, Any]]]) -> list[str]:
     """Throughput and memory over every repeat and run, against their targets."""
-    from bench.report import THROUGHPUT_TARGETS, Stat, _num, _stat
 
     out = ["#### Throughput and memory, every repeat", ""]
     groups: dict[tuple[str, bool, float], list[float]] = defaultdict(list)
@@ -451,7 +446,7 @@ def distributions(others: dict[str, Sequence[dict[str, Any]]]) -> list[str]:
         pairs = zip(r.get("session_fps") or [], r.get("plain_fps") or [], strict=False)
         groups[key] += [s / p for s, p in pairs if p]
         days[key].add(str(r.get("date") or r.get("started_at") or "?")[:10])
-        machines[key].add(_machine(r))
+        machines[key].add(machine_of(r))
     for (env, viewer, interval), ratios in sorted(groups.items()):
         stat = Stat.of(ratios)
         if stat is None:

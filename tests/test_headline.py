@@ -64,7 +64,7 @@ def test_the_default_pools_every_run_once_and_counts_crashes_in_every_share(
             "| X ×3, Y ×1 | 1,200 ± 721 | 600 | 1.20 ± 0.72, lowest 0.60 vs ppo-paper † "
             "| 3 of 4 | 2 of 4 | 2 of 4 | 0.50, 1 of 3 runs vs ppo-paper-1M "
             "| 0.60 ± 0.36, lowest 0.30 | 0.30 ± 0.18, lowest 0.15 |") in default
-    assert "Fresh seeds among the default's finished runs: 2." in default
+    assert "Finished runs of the default on fresh seeds: 2." in default
     assert ("÷ PPO at 300k steps against **ppo-paper**, the strongest of ppo-default 500 "
             "(n=2), ppo-paper 1,000 (n=3)") in default
     assert "- `b`: its code differed from its commit (`dirty`) (1 run)" in default
@@ -119,3 +119,11 @@ def test_where_returns_are_negative_the_column_is_the_score_normalized_by_a_rand
     assert ("| -19.0 ± 8.5 | -25.0 | normalized 0.65 ± 0.21, lowest 0.50 vs ppo-paper "
             "| 1 of 3 | 1 of 3 | 0 of 3 |") in text
     assert "R_random from `random-policy` (-45.0 over 2 runs, seeds 20, 21)" in text
+
+
+def test_a_setting_whose_every_run_crashed_reaches_no_share(tmp_path: Path) -> None:
+    rows = [run("prefrl", 20, None), run("prefrl", 21, None), run("ppo-paper", 20, 1000.0)]
+    text = "\n".join(section([("a", rows)], tmp_path, {}))
+    assert ("| Hopper-v5 | 300k | 100 | 0 | 2 (seeds 20, 21) | 20, 21 fresh | X ×2 | — | — "
+            "| — | 0 of 2 | 0 of 2 | 0 of 2 |") in text
+    assert "Finished runs of the default on fresh seeds: 0, so no figure" in text

@@ -58,7 +58,36 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     run.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
                      help="write TensorBoard runs to DIR/<out folder name>/session (and "
                           "/baseline with --baseline)")
+    labellers = sub.add_parser(
+        "labellers", help="labellers of a session on a PostgreSQL server (roles of their own)")
+    what = labellers.add_subparsers(dest="action", required=True)
+    add = what.add_parser(
+        "add", help="create a labeller's role (it may read the session and answer under its "
+                    "own name only) and print the URL to hand out")
+    add.add_argument("url", help="the session, postgresql://owner@host/dbname?session=NAME, "
+                                 "as a user who may create roles")
+    add.add_argument("name", help="the labeller's name: answers are stored as human:NAME")
+    add.add_argument("--password", default=None,
+                     help="the role's password (default: a new random one)")
     return parser.parse_args(argv)
+
+
+def add_labeller_command(args: argparse.Namespace) -> int:
+    """``prefrl-nb labellers add URL NAME``: print the labeller's URL."""
+    from prefrl_nb.data.errors import DatabaseError
+    from prefrl_nb.data.roles import add_labeller
+    from prefrl_nb.data.store import PreferenceDB
+
+    try:
+        with PreferenceDB(args.url, create=False) as db:
+            labeller, url = add_labeller(db, args.name, args.password)
+    except (ValueError, DatabaseError, ImportError) as err:
+        print(f"prefrl-nb: error: {err}", file=sys.stderr)
+        return 2
+    print(f"{labeller} may now join the session; hand out this URL (it holds the password):",
+          file=sys.stderr)
+    print(url)
+    return 0
 
 
 def teacher_spec(teacher: str, params: Sequence[str] = ()) -> str:
@@ -213,6 +242,8 @@ def _write_report(out: Path, metrics: dict[str, Any]) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.command == "labellers":
+        return add_labeller_command(args)
     from prefrl_nb.config import Config
     from prefrl_nb.data.errors import DatabaseError
     from prefrl_nb.envs.make import UnsupportedEnvError

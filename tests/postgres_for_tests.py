@@ -84,6 +84,12 @@ def start_server() -> Server | None:
     subprocess.run([*as_user, str(bin_dir / "initdb"), "-D", str(folder / "data"), "-A",
                     "trust", "-U", SUPERUSER, "--no-sync"],
                    check=True, capture_output=True, timeout=120)
+    # The test superuser logs in without a password; every other role (a labeller's)
+    # needs its own, so that a wrong one is refused as on a real server.
+    hba = folder / "data" / "pg_hba.conf"
+    hba.write_text("local all all trust\n"
+                   f"host all {SUPERUSER} 127.0.0.1/32 trust\n"
+                   "host all all 127.0.0.1/32 scram-sha-256\n")
     server = Server(folder, _free_port(), bin_dir, as_user)
     server.start()
     return server

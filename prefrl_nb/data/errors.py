@@ -28,6 +28,11 @@ class AlreadyAnsweredError(DatabaseError):
     """The query already has an answer; undo that comparison before answering again."""
 
 
+class PermissionDeniedError(DatabaseError, PermissionError):
+    """The database server refused: a labeller's role may read the session and add (or
+    undo) answers under its own name, nothing else."""
+
+
 class NotFoundError(DatabaseError, LookupError):
     """No row with the requested id."""
 

@@ -29,7 +29,12 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
-from prefrl_nb.data.errors import DatabaseError, NotADatabaseError, SchemaTooNewError
+from prefrl_nb.data.errors import (
+    DatabaseError,
+    NotADatabaseError,
+    PermissionDeniedError,
+    SchemaTooNewError,
+)
 from prefrl_nb.data.schema import SCHEMA_VERSION
 
 if TYPE_CHECKING:
@@ -98,7 +103,7 @@ CREATE TABLE checkpoints (
     extra      TEXT   NOT NULL
 );
 CREATE INDEX checkpoints_by_kind ON checkpoints(kind, id);
--- Who holds a pair now, and until when (see prefrl_nb.data.handout). A row is a lease;
+-- Who holds a pair now, and until when (see prefrl_nb.data.handout). A row is a lease:
 -- an expired one is as good as none.
 CREATE TABLE leases (
     query_id   BIGINT PRIMARY KEY REFERENCES queries(id) ON DELETE CASCADE,
@@ -106,7 +111,30 @@ CREATE TABLE leases (
     expires_at DOUBLE PRECISION NOT NULL
 );
 CREATE INDEX comparisons_by_pair ON comparisons(left_id, right_id);
+-- The labellers' roles (prefrl_nb.data.roles) and the name each answers under. Row-level
+-- security keeps a labeller to their own answers and leases (the runner owns the tables,
+-- which policies do not bind).
+CREATE TABLE labellers (
+    role     TEXT PRIMARY KEY,
+    labeller TEXT NOT NULL UNIQUE
+);
+ALTER TABLE comparisons ENABLE ROW LEVEL SECURITY;
+CREATE POLICY read ON comparisons FOR SELECT USING (true);
+CREATE POLICY answer_as_oneself ON comparisons FOR INSERT WITH CHECK ({mine});
+CREATE POLICY undo_ones_own ON comparisons FOR DELETE USING ({mine});
+ALTER TABLE leases ENABLE ROW LEVEL SECURITY;
+CREATE POLICY read ON leases FOR SELECT USING (true);
+CREATE POLICY lease_as_oneself ON leases FOR INSERT WITH CHECK ({mine});
+CREATE POLICY renew_or_take_expired ON leases FOR UPDATE
+    USING ({mine} OR expires_at <= extract(epoch FROM clock_timestamp())) WITH CHECK ({mine});
+CREATE POLICY give_back_ones_own ON leases FOR DELETE USING ({mine});
+-- Handing out locks query rows (FOR UPDATE), which takes UPDATE rights: rows may be
+-- locked, never changed.
+ALTER TABLE queries ENABLE ROW LEVEL SECURITY;
+CREATE POLICY read ON queries FOR SELECT USING (true);
+CREATE POLICY lock_only ON queries FOR UPDATE USING (true) WITH CHECK (false);
 """
+_MINE = "labeller = (SELECT l.labeller FROM labellers l WHERE l.role = current_user)"
 
 
 def is_url(location: object) -> bool:
@@ -213,6 +241,10 @@ def _describe(e: Exception, shown: str) -> str:
                 "database name in the URL")
     if "role" in msg and "does not exist" in msg:
         return f"{shown}: {msg}; check the user name in the URL"
+    import psycopg
+
+    if not isinstance(e, psycopg.OperationalError):
+        return f"{shown}: the server says: {msg}"
     return (f"cannot reach the PostgreSQL server of {shown} ({msg}); check the host and port "
             "in the URL and that the server is running")
 
@@ -296,6 +328,10 @@ class PgConnections:
                     con.execute(sql.SQL("CREATE SCHEMA {}").format(sql.Identifier(self.schema)))
                     self._configure(con)
                     ddl = _PG_SCHEMA.replace("{labels}", ", ".join(f"'{x}'" for x in LABELS))
+                    ddl = ddl.replace("{mine}", _MINE)
+                    # Comments dropped first: a ';' in one must not split a statement.
+                    ddl = "\n".join(line for line in ddl.splitlines()
+                                    if not line.lstrip().startswith("--"))
                     for statement in ddl.split(";"):
                         if statement.strip():
                             con.execute(statement)
@@ -365,6 +401,12 @@ class PgConnections:
                 f"the PostgreSQL server of {self.shown} did not answer for "
                 f"{_CONNECT_TIMEOUT_S} s; it may be down or restarting: the session "
                 "reconnects by itself once it is back"
+            ) from None
+        except psycopg.errors.InsufficientPrivilege as e:
+            raise PermissionDeniedError(
+                f"the server refused this for {self.shown} ({' '.join(str(e).split())}): a "
+                "labeller's role may read the session and add, or undo, answers under its "
+                "own name only"
             ) from None
         except psycopg.OperationalError as e:
             raise DatabaseError(

@@ -54,7 +54,12 @@ import numpy as np
 from prefrl_nb.data.cache import SegmentCache
 from prefrl_nb.data.codec import decode_segment, encode_segment
 from prefrl_nb.data.connections import Connection, Connections
-from prefrl_nb.data.errors import AlreadyAnsweredError, CorruptDatabaseError, NotFoundError
+from prefrl_nb.data.errors import (
+    AlreadyAnsweredError,
+    CorruptDatabaseError,
+    NotFoundError,
+    PermissionDeniedError,
+)
 from prefrl_nb.data.parquet import export_parquet, import_parquet
 from prefrl_nb.data.postgres import PgConnections, is_url
 from prefrl_nb.data.schema import (
@@ -458,7 +463,14 @@ class PreferenceDB:
             ).fetchone()
             if row is None:
                 raise NotFoundError(f"no comparison with id {cid} in {self.location} to undo")
-            con.execute("DELETE FROM comparisons WHERE id = ?", (cid,))
+            if self.engine == "sqlite":
+                con.execute("DELETE FROM comparisons WHERE id = ?", (cid,))
+            elif con.execute("DELETE FROM comparisons WHERE id = ? RETURNING id",
+                             (cid,)).fetchone() is None:
+                # Row-level security hides the row from a labeller's DELETE: not theirs.
+                raise PermissionDeniedError(
+                    f"comparison {cid} in {self.location} is another labeller's answer: a "
+                    "labeller may undo only their own answers")
             if row[0] is None:
                 return None
             qrow = con.execute(

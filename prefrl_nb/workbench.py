@@ -66,6 +66,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.base_class import BaseAlgorithm
 
+    from prefrl_nb.analysis.crowd import LabellerStats
     from prefrl_nb.reward.ensemble import RewardEnsemble
     from prefrl_nb.teachers.simulated import SimulatedTeacher
 
@@ -530,6 +531,30 @@ class Workbench:
             labels=s.labels, fits=s.fits, segment_returns=s.segment_returns,
             episode_rewards=self._episode_rewards(), has_true_reward=self.config.true_reward,
         )
+
+    def labellers(self) -> list[LabellerStats]:
+        """Every labeller's answers, rate, agreement with the others on pairs both answered
+        (``Config.overlap``) and with the published reward model, and a flag for those far
+        below the rest (:mod:`prefrl_nb.analysis.crowd`); ``stats_html`` there shows it.
+        For pandas: ``pd.DataFrame(map(dataclasses.asdict, wb.labellers()))``."""
+        from prefrl_nb.analysis.crowd import labeller_stats
+        from prefrl_nb.reward.encoding import stack_segments
+        from prefrl_nb.reward.features import segment_features
+
+        comparisons = self.db.comparisons()
+        ensemble = self._fitter.published
+        predicted: dict[int, float] | None = None
+        if ensemble is not None:
+            ids = sorted({c.left_id for c in comparisons} | {c.right_id for c in comparisons})
+            by_length: dict[int, list[tuple[int, Any]]] = {}
+            for sid, seg in zip(ids, self.db.get_segments(ids), strict=True):
+                by_length.setdefault(len(seg), []).append((sid, seg))
+            predicted = {}
+            for group in by_length.values():  # one batch per segment length
+                obs, act = stack_segments(segment_features([g for _, g in group], self._flag))
+                _, returns = ensemble.segment_scores(obs, act)
+                predicted.update(zip([sid for sid, _ in group], returns.tolist(), strict=True))
+        return labeller_stats(comparisons, predicted)
 
     def panel(self, **kwargs: Any) -> Any:
         """The labelling panel for this session (a Jupyter widget).

@@ -171,6 +171,7 @@ def test_two_joined_labellers_and_the_runner_share_one_session(
             bo.close()
         wb.stop()
         comps = wb.db.comparisons()
+        table = {r.labeller: r for r in wb.labellers()}
         queries = {q: wb.db.get_query(q) for q in {c.query_id for c in comps}}
     took = time.monotonic() - started
     assert list(tmp_path.glob("*.ckpt/policy_latest.zip"))
@@ -186,6 +187,9 @@ def test_two_joined_labellers_and_the_runner_share_one_session(
     who = {c.labeller for c in comps}
     assert {"teacher:ana", "teacher:bo", "teacher:perfect"} <= who
     assert all(queries[c.query_id].timestep == c.timestep for c in comps)
+    assert sum(r.answers for r in table.values()) == len(comps)
+    assert sum(r.shared for r in table.values()) == 2 * len(twice)
+    assert any(r.model_agreement is not None for r in table.values())
     print(f"{len(comps)} answers ({len(twice)} pairs twice) by {sorted(who)} in {took:.1f} s")
 
 

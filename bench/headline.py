@@ -175,6 +175,14 @@ def normalized(run: Run, table: Table, floor: Table) -> tuple[float, bool] | Non
     return (run.final - low[0]) / (base[0] - low[0]), base[1] or low[1]
 
 
+def same_agent(variant: str) -> str:
+    """The baseline that trains the session's own agent on the true reward: the zoo's
+    tuned PPO for the ``agent-zoo*`` variants, else the session's algorithm with SB3's
+    defaults (``ppo-default``)."""
+    v = VARIANTS.get(variant)
+    return "ppo-tuned" if v is not None and v.agent_settings == "zoo" else "ppo-default"
+
+
 def zoo_scores(results_dir: Path) -> dict[str, Any]:
     """The zoo's published scores (``ZOO_FILE``); empty where the file is missing."""
     path = results_dir / ZOO_FILE
@@ -233,11 +241,25 @@ class Line:
     """Finished runs on fresh seeds."""
 
 
+def divided(done: Sequence[Run], base: tuple[str, Table] | None,
+            floor: tuple[str, Table] | None) -> tuple[list[float], str]:
+    """Each finished run ÷ the baseline ``base`` of its seed (with ``floor``, a random
+    policy's runs: the normalized score), and the cell that shows them."""
+    if base is None:
+        return [], "—"
+    got_all = [g for r in done if (g := (normalized(r, base[1], floor[1]) if floor is not None
+                                         else ratio(r, base[1]))) is not None]
+    values = [g[0] for g in got_all]
+    cell = _stat_cell(values, len(done), base[0], any(g[1] for g in got_all))
+    return values, ("normalized " + cell if floor is not None and values else cell)
+
+
 def lines(runs: dict[tuple[Any, ...], list[Run]], tables: dict[tuple[str, int, str], Table],
           zoo: dict[str, Any]) -> list[Line]:
     """A line per setting: n, crashes, seeds, machines, final return, lowest, ÷ the
-    strongest same-steps baseline with the shares reaching :data:`THRESHOLDS`, ÷ own
-    converged PPO, ÷ the zoo's published PPO and SAC."""
+    strongest same-steps baseline with the shares reaching :data:`THRESHOLDS`, ÷ the
+    session's own agent on the true reward (:func:`same_agent`), ÷ own converged PPO, ÷ the
+    zoo's published PPO and SAC."""
     out = []
     for (env, steps, labels, variant), group in sorted(runs.items()):
         done = [r for r in group if r.final is not None]
@@ -245,28 +267,17 @@ def lines(runs: dict[tuple[Any, ...], list[Run]], tables: dict[tuple[str, int, s
         finals = [float(r.final) for r in done if r.final is not None]
         same = strongest(tables, env, steps, SAME_STEPS)
         floor = strongest(tables, env, None, RANDOM)
-        ratios: list[float] = []
-        crossed = False
         negative = same is not None and np.mean(list(same[1].values())) <= 0
-        if same is not None:
-            for r in done:
-                got = (normalized(r, same[1], floor[1]) if negative and floor is not None
-                       else ratio(r, same[1]))
-                if got is not None:
-                    ratios.append(got[0])
-                    crossed = crossed or got[1]
-        at_steps = _stat_cell(ratios, len(done), same[0] if same else "", crossed)
-        if negative and ratios:
-            at_steps = "normalized " + at_steps
+        ratios, at_steps = divided(done, same, floor if negative else None)
+        agent = same_agent(variant)
+        own = (agent, tables[(env, steps, agent)]) if tables.get((env, steps, agent)) else None
+        own_agent = divided(done, own, floor if negative else None)[1]
         # A crashed run reaches no share of anything: it counts in every denominator.
         divisible = same is not None and (floor is not None or not negative)
         shares = [f"{sum(x >= t for x in ratios)} of {len(ratios) + n_crashed}"
                   if ratios or (divisible and n_crashed) else "—" for t in THRESHOLDS]
-        far = "—"
-        if steps < CONVERGED_STEPS and (conv := strongest(tables, env, None, CONVERGED)):
-            got_all = [g for r in done if (g := ratio(r, conv[1])) is not None]
-            far = _stat_cell([g[0] for g in got_all], len(done), conv[0],
-                             any(g[1] for g in got_all))
+        far = divided(done, strongest(tables, env, None, CONVERGED), None)[1] if (
+            steps < CONVERGED_STEPS) else "—"
         zoo_cells = []
         for algo in ("ppo", "sac"):
             score = zoo_score(zoo, env, algo)
@@ -278,14 +289,15 @@ def lines(runs: dict[tuple[Any, ...], list[Run]], tables: dict[tuple[str, int, s
         stat = Stat.of(finals)
         cells = (str(len(done)), _crashed_cell(group), _seeds_cell(group),
                  _machines_cell(group), _stat(stat), "—" if stat is None else _num(stat.min),
-                 at_steps, *shares, far, *zoo_cells)
+                 at_steps, *shares, own_agent, far, *zoo_cells)
         out.append(Line(env, steps, labels, variant, cells,
                         sum(seed_kind(r.seed) == "fresh" for r in done)))
     return out
 
 
 _HEAD = ("n | crashed | seeds | machines | final return | lowest | ÷ PPO, same steps "
-         "| ≥ 0.6 | ≥ 0.8 | ≥ 0.9 | ÷ own PPO 1M | ÷ zoo PPO 1M | ÷ zoo SAC 1M |")
+         "| ≥ 0.6 | ≥ 0.8 | ≥ 0.9 | ÷ same agent, same steps | ÷ own PPO 1M | ÷ zoo PPO 1M "
+         "| ÷ zoo SAC 1M |")
 
 
 def _table(entries: Sequence[Line], with_variant: bool) -> list[str]:
@@ -382,7 +394,10 @@ INTRO = (
     "there is one, else another's, †) of the strongest PPO on the true reward at the same "
     "steps over all files, named in the cell (where returns are negative, as Reacher's: "
     "the normalized score against a random policy, named so); ≥ 0.6 / 0.8 / 0.9: how "
-    "many runs reach that share of it. ÷ own PPO 1M: the same against our own PPO runs "
+    "many runs reach that share of it. ÷ same agent: the same against the baseline that "
+    "trains the session's own agent (SB3's defaults, `ppo-default`; the zoo's for "
+    "`agent-zoo*`), what the goals 'of the same algorithm' read. ÷ own PPO 1M: the same "
+    "against our own PPO runs "
     "of 1M steps (the converged reference), where a run of the same seed exists. ÷ zoo "
     "PPO / SAC 1M: each run's final return ÷ rl-baselines3-zoo's published score after 1M "
     "steps (one trained agent; source below). —: no such reference, or returns that are "

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from bench.headline import distributions, section, seed_kind
+from bench.headline import distributions, same_agent, section, seed_kind
 
 
 def run(variant: str, seed: int, final: float | None, *, machine: str = "X",
@@ -50,6 +50,11 @@ def test_seeds_are_tuning_fresh_or_other() -> None:
         "tuning", "tuning", "tuning", "tuning", "other", "fresh", "fresh", "other"]
 
 
+def test_the_same_agent_is_the_sessions_own_on_the_true_reward() -> None:
+    assert [same_agent(v) for v in ("prefrl", "obs-norm", "agent-zoo-norm", "agent-zoo")] == [
+        "ppo-default", "ppo-default", "ppo-tuned", "ppo-tuned"]
+
+
 def test_the_default_pools_every_run_once_and_counts_crashes_in_every_share(
     tmp_path: Path,
 ) -> None:
@@ -59,10 +64,12 @@ def test_the_default_pools_every_run_once_and_counts_crashes_in_every_share(
     # Finished: 1,000 (seed 20), 600 (21), 2,000 (10 on Y): mean 1,200, sd 721, lowest 600.
     # ÷ ppo-paper of the same seed: 1.0, 0.6, 2.0 (seed 10's from X: †) → 1.20 ± 0.72.
     # Shares over the three and the crash: ≥ 0.6: 3 of 4; ≥ 0.8 and ≥ 0.9: 2 of 4.
+    # ÷ the session's own agent, ppo-default (seeds 20 and 21 only): 2.0 and 1.2.
     # ÷ own PPO 1M: seed 20 only, 1,000 / 2,000. ÷ zoo: 0.5, 0.3, 1.0 and half of those.
     assert ("| Hopper-v5 | 300k | 100 | 3 | 1 (seed 22) | 10 tuning; 20–22 fresh "
             "| X ×3, Y ×1 | 1,200 ± 721 | 600 | 1.20 ± 0.72, lowest 0.60 vs ppo-paper † "
-            "| 3 of 4 | 2 of 4 | 2 of 4 | 0.50, 1 of 3 runs vs ppo-paper-1M "
+            "| 3 of 4 | 2 of 4 | 2 of 4 | 1.60 ± 0.57, lowest 1.20, 2 of 3 runs vs ppo-default "
+            "| 0.50, 1 of 3 runs vs ppo-paper-1M "
             "| 0.60 ± 0.36, lowest 0.30 | 0.30 ± 0.18, lowest 0.15 |") in default
     assert "Finished runs of the default on fresh seeds: 2." in default
     assert ("÷ PPO at 300k steps against **ppo-paper**, the strongest of ppo-default 500 "
@@ -117,7 +124,7 @@ def test_where_returns_are_negative_the_column_is_the_score_normalized_by_a_rand
     # (−13 + 45) / (−5 + 45) = 0.8 and (−25 + 45) / 40 = 0.5: 0.65 ± 0.21; with the
     # crash, ≥ 0.6 and ≥ 0.8: 1 of 3, ≥ 0.9: 0 of 3.
     assert ("| -19.0 ± 8.5 | -25.0 | normalized 0.65 ± 0.21, lowest 0.50 vs ppo-paper "
-            "| 1 of 3 | 1 of 3 | 0 of 3 |") in text
+            "| 1 of 3 | 1 of 3 | 0 of 3 | — |") in text
     assert "R_random from `random-policy` (-45.0 over 2 runs, seeds 20, 21)" in text
 
 
@@ -125,5 +132,5 @@ def test_a_setting_whose_every_run_crashed_reaches_no_share(tmp_path: Path) -> N
     rows = [run("prefrl", 20, None), run("prefrl", 21, None), run("ppo-paper", 20, 1000.0)]
     text = "\n".join(section([("a", rows)], tmp_path, {}))
     assert ("| Hopper-v5 | 300k | 100 | 0 | 2 (seeds 20, 21) | 20, 21 fresh | X ×2 | — | — "
-            "| — | 0 of 2 | 0 of 2 | 0 of 2 |") in text
+            "| — | 0 of 2 | 0 of 2 | 0 of 2 | — |") in text
     assert "Finished runs of the default on fresh seeds: 0, so no figure" in text

@@ -294,8 +294,23 @@ class PanelPage:
         panel.scroll_into_view_if_needed()
         panel.click(position={"x": 6, "y": 6})
 
-    def plot_src(self) -> str:
+    def plots_drawn(self) -> dict[str, Any]:
+        """The live plots as the page shows them: how many times the browser drew them,
+        their titles, how many uPlot charts are on the page and how many of them have ink
+        (pixels other than the background) on their canvas."""
         return self.page.evaluate(
-            "() => { const i = document.querySelector('.prefrl-plots img, img.prefrl-plots');"
-            " return i ? i.src : ''; }"
+            """() => {
+              const root = document.querySelector('.prefrl-live-plots');
+              if (!root) return {drawn: 0, titles: [], charts: 0, inked: 0};
+              const canvases = [...root.querySelectorAll('.uplot canvas')];
+              const inked = canvases.filter((c) => {
+                const px = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                for (let i = 3; i < px.length; i += 4 * 7) if (px[i] > 0) return true;
+                return false;
+              }).length;
+              return {drawn: Number(root.dataset.drawn || 0),
+                      titles: [...root.querySelectorAll('.prefrl-plot-title')]
+                                .map((t) => t.textContent),
+                      charts: root.querySelectorAll('.uplot').length, inked};
+            }"""
         )

@@ -82,9 +82,10 @@ def test_a_person_labels_in_jupyterlab(lab: LabSession) -> None:
         playing = person.wait_video_playing()
         assert playing["frame"]["w"] == 96 and playing["frame"]["h"] == 96
         page.wait_for_function(
-            "() => document.querySelector('img.prefrl-plots')?.src", timeout=30_000
+            "() => Number(document.querySelector('.prefrl-live-plots')?.dataset.drawn) > 0",
+            timeout=30_000,
         )
-        plot_before = person.plot_src()
+        plots_before = person.plots_drawn()
         person.focus()
 
         answers: list[tuple[int, str]] = []  # what the database must hold, in order
@@ -146,11 +147,22 @@ def test_a_person_labels_in_jupyterlab(lab: LabSession) -> None:
         assert all(c.response_time is not None and 0.3 <= c.response_time < 60 for c in comps)
         assert first["queryId"] == str(answers[0][0])
 
-        # The plots are redrawn while training runs.
+        # The plots are redrawn in the page while training runs, from the kernel's numbers:
+        # by now the reward model is fitted and scores segments and episodes, so every plot
+        # is a chart with something drawn on it.
         page.wait_for_function(
-            "(before) => document.querySelector('img.prefrl-plots').src !== before",
-            arg=plot_before, timeout=40_000,
+            """(before) => {
+              const root = document.querySelector('.prefrl-live-plots');
+              return Number(root.dataset.drawn) > before
+                && root.querySelectorAll('.uplot').length === 4;
+            }""",
+            arg=plots_before["drawn"], timeout=40_000,
         )
+        plots = person.plots_drawn()
+        assert plots["charts"] == 4 and plots["inked"] >= 4, plots
+        assert plots["titles"][0].startswith("predicted vs true segment return (r = "), plots
+        assert "agent's true episode return" in plots["titles"][2], plots
+        page.locator(".prefrl-live-plots").screenshot(path=str(ARTIFACTS / "live_plots.png"))
         page.wait_for_function(
             "(n) => document.querySelector('.prefrl-status').innerText.includes(n)",
             arg=f"labels {len(answers)} / 24", timeout=10_000,

@@ -57,7 +57,7 @@ def test_the_old_panel_path_still_gives_its_names() -> None:
     """``prefrl_nb.panel`` (before the UI became a folder) still gives the panel's names, and
     importing it leaves the UI a package whose widget files are found."""
     code = ("from prefrl_nb.panel import (KEYMAP, TEACHER_PRESETS, WAITING, ClipPair, Panel, "
-            "plot_delay, teacher_from_spec, widget_files)\n"
+            "teacher_from_spec, widget_files)\n"
             "import prefrl_nb.plots\n"
             "print(Panel.__module__, ClipPair.__module__, teacher_from_spec.__module__)\n"
             "print((widget_files() / 'clip_pair.js').is_file())\n")

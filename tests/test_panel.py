@@ -17,7 +17,7 @@ from prefrl_nb.session.views import History
 from prefrl_nb.teachers import PerfectTeacher
 from prefrl_nb.teachers.spec import teacher_from_spec
 from prefrl_nb.ui.clip_pair import KEYMAP
-from prefrl_nb.ui.panel import TEACHER_PRESETS, Panel, plot_delay
+from prefrl_nb.ui.panel import TEACHER_PRESETS, Panel
 from tests.envs_for_tests import LineEnv, make_line_env
 
 SMALL_PPO = {"n_steps": 256, "batch_size": 64, "n_epochs": 2}
@@ -288,42 +288,40 @@ def test_status_line_waiting_text_and_plots_follow_the_workbench(
     assert "labels</b> 3 / 3" in panel.status_line.value
     assert "steps/s" in panel.status_line.value and "reward model" in panel.status_line.value
     assert f"refitted at step {fit.timesteps:,}" in panel.status_line.value
-    image = panel.plots.value
-    assert image[:8] == b"\x89PNG\r\n\x1a\n"
+    data = panel.plots.data
+    assert data["truth"] and data["fits"]["labels"] == [n for n, _ in panel.wb.history().fits]
     panel.wb.stop()
     panel.refresh(plots=True)
-    before = panel.plots.value
+    before = panel.plots.data
     panel.refresh(plots=True)
-    assert panel.plots.value is before  # unchanged data: the image is not redrawn
+    assert panel.plots.data is before  # unchanged data: nothing sent again
 
 
-def test_a_costly_redraw_makes_the_live_plots_wait_longer(
+def test_the_plots_data_keeps_up_and_costs_the_kernel_next_to_nothing(
     session: Callable[..., Panel], monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     import prefrl_nb.ui.panel as panel_module
 
-    assert plot_delay(2.5, 0.0) == 2.5 and plot_delay(2.5, 0.35) == pytest.approx(3.5)
-    image = panel_module.render_plots(History(
-        returns=(), eval_returns=(), baseline_returns=(), labels=(), fits=(),
-        segment_returns=np.zeros((0, 2)), episode_rewards=np.zeros((0, 2)),
-        has_true_reward=True))
-    drawn: list[float] = []
+    made: list[float] = []
+    cpu: list[float] = []
+    plot_data = panel_module.plot_data
 
-    def slow_render(history: History) -> bytes:  # what a redraw costs on a slow machine
+    def timed(history: History) -> dict[str, Any]:
         started = time.thread_time()
-        while time.thread_time() - started < 0.2:
-            pass
-        drawn.append(time.monotonic())
-        return image
+        data = plot_data(history)
+        cpu.append(time.thread_time() - started)
+        made.append(time.monotonic())
+        return data
 
-    monkeypatch.setattr(panel_module, "render_plots", slow_render)
+    monkeypatch.setattr(panel_module, "plot_data", timed)
     panel = session(line_config(total_timesteps=200_000, label_budget=40,
-                                initial_label_fraction=0.25), plot_every=0.05)
+                                initial_label_fraction=0.25), plot_every=0.25)
     panel.set_teacher(PerfectTeacher())  # the data keep changing: labels, fits, returns
-    wait_for(lambda: len(drawn) >= 3, timeout=30, what="three redraws")
-    gaps = np.diff(drawn)
-    # 0.2 s of CPU a redraw: at most 10 % of a core, so 2 s apart, not plot_every's 0.05 s.
-    assert gaps.min() >= 1.8, gaps
+    wait_for(lambda: len(made) >= 4, timeout=30, what="four refreshes of the plots")
+    # Sent every plot_every while the data change (matplotlib in the kernel, ~0.4 s of CPU a
+    # redraw, had to be held to one every 4 s); the browser draws.
+    assert np.diff(made).min() >= 0.2 and np.diff(made[:4]).max() < 3.0, np.diff(made)
+    assert max(cpu) < 0.05, cpu
 
 
 def test_the_text_fallback_says_when_the_front_end_did_not_load(

@@ -59,3 +59,61 @@ def test_the_history_key_changes_with_what_is_drawn_only() -> None:
                    dict(segment_returns=np.array([[1.0, 2.5]])), dict(has_true_reward=False),
                    dict(episode_rewards=np.ones((3, 2)))):
         assert history_key(history(**change)) != key, change
+
+
+def _fit(n_l2: int = 1, timesteps: int | None = 0, train: float = 0.6) -> object:
+    from prefrl_nb.reward.training import FitReport
+
+    return FitReport(train_loss=train, val_loss=float("nan"), val_accuracy=0.6,
+                     l2=(0.01,) * n_l2, epochs=5, seconds=0.1, n_train=8, n_val=0,
+                     return_correlation=None, timesteps=timesteps)
+
+
+def test_the_live_plots_get_short_json_lists_on_one_axis_per_plot() -> None:
+    import json
+
+    from prefrl_nb.ui.live_plots import MAX_POINTS, plot_data
+
+    returns = tuple((10 * i, float(i)) for i in range(1, 5_001))
+    history = History(
+        returns=returns, eval_returns=((25, 7.0), (50_000, 9.0)),
+        baseline_returns=((20, 2.0), (30, 1.0)), labels=((0, 4),),
+        fits=((4, _fit(timesteps=0)), (8, _fit(timesteps=512)), (12, _fit(timesteps=None))),
+        segment_returns=np.array([[0.0, 3.0], [1.0, 1.0], [2.0, 2.0]]),
+        episode_rewards=np.array([[1.0, 0.5], [0.0, np.inf]]), has_true_reward=True)
+    data = plot_data(history)
+    json.dumps(data, allow_nan=False)  # what the comm sends: no NaN, no numpy types
+    seg = data["segments"]
+    assert seg["true"] == [1.0, 2.0, 3.0] and seg["pred"] == [1.0, 2.0, 0.0]  # by true return
+    assert seg["r"] == -0.5 and seg["n"] == 3
+    assert data["episode"] == {"pred": [0.5, None], "true": [1.0, 0.0]}
+    r = data["returns"]
+    x = r["x"]
+    assert x == sorted(set(x)) and len(r["y"]) == 3 and all(len(y) == len(x) for y in r["y"])
+    train, evals, baseline = r["y"]
+    # 5,000 episodes thinned to MAX_POINTS, the first and last kept, the others' x exact.
+    kept = [(t, v) for t, v in zip(x, train, strict=True) if v is not None]
+    assert len(kept) == MAX_POINTS and kept[0] == (10.0, 1.0) and kept[-1] == (50_000.0, 5_000.0)
+    assert [(t, v) for t, v in zip(x, evals, strict=True) if v is not None] == [
+        (25.0, 7.0), (50_000.0, 9.0)]
+    assert [(t, v) for t, v in zip(x, baseline, strict=True) if v is not None] == [
+        (20.0, 2.0), (30.0, 1.0)]
+    assert r["refits"] == [0, 512]  # a fit without a timestep (an older checkpoint) has none
+    assert data["fits"] == {"labels": [4, 8, 12], "train": [0.6] * 3, "val": [None] * 3,
+                            "l2": [0.01] * 3}
+
+
+def test_without_a_true_reward_the_live_plots_show_what_exists() -> None:
+    from prefrl_nb.ui.live_plots import plot_data
+
+    history = History(
+        returns=(), eval_returns=(), baseline_returns=(), labels=((0, 1), (100, 4)), fits=(),
+        segment_returns=np.array([[1.0, np.nan], [2.0, np.nan], [0.5, np.nan]]),
+        episode_rewards=np.array([[np.nan, 0.1], [np.nan, 0.3]]), has_true_reward=False)
+    data = plot_data(history)
+    assert not data["truth"]
+    seg = data["segments"]
+    assert sum(seg["counts"]) == 3 and len(seg["edges"]) == len(seg["counts"]) + 1
+    assert data["episode"] == {"pred": [0.1, 0.3], "true": None}
+    assert data["returns"]["x"] == [0.0, 100.0] and data["returns"]["y"] == [[1.0, 4.0]]
+    assert data["fits"]["labels"] == []

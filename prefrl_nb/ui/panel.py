@@ -12,9 +12,13 @@ next pair is on screen at once while Python records the answer; the answer reach
 as a custom message with the query id and the response time measured in the browser (from
 the moment both clips could play).
 
+The live plots are :class:`prefrl_nb.ui.live_plots.LivePlots`, drawn in the browser from the
+numbers of ``wb.history()``: the kernel, where the agent trains, sends a few lists and draws
+nothing.
+
 A small daemon thread per panel takes pairs from the workbench's prefetch queue, refreshes
-the status line about twice a second and the plots every few seconds (only when their data
-changed). It ends when the workbench stops or the panel is closed; an exception in it, in
+the status line about twice a second and the plots' data every ``plot_every`` seconds (only
+when it changed). It ends when the workbench stops or the panel is closed; an exception in it, in
 a message handler, or in any of the workbench's workers is shown in the panel's error area
 with its traceback.
 
@@ -43,7 +47,8 @@ from prefrl_nb.data.segments import LABELS, label_to_mu
 from prefrl_nb.teachers.simulated import SimulatedTeacher
 from prefrl_nb.teachers.spec import teacher_from_spec
 from prefrl_nb.ui.clip_pair import WAITING, ClipPair, pair_payload
-from prefrl_nb.ui.plots import history_key, render_plots
+from prefrl_nb.ui.live_plots import LivePlots, plot_data
+from prefrl_nb.ui.plots import history_key
 from prefrl_nb.ui.status import ErrorArea, status_html, waiting_text
 
 if TYPE_CHECKING:
@@ -65,20 +70,6 @@ _HOLD = 2
 """Pairs the panel keeps: the one on screen and the next, already loaded in the browser."""
 
 _DONE_PHASES = ("finished", "stopped", "error")
-_PLOT_SHARE = 0.1
-"""Redrawing the live plots takes at most this share of one core: a redraw costs ~0.35 s of
-CPU on the 2-core machine (matplotlib lays out the ticks and texts of six axes), in the
-kernel's process, where it holds the interpreter lock against the agent's loop."""
-
-
-def plot_delay(plot_every: float, cost_s: float) -> float:
-    """Seconds until the next redraw of the plots after one that cost ``cost_s`` seconds of
-    CPU: ``plot_every``, or longer where redrawing that often would take more than
-    :data:`_PLOT_SHARE` of a core (3.5 s for a 0.35 s redraw)."""
-    return max(plot_every, cost_s / _PLOT_SHARE)
-
-
-
 @dataclass(frozen=True)
 class _Held:
     """A pair the panel holds (on screen or next), with the token the browser knows it by."""
@@ -109,8 +100,8 @@ class Panel(ipywidgets.VBox):
     Args:
         wb: The workbench to label for.
         labeller: Labeller id of the person, ``human:<name>``; default ``human:<login>``.
-        plot_every: Seconds between plot refreshes (only redrawn when the data changed; less
-            often where a redraw is costly, see :func:`plot_delay`).
+        plot_every: Seconds between refreshes of the plots' data (sent only when it changed;
+            the browser draws it).
         auto_teacher: Teacher spec (see :func:`teacher_from_spec`) answering every pair;
             default: the ``PREFRL_AUTO_TEACHER`` variable; ``""`` for none.
         clip_scale: Clips are shown at this multiple of their size.
@@ -135,7 +126,6 @@ class Panel(ipywidgets.VBox):
         if plot_every <= 0:
             raise ValueError(f"plot_every must be > 0 seconds, got {plot_every}")
         self.plot_every = float(plot_every)
-        self._plot_cost = 0.0  # CPU seconds of the last refresh of the plots
         self._lock = threading.RLock()
         self._held: list[_Held] = []
         self._answered_ids: set[int] = set()
@@ -154,7 +144,7 @@ class Panel(ipywidgets.VBox):
         self.clips.on_msg(self._on_browser_msg)
         self.status_line = ipywidgets.HTML(layout=ipywidgets.Layout(margin="2px 6px"))
         self.status_line.add_class("prefrl-status")
-        self.plots = ipywidgets.Image(format="png", layout=ipywidgets.Layout(max_width="100%"))
+        self.plots = LivePlots(layout=ipywidgets.Layout(margin="6px 0 0 0"))
         self.plots.add_class("prefrl-plots")
         self.errors = ErrorArea()
 
@@ -411,12 +401,9 @@ class Panel(ipywidgets.VBox):
         history = self.wb.history()
         key = history_key(history)
         if key == self._plot_key:
-            self._plot_cost = 0.0
-            return  # same data: keep the image, no flicker and no work
-        started = time.thread_time()
-        self.plots.value = render_plots(history)
+            return  # same data: nothing sent, nothing redrawn
+        self.plots.data = plot_data(history)
         self._plot_key = key
-        self._plot_cost = time.thread_time() - started
 
     @property
     def error_texts(self) -> list[str]:
@@ -461,9 +448,8 @@ class Panel(ipywidgets.VBox):
                     plots = now >= next_plot
                     self.refresh(plots=plots)
                     next_status = now + 0.5
-                    if plots:  # counted from the redraw's end: its wall time varies with load
-                        next_plot = (time.monotonic()
-                                     + plot_delay(self.plot_every, self._plot_cost))
+                    if plots:
+                        next_plot = time.monotonic() + self.plot_every
                     status = self._status
                     if status is not None and not status.running and status.phase != "created":
                         self.refresh(plots=True)  # the final picture, then this thread ends

@@ -19,6 +19,7 @@ labeller joined with, whoever chose it (the person, or a teacher driving the pan
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 import traceback
@@ -28,6 +29,7 @@ import numpy as np
 
 from prefrl_nb.config import Config
 from prefrl_nb.data import handout
+from prefrl_nb.data.errors import AlreadyAnsweredError, DatabaseError
 from prefrl_nb.data.postgres import is_url, redact
 from prefrl_nb.data.segments import Comparison, check_labeller
 from prefrl_nb.data.store import PreferenceDB
@@ -46,6 +48,8 @@ __all__ = ["RUNNER_AWAY", "Labeller", "join"]
 
 RUNNER_AWAY = "runner_away"
 """The phase a labeller sees while no runner holds the session (``Status.phase``)."""
+SERVER_AWAY = "server_away"
+"""The phase a labeller sees while the session's server cannot be reached."""
 _IDLE_S = 0.5
 """Longest wait of the labeller's thread between two looks at the pool."""
 
@@ -104,7 +108,10 @@ class Labeller:
         self._lock = threading.Lock()
         self._last: int | None = None  # comparison id of this labeller's last answer
         self._error: str | None = None
+        self._away: str | None = None  # why the server cannot be reached now
+        self._status: Status | None = None  # the last one read, shown while it cannot
         self._runner = runner_running(self.db)
+        self._pool_left = True  # free pairs in the pool at the last look
         self._teacher: TeacherThread | None = None
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._run, name="prefrl-labeller", daemon=True)
@@ -147,6 +154,18 @@ class Labeller:
         with self._lock:
             self._last = comparison.id
         return comparison
+
+    def _answer_patiently(self, query_id: int, label: str, **_: Any) -> Comparison | None:
+        """A teacher's answer, tried again while the server cannot be reached (a person
+        sees the error and answers again)."""
+        while True:
+            try:
+                return self.answer(query_id, label)
+            except AlreadyAnsweredError:
+                return None  # committed before the connection dropped, or someone else's
+            except DatabaseError:
+                if self._closed.wait(1.0):
+                    raise
 
     def undo(self, comparison_id: int | None = None) -> ReadyQuery | None:
         """Take back an answer of this labeller (default: the last one); returns its pair,
@@ -202,8 +221,9 @@ class Labeller:
             return
         self._check_open()
         self._teacher = TeacherThread(
-            teacher, take=self.next_query, answer=self.answer, n=n, interval=interval,
-            running=lambda: not self._closed.is_set() and self._runner,
+            teacher, take=self.next_query, answer=self._answer_patiently, n=n,
+            interval=interval,
+            running=self._more_to_come,
             on_error=self._fail,
         )
 
@@ -214,8 +234,11 @@ class Labeller:
         while True:
             if self._error is not None:
                 raise RuntimeError(f"the labeller {self.labeller} failed:\n{self._error}")
-            if answers is not None and self.my_answers() >= answers:
-                return True
+            try:
+                if answers is not None and self.my_answers() >= answers:
+                    return True
+            except DatabaseError:
+                pass  # the server is away: wait for it (the deadline still holds)
             teacher = self._teacher
             if answers is None and (teacher is None or not teacher.alive):
                 return True
@@ -250,7 +273,28 @@ class Labeller:
 
     def status(self) -> Status:
         """The session as this labeller sees it: the runner's progress (as it last posted
-        it), every labeller's answers, and this labeller's own."""
+        it), every labeller's answers, and this labeller's own. While the server cannot
+        be reached, the last status read, in phase :data:`SERVER_AWAY`."""
+        try:
+            status = self._read_status()
+        except DatabaseError as err:
+            last = self._status or self._empty_status()
+            self._away = str(err)
+            return dataclasses.replace(last, phase=SERVER_AWAY)
+        self._status = status
+        return status
+
+    def _empty_status(self) -> Status:
+        cfg = self.config
+        return Status(phase="created", running=True, paused=False, timesteps=0,
+                      total_timesteps=cfg.total_timesteps, fps=0.0, labels=0,
+                      label_budget=cfg.label_budget, queue_depth=0, fit=None,
+                      true_pred_correlation=None, human_agreement=None,
+                      last_true_return=None, error=None, clips_unavailable=None)
+
+    def _read_status(self) -> Status:
+        if self._away is not None:  # the labeller's thread found it away: no wait here
+            raise DatabaseError(self._away)
         live = self.db.get_meta(LIVE_KEY) or {}
         phase = str(live.get("phase", "created")) if self._runner else RUNNER_AWAY
         return Status(
@@ -326,6 +370,12 @@ class Labeller:
         if self._closed.is_set():
             raise RuntimeError(f"the labeller {self.labeller} has left the session; join again")
 
+    def _more_to_come(self) -> bool:
+        """Whether pairs may still come: a runner asks them, the pool had some free at the
+        last look, or the server is away (and may be back)."""
+        return not self._closed.is_set() and (
+            self._runner or self._pool_left or self._away is not None)
+
     def _fail(self, text: str) -> None:
         self._error = text
 
@@ -339,27 +389,40 @@ class Labeller:
         renderer: Any = None
         try:
             while not self._closed.is_set():
-                self._runner = runner_running(self.db)
-                mine = self._pairs.held_ids() | self._pairs.waiting_ids()
-                kept = handout.renew(self.db, self.labeller, mine, lease)
-                self._pairs.discard(mine - kept)  # expired and taken by another
-                while self._pairs.depth() < self.prefetch and not self._closed.is_set():
-                    query = handout.lease_next(self.db, self.labeller, lease,
-                                               skip=sorted(mine | kept))
-                    if query is None:
-                        break
-                    left, right = self.db.get_segments([query.left_id, query.right_id])
-                    self._pairs.put(self._ready(query.id, left, right, query.disagreement))
-                with self._lock:
-                    viewers = self._viewers
-                if viewers and self.clips_unavailable is None:
-                    renderer = self._render_waiting(renderer)
-                self._pairs.wait_for_change(min(_IDLE_S, lease / 3))
+                try:
+                    renderer = self._round(lease, renderer)
+                    self._away = None
+                except DatabaseError as err:
+                    # The server restarts or the network is gone: say so, and try again
+                    # (the pool reconnects by itself); leases held run out meanwhile.
+                    self._away = str(err)
+                    self._closed.wait(1.0)
         except Exception:  # noqa: BLE001 - shown in the panel and by wait()
             self._error = traceback.format_exc()
         finally:
             if renderer is not None:
                 renderer.close()
+
+    def _round(self, lease: float, renderer: Any) -> Any:
+        """One look at the pool; returns the renderer (made on first use)."""
+        self._runner = runner_running(self.db)
+        mine = self._pairs.held_ids() | self._pairs.waiting_ids()
+        kept = handout.renew(self.db, self.labeller, mine, lease)
+        self._pairs.discard(mine - kept)  # expired and taken by another
+        while self._pairs.depth() < self.prefetch and not self._closed.is_set():
+            query = handout.lease_next(self.db, self.labeller, lease,
+                                       skip=sorted(mine | kept))
+            self._pool_left = query is not None
+            if query is None:
+                break
+            left, right = self.db.get_segments([query.left_id, query.right_id])
+            self._pairs.put(self._ready(query.id, left, right, query.disagreement))
+        with self._lock:
+            viewers = self._viewers
+        if viewers and self.clips_unavailable is None:
+            renderer = self._render_waiting(renderer)
+        self._pairs.wait_for_change(min(_IDLE_S, lease / 3))
+        return renderer
 
     def _ready(self, qid: int, left: Segment, right: Segment,
                disagreement: float | None) -> ReadyQuery:

@@ -4,6 +4,7 @@ everyone's answers. Every test runs against a real throwaway server."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -13,12 +14,14 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import prefrl_nb
 from prefrl_nb import Config, Workbench
 from prefrl_nb.data import handout
-from prefrl_nb.data.errors import AlreadyAnsweredError, DatabaseError
+from prefrl_nb.data.errors import AlreadyAnsweredError, DatabaseError, NotADatabaseError
+from prefrl_nb.data.segments import Segment
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.session.runner_lock import SessionBusyError
 from prefrl_nb.teachers import PerfectTeacher
@@ -33,12 +36,16 @@ TINY = dict(
 )
 
 
+def scored(value: float) -> Segment:
+    """A tiny segment whose true return is ``2 * value`` (a teacher can judge it)."""
+    return dataclasses.replace(tiny_segment(value), true_rewards=np.full(2, value))
+
+
 def a_session(url: str, pairs: int, **config: object) -> list[int]:
     """A session with ``pairs`` pending queries and no runner; returns their ids."""
     with PreferenceDB(url) as db:
         db.set_config(Config(**{**TINY, **config}).to_dict())  # type: ignore[arg-type]
-        segs = [(tiny_segment(float(i)), tiny_segment(float(i) + 0.5), None, i)
-                for i in range(pairs)]
+        segs = [(scored(float(i)), scored(float(i) + 0.5), None, i) for i in range(pairs)]
         return [q.id for q in db.add_pairs(segs)]
 
 
@@ -206,3 +213,40 @@ def test_clear_errors_for_a_url_that_leads_nowhere(postgres: Server) -> None:
         PreferenceDB("postgresql://prefrl@127.0.0.1:1/postgres?session=s")
     with pytest.raises(ValueError, match="join takes the URL of a session on a PostgreSQL"):
         prefrl_nb.join("runs/s.sqlite", labeller="human:ana")
+
+
+def test_a_labeller_is_told_when_no_runner_or_no_server_is_there_and_goes_on_after(
+    postgres: Server,
+) -> None:
+    from prefrl_nb.joining import RUNNER_AWAY, SERVER_AWAY
+    from prefrl_nb.ui.status import waiting_text
+
+    url = postgres.url()
+    ids = a_session(url, 30)
+    with prefrl_nb.join(url, labeller="teacher:ana") as ana:
+        assert ana.status().phase == RUNNER_AWAY  # pairs asked already can be judged
+        assert "runner is not running" in waiting_text(ana.status())
+        ana.teach(PerfectTeacher(), interval=0.02)
+        assert ana.wait(answers=5, timeout=20)
+        postgres.stop()  # a server restart, mid-session
+        try:
+            deadline = time.monotonic() + 20
+            while ana.status().phase != SERVER_AWAY and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert "cannot be reached" in waiting_text(ana.status())
+        finally:
+            postgres.start()
+        assert ana.wait(answers=len(ids), timeout=60)  # it reconnected by itself
+        assert ana.status().phase == RUNNER_AWAY and ana._error is None
+    with PreferenceDB(url) as db:
+        assert sorted(c.query_id or 0 for c in db.comparisons()) == ids  # each once
+
+
+def test_a_schema_that_is_not_a_session_is_left_alone(postgres: Server) -> None:
+    import psycopg
+
+    with psycopg.connect(postgres.base_url, autocommit=True) as con:
+        con.execute("CREATE SCHEMA prefrl_someone_elses")
+        con.execute("CREATE TABLE prefrl_someone_elses.t (x int)")
+    with pytest.raises(NotADatabaseError, match="is not a prefrl-nb session"):
+        PreferenceDB(postgres.url("someone_elses"))

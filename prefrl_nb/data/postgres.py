@@ -44,6 +44,8 @@ URL_SCHEMES = ("postgresql", "postgres")
 SCHEMA_PREFIX = "prefrl_"
 _SESSION_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 _CONNECT_TIMEOUT_S = 10
+_POOL_WAIT_S = 5
+"""Longest wait for a connection of the pool: past it, the server is reported away."""
 _POOL_SIZE = 4
 _WITH_ID = ("segments", "queries", "comparisons", "checkpoints")
 _INSERT_INTO = re.compile(r"\s*INSERT INTO (\w+)", re.IGNORECASE)
@@ -272,8 +274,6 @@ class PgConnections:
     def __init__(self, url: str, *, create: bool = True) -> None:
         _require_psycopg()
         import psycopg
-        from psycopg_pool import ConnectionPool
-
         self.url = url
         self.conninfo, self.session, self.shown = parse_url(url)
         self.schema = schema_name(self.session)
@@ -287,15 +287,31 @@ class PgConnections:
             self._prepare(first, create)
         finally:
             first.close()
-        self._pool = ConnectionPool(
+        self._lock = threading.Lock()
+        self._pool = self._new_pool()
+        self._closed = False
+
+    def _new_pool(self) -> Any:
+        from psycopg_pool import ConnectionPool
+
+        pool = ConnectionPool(
             self.conninfo, min_size=1, max_size=_POOL_SIZE, open=False,
             kwargs={"autocommit": True, "connect_timeout": _CONNECT_TIMEOUT_S},
             configure=self._configure, check=ConnectionPool.check_connection,
             name=f"prefrl-{self.session}",
         )
-        self._pool.open(wait=False)
-        self._lock = threading.Lock()
-        self._closed = False
+        pool.open(wait=False)
+        return pool
+
+    def _reconnect(self) -> None:
+        """After the server went away: a fresh pool, which tries to connect at once (the
+        old one's retries back off, doubling, past a minute after a longer outage)."""
+        with self._lock:
+            if self._closed:
+                return
+            old, self._pool = self._pool, self._new_pool()
+        threading.Thread(target=old.close, kwargs={"timeout": 1.0}, daemon=True,
+                         name="prefrl-pool-close").start()
 
     def _configure(self, con: psycopg.Connection[Any]) -> None:
         from psycopg import sql
@@ -378,9 +394,10 @@ class PgConnections:
 
     def close(self) -> None:
         """Close every connection. Idempotent; later calls to other methods raise."""
-        if self._closed:
-            return
-        self._closed = True
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
         self._pool.close()
 
     def _check_open(self) -> None:
@@ -394,12 +411,13 @@ class PgConnections:
 
         self._check_open()
         try:
-            with self._pool.connection(timeout=_CONNECT_TIMEOUT_S) as con:
+            with self._pool.connection(timeout=_POOL_WAIT_S) as con:
                 yield con
         except PoolTimeout:
+            self._reconnect()
             raise DatabaseError(
                 f"the PostgreSQL server of {self.shown} did not answer for "
-                f"{_CONNECT_TIMEOUT_S} s; it may be down or restarting: the session "
+                f"{_POOL_WAIT_S} s; it may be down or restarting: the session "
                 "reconnects by itself once it is back"
             ) from None
         except psycopg.errors.InsufficientPrivilege as e:
@@ -408,7 +426,10 @@ class PgConnections:
                 "labeller's role may read the session and add, or undo, answers under its "
                 "own name only"
             ) from None
+        except psycopg.errors.TransactionRollback as e:  # a deadlock: the server's word
+            raise DatabaseError(f"{self.shown}: {' '.join(str(e).split())}; try again") from None
         except psycopg.OperationalError as e:
+            self._reconnect()
             raise DatabaseError(
                 f"lost the connection to the PostgreSQL server of {self.shown} ("
                 f"{' '.join(str(e).split())}); nothing of this call was committed; the "

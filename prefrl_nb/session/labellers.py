@@ -33,7 +33,7 @@ class TeacherThread:
 
     def __init__(
         self, teacher: SimulatedTeacher, *, take: Callable[[float], ReadyQuery | None],
-        answer: Callable[..., Comparison], n: int | None, interval: float,
+        answer: Callable[..., Comparison | None], n: int | None, interval: float,
         running: Callable[[], bool], on_error: Callable[[str], None],
     ) -> None:
         self.teacher = teacher

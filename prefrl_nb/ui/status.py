@@ -25,6 +25,9 @@ def waiting_text(status: Status) -> str:
         return f"Training {status.phase}: no more pairs to judge."
     if status.phase == "created":
         return "The workbench has not started yet: run wb.start()."
+    if status.phase == "server_away":
+        return ("The session's database server cannot be reached: this panel reconnects by "
+                "itself once it is back; every answer it acknowledged is kept.")
     if status.phase == "runner_away":
         return ("The session's runner is not running: pairs asked already can still be "
                 "judged here; new ones come once it starts again.")

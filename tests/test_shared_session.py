@@ -135,7 +135,7 @@ def test_a_killed_labellers_pairs_go_to_another_once_their_lease_ends(
         proc.wait()
     started = time.monotonic()
     with prefrl_nb.join(url, labeller="human:bo") as bo:
-        got = []
+        got: list[int] = []
         while len(got) < 3 and time.monotonic() - started < 20:
             q = bo.next_query(timeout=0.5)
             if q is not None:
@@ -179,6 +179,8 @@ def test_two_joined_labellers_and_the_runner_share_one_session(
         wb.stop()
         comps = wb.db.comparisons()
         table = {r.labeller: r for r in wb.labellers()}
+        reward = prefrl_nb.load_reward(url)  # from the server's index of the runner's files
+        assert isinstance(reward, prefrl_nb.RewardModel)
         queries = {q: wb.db.get_query(q) for q in {c.query_id for c in comps}}
     took = time.monotonic() - started
     assert list(tmp_path.glob("*.ckpt/policy_latest.zip"))

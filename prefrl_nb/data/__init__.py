@@ -9,5 +9,5 @@ from prefrl_nb._lazy import namespace
 __getattr__, __dir__ = namespace(
     __name__,
     ("segments", "errors", "codec", "cache", "schema", "connections", "store", "transfer",
-     "parquet", "postgres"),
+     "parquet", "postgres", "handout", "roles"),
 )

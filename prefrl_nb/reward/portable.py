@@ -24,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from prefrl_nb.config import Config
+from prefrl_nb.data.postgres import is_url
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.envs.make import make_env
 from prefrl_nb.reward.ensemble import RewardEnsemble
@@ -264,6 +265,18 @@ def load_reward(
     """
     if not isinstance(source, (str, os.PathLike)):
         return _from_workbench(source, device)
+    if is_url(source):  # a session on a server: its checkpoints are the runner's files
+        config, ref = _saved(str(source), overrides)
+        if ref is None:
+            raise NoRewardModelError(_no_model(str(source)) + "; a model is saved after "
+                                     "every fit")
+        ckpt = Path(ref["path"])
+        if not ckpt.is_file():
+            raise FileNotFoundError(
+                f"{ckpt}: the session's reward model is a file on its runner's machine; load "
+                "it there, or copy it here and pass its path with config=Config.from_dict("
+                "PreferenceDB(url).get_config())")
+        return _from_state(torch.load(ckpt, weights_only=True), config, device)
     path = Path(source)
     if not path.is_file():
         raise FileNotFoundError(f"no session or reward model at {path}: check the path")
@@ -280,7 +293,10 @@ def load_reward(
         # Relative to the database's folder, as Checkpoints writes it.
         ckpt = Path(ref["path"])
         ckpt = ckpt if ckpt.is_absolute() else path.parent / ckpt
-    state: dict[str, Any] = torch.load(ckpt, weights_only=True)
+    return _from_state(torch.load(ckpt, weights_only=True), config, device)
+
+
+def _from_state(state: dict[str, Any], config: Config, device: str | torch.device) -> RewardModel:
     env = make_env(config)
     try:
         return RewardModel.from_state(state, config, env.observation_space, env.action_space,
@@ -305,9 +321,11 @@ def _database_beside(pt: Path) -> Path:
     return found[0]
 
 
-def _saved(db_path: Path, overrides: dict[str, Any]) -> tuple[Config, dict[str, Any] | None]:
+def _saved(
+    db_path: str | Path, overrides: dict[str, Any],
+) -> tuple[Config, dict[str, Any] | None]:
     """A session's settings and its latest reward checkpoint (None: none yet), read only."""
-    with PreferenceDB(db_path) as db:
+    with PreferenceDB(db_path, create=False) as db:
         saved = db.get_config()
         ref = db.latest_checkpoint("reward")
     if saved is None:
@@ -315,7 +333,7 @@ def _saved(db_path: Path, overrides: dict[str, Any]) -> tuple[Config, dict[str, 
     return Config.from_dict(saved, **overrides), ref
 
 
-def _no_model(db_path: Path) -> str:
+def _no_model(db_path: str | Path) -> str:
     return (f"the session {db_path} has no reward model yet: label some pairs and let it "
             "fit (wb.start(); wb.wait(labels=...))")
 

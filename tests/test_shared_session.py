@@ -252,3 +252,23 @@ def test_a_schema_that_is_not_a_session_is_left_alone(postgres: Server) -> None:
         con.execute("CREATE TABLE prefrl_someone_elses.t (x int)")
     with pytest.raises(NotADatabaseError, match="is not a prefrl-nb session"):
         PreferenceDB(postgres.url("someone_elses"))
+
+
+def test_a_joined_labellers_panel_answers_under_its_name_without_training_controls(
+    postgres: Server,
+) -> None:
+    url = postgres.url()
+    ids = a_session(url, 6, render_clips=False)
+    with prefrl_nb.join(url, labeller="human:ana") as ana:
+        panel = ana.panel(auto_teacher="perfect")  # the teacher clicks, as in a notebook
+        try:
+            assert panel.pause_button.layout.display == "none"
+            assert panel.stop_button.layout.display == "none"
+            assert ana.wait(answers=len(ids), timeout=30)
+            panel.refresh()
+            assert "6 / 20 (6 yours)" in panel.status_line.value
+            assert panel.error_texts == []
+        finally:
+            panel.close()
+    with PreferenceDB(url) as db:
+        assert [c.labeller for c in db.comparisons()] == ["human:ana"] * 6

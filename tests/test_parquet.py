@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -262,3 +263,26 @@ def test_without_pyarrow_the_error_says_which_extra_to_install(tmp_path: Path) -
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "pip install 'prefrl-nb[parquet]'" in done.stdout
+
+
+def test_labels_go_between_the_engines_as_parquet(
+    two_dbs: tuple[Callable[[str], str], Callable[[str], str]], tmp_path: Path,
+) -> None:
+    src_db, dst_db = two_dbs
+    with PreferenceDB(src_db("a.db")) as a:
+        ids = a.add_segments([full_segment(seed=s) for s in (2, 3, 4)])
+        q = a.add_query(ids[0], ids[1], 0.25, 40)
+        a.answer(q.id, "left", "human:ana", response_time=1.5)
+        a.add_comparison(ids[2], ids[1], "equal", "teacher:perfect", created_at=5.0)
+        a.set_config({"env_id": "Hopper-v5"})
+        out = a.export_parquet(tmp_path / "a.parquet")
+        before = a.comparisons()
+        segs = {i: a.get_segment(i) for i in ids}
+    with PreferenceDB(dst_db("b.db")) as b:
+        result = b.import_parquet(out)
+        after = b.comparisons()
+        assert [(c.label, c.labeller, c.created_at, c.response_time) for c in after] == [
+            (c.label, c.labeller, c.created_at, c.response_time) for c in before]
+        for old, new in result.segment_ids.items():
+            assert_same_segment(b.get_segment(new), segs[old])
+        assert b.import_parquet(out).comparison_ids == {}  # the same labels: not again

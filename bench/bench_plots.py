@@ -1,16 +1,18 @@
-"""CPU time of one redraw of the panel's live plots, and the refresh cadence it leads to.
+"""CPU time of the panel's live plots in the kernel: their data now, a matplotlib redraw before.
 
 Run from the repository root::
 
     .venv/bin/python -m bench.bench_plots
 
-The panel's refresh thread redraws the four live plots (:func:`prefrl_nb.ui.plots.render_plots`)
-when the data changed, in the kernel's process, where the drawing holds the interpreter lock
-against the agent's loop. The history drawn here is the size of a session after 60k steps and
-50 labels (60 returns, 10 evaluations, 16 fits, 500 scored segments, a 1,000-step episode). The
-redraw's CPU time is the median over ``--repeats``; the cadence is
-:func:`prefrl_nb.ui.panel.plot_delay` for it at the panel's default ``plot_every``. The last line
-printed is one JSON object; each run is appended to ``docs/results/plots.jsonl``.
+The panel's refresh thread sends the four live plots' data
+(:func:`prefrl_nb.ui.live_plots.plot_data`) when it changed, from the kernel's process, where
+the work holds the interpreter lock against the agent's loop; the browser draws them. Before,
+it redrew them there with matplotlib (:func:`prefrl_nb.ui.plots.render_plots`, still what
+``wb.plot()`` draws), which cost so much that it redrew at most every
+max(plot_every, cost / 0.1) seconds. The history here is the size of a session after 60k steps
+and 50 labels (60 returns, 10 evaluations, 16 fits, 500 scored segments, a 1,000-step
+episode). CPU times are medians over ``--repeats``. The last line printed is one JSON object;
+each run is appended to ``docs/results/plots.jsonl``.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 from bench.results import record
 from prefrl_nb.reward.training import FitReport
 from prefrl_nb.session.views import History
-from prefrl_nb.ui.panel import plot_delay
+from prefrl_nb.ui.live_plots import plot_data
 from prefrl_nb.ui.plots import plot_figure, render_plots
 
 PLOT_EVERY = 2.5  # the panel's default
@@ -61,15 +63,19 @@ def main() -> None:
     render_plots(history)  # fonts and caches loaded once, as in a running panel
     redraw = statistics.median(cpu_seconds(lambda: render_plots(history), args.repeats))
     build = statistics.median(cpu_seconds(lambda: plot_figure(history), args.repeats))
-    delay = plot_delay(PLOT_EVERY, redraw)
-    print(f"one redraw: {redraw * 1e3:.0f} ms of CPU ({build * 1e3:.0f} ms of it building the "
-          f"figure, the rest drawing and PNG encoding)")
-    print(f"at plot_every={PLOT_EVERY} s a redraw would take {redraw / PLOT_EVERY:.0%} of a "
-          f"core; the panel redraws every {delay:.1f} s ({redraw / delay:.0%})")
-    summary = {"redraw_cpu_s": round(redraw, 4), "figure_cpu_s": round(build, 4),
+    data = statistics.median(cpu_seconds(lambda: json.dumps(plot_data(history)), args.repeats))
+    size = len(json.dumps(plot_data(history)))
+    old_delay = max(PLOT_EVERY, redraw / 0.1)  # what the panel waited after a redraw before
+    print(f"the panel's plot data: {data * 1e3:.1f} ms of CPU, {size / 1024:.0f} KiB of JSON, "
+          f"sent every {PLOT_EVERY} s while it changes: {data / PLOT_EVERY:.2%} of a core")
+    print(f"a matplotlib redraw (wb.plot(); the panel before): {redraw * 1e3:.0f} ms of CPU "
+          f"({build * 1e3:.0f} ms of it building the figure), {redraw / PLOT_EVERY:.0%} of a "
+          f"core at plot_every={PLOT_EVERY} s, so the panel redrew every {old_delay:.1f} s")
+    summary = {"data_cpu_s": round(data, 5), "data_json_bytes": size,
+               "redraw_cpu_s": round(redraw, 4), "figure_cpu_s": round(build, 4),
                "plot_every_s": PLOT_EVERY, "share_at_plot_every": round(redraw / PLOT_EVERY, 3),
-               "panel_delay_s": round(delay, 2), "share": round(redraw / delay, 3),
-               "repeats": args.repeats}
+               "panel_delay_s": PLOT_EVERY, "share": round(data / PLOT_EVERY, 5),
+               "matplotlib_delay_s": round(old_delay, 2), "repeats": args.repeats}
     record("plots", summary)  # every run kept in docs/results/plots.jsonl
     print(json.dumps(summary))
 

@@ -88,23 +88,26 @@ def test_a_second_opinion_goes_to_two_different_labellers(postgres: Server) -> N
 
 
 def test_labellers_asking_at_once_each_get_pairs_of_their_own(postgres: Server) -> None:
-    import threading
-
     url = postgres.url()
-    ids = a_session(url, 40)
-    taken: dict[str, list[int]] = defaultdict(list)
-    with PreferenceDB(url) as db:
-        def take(who: str) -> None:
-            while (q := handout.lease_next(db, who, 60)) is not None:
-                taken[who].append(q.id)
-
-        threads = [threading.Thread(target=take, args=(f"human:p{i}",)) for i in range(4)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-    every = [q for qs in taken.values() for q in qs]
-    assert sorted(every) == ids  # each pair to exactly one labeller
+    ids = a_session(url, 300)
+    script = textwrap.dedent("""
+        import sys
+        from prefrl_nb.data import handout
+        from prefrl_nb.data.store import PreferenceDB
+        db, who = PreferenceDB(sys.argv[1]), sys.argv[2]
+        while (q := handout.lease_next(db, who, 60)) is not None:
+            db.answer(q.id, "left", who)  # a pair leased twice would be refused here
+            print(q.id, flush=True)
+    """)
+    # Processes, not threads: they lease and answer truly at once, as labellers do.
+    procs = [subprocess.Popen([sys.executable, "-c", script, url, f"human:p{i}"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(5)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0] * 5, [err for _, err in outs]
+    every = [int(x) for out, _ in outs for x in out.split()]
+    assert sorted(every) == ids  # each pair to exactly one labeller, answered once
+    assert all(out.split() for out, _ in outs)  # and every labeller got some
 
 
 def test_a_killed_labellers_pairs_go_to_another_once_their_lease_ends(

@@ -14,7 +14,10 @@ pool never hands a labeller a pair it has answered or holds already, so the two 
 to two labellers, and their answers measure agreement.
 
 Choosing the next pair is one statement, ``SELECT … FOR UPDATE SKIP LOCKED``: labellers
-asking at the same moment each lock a different query and never wait for each other.
+asking at the same moment each lock a different query and never wait for each other. Once
+the row is locked, a second statement checks that the pair is free still: the first one
+judged by a snapshot taken before the lock, and an answer or a lease committed in between
+(each written under the same row lock) would have been missed.
 Times are the server's clock, so labellers on machines whose clocks differ agree on
 when a lease ends.
 """
@@ -22,7 +25,7 @@ when a lease ends.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from prefrl_nb.data.schema import _QUERY_COLUMNS, _index, _query_from_row
 from prefrl_nb.data.segments import Query, check_labeller
@@ -97,7 +100,8 @@ def lease_next(
             ).fetchone()
             if row is None:
                 return None
-            if con.execute(_LEASE, {**params, "id": row[0]}).fetchone() is not None:
+            if _still_free(con, {**params, "id": row[0]}) and con.execute(
+                    _LEASE, {**params, "id": row[0]}).fetchone() is not None:
                 return _query_from_row(row)
         skipped = [*skipped, int(row[0])]  # taken a moment ago: try the next
     return None
@@ -120,7 +124,18 @@ def claim(db: PreferenceDB, labeller: str, query_id: int, seconds: float) -> boo
             f"SELECT q.id FROM queries q WHERE q.id = %(id)s AND {_FREE} "
             "FOR UPDATE SKIP LOCKED", params,
         ).fetchone()
-        return row is not None and con.execute(_LEASE, params).fetchone() is not None
+        return (row is not None and _still_free(con, params)
+                and con.execute(_LEASE, params).fetchone() is not None)
+
+
+def _still_free(con: Any, params: dict[str, object]) -> bool:
+    """Whether the query whose row this transaction has just locked is free still.
+
+    The statement that locked it judged it by a snapshot taken before the lock: an answer
+    or a lease committed in between (each holds the same row lock while it is written)
+    was not seen. A new statement sees every one committed, and none can commit now."""
+    return con.execute(f"SELECT 1 FROM queries q WHERE q.id = %(id)s AND {_FREE}",
+                       params).fetchone() is not None
 
 
 def renew(

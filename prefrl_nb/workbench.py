@@ -100,14 +100,15 @@ class Workbench:
     def __init__(self, config: Config, db_path: str | os.PathLike[str], *, _resume: bool = False):
         self.config = config
         shared = is_url(db_path)
+        # db_path: the database file, or for a session on a server <working folder>/NAME,
+        # from which its local files (checkpoints, TensorBoard run) are named. location:
+        # where the database is, for messages (a URL without its password).
         if shared:
             _, session, self.location = parse_url(str(db_path))
             self.db_path = Path.cwd() / session
         else:
             self.db_path = Path(db_path)
             self.location = str(self.db_path)
-        """The database file, or for a session on a server ``<working folder>/NAME``, from
-        which its local files (checkpoints, TensorBoard run) are named."""
         self.tensorboard_folder: Path | None = None
         """The session's TensorBoard run (``Config.tensorboard_log``), or None."""
         if config.tensorboard_log is not None:

@@ -45,6 +45,8 @@ SCHEMA_PREFIX = "prefrl_"
 _SESSION_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 _CONNECT_TIMEOUT_S = 10
 _POOL_WAIT_S = 5
+_AFTER_OUTAGE = ("A labeller's kernel reconnects by itself once the server is back; a runner "
+                 "stopped by this goes on with Workbench.open(url).start()")
 """Longest wait for a connection of the pool: past it, the server is reported away."""
 _POOL_SIZE = 4
 _WITH_ID = ("segments", "queries", "comparisons", "checkpoints")
@@ -417,8 +419,8 @@ class PgConnections:
             self._reconnect()
             raise DatabaseError(
                 f"the PostgreSQL server of {self.shown} did not answer for "
-                f"{_POOL_WAIT_S} s; it may be down or restarting: the session "
-                "reconnects by itself once it is back"
+                f"{_POOL_WAIT_S} s; it may be down or restarting. Nothing of this call was "
+                f"recorded. {_AFTER_OUTAGE}"
             ) from None
         except psycopg.errors.InsufficientPrivilege as e:
             raise PermissionDeniedError(
@@ -432,8 +434,8 @@ class PgConnections:
             self._reconnect()
             raise DatabaseError(
                 f"lost the connection to the PostgreSQL server of {self.shown} ("
-                f"{' '.join(str(e).split())}); nothing of this call was committed; the "
-                "session reconnects by itself once the server is back"
+                f"{' '.join(str(e).split())}); this call may not have been recorded (a lost "
+                f"commit's answer is refused as answered if given again). {_AFTER_OUTAGE}"
             ) from None
 
     @contextmanager

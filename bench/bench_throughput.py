@@ -4,7 +4,13 @@ The session runs all of the paper's processes at once (asynchronous schedule): R
 reward fitting as labels arrive, and a teacher answering one pair every ``--interval``
 seconds. With ``--viewer`` a viewer is open, as a panel is for a person, so the next pairs
 are rendered to clips; without it no clip is rendered (a synthetic teacher judges
-segments). Session and plain PPO alternate ``--repeats`` times in this one process, and
+segments). With ``--panel`` a person's whole panel is open instead (``wb.panel()`` in this
+process, as in a notebook's kernel: clips, the status line twice a second, the live plots'
+data every 2.5 s), and its teacher answers through the panel's own handler every
+``--interval`` seconds, as clicks do; ``--panel both`` alternates that panel with one that
+also redraws the four plots with matplotlib in the process, as the panel did before its
+plots were drawn in the browser (``mpl`` rows). Session and plain PPO alternate
+``--repeats`` times in this one process, and
 both count the steps the agent really took (``model.num_timesteps``; PPO rounds up to whole
 rollouts). The training phase is timed for the ratio (after the initial labels), and the
 whole session too (start to finish). Peak memory is summed over the session's processes.
@@ -13,6 +19,7 @@ Usage::
 
     python -m bench.bench_throughput Hopper-v5 --timesteps 30000 --repeats 3
     python -m bench.bench_throughput Hopper-v5 --viewer --interval 3
+    python -m bench.bench_throughput Hopper-v5 --panel both --interval 3 --repeats 6
 
 The last line printed is one JSON object with every figure.
 """
@@ -37,7 +44,43 @@ STALL_TIMEOUT = 300.0
 """Seconds without a new step or label before a run is given up."""
 
 
-def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
+class MatplotlibRedraws:
+    """The panel's plots as it drew them before they moved to the browser: the four plots
+    redrawn with matplotlib in this process whenever their data changed, at most every
+    2.5 s and no more than a tenth of a core (the delay after a redraw that took c seconds
+    of CPU was max(2.5, c / 0.1))."""
+
+    def __init__(self, wb: Any) -> None:
+        import threading
+
+        self.wb, self.redraws, self.cpu = wb, 0, 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-mpl-plots", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from prefrl_nb.ui.plots import history_key, render_plots
+
+        key = None
+        while not self._stop.is_set():
+            history = self.wb.history()
+            cost = 0.0
+            if history_key(history) != key:
+                started = time.thread_time()
+                render_plots(history)
+                cost = time.thread_time() - started
+                key = history_key(history)
+                self.redraws += 1
+                self.cpu += cost
+            self._stop.wait(max(2.5, cost / 0.1))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+
+def session_run(args: argparse.Namespace, seed: int, *, matplotlib: bool = False,
+                ) -> dict[str, Any]:
     from bench.cpu import CpuByThread
     from bench.memory import PeakMemory
     from bench.session_wait import wait_for_phase, wait_until_finished
@@ -56,9 +99,16 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     t_start = time.monotonic()
     with Workbench(cfg, db) as wb:
         wb.start()
-        if args.viewer:
-            wb.add_viewer()
-        wb.teach(PerfectTeacher(), interval=args.interval)
+        panel = redraws = None
+        if args.panel != "none":
+            panel = wb.panel(auto_teacher="")
+            panel.set_teacher(PerfectTeacher(), pace=args.interval)
+            if matplotlib:
+                redraws = MatplotlibRedraws(wb)
+        else:
+            if args.viewer:
+                wb.add_viewer()
+            wb.teach(PerfectTeacher(), interval=args.interval)
         wait_for_phase(wb, {"training"}, timeout=START_TIMEOUT)
         if args.pin:
             from bench.cpu import pin_agent
@@ -83,6 +133,10 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         whole = time.monotonic() - t_start
         steps = wb.status().timesteps - n0
         used = cpu.end()
+        if redraws is not None:
+            redraws.stop()
+        if panel is not None:
+            panel.close()
         out = {"fps": steps / seconds, "whole_seconds": whole,
                # CPU seconds per 10,000 agent steps of the training phase, by thread/process.
                "cpu_per_10k_steps": {k: round(v * 10_000 / steps, 2) for k, v in used.items()},
@@ -90,6 +144,9 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
                                        for k, v in cpu.waits().items()},
                "labels": wb.num_labels() - labels0, "fits": len(wb.history().fits),
                "queue_empty_share": empty_polls / max(polls, 1)}
+        if redraws is not None:
+            out["mpl_redraws"] = redraws.redraws
+            out["mpl_cpu_per_redraw"] = redraws.cpu / max(redraws.redraws, 1)
     out.update(memory.stop())
     return out
 
@@ -125,6 +182,10 @@ def main() -> None:
     add_session_arguments(p)
     p.add_argument("--viewer", action="store_true", help="a viewer is open: clips rendered")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--panel", choices=["none", "browser", "both"], default="none",
+                   help="a person's panel open in this process (its plots drawn in the "
+                        "browser); both: alternate it with one that also redraws them with "
+                        "matplotlib in the process, as before")
     p.add_argument("--record", action="store_true",
                    help="append the summary to docs/results/throughput.jsonl")
     p.add_argument("--threads", action="store_true",
@@ -133,17 +194,21 @@ def main() -> None:
                    help="the agent's thread alone on core 0 while it trains, the session's "
                         "other threads and processes on the other cores (plain PPO on core 0)")
     args = p.parse_args()
-    sessions, plains = [], []
+    sessions, plains, mpls = [], [], []
     for rep in range(args.repeats):
         sessions.append(session_run(args, rep))
+        if args.panel == "both":
+            mpls.append(session_run(args, rep, matplotlib=True))
         plains.append(plain_run(args, rep))
-        print(f"repeat {rep}: session {sessions[-1]['fps']:.0f} steps/s, plain PPO "
+        mpl = f", with matplotlib plots {mpls[-1]['fps']:.0f}" if mpls else ""
+        print(f"repeat {rep}: session {sessions[-1]['fps']:.0f} steps/s{mpl}, plain PPO "
               f"{plains[-1]['fps']:.0f} steps/s", flush=True)
     ratios = [s["fps"] / q["fps"] for s, q in zip(sessions, plains, strict=True)]
     whole = [s["whole_seconds"] / q["whole_seconds"] for s, q in zip(sessions, plains,
                                                                       strict=True)]
     summary = {
-        "env": args.env_id, "timesteps": args.timesteps, "viewer": args.viewer,
+        "env": args.env_id, "timesteps": args.timesteps,
+        "viewer": args.viewer or args.panel != "none",
         "pin": args.pin,
         "interval": args.interval, "repeats": args.repeats, "cores": os.cpu_count(),
         "session_fps": [round(s["fps"]) for s in sessions],
@@ -166,7 +231,17 @@ def main() -> None:
         "waits_per_10k_steps": _mean_by_key([s["waits_per_10k_steps"] for s in sessions]),
         "plain_waits_per_10k_steps": statistics.mean(q["waits_per_10k_steps"] for q in plains),
         "labels": [s["labels"] for s in sessions],
+        "panel": args.panel,
     }
+    if mpls:
+        mpl_ratios = [s["fps"] / q["fps"] for s, q in zip(mpls, plains, strict=True)]
+        summary.update({
+            "mpl_session_fps": [round(s["fps"]) for s in mpls],
+            "ratio_mpl_mean": statistics.mean(mpl_ratios), "ratio_mpl_min": min(mpl_ratios),
+            "mpl_redraws": [s["mpl_redraws"] for s in mpls],
+            "mpl_cpu_per_redraw": statistics.mean(s["mpl_cpu_per_redraw"] for s in mpls),
+            "mpl_cpu_per_10k_steps": _mean_by_key([s["cpu_per_10k_steps"] for s in mpls]),
+        })
     if args.record:
         from bench.results import record
 

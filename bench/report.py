@@ -824,9 +824,18 @@ def _expand(key: str, *parent: str) -> Callable[[dict[str, Any]], list[dict[str,
 def _throughput(rows: Sequence[dict[str, Any]]) -> list[str]:
     """Session ÷ plain PPO per repeat, by setting, machine and day, then over all days."""
     def setting(r: dict[str, Any]) -> str:
-        text = ("viewer" if r.get("viewer") else "no viewer") + (
-            f", an answer every {_fmt(float(r.get('interval') or 1.0))} s")
+        shown = {"browser": "a person's panel, plots drawn in the browser",
+                 "matplotlib": "a person's panel, plots redrawn by matplotlib in the kernel"}
+        text = shown.get(r.get("panel") or "", "viewer" if r.get("viewer") else "no viewer")
+        text += f", an answer every {_fmt(float(r.get('interval') or 1.0))} s"
         return text + (", pinned" if r.get("pin") else "")
+
+    # A `--panel both` row holds two sessions per repeat: each is a setting of its own.
+    rows = [x for r in rows for x in (
+        [{**r, "panel": "browser"},
+         {**r, "panel": "matplotlib", "session_fps": r.get("mpl_session_fps"),
+          "whole_session_time_ratio_mean": None}]
+        if r.get("panel") == "both" else [r])]
 
     def lines(by_day: bool) -> list[str]:
         groups: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
@@ -1016,12 +1025,27 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
                        ("x-velocity, m/s", "velocity"), ("Σ r̂ ~ taste", "correlation"),
                        ("seconds", "session_seconds")))),
     "plots": (
-        "`bench.bench_plots`: CPU seconds of one redraw of the panel's live plots.",
-        _simple(*_cols(("redraw", "redraw_cpu_s"), ("building the figure", "figure_cpu_s"),
+        "`bench.bench_plots`: CPU seconds the panel's live plots cost the kernel: their data "
+        "(since the browser draws them) and a matplotlib redraw (what the panel did before; "
+        "`wb.plot()` still draws it).",
+        _simple(*_cols(("panel's data", "data_cpu_s"), ("its JSON, bytes", "data_json_bytes"),
+                       ("matplotlib redraw", "redraw_cpu_s"),
+                       ("building the figure", "figure_cpu_s"),
                        ("plot_every", "plot_every_s"),
-                       ("share of a core at plot_every", "share_at_plot_every"),
+                       ("redraw's share of a core at plot_every", "share_at_plot_every"),
                        ("delay the panel takes", "panel_delay_s"),
-                       ("share of a core", "share"), ("repeats", "repeats")))),
+                       ("panel's share of a core", "share"), ("repeats", "repeats")))),
+    "suite": (
+        "`bench.bench_suite --record`: the test suite as `make pytest` runs it (two workers), "
+        "wall time, outcomes and its slowest tests; the load is the machine's as it started.",
+        _simple(*_cols(("minutes", "minutes"), ("tests", "tests"), ("passed", "passed"),
+                       ("failed", "failed"), ("errors", "errors"), ("skipped", "skipped"),
+                       ("browser required", "browser_required"),
+                       ("test time summed, s", "test_seconds_summed"),
+                       ("load at start", "machine_at_start.load_1min")),
+                ("slowest three", lambda r: ", ".join(
+                    f"{name.split('::')[-1]} ({seconds:.0f} s)"
+                    for name, seconds in (r.get("slowest") or [])[:3]) or None))),
     "reward_scale": (
         "`bench.bench_reward_scale`: the session's agent on the true reward, as it is and "
         "standardized as r̂ is.",

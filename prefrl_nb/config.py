@@ -205,7 +205,7 @@ class Config:
     session on a PostgreSQL server (a file has one labeller: there it asks nothing twice)."""
     lease_seconds: float = 120.0
     """On a shared session, how long a pair handed to a labeller stays theirs unanswered
-    while their kernel stops renewing it (a closed laptop) before it goes to another."""
+    (a closed laptop, an idle panel) before it goes back to the pool, for another."""
 
     # --- the reward model
     n_members: int = 3

@@ -11,8 +11,8 @@ The kernel that joins runs no RL and fits nothing. It leases pairs from the sess
 pool (:mod:`prefrl_nb.data.handout`), reads their segments from the database and renders
 the clips itself, from the stored config (the env is made here), so more labellers add
 no load to the runner. A background thread keeps ``prefetch`` pairs leased and rendered
-ahead of the person and renews their leases; a pair left unanswered when this kernel
-goes away (a closed laptop) returns to the pool once its lease ends. Every answer is
+ahead of the person; a pair left unanswered (a closed laptop, an idle panel) returns to
+the pool once its lease ends, ``Config.lease_seconds`` after it was handed out. Every answer is
 committed to the database before :meth:`Labeller.answer` returns, under the name the
 labeller joined with, whoever chose it (the person, or a teacher driving the panel).
 """
@@ -384,7 +384,7 @@ class Labeller:
         return SessionState.fits_from_saved(fits[-1:])[0][1] if fits else None
 
     def _run(self) -> None:
-        """Keep ``prefetch`` pairs leased, read and (for a viewer) rendered; renew leases."""
+        """Keep ``prefetch`` pairs leased, read and (for a viewer) rendered."""
         lease = self.config.lease_seconds
         renderer: Any = None
         try:
@@ -407,11 +407,10 @@ class Labeller:
         """One look at the pool; returns the renderer (made on first use)."""
         self._runner = runner_running(self.db)
         mine = self._pairs.held_ids() | self._pairs.waiting_ids()
-        kept = handout.renew(self.db, self.labeller, mine, lease)
-        self._pairs.discard(mine - kept)  # expired and taken by another
+        # Not ours any more: its lease ran out and it went to another, or was answered.
+        self._pairs.discard(handout.taken_elsewhere(self.db, self.labeller, mine))
         while self._pairs.depth() < self.prefetch and not self._closed.is_set():
-            query = handout.lease_next(self.db, self.labeller, lease,
-                                       skip=sorted(mine | kept))
+            query = handout.lease_next(self.db, self.labeller, lease, skip=sorted(mine))
             self._pool_left = query is not None
             if query is None:
                 break

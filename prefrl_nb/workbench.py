@@ -304,8 +304,8 @@ class Workbench:
                 shows). Clips are rendered only while a viewer is open
                 (:meth:`add_viewer`) or with ``Config(render_clips=True)``.
             labeller: Who will judge it. On a shared session the pair is leased to them
-                (``Config.lease_seconds``, renewed while held here), and a pair they
-                answered already (the other copy of a second opinion) goes to others.
+                for ``Config.lease_seconds``, and a pair they answered already (the other
+                copy of a second opinion) goes to others.
         """
         if not self._asker.shared:
             return self._pairs.take(timeout, viewable=with_clips)

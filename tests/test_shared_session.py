@@ -61,7 +61,7 @@ def test_a_lease_hands_a_pair_to_one_labeller_until_it_runs_out(postgres: Server
         assert not handout.claim(db, "human:bo", q1, 60)
         time.sleep(0.7)  # ana's lease runs out: a closed laptop
         assert handout.claim(db, "human:bo", q1, 60)
-        assert handout.renew(db, "human:ana", [q1], 60) == set()  # bo's now
+        assert handout.taken_elsewhere(db, "human:ana", [q1, q3]) == {q1}  # bo's now
         # Ana answers anyway, before bo: it counts, and bo's answer is refused.
         db.answer(q1, "left", "human:ana")
         with pytest.raises(AlreadyAnsweredError):
@@ -158,7 +158,10 @@ def test_two_joined_labellers_and_the_runner_share_one_session(
 ) -> None:
     monkeypatch.chdir(tmp_path)  # the runner's checkpoints go to the working folder
     url = postgres.url()
-    cfg = Config(**{**TINY, "overlap": 0.25, "prefetch": 4})  # type: ignore[arg-type]
+    # A short lease: the two pairs the lecturer's panel keeps on screen, unanswered once
+    # its teacher stops, go to the students before long.
+    cfg = Config(**{**TINY, "overlap": 0.25, "prefetch": 4,  # type: ignore[arg-type]
+                    "render_clips": False, "lease_seconds": 3.0})
     started = time.monotonic()
     with Workbench(cfg, url) as wb:
         wb.start()
@@ -169,14 +172,18 @@ def test_two_joined_labellers_and_the_runner_share_one_session(
         bo = prefrl_nb.join(url, labeller="teacher:bo")
         ana.teach(PerfectTeacher(), interval=0.05)
         bo.teach(PerfectTeacher(), interval=0.05)
-        wb.teach(PerfectTeacher(), n=2, interval=0.3)  # the lecturer labels too
+        # The lecturer labels too, in the runner's own panel (a teacher clicking for them).
+        panel = wb.panel(labeller="human:lecturer", auto_teacher="")
+        panel.set_teacher(PerfectTeacher(), n=2, pace=0.3)
         try:
             # RL starts after the first 5 labels: the runner's 2 alone would never do.
             assert wb.wait(finished=True, timeout=120, progress=False)
             assert wb.status().timesteps == cfg.total_timesteps
             status = ana.status()
             assert status.own_labels == ana.my_answers() > 0
+            assert panel.error_texts == []
         finally:
+            panel.close()
             ana.close()
             bo.close()
         wb.stop()

@@ -2,12 +2,14 @@
 
 Every labeller (the runner's own panel or teacher, and each kernel that joined) takes a
 pair by *leasing* it: a row in ``leases`` says who holds which pending query until when.
-A pair is leased to one labeller at a time; an expired lease (a closed laptop, a killed
-kernel) is as good as none, so the pair goes back to the pool by itself. A labeller that
-keeps a pair on screen renews its lease. Answering deletes the lease in the answer's own
-transaction; the answer itself stays guarded by ``UNIQUE (query_id)`` and the row lock of
-:meth:`PreferenceDB.answer <prefrl_nb.data.store.PreferenceDB.answer>`, so a pair that
-was handed out twice after a lease expired is still answered once.
+A pair is leased to one labeller at a time, for ``Config.lease_seconds`` from when it was
+handed out; not answered by then (a closed laptop, a killed kernel, a panel left open and
+idle), it goes back to the pool by itself. Leases are not renewed: a labeller who left
+would otherwise hold pairs that the label schedule waits for. Answering deletes the lease
+in the answer's own transaction; the answer itself stays guarded by ``UNIQUE (query_id)``
+and the row lock of :meth:`PreferenceDB.answer <prefrl_nb.data.store.PreferenceDB.answer>`,
+so a pair handed out again after its lease ran out is still answered once: the first
+answer counts, and the other labeller is told it was answered already.
 
 A *second opinion* (``Config.overlap``) is a second query on the same two segments. The
 pool never hands a labeller a pair it has answered or holds already, so the two copies go
@@ -138,20 +140,18 @@ def _still_free(con: Any, params: dict[str, object]) -> bool:
                        params).fetchone() is not None
 
 
-def renew(
-    db: PreferenceDB, labeller: str | None, query_ids: Iterable[int], seconds: float,
-) -> set[int]:
-    """Extend ``labeller``'s leases of ``query_ids`` by ``seconds`` from now; returns the
-    ids it still holds (a lease that expired and went to someone else is not renewed).
-    ``labeller`` None: whoever holds them (the runner, for its panel and teacher)."""
+def taken_elsewhere(db: PreferenceDB, labeller: str, query_ids: Iterable[int]) -> set[int]:
+    """Those of ``query_ids`` (pairs ``labeller`` was handed) that are no longer theirs to
+    answer: answered, or leased now to someone else (after their lease ran out)."""
     ids = [_index(i, "query id") for i in query_ids]
     if not ids:
         return set()
     with _server(db).raw() as con:
         rows = con.execute(
-            f"UPDATE leases SET expires_at = {_NOW} + %s WHERE "
-            "(labeller = %s OR %s::text IS NULL) AND query_id = ANY(%s) RETURNING query_id",
-            (_seconds(seconds), labeller, labeller, ids),
+            "SELECT q.id FROM queries q WHERE q.id = ANY(%s) AND (EXISTS (SELECT 1 FROM "
+            "comparisons c WHERE c.query_id = q.id) OR EXISTS (SELECT 1 FROM leases l WHERE "
+            f"l.query_id = q.id AND l.labeller <> %s AND l.expires_at > {_NOW}))",
+            (ids, labeller),
         ).fetchall()
     return {int(r[0]) for r in rows}
 

@@ -153,8 +153,9 @@ class QueryMaker:
     def sync_shared(self) -> None:
         """On a shared session, take in what labellers elsewhere did (at most every
         :data:`SYNC_S` s): pairs they answered or hold leave the queue here, pairs whose
-        lease expired come back to it, the leases of pairs held here are renewed, their
-        answers count in the label schedule, and the runner's progress is posted for them."""
+        lease ran out come back to it (those held here stay held: their labeller may still
+        answer first), their answers count in the label schedule, and the runner's
+        progress is posted for them."""
         from prefrl_nb.data import handout
 
         now = time.monotonic()
@@ -166,7 +167,6 @@ class QueryMaker:
         self.pairs.discard(waiting - free)
         for qid in sorted(free - waiting - held):
             self.pairs.render_again(qid)
-        handout.renew(self.db, None, held, self.config.lease_seconds)
         labels = self.db.num_comparisons()
         if labels != self.state.labels:
             self.state.labels_changed(labels)

@@ -191,6 +191,12 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "explore-30k with every fit after the first run beside the agent, taken up "
             "three rollouts after its round (explore_steps=30000, lockstep_fit_lag=3)",
             overrides={"explore_steps": 30_000, "lockstep_fit_lag": 3}),
+    Variant("small-first-batch", "prefrl",
+            "a person's shorter wait: 7 % of the budget asked before RL (49 of 700, the "
+            "default 25 %: 175), the agent exploring 30,000 steps first so the first "
+            "labels' clips are of varied behaviour (initial_label_fraction=0.07, "
+            "explore_steps=30000)",
+            overrides={"initial_label_fraction": 0.07, "explore_steps": 30_000}),
     Variant("no-early-termination", "prefrl",
             "trained with terminate_when_unhealthy=False (fixed-length episodes)",
             env_kwargs={"terminate_when_unhealthy": False}, families=_UNHEALTHY),

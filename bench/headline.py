@@ -438,6 +438,9 @@ def section(files: Sequence[tuple[str, Sequence[dict[str, Any]]]], results_dir: 
         "Each option (`python -m bench.reproduce grids` lists them) pooled as the default is "
         "above, with the same columns; read a line against the default's of the same task, "
         "steps and budget."), "", *_table(lines(options, tables, zoo), with_variant=True), ""]
+    from bench.first_learning import table as first_learning_table
+
+    out += first_learning_table(files)
     crashes = crash_list(files)
     out += ["#### Crashed runs", ""]
     out += crashes or [_fill(

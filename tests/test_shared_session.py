@@ -282,3 +282,22 @@ def test_a_joined_labellers_panel_answers_under_its_name_without_training_contro
             panel.close()
     with PreferenceDB(url) as db:
         assert [c.labeller for c in db.comparisons()] == ["human:ana"] * 6
+
+
+def test_a_joined_labeller_renders_the_clips_in_its_own_kernel(postgres: Server) -> None:
+    from tests.clips_for_tests import record
+
+    url = postgres.url()
+    with PreferenceDB(url) as db:
+        db.set_config(Config(**{**TINY, "clip_size": (48, 32)}).to_dict())  # type: ignore[arg-type]
+        db.add_pairs([(record("CartPole-v1", 6, seed=1, mujoco=False),
+                       record("CartPole-v1", 6, seed=2, mujoco=False), 0.5, 0)])
+    with prefrl_nb.join(url, labeller="human:ana") as ana:
+        assert ana.next_query(timeout=1, with_clips=True) is None  # no viewer: no clips
+        ana.add_viewer()  # the panel does this
+        q = ana.next_query(timeout=30, with_clips=True)
+        assert q is not None and q.clips_unavailable is None
+        assert q.left_clip is not None and q.right_clip is not None
+        assert q.left_clip[4:8] == b"ftyp" and q.fps == 4.0  # MP4, at 6 steps / 1.5 s
+        assert q.true_preference in ("left", "right", "equal")
+        ana.remove_viewer()

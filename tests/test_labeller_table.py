@@ -1,0 +1,29 @@
+"""The lecturer's labeller table: it shows the answers there are and follows new ones."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from prefrl_nb import Workbench
+from prefrl_nb.ui.labellers import LabellerTable
+from tests.segments_for_tests import tiny_segment
+from tests.test_workbench import line_config
+
+
+def test_the_table_follows_the_answers_and_stops_when_closed(tmp_path: Path) -> None:
+    with Workbench(line_config(child_processes=False), tmp_path / "s.sqlite") as wb:
+        view = LabellerTable(wb, every=0.05)
+        try:
+            assert "No answers yet" in view.table.value
+            a, b = wb.db.add_segments([tiny_segment(0.0), tiny_segment(1.0)])
+            wb.db.add_comparison(a, b, "left", "human:ana")
+            wb.db.add_comparison(a, b, "left", "human:bo")
+            deadline = time.monotonic() + 10
+            while "human:bo" not in view.table.value and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert "human:ana" in view.table.value and "100 %" in view.table.value
+            assert view.error.value == ""
+        finally:
+            view.close()
+        assert not view._thread.is_alive()

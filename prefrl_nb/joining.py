@@ -30,7 +30,7 @@ import numpy as np
 from prefrl_nb.config import Config
 from prefrl_nb.data import handout
 from prefrl_nb.data.errors import AlreadyAnsweredError, DatabaseError
-from prefrl_nb.data.postgres import is_url, redact
+from prefrl_nb.data.postgres import PgConnections, is_url, redact
 from prefrl_nb.data.segments import Comparison, check_labeller
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.session.asking import LIVE_KEY
@@ -50,8 +50,9 @@ RUNNER_AWAY = "runner_away"
 """The phase a labeller sees while no runner holds the session (``Status.phase``)."""
 SERVER_AWAY = "server_away"
 """The phase a labeller sees while the session's server cannot be reached."""
-_IDLE_S = 0.5
-"""Longest wait of the labeller's thread between two looks at the pool."""
+_IDLE_S = 2.0
+"""Longest wait of the labeller's thread between two looks at the pool: new pairs wake it
+at once (LISTEN/NOTIFY); the wait bounds how late it sees a lease run out elsewhere."""
 
 
 def join(url: str, labeller: str, **kwargs: Any) -> Labeller:
@@ -116,6 +117,9 @@ class Labeller:
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._run, name="prefrl-labeller", daemon=True)
         self._thread.start()
+        self._listener = threading.Thread(target=self._listen, name="prefrl-labeller-listen",
+                                          daemon=True)
+        self._listener.start()
 
     # ------------------------------------------------------------------ labelling
     def next_query(
@@ -350,6 +354,7 @@ class Labeller:
             self._teacher = None
         self._closed.set()
         self._thread.join(10.0)
+        self._listener.join(5.0)
         try:
             handout.release(self.db, self.labeller,
                             self._pairs.held_ids() | self._pairs.waiting_ids())
@@ -402,6 +407,30 @@ class Labeller:
         finally:
             if renderer is not None:
                 renderer.close()
+
+    def _listen(self) -> None:
+        """Wake the labeller's thread when the runner announces new pairs; on a connection
+        of its own, made again after the server went away."""
+        import psycopg
+        from psycopg import sql
+
+        server = self.db._connections
+        assert isinstance(server, PgConnections)
+        while not self._closed.is_set():
+            try:
+                con = server.dedicated(application_name=f"prefrl-nb {self.labeller}"[:63])
+            except DatabaseError:
+                self._closed.wait(1.0)
+                continue
+            try:
+                con.execute(sql.SQL("LISTEN {}").format(sql.Identifier(server.channel)))
+                while not self._closed.is_set():
+                    for _ in con.notifies(timeout=0.5, stop_after=1):
+                        self._pairs.poke()
+            except psycopg.Error:
+                self._closed.wait(1.0)  # the server went away: listen again once it is back
+            finally:
+                con.close()
 
     def _round(self, lease: float, renderer: Any) -> Any:
         """One look at the pool; returns the renderer (made on first use)."""

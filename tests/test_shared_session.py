@@ -301,3 +301,22 @@ def test_a_joined_labeller_renders_the_clips_in_its_own_kernel(postgres: Server)
         assert q.left_clip[4:8] == b"ftyp" and q.fps == 4.0  # MP4, at 6 steps / 1.5 s
         assert q.true_preference in ("left", "right", "equal")
         ana.remove_viewer()
+
+
+def test_new_pairs_reach_a_waiting_labeller_at_once(postgres: Server) -> None:
+    url = postgres.url()
+    a_session(url, 0)
+    with prefrl_nb.join(url, labeller="human:ana") as ana, PreferenceDB(url) as runner:
+        assert ana.next_query(timeout=1.0) is None  # nothing yet: its thread waits
+        took = []
+        for i in range(3):
+            time.sleep(0.3)
+            (q,) = runner.add_pairs([(scored(float(i)), scored(i + 0.5), None, i)])
+            started = time.monotonic()
+            got = ana.next_query(timeout=10)
+            took.append(time.monotonic() - started)
+            assert got is not None and got.id == q.id
+            ana.answer(got.id, "left")
+        print("new pair → labeller:", ", ".join(f"{1000 * t:.0f} ms" for t in took))
+        # Announced by NOTIFY: well inside the labeller's 2 s between looks at the pool.
+        assert max(took) < 1.0

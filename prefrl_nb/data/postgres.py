@@ -279,6 +279,8 @@ class PgConnections:
         self.url = url
         self.conninfo, self.session, self.shown = parse_url(url)
         self.schema = schema_name(self.session)
+        self.channel = self.schema
+        """The LISTEN/NOTIFY channel on which new pairs are announced."""
         self._closed = True
         try:
             first = psycopg.connect(self.conninfo, autocommit=True,

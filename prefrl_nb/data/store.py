@@ -204,6 +204,7 @@ class PreferenceDB:
             ])
             for key, text in texts.items():
                 self._put_meta(con, key, text)
+            self._notify_new_pairs(con, queries)
         self._cache.put_many(zip(ids, segs, strict=True))
         return queries
 
@@ -321,7 +322,15 @@ class PreferenceDB:
         with self._connections.write() as con:
             if rows:
                 self._require_segments(con, [r[0] for r in rows] + [r[1] for r in rows])
-            return self._insert_queries(con, rows)
+            queries = self._insert_queries(con, rows)
+            self._notify_new_pairs(con, queries)
+            return queries
+
+    def _notify_new_pairs(self, con: Connection, queries: Sequence[Query]) -> None:
+        """On a server, tell the labellers listening that pairs came (delivered when the
+        transaction commits): they lease them at once instead of at their next look."""
+        if queries and isinstance(self._connections, PgConnections):
+            con.execute("SELECT pg_notify(?, 'pairs')", (self._connections.channel,))
 
     @staticmethod
     def _insert_queries(con: Connection, rows: Sequence[tuple[Any, ...]]) -> list[Query]:

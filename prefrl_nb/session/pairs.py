@@ -86,6 +86,11 @@ class PairQueue:
             self._cond.notify_all()  # one fewer ready: whoever keeps the queue full
             return query
 
+    def poke(self) -> None:
+        """Wake whoever waits in :meth:`wait_for_change` (news from elsewhere)."""
+        with self._cond:
+            self._cond.notify_all()
+
     def wait_for_change(self, timeout: float) -> None:
         """Block until a pair is put, taken, given back or rendered, or ``timeout`` s."""
         with self._cond:

@@ -29,7 +29,12 @@ import numpy as np
 
 from prefrl_nb.config import Config
 from prefrl_nb.data import handout
-from prefrl_nb.data.errors import AlreadyAnsweredError, DatabaseError
+from prefrl_nb.data.errors import (
+    AlreadyAnsweredError,
+    DatabaseError,
+    PermissionDeniedError,
+    ServerAwayError,
+)
 from prefrl_nb.data.postgres import PgConnections, is_url, redact
 from prefrl_nb.data.segments import Comparison, check_labeller
 from prefrl_nb.data.store import PreferenceDB
@@ -53,6 +58,17 @@ SERVER_AWAY = "server_away"
 _IDLE_S = 2.0
 """Longest wait of the labeller's thread between two looks at the pool: new pairs wake it
 at once (LISTEN/NOTIFY); the wait bounds how late it sees a lease run out elsewhere."""
+
+
+def _role_labeller(db: PreferenceDB) -> str | None:
+    """The labeller name the URL's role was made for (``prefrl-nb labellers add``), or
+    None for the session's owner, who may answer as anyone."""
+    server = db._connections
+    assert isinstance(server, PgConnections)
+    with server.raw() as con:
+        row = con.execute("SELECT labeller FROM labellers WHERE role = current_user"
+                          ).fetchone()
+    return None if row is None else str(row[0])
 
 
 def join(url: str, labeller: str, **kwargs: Any) -> Labeller:
@@ -100,6 +116,11 @@ class Labeller:
             raise ValueError(f"{self.db.location} has no session config yet: its runner "
                              "creates it (Workbench(cfg, url)); join once it has")
         self.config = Config.from_dict(saved)
+        own = _role_labeller(self.db)
+        if own is not None and own != labeller:
+            self.db.close()
+            raise PermissionDeniedError(
+                f"this URL's role answers as {own} only; join with labeller={own!r}")
         self.labeller = labeller
         self.prefetch = int(prefetch)
         self.clips_unavailable: str | None = None
@@ -167,7 +188,7 @@ class Labeller:
                 return self.answer(query_id, label)
             except AlreadyAnsweredError:
                 return None  # committed before the connection dropped, or someone else's
-            except DatabaseError:
+            except ServerAwayError:
                 if self._closed.wait(1.0):
                     raise
 
@@ -241,7 +262,7 @@ class Labeller:
             try:
                 if answers is not None and self.my_answers() >= answers:
                     return True
-            except DatabaseError:
+            except ServerAwayError:
                 pass  # the server is away: wait for it (the deadline still holds)
             teacher = self._teacher
             if answers is None and (teacher is None or not teacher.alive):
@@ -281,7 +302,7 @@ class Labeller:
         be reached, the last status read, in phase :data:`SERVER_AWAY`."""
         try:
             status = self._read_status()
-        except DatabaseError as err:
+        except ServerAwayError as err:
             last = self._status or self._empty_status()
             self._away = str(err)
             return dataclasses.replace(last, phase=SERVER_AWAY)
@@ -298,7 +319,7 @@ class Labeller:
 
     def _read_status(self) -> Status:
         if self._away is not None:  # the labeller's thread found it away: no wait here
-            raise DatabaseError(self._away)
+            raise ServerAwayError(self._away)
         live = self.db.get_meta(LIVE_KEY) or {}
         phase = str(live.get("phase", "created")) if self._runner else RUNNER_AWAY
         return Status(
@@ -397,7 +418,7 @@ class Labeller:
                 try:
                     renderer = self._round(lease, renderer)
                     self._away = None
-                except DatabaseError as err:
+                except ServerAwayError as err:
                     # The server restarts or the network is gone: say so, and try again
                     # (the pool reconnects by itself); leases held run out meanwhile.
                     self._away = str(err)

@@ -28,6 +28,8 @@ def test_a_labellers_role_answers_as_itself_and_nothing_else(postgres: Server) -
         bo_answer = owner.answer(q3.id, "left", bo_id)  # the runner may write as anyone
     assert ana_id == "human:ana" and "pw-ana" in ana_url and "prefrl_" in ana_url
 
+    with pytest.raises(PermissionDeniedError, match="answers as human:ana only"):
+        prefrl_nb.join(ana_url, labeller="human:bo")  # said at once, not at each answer
     with prefrl_nb.join(ana_url, labeller="human:ana") as ana:  # reads, leases, answers
         q = ana.next_query(timeout=10)
         assert q is not None

@@ -33,6 +33,11 @@ class PermissionDeniedError(DatabaseError, PermissionError):
     undo) answers under its own name, nothing else."""
 
 
+class ServerAwayError(DatabaseError):
+    """The session's database server cannot be reached now (restarting, or the network is
+    down); nothing is wrong with the request: try again once it is back."""
+
+
 class NotFoundError(DatabaseError, LookupError):
     """No row with the requested id."""
 

@@ -34,6 +34,7 @@ from prefrl_nb.data.errors import (
     NotADatabaseError,
     PermissionDeniedError,
     SchemaTooNewError,
+    ServerAwayError,
 )
 from prefrl_nb.data.schema import SCHEMA_VERSION
 
@@ -419,7 +420,7 @@ class PgConnections:
                 yield con
         except PoolTimeout:
             self._reconnect()
-            raise DatabaseError(
+            raise ServerAwayError(
                 f"the PostgreSQL server of {self.shown} did not answer for "
                 f"{_POOL_WAIT_S} s; it may be down or restarting. Nothing of this call was "
                 f"recorded. {_AFTER_OUTAGE}"
@@ -434,7 +435,7 @@ class PgConnections:
             raise DatabaseError(f"{self.shown}: {' '.join(str(e).split())}; try again") from None
         except psycopg.OperationalError as e:
             self._reconnect()
-            raise DatabaseError(
+            raise ServerAwayError(
                 f"lost the connection to the PostgreSQL server of {self.shown} ("
                 f"{' '.join(str(e).split())}); this call may not have been recorded (a lost "
                 f"commit's answer is refused as answered if given again). {_AFTER_OUTAGE}"

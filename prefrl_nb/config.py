@@ -26,6 +26,7 @@ Algorithm = Literal["ppo", "a2c", "trpo", "sac", "td3"]
 Termination = Literal["absorb", "env"]
 QuerySelection = Literal["disagreement", "random"]
 NormalizeOn = Literal["recent", "recent+labels", "labels"]
+RewardCnn = Literal["paper", "small"]
 
 ALGORITHMS: tuple[str, ...] = ("ppo", "a2c", "trpo", "sac", "td3")
 OFF_POLICY: tuple[str, ...] = ("sac", "td3")
@@ -212,6 +213,10 @@ class Config:
     """Reward-model ensemble size."""
     reward_hidden_sizes: tuple[int, ...] = (64, 64)
     """Hidden layers of each member's MLP (vector observations)."""
+    reward_cnn: RewardCnn = "small"
+    """Image observations: r̂'s CNN, ``paper`` (the paper's Atari net) or ``small`` (a
+    cheaper one on frames averaged over 2×2 pixels; sessions saved before it existed keep
+    ``paper``)."""
     reward_lr: float = 3e-4
     """Reward-model learning rate."""
     reward_l2: float = 1e-4
@@ -300,6 +305,8 @@ class Config:
             raise ValueError(f"absorb_steps must be at least 1, got {self.absorb_steps}")
         if self.n_members < 1:
             raise ValueError(f"n_members must be at least 1, got {self.n_members}")
+        if self.reward_cnn not in ("paper", "small"):
+            raise ValueError(f"reward_cnn must be 'paper' or 'small', got {self.reward_cnn!r}")
         if self.lockstep_rounds < 1:
             raise ValueError(f"lockstep_rounds must be at least 1, got {self.lockstep_rounds}")
         if not 0.0 <= self.overlap <= 1.0:
@@ -431,9 +438,13 @@ def migrated(data: dict[str, Any]) -> dict[str, Any]:
     - ``Experimental``'s fields, flat keys before the group existed, go into
       ``experimental`` (before 2026-12-23);
     - ``reward_dropout``, never used, is dropped (it was always 0);
-    - ``normalize_on_labels=True`` (before 2026-12-15) is ``normalize_on="recent+labels"``.
+    - ``normalize_on_labels=True`` (before 2026-12-15) is ``normalize_on="recent+labels"``;
+    - without ``reward_cnn`` (before 2026-12-24) an Atari game's r̂ had the paper's CNN
+      (the field means nothing to vector observations, so their configs stay as saved).
     """
     data = dict(data)
+    if "reward_cnn" not in data and str(data.get("env_id", "")).startswith("ALE/"):
+        data["reward_cnn"] = "paper"
     experimental = dict(data.pop("experimental", None) or {})
     if "normalize_on_labels" in data:
         if data.pop("normalize_on_labels"):

@@ -70,6 +70,9 @@ if TYPE_CHECKING:
     from prefrl_nb.reward.ensemble import RewardEnsemble
     from prefrl_nb.teachers.simulated import SimulatedTeacher
 
+IMAGE_CACHE_BYTES = 32 * 2**20
+"""The session's cache of decoded segments on images (``PreferenceDB(cache_bytes=...)``)."""
+
 
 __all__ = [
     "RECENT_SEGMENTS", "History", "NoPolicyError", "ReadyQuery", "SessionBusyError",
@@ -134,7 +137,10 @@ class Workbench:
             self._step_nbytes = step_nbytes(probe)
         finally:
             probe.close()
-        self.db = PreferenceDB(db_path if shared else self.db_path)
+        # A decoded Atari segment is ~1 MiB: the few the queries and clips in flight read.
+        where = db_path if shared else self.db_path
+        self.db = (PreferenceDB(where, cache_bytes=IMAGE_CACHE_BYTES)
+                   if is_image_space(self.observation_space) else PreferenceDB(where))
         saved = self.db.get_config()
         if saved is None:
             self.db.set_config(config.to_dict())

@@ -3,6 +3,7 @@ model, image envs of one's own, and where the nets run."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -130,11 +131,12 @@ def _blob_segments(rng: np.random.Generator, n: int, k: int = 4) -> tuple[list[S
     return segs, np.array(tops)
 
 
-def test_the_cnn_reward_model_learns_a_preference_only_the_pixels_show() -> None:
+@pytest.mark.parametrize("cnn", ["paper", "small"])
+def test_the_cnn_reward_model_learns_a_preference_only_the_pixels_show(cnn: str) -> None:
     rng = np.random.default_rng(0)
     space = gym.spaces.Box(0, 255, (16, 16, 1), np.uint8)
     ens = RewardEnsemble(space, gym.spaces.Discrete(3), n_members=2, hidden_sizes=(16,),
-                         lr=3e-3, seed=0)
+                         lr=3e-3, seed=0, cnn=cnn)
     segs, tops = _blob_segments(rng, 160)
     keep = tops[0::2] != tops[1::2]
     left, right = np.array(segs[0::2])[keep], np.array(segs[1::2])[keep]
@@ -181,6 +183,80 @@ def test_an_image_env_of_ones_own_learns_from_a_reward_fn_teacher(tmp_path: Path
         assert frames.shape == (6, 64, 64, 3)
         red = (frames[..., 0] > 150) & (frames[..., 1] < 100)
         assert 0.01 < red.mean() < 0.1
+
+
+def test_the_small_cnn_reads_frames_averaged_over_two_by_two_pixels() -> None:
+    space = gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
+    small = RewardEnsemble(space, gym.spaces.Discrete(6), cnn="small")
+    frames = np.zeros((2, 4, 84, 84), dtype=np.uint8)
+    frames[0, 0, :2, :2] = [[10, 20], [30, 41]]  # mean 25.25
+    frames[1, 3, 82:, 82:] = 255
+    obs, _, _ = small.encode(frames, np.array([0, 5]))
+    assert obs.shape == (2, 4, 42, 42) and obs.dtype == torch.uint8
+    assert obs[0, 0, 0, 0] == 25 and obs[1, 3, 41, 41] == 255
+    assert int(obs.sum()) == 25 + 255
+    paper = RewardEnsemble(space, gym.spaces.Discrete(6))
+    assert paper.encode(frames, np.array([0, 5]))[0].shape == (2, 4, 84, 84)
+    # A saved model loads only into an ensemble with its own CNN.
+    with pytest.raises(ValueError, match="cnn"):
+        paper.load_state_dict(small.state_dict())
+    with pytest.raises(ValueError, match="unknown cnn"):
+        RewardEnsemble(space, gym.spaces.Discrete(6), cnn="huge")
+
+
+def test_fits_from_the_frame_cache_train_the_model_fits_from_segments_do(
+    tmp_path: Path,
+) -> None:
+    from prefrl_nb.data.segments import Comparison
+    from prefrl_nb.data.store import PreferenceDB
+    from prefrl_nb.session.fit_process import FrameCache, fit_from_db
+
+    rng = np.random.default_rng(0)
+    blobs, tops = _blob_segments(rng, 40)
+    segs = [dataclasses.replace(seg, true_rewards=np.full(len(seg), float(top)))
+            for seg, top in zip(blobs, tops, strict=True)]  # a true return to correlate with
+    space = gym.spaces.Box(0, 255, (16, 16, 1), np.uint8)
+    kwargs: dict[str, Any] = {"observation_space": space,
+                              "action_space": gym.spaces.Discrete(3), "n_members": 2,
+                              "hidden_sizes": (8,), "cnn": "small", "seed": 0}
+    cache = FrameCache()
+    with PreferenceDB(tmp_path / "blobs.sqlite") as db:
+        ids = db.add_segments(segs)
+        db.add_comparisons([
+            Comparison(ids[i], ids[i + 1], "left" if tops[i] > tops[i + 1] else "right",
+                       "teacher:perfect", 0.0) for i in range(0, 40, 2)])
+        for epochs in (3, 2):  # a fit, then a warm refit
+            reports = []
+            for use in (None, cache):
+                ens = RewardEnsemble(**kwargs)
+                out = fit_from_db(ens, db, False, np.random.default_rng(1), None,
+                                  epochs=epochs, cache=use)
+                assert out is not None and out[1] == 20
+                reports.append((out[0], ens.state_dict()))
+            (plain, state), (cached, cached_state) = reports
+            assert len(cache) == 40
+            for name, value in state["params"].items():
+                torch.testing.assert_close(cached_state["params"][name], value, rtol=0, atol=0)
+            assert cached.val_loss == plain.val_loss and cached.epochs == plain.epochs
+            # 40 segments, fewer than the 128 the cache path correlates on: the same figure.
+            assert cached.return_correlation == pytest.approx(plain.return_correlation)
+        undone = db.comparisons()[-1]
+        db.undo(undone.id)
+        out = fit_from_db(RewardEnsemble(**kwargs), db, False, np.random.default_rng(1), None,
+                          epochs=1, cache=cache)
+        assert out is not None and out[1] == 19 and len(cache) == 38
+
+
+def test_atari_sessions_saved_before_the_small_cnn_keep_the_papers() -> None:
+    old = Config(env_id=PONG).to_dict()
+    del old["reward_cnn"]
+    assert Config.from_dict(old).reward_cnn == "paper"
+    assert Config(env_id=PONG).reward_cnn == "small"  # a new session's
+    vector = Config(env_id="Hopper-v5").to_dict()
+    del vector["reward_cnn"]
+    assert Config.from_dict(vector).reward_cnn == "small"  # means nothing there
+    with pytest.raises(ValueError, match="reward_cnn"):
+        Config(reward_cnn="huge")  # type: ignore[arg-type]
 
 
 class _Grid(gym.Env):  # type: ignore[type-arg]

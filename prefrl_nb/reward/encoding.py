@@ -56,10 +56,15 @@ def stack_segments(
 class InputLayout:
     """How observations and actions of two gym spaces are checked and encoded."""
 
-    def __init__(self, observation_space: gym.Space, action_space: gym.Space) -> None:
+    def __init__(
+        self, observation_space: gym.Space, action_space: gym.Space, *, image_pool: int = 1,
+    ) -> None:
         self.observation_space = observation_space
         self.obs_shape: tuple[int, ...]
-        self.image: tuple[int, int, int] | None = None  # (C, H, W) for image observations
+        self.image: tuple[int, int, int] | None = None  # (C, H, W) of encoded images
+        self.image_pool = int(image_pool)
+        """Encoded images are averaged over ``image_pool``×``image_pool`` pixels (a
+        remainder of rows or columns is cut off); 1: as they are."""
         self.channels_last = False
         self.obs_discrete: int | None = None
         if isinstance(observation_space, gym.spaces.Discrete):
@@ -70,7 +75,12 @@ class InputLayout:
         elif isinstance(observation_space, gym.spaces.Box):
             self.obs_shape = tuple(int(x) for x in observation_space.shape)
             if observation_space.dtype == np.uint8 and len(self.obs_shape) in (2, 3):
-                self.image = self._image_chw(self.obs_shape)
+                c, h, w = self._image_chw(self.obs_shape)
+                self._frame = (c, h, w)
+                p = self.image_pool
+                if p > 1 and (h < p or w < p):
+                    raise ValueError(f"frames of {h}×{w} pixels cannot be pooled by {p}")
+                self.image = (c, h // p, w // p)
             self.obs_dim = int(np.prod(self.obs_shape))
         else:
             raise ValueError(
@@ -138,7 +148,10 @@ class InputLayout:
             o = o.reshape((n, *self.obs_shape))
             if self.channels_last:
                 o = o.transpose(0, 3, 1, 2)
-            o_enc = _tensor(o.reshape((n, *self.image)), np.uint8)
+            o = o.reshape((n, *self._frame))
+            if self.image_pool > 1:
+                o = pool_frames(o, self.image_pool)
+            o_enc = _tensor(o, np.uint8)
         elif self.obs_discrete is not None:
             o_enc = self._one_hot(o.reshape(n), self.obs_discrete, self.obs_start, "observations")
         else:
@@ -161,6 +174,20 @@ class InputLayout:
                 f"got values in [{x.min() + start}, {x.max() + start}]"
             )
         return torch.from_numpy(np.eye(n, dtype=np.float32)[x])
+
+
+def pool_frames(frames: np.ndarray, p: int) -> np.ndarray:
+    """uint8 frames ``(N, C, H, W)`` averaged over p×p pixels, rounded: ``(N, C, H//p,
+    W//p)`` uint8 (rows and columns beyond a multiple of p are cut off)."""
+    n, c, h, w = frames.shape
+    h, w = h - h % p, w - w % p
+    total = np.zeros((n, c, h // p, w // p), dtype=np.uint16)
+    for i in range(p):
+        for j in range(p):
+            total += frames[:, :, i:h:p, j:w:p]
+    total += (p * p) // 2
+    total //= p * p
+    return total.astype(np.uint8)
 
 
 def _to_numpy(x: Any) -> np.ndarray:

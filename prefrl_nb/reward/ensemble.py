@@ -23,6 +23,7 @@ import functools
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -31,12 +32,19 @@ import torch
 from torch import Tensor
 
 from prefrl_nb.data.segments import Segment
-from prefrl_nb.reward.encoding import InputLayout, encode_comparisons
+from prefrl_nb.reward.encoding import InputLayout, Pairs, encode_comparisons
 from prefrl_nb.reward.loss import preference_probability
-from prefrl_nb.reward.nets import EnsembleNet, check_net_options, chunk_steps, forward_in_chunks
+from prefrl_nb.reward.nets import (
+    CNNS,
+    EnsembleNet,
+    check_net_options,
+    chunk_steps,
+    forward_in_chunks,
+)
 from prefrl_nb.reward.normalization import NormalizationWindow, Snapshot
 from prefrl_nb.reward.serialization import check_fits, ensemble_state, model_config, net_params
 from prefrl_nb.reward.splits import VAL_FRACTION, member_splits
+from prefrl_nb.reward.stats import correlation as correlation_of
 from prefrl_nb.reward.training import (
     FitReport,
     FitSettings,
@@ -45,6 +53,32 @@ from prefrl_nb.reward.training import (
     train_members,
     unique_segments,
 )
+
+IMAGE_BATCH_SIZE = 8
+"""Comparisons per gradient step on images: a batch of 64 Atari pairs is 9,600 frames for
+three members, whose activations held ~1 GiB at the peak of a fit's backward pass; 8 pairs
+~0.14 GiB with the small CNN."""
+CORRELATION_SEGMENTS = 128
+"""The most segments :meth:`RewardEnsemble.fit_encoded` reports its return correlation on."""
+
+
+@dataclass(frozen=True)
+class EncodedSegments:
+    """Distinct segments as the reward net reads them (S segments of k steps)."""
+
+    obs: Tensor
+    """Encoded observations, ``(S, k, ...)``."""
+    act: Tensor
+    """Encoded actions, ``(S, k, A)``."""
+    true_returns: np.ndarray | None
+    """True return of each, ``(S,)`` float64; None where some segment has none."""
+
+
+def _check_fit_args(epochs: int, patience: int | None) -> None:
+    if epochs < 1:
+        raise ValueError(f"epochs must be at least 1, got {epochs}")
+    if patience is not None and patience < 1:
+        raise ValueError(f"patience must be at least 1 epoch or None, got {patience}")
 
 
 class RewardEnsemble:
@@ -68,7 +102,8 @@ class RewardEnsemble:
         hidden_sizes: Fully connected hidden layers of each member.
         dropout: Dropout probability after every hidden layer while fitting.
         lr: Adam learning rate.
-        batch_size: Comparisons per gradient step (per member).
+        batch_size: Comparisons per gradient step (per member); None: 64 for vectors,
+            :data:`IMAGE_BATCH_SIZE` for images.
         l2_init: Initial L2 coefficient λ of every member (0: no L2 at all).
         l2_max: Upper bound of λ. On a few hundred labels the controller meets the default
             bound of 1 within a few dozen epochs, which flattens r̂ (see
@@ -105,22 +140,36 @@ class RewardEnsemble:
             on the placeholder action, which a net would confuse with real ones (a zero
             action looks like CartPole's "push left"). The net reads the observation
             without the flag.
+        cnn: The image trunk (:data:`~prefrl_nb.reward.nets.CNNS`): ``"paper"``, the
+            paper's Atari net on the frames as they are, or ``"small"``, a cheaper one on
+            frames averaged over 2×2 pixels. Vector observations ignore it.
+        evaluate_train: After every epoch, evaluate each member on its training pairs
+            for the L2 controller's training loss; False: take the mean loss of the
+            epoch's batches instead (a pass less over the data, with the weights as they
+            were during the epoch). None: True for vectors, False for images.
     """
 
     def __init__(
         self, observation_space: gym.Space, action_space: gym.Space, *, n_members: int = 3,
         hidden_sizes: Sequence[int] = (64, 64), dropout: float = 0.0, lr: float = 3e-4,
-        batch_size: int = 64, l2_init: float = 1e-4, l2_max: float = 1.0, noise: float = 0.1,
+        batch_size: int | None = None, l2_init: float = 1e-4, l2_max: float = 1.0,
+        noise: float = 0.1,
         norm_window: int | None = None, seed: int = 0, absorbing_flag: bool = False,
         input_norm: bool = False, device: str | torch.device = "cpu", l2_adaptive: bool = True,
         temporal_crop: float | None = None, val_fraction: float = VAL_FRACTION,
+        cnn: str = "paper", evaluate_train: bool | None = None,
     ) -> None:
-        self._layout = InputLayout(observation_space, action_space)
+        if cnn not in CNNS:
+            raise ValueError(f"unknown cnn {cnn!r}: use one of {', '.join(map(repr, CNNS))}")
+        self._layout = InputLayout(observation_space, action_space, image_pool=CNNS[cnn].pool)
         check_net_options(self._layout, n_members=n_members, hidden_sizes=hidden_sizes,
                           dropout=dropout, absorbing_flag=absorbing_flag, input_norm=input_norm)
+        image = self._layout.image is not None
         self.fitting = FitSettings(
-            lr=lr, batch_size=batch_size, noise=noise, l2_max=l2_max, l2_adaptive=l2_adaptive,
-            temporal_crop=temporal_crop, val_fraction=val_fraction,
+            lr=lr, batch_size=batch_size or (IMAGE_BATCH_SIZE if image else 64), noise=noise,
+            l2_max=l2_max, l2_adaptive=l2_adaptive, temporal_crop=temporal_crop,
+            val_fraction=val_fraction,
+            evaluate_train=not image if evaluate_train is None else evaluate_train,
         )
         """How the members are fitted (checked: the arguments of these names)."""
         self.observation_space = observation_space
@@ -132,7 +181,7 @@ class RewardEnsemble:
         self.device = torch.device(device)
         self.absorbing_flag = bool(absorbing_flag)
         self.input_norm = bool(input_norm)
-        image = self._layout.image is not None
+        self.cnn = cnn
         self.norm_window = int(norm_window or (2_000 if image else 10_000))
         self._chunk_steps = chunk_steps(image)
         self._rng = np.random.default_rng(seed)
@@ -188,9 +237,20 @@ class RewardEnsemble:
         undrawn, for a state about to be loaded)."""
         net = EnsembleNet(
             self.n_members, self._layout, self.hidden_sizes, self.dropout, gen,
-            absorbing_flag=self.absorbing_flag, input_norm=self.input_norm,
+            absorbing_flag=self.absorbing_flag, input_norm=self.input_norm, cnn=self.cnn,
         )
         return net.to(self.device).requires_grad_(False)
+
+    @property
+    def reads_images(self) -> bool:
+        """Whether observations are images (read by the CNN)."""
+        return self._layout.image is not None
+
+    def encode(self, obs: Any, act: Any) -> tuple[Tensor, Tensor, tuple[int, ...]]:
+        """Steps as the net reads them: encoded observations ``(N, ...)``, actions
+        ``(N, A)`` and the batch shape (:meth:`InputLayout.encode
+        <prefrl_nb.reward.encoding.InputLayout.encode>`)."""
+        return self._layout.encode(obs, act)
 
     @property
     def version(self) -> int:
@@ -380,11 +440,60 @@ class RewardEnsemble:
             FitCancelled: ``cancelled()`` said so; the published model is unchanged.
         """
         start = time.perf_counter()
-        if epochs < 1:
-            raise ValueError(f"epochs must be at least 1, got {epochs}")
-        if patience is not None and patience < 1:
-            raise ValueError(f"patience must be at least 1 epoch or None, got {patience}")
+        _check_fit_args(epochs, patience)
         pairs, keys = encode_comparisons(self._layout, left, right, mu)
+        segments = unique_segments(left, right)
+        return self._fit(
+            pairs, keys, start, epochs=epochs, rng=rng, warm_start=warm_start,
+            patience=patience, cancelled=cancelled,
+            seed_window=lambda r: self._window.seed(segments, self._layout, r),
+            correlation=lambda: return_correlation(self.predict, segments))
+
+    def fit_encoded(
+        self, pairs: Pairs, keys: np.ndarray, steps: EncodedSegments, *, epochs: int = 10,
+        rng: np.random.Generator | None = None, warm_start: bool = True,
+        patience: int | None = None, cancelled: Callable[[], bool] | None = None,
+    ) -> FitReport:
+        """:meth:`fit` on comparisons encoded already (images: a fit process keeps each
+        segment's tensors from one fit to the next rather than decoding it again).
+
+        Args:
+            pairs: The encoded comparisons, as :func:`~prefrl_nb.reward.encoding.
+                encode_comparisons` gives them.
+            keys: Their content keys ``(P,)`` (:func:`~prefrl_nb.reward.splits.pair_keys`).
+            steps: The distinct segments of the pairs, encoded, for the normalization
+                window and the return correlation.
+            epochs, rng, warm_start, patience, cancelled: As :meth:`fit`.
+        """
+        start = time.perf_counter()
+        _check_fit_args(epochs, patience)
+        obs, act = steps.obs.flatten(0, 1), steps.act.flatten(0, 1)
+
+        def correlation() -> float | None:
+            true = steps.true_returns
+            if true is None or len(true) < 2:
+                return None
+            # At most CORRELATION_SEGMENTS of them, evenly spread: the report's figure for
+            # a pass over a fraction of the frames.
+            pick = np.unique(np.linspace(0, len(true) - 1, CORRELATION_SEGMENTS).astype(int))
+            k = steps.obs.shape[1]
+            snap = self._snapshot
+            o, a = steps.obs[pick].flatten(0, 1), steps.act[pick].flatten(0, 1)
+            z = snap.normalized(self._raw(snap.net, o, a)).mean(0).reshape(len(pick), k)
+            return correlation_of(z.sum(-1).double().numpy(), true[pick], min_points=2)
+
+        return self._fit(
+            pairs, keys, start, epochs=epochs, rng=rng, warm_start=warm_start,
+            patience=patience, cancelled=cancelled,
+            seed_window=lambda r: self._window.seed_encoded(obs, act, r),
+            correlation=correlation)
+
+    def _fit(
+        self, pairs: Pairs, keys: np.ndarray, start: float, *, epochs: int,
+        rng: np.random.Generator | None, warm_start: bool, patience: int | None,
+        cancelled: Callable[[], bool] | None, seed_window: Callable[[np.random.Generator], None],
+        correlation: Callable[[], float | None],
+    ) -> FitReport:
         rng = self._rng if rng is None else rng
         with self._fit_lock:
             train, val = member_splits(keys, self.n_members, salt=self.seed, rng=rng,
@@ -400,16 +509,15 @@ class RewardEnsemble:
             trained = train_members(net, pairs, train, val, self._l2, self.fitting, epochs, rng,
                                     patience, device=self.device, chunk=self._chunk_steps,
                                     cancelled=cancelled)
-            segments = unique_segments(left, right)
             with self._state_lock:
                 self._l2 = trained.l2
                 if self._window.n == 0:
-                    self._window.seed(segments, self._layout, rng)
+                    seed_window(rng)
                 self._window.rescore(self._raw(net, *self._window.steps()))
                 mean, std = self._window.stats()
                 new = Snapshot(net, mean, std, self._snapshot.version + 1)
                 self._snapshot = new  # the atomic swap: predict sees old or new, never a mix
-            corr = return_correlation(self.predict, segments)
+            corr = correlation()
         return fit_report(trained, n_train=int(train.shape[1]), n_val=int(val.shape[1]),
                           correlation=corr, seconds=time.perf_counter() - start,
                           version=new.version)
@@ -420,7 +528,7 @@ class RewardEnsemble:
         return model_config(
             self._layout, n_members=self.n_members, hidden_sizes=self.hidden_sizes,
             norm_window=self.norm_window, absorbing_flag=self.absorbing_flag,
-            input_norm=self.input_norm,
+            input_norm=self.input_norm, cnn=self.cnn,
         )
 
     def state_dict(self) -> dict[str, Any]:

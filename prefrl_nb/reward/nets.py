@@ -3,13 +3,15 @@
 Each member scores one step, r̂_m(o, a). Linear layers hold weights of shape ``(M, in, out)``
 (``torch.baddbmm``) and conv layers are grouped convolutions, so one forward pass covers
 (members, pairs, steps). Vector observations go through an MLP with leaky ReLUs; uint8 images
-through the paper's small Atari CNN first. Shapes: M members, N steps.
+through a small CNN first (:data:`CNNS`: the paper's Atari net, or a cheaper one on frames
+halved in size). Shapes: M members, N steps.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -20,9 +22,31 @@ from prefrl_nb.reward.encoding import InputLayout, standardization
 LEAKY_SLOPE = 0.01
 """Negative slope of the leaky ReLUs (the paper's α = 0.01)."""
 CONV_LAYERS = ((7, 3), (5, 2), (3, 1), (3, 1))
-"""(kernel, stride) of the image trunk: the paper's Atari predictor, 16 filters each."""
+"""(kernel, stride) of the paper's Atari predictor's trunk, 16 filters each."""
 CONV_FILTERS = 16
-"""Filters of each layer of the image trunk."""
+"""Filters of each layer of the paper's trunk."""
+
+
+@dataclass(frozen=True)
+class Cnn:
+    """An image trunk: conv layers with leaky ReLUs on frames shrunk by ``pool`` first."""
+
+    layers: tuple[tuple[int, int], ...]
+    """(kernel, stride) of each conv layer."""
+    filters: int
+    """Filters of each layer."""
+    pool: int
+    """Frames are averaged over ``pool``×``pool`` pixels before the net reads them (at
+    encoding, :class:`~prefrl_nb.reward.encoding.InputLayout`); 1: as they are."""
+
+
+CNNS: dict[str, Cnn] = {
+    "paper": Cnn(CONV_LAYERS, CONV_FILTERS, 1),
+    # 42×42 frames, 8 filters: ~4× less CPU per frame than the paper's net for as much
+    # held-out accuracy on Pong (bench/bench_pixel_fit.py, docs/method.md).
+    "small": Cnn(((5, 2), (3, 2), (3, 1)), 8, 2),
+}
+"""The image trunks by name (``RewardEnsemble(cnn=...)``, ``Config.reward_cnn``)."""
 
 
 def check_net_options(
@@ -109,7 +133,7 @@ class EnsembleNet(nn.Module):
     def __init__(
         self, m: int, layout: InputLayout, hidden_sizes: Sequence[int], dropout: float,
         gen: torch.Generator | None, *, absorbing_flag: bool = False,
-        input_norm: bool = False,
+        input_norm: bool = False, cnn: str = "paper",
     ) -> None:
         super().__init__()
         self.m, self.dropout = m, dropout
@@ -119,15 +143,16 @@ class EnsembleNet(nn.Module):
         self.absorbing = nn.Parameter(torch.zeros(m, 1)) if absorbing_flag else None
         self.convs = nn.ModuleList()
         if layout.image is not None:
-            c, h, w = layout.image
+            c, h, w = layout.image  # as encoded: already pooled
+            trunk = CNNS[cnn]
             # Unpadded, as in the paper's Atari net, when the frame is large enough for it;
             # small frames (tests, tiny grids) get "same"-style padding instead.
-            pad = not self._fits(h, w)
-            for kernel, stride in CONV_LAYERS:
+            pad = not self._fits(h, w, trunk.layers)
+            for kernel, stride in trunk.layers:
                 p = kernel // 2 if pad else 0
-                self.convs.append(MemberConv(m, c, CONV_FILTERS, kernel, stride, p, gen))
+                self.convs.append(MemberConv(m, c, trunk.filters, kernel, stride, p, gen))
                 h, w = _conv_out(h, kernel, stride, p), _conv_out(w, kernel, stride, p)
-                c = CONV_FILTERS
+                c = trunk.filters
             n_in = c * h * w + layout.act_dim
         else:
             n_obs = layout.obs_dim - int(absorbing_flag)
@@ -148,9 +173,9 @@ class EnsembleNet(nn.Module):
         self.out = MemberLinear(m, n_in, 1, gen)
 
     @staticmethod
-    def _fits(h: int, w: int) -> bool:
+    def _fits(h: int, w: int, layers: Sequence[tuple[int, int]]) -> bool:
         """Whether an h×w frame survives the unpadded conv stack."""
-        for kernel, stride in CONV_LAYERS:
+        for kernel, stride in layers:
             h, w = _conv_out(h, kernel, stride, 0), _conv_out(w, kernel, stride, 0)
             if h < 1 or w < 1:
                 return False
@@ -180,9 +205,13 @@ class EnsembleNet(nn.Module):
         """
         m = self.m
         if len(self.convs):
-            x = obs.to(torch.float32) * (1.0 / 255.0)
             if not shared:  # (M, N, C, H, W) → (N, M·C, H, W): members become conv groups
-                x = x.transpose(0, 1).reshape(x.shape[1], -1, *x.shape[3:])
+                # Moved as bytes, before they become floats: a quarter of the memory traffic.
+                obs = obs.transpose(0, 1).reshape(obs.shape[1], -1, *obs.shape[3:])
+            # Channels last: oneDNN's grouped convolutions on a CPU took ~30 % less time and
+            # ~25 % less memory at the peak of a fit's backward pass than in NCHW.
+            x = (obs.to(torch.float32) * (1.0 / 255.0)).contiguous(
+                memory_format=torch.channels_last)
             for i, conv in enumerate(self.convs):
                 x = self._act(conv(x, shared=shared and i == 0), dropout_gen)
             h = x.reshape(x.shape[0], m, -1).transpose(0, 1)  # (M, N, F)
@@ -235,7 +264,7 @@ def chunk_steps(image: bool) -> int:
     # 65,536 vector steps took ~250 MiB at the peak of a fit on 700 labels
     # (bench/bench_session_memory.py); 8,192 ~30 MiB, still one call for an agent's
     # 2,048-step rollout.
-    return 512 if image else 8_192
+    return 256 if image else 8_192
 
 
 def forward_in_chunks(

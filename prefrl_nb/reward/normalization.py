@@ -94,6 +94,14 @@ class NormalizationWindow:
         o, a, _ = layout.encode(obs, act)
         self.append(o, a, torch.zeros(self.raw.shape[0], len(o)))
 
+    def seed_encoded(self, o: Tensor, a: Tensor, rng: np.random.Generator) -> None:
+        """:meth:`seed` from encoded steps ``o`` ``(N, ...)`` and ``a`` ``(N, A)``: the
+        same sample of them."""
+        if len(o) > self.size:
+            pick = torch.from_numpy(np.sort(rng.choice(len(o), self.size, replace=False)))
+            o, a = o[pick], a[pick]
+        self.append(o, a, torch.zeros(self.raw.shape[0], len(o)))
+
     def steps(self) -> tuple[Tensor, Tensor]:
         """The steps held, in buffer order: observations ``(n, ...)`` and actions ``(n, A)``."""
         assert self.obs is not None and self.act is not None

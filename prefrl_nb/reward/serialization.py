@@ -25,10 +25,13 @@ FORMAT = 1
 
 def model_config(
     layout: InputLayout, *, n_members: int, hidden_sizes: Sequence[int], norm_window: int,
-    absorbing_flag: bool, input_norm: bool,
+    absorbing_flag: bool, input_norm: bool, cnn: str = "paper",
 ) -> dict[str, Any]:
-    """The ensemble's shape, as saved: a state loads only into an ensemble of the same."""
-    return {
+    """The ensemble's shape, as saved: a state loads only into an ensemble of the same.
+    (``cnn`` is saved only where it is not the paper's, which states saved before the
+    choice existed all used.)"""
+    extra = {} if cnn == "paper" or layout.image is None else {"cnn": cnn}
+    return {**extra,
         "n_members": n_members,
         "hidden_sizes": list(hidden_sizes),
         "obs_shape": list(layout.obs_shape),
@@ -70,7 +73,8 @@ def check_fits(state: Mapping[str, Any], config: dict[str, Any]) -> None:
     saved.setdefault("absorbing_flag", False)  # saved before the option existed
     saved.setdefault("input_norm", False)
     if saved != config:
-        diff = {k: (saved.get(k), config[k]) for k in config if saved.get(k) != config[k]}
+        diff = {k: (saved.get(k), config.get(k)) for k in sorted({*config, *saved})
+                if saved.get(k) != config.get(k)}
         raise ValueError(
             "the saved reward model does not fit this ensemble (saved, here): "
             f"{diff}; build the ensemble with the same spaces and sizes"

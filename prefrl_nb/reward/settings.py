@@ -29,5 +29,5 @@ def ensemble_kwargs(config: Config, observation_space: gym.Space, action_space: 
         "l2_adaptive": exp.reward_l2_adapt, "seed": config.seed,
         "absorbing_flag": absorbing_flag, "input_norm": exp.reward_input_norm,
         "device": config.torch_device, "temporal_crop": exp.reward_temporal_crop,
-        "val_fraction": exp.reward_val_fraction,
+        "val_fraction": exp.reward_val_fraction, "cnn": config.reward_cnn,
     }

@@ -96,6 +96,9 @@ class FitSettings:
     """The shortest temporal crop, a fraction of the segment; None: whole segments."""
     val_fraction: float
     """The share of the comparisons each member holds out."""
+    evaluate_train: bool = True
+    """Evaluate each member on its training pairs after every epoch; False: its training
+    loss is the mean of the epoch's batch losses."""
 
     def __post_init__(self) -> None:
         lr, temporal_crop, val_fraction = self.lr, self.temporal_crop, self.val_fraction
@@ -118,7 +121,8 @@ class FitSettings:
                 f"l2_max must be a number >= 1e-6 (λ's lower bound), got {self.l2_max}")
         # Kept as the types the fit uses (an int learning rate, numpy scalars, …).
         for name, kind in (("lr", float), ("batch_size", int), ("noise", float),
-                           ("l2_max", float), ("l2_adaptive", bool), ("val_fraction", float)):
+                           ("l2_max", float), ("l2_adaptive", bool), ("val_fraction", float),
+                           ("evaluate_train", bool)):
             object.__setattr__(self, name, kind(getattr(self, name)))
         if temporal_crop is not None:
             object.__setattr__(self, "temporal_crop", float(temporal_crop))
@@ -188,6 +192,7 @@ def train_members(
         ran = epoch + 1
         order = rng.permuted(train, axis=1)  # each member shuffles its own resample
         l2_t = torch.as_tensor(l2, dtype=torch.float32, device=device)
+        batch_losses = []
         for s in range(0, order.shape[1], settings.batch_size):
             _check(cancelled)
             idx = torch.from_numpy(order[:, s:s + settings.batch_size])  # (M, B)
@@ -209,7 +214,13 @@ def train_members(
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-        on_train = evaluate(net, pairs, train, settings.noise, chunk, cancelled)
+            if not settings.evaluate_train:
+                batch_losses.append(data_loss.detach().double().cpu() * idx.shape[1])
+        if settings.evaluate_train:
+            on_train = evaluate(net, pairs, train, settings.noise, chunk, cancelled)
+        else:  # the epoch's mean batch loss: a pass over the data less (images)
+            mean = (torch.stack(batch_losses).sum(0) / order.shape[1]).numpy()
+            on_train = (mean, np.full(len(mean), np.nan))
         on_val = evaluate(net, pairs, val, settings.noise, chunk, cancelled)
         if val.shape[1] > 0:
             if settings.l2_adaptive:

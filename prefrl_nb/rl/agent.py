@@ -50,10 +50,11 @@ N_ENVS = 1
 """Envs the agent steps (one: SubprocVecEnv is slower on two cores)."""
 
 
-BUFFER_BYTES = 256 * 2**20
+BUFFER_BYTES = 128 * 2**20
 """Most memory the recent steps may take: bounds ``Config.buffer_steps`` for big steps
-(an Atari step is ~42 KB: 28 KB of stacked frames and 14 KB of emulator state, so ~6,400
-steps; a vector step of a few hundred bytes never reaches it)."""
+(an Atari step is ~42 KB: 28 KB of stacked frames and 14 KB of emulator state, so ~3,100
+steps, half a minute of A2C on two cores; a vector step of a few hundred bytes never
+reaches it)."""
 
 
 def make_rollout_buffer(

@@ -18,7 +18,7 @@ import pickle
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -28,11 +28,23 @@ from prefrl_nb.reward.features import segment_features
 from prefrl_nb.reward.training import FitReport
 from prefrl_nb.session.child import Child
 
+if TYPE_CHECKING:
+    from torch import Tensor
+
 
 def fit_epochs(n_labels: int, batch_size: int = 64) -> int:
     """Epochs per refit: about 200 gradient steps on small data (at most 100 epochs, so
     below one batch of labels 100 steps), 10 epochs on large."""
     return min(100, max(10, math.ceil(200 * batch_size / max(n_labels, 1))))
+
+
+IMAGE_FIT_EPOCHS = 20
+"""Images: epochs of a fit in full (the initial labels, lockstep) at most; an epoch of the
+CNN costs what 100 of the MLP do (bench/bench_pixel_fit.py)."""
+IMAGE_REFIT_EPOCHS = 8
+"""Images: epochs of a refit beside the agent at most, warm from the previous fit ..."""
+IMAGE_REFIT_PATIENCE = 1
+"""... and stopped at the first epoch that does not improve the held-out loss."""
 
 
 @dataclass(frozen=True)
@@ -51,40 +63,127 @@ class FitResult:
 def fit_from_db(
     ensemble: RewardEnsemble, db: PreferenceDB, flag: bool, rng: np.random.Generator,
     normalization: tuple[np.ndarray, np.ndarray] | None, patience: int | None = None,
-    cancelled: Callable[[], bool] | None = None,
+    cancelled: Callable[[], bool] | None = None, epochs: int | None = None,
+    cache: FrameCache | None = None,
 ) -> tuple[FitReport, int] | None:
     """Fit ``ensemble`` to every trainable comparison in ``db``; None if fewer than two.
 
     ``normalization``: recent steps (obs, actions) as the reward model reads them, for
     the normalization statistics after the fit. ``patience`` and ``cancelled``: early
-    stopping, and stopping on request (see :meth:`RewardEnsemble.fit`).
+    stopping, and stopping on request (see :meth:`RewardEnsemble.fit`). ``epochs``: at
+    most this many; None: :func:`fit_epochs`. ``cache``: image segments' tensors kept
+    from fit to fit (:class:`FrameCache`).
 
     Raises:
         prefrl_nb.reward.training.FitCancelled: ``cancelled()`` said so.
     """
+    if cache is not None:
+        return cache.fit(ensemble, db, rng, normalization, patience, cancelled, epochs)
     left, right, mu = db.training_set()
     if len(mu) < 2:
         return None
     report = ensemble.fit(
         segment_features(left, flag), segment_features(right, flag), mu,
-        epochs=fit_epochs(len(mu)), rng=rng, patience=patience, cancelled=cancelled,
+        epochs=epochs or fit_epochs(len(mu)), rng=rng, patience=patience, cancelled=cancelled,
     )
     if normalization is not None:
         ensemble.update_normalization(*normalization)
     return report, len(mu)
 
 
+@dataclass(frozen=True)
+class _Encoded:
+    """One segment as a fit reads it."""
+
+    obs: Tensor
+    """Encoded observations, ``(k, C, H, W)`` uint8."""
+    act: Tensor
+    """Encoded actions, ``(k, A)``."""
+    key_obs: np.ndarray
+    """Its first and last observation, ``(2, *obs_shape)``: part of a pair's key."""
+    key_act: np.ndarray
+    """Its actions, ``(k, *act_shape)``: the rest of it."""
+    true_return: float | None
+
+
+class FrameCache:
+    """Image segments decoded and encoded once, and kept as the tensors a fit reads.
+
+    A fit reads every labelled segment; decoded from the database each time, an Atari
+    segment is its deflated frames inflated again, its emulator states and its next
+    observations (~1.7 MiB, where the net reads 25 × 4 pooled frames, 0.17 MiB with the
+    small CNN). Segments of comparisons no longer in the training set (undone) are dropped.
+    """
+
+    def __init__(self) -> None:
+        self._items: dict[int, _Encoded] = {}
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def fit(
+        self, ensemble: RewardEnsemble, db: PreferenceDB, rng: np.random.Generator,
+        normalization: tuple[np.ndarray, np.ndarray] | None, patience: int | None,
+        cancelled: Callable[[], bool] | None, epochs: int | None,
+    ) -> tuple[FitReport, int] | None:
+        """:func:`fit_from_db` from the cache (without the absorbing flag: images)."""
+        import torch
+
+        from prefrl_nb.reward.encoding import Pairs
+        from prefrl_nb.reward.ensemble import EncodedSegments
+        from prefrl_nb.reward.splits import pair_keys
+
+        left, right, mu = db.training_ids()
+        if len(mu) < 2:
+            return None
+        if not np.all(np.isfinite(mu)) or mu.min() < 0 or mu.max() > 1:
+            raise ValueError("μ must lie in [0, 1]")
+        ids = list(dict.fromkeys(np.concatenate([left, right]).tolist()))
+        missing = [i for i in ids if i not in self._items]
+        for i, seg in zip(missing, db.get_segments(missing), strict=True):
+            o, a, _ = ensemble.encode(seg.obs, seg.actions)
+            self._items[i] = _Encoded(o, a, seg.obs[[0, -1]].copy(),
+                                      np.array(seg.actions), seg.true_return)
+        keep = set(ids)
+        for i in [i for i in self._items if i not in keep]:
+            del self._items[i]
+        items = self._items
+        lo, ro = (torch.stack([items[i].obs for i in side.tolist()]) for side in (left, right))
+        la, ra = (torch.stack([items[i].act for i in side.tolist()]) for side in (left, right))
+        if lo.shape != ro.shape:
+            raise ValueError("left and right segments differ in length or shape")
+        pairs = Pairs(lo, la, ro, ra, torch.as_tensor(mu, dtype=torch.float32))
+        keys = pair_keys(*(np.stack([getattr(items[i], f) for i in side.tolist()])
+                           for side, f in ((left, "key_obs"), (left, "key_act"),
+                                           (right, "key_obs"), (right, "key_act"))))
+        true = [items[i].true_return for i in ids]
+        steps = EncodedSegments(
+            torch.stack([items[i].obs for i in ids]), torch.stack([items[i].act for i in ids]),
+            None if any(t is None for t in true) else np.asarray(true, dtype=np.float64))
+        del lo, ro, la, ra
+        if patience is not None:  # beside the agent
+            patience = min(patience, IMAGE_REFIT_PATIENCE)
+        report = ensemble.fit_encoded(
+            pairs, keys, steps, rng=rng, patience=patience, cancelled=cancelled,
+            epochs=epochs or (IMAGE_FIT_EPOCHS if patience is None else IMAGE_REFIT_EPOCHS))
+        if normalization is not None:
+            ensemble.update_normalization(*normalization)
+        return report, len(mu)
+
+
 def fit_from_state(
     ensemble: RewardEnsemble, db: PreferenceDB, flag: bool, state: dict[str, Any],
     rng_state: Mapping[str, Any], normalization: tuple[np.ndarray, np.ndarray] | None,
     patience: int | None = None, cancelled: Callable[[], bool] | None = None,
+    epochs: int | None = None, cache: FrameCache | None = None,
 ) -> FitResult | None:
     """:func:`fit_from_db` from a given model and generator state, as the fit process
     fits: ``ensemble`` is loaded with ``state`` first (and left fitted)."""
     ensemble.load_state_dict(state)
     rng = np.random.default_rng()
     rng.bit_generator.state = rng_state
-    out = fit_from_db(ensemble, db, flag, rng, normalization, patience, cancelled)
+    out = fit_from_db(ensemble, db, flag, rng, normalization, patience, cancelled, epochs,
+                      cache)
     if out is None:
         return None
     report, labels = out
@@ -178,8 +277,11 @@ class _Fitter:
     """The child's side: its own database connection and ensemble."""
 
     def __init__(self, db_path: str, ensemble_kwargs: dict[str, Any], flag: bool) -> None:
-        self.db = PreferenceDB(db_path, verify=False)
         self.ensemble = RewardEnsemble(**ensemble_kwargs)
+        # Images: the fit's own tensors are kept (FrameCache), not the decoded segments.
+        self.cache = FrameCache() if self.ensemble.reads_images else None
+        self.db = (PreferenceDB(db_path, verify=False) if self.cache is None
+                   else PreferenceDB(db_path, verify=False, cache_bytes=0))
         self.flag = flag
         self._evaluator: Any = None
 
@@ -188,7 +290,7 @@ class _Fitter:
             return self._evaluate(*request[1:])
         _, data, rng_state, normalization, patience = request
         fitted = fit_from_state(self.ensemble, self.db, self.flag, state_from_bytes(data),
-                                rng_state, normalization, patience)
+                                rng_state, normalization, patience, cache=self.cache)
         if fitted is None:
             return None
         return fitted.report, state_to_bytes(fitted.state), fitted.labels, fitted.rng_state

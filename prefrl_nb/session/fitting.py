@@ -36,7 +36,7 @@ from prefrl_nb.session.state import SessionState
 if TYPE_CHECKING:
     from prefrl_nb.reward.ensemble import RewardEnsemble
     from prefrl_nb.reward.training import FitReport
-    from prefrl_nb.session.fit_process import FitProcess, FitResult
+    from prefrl_nb.session.fit_process import FitProcess, FitResult, FrameCache
 
 RNG_KEY = "fit_rng_state"
 """``meta`` key of the fit generator's state."""
@@ -108,6 +108,12 @@ class RewardFitter:
         self._norm_every = (IMAGE_NORMALIZE_EVERY if image else
                             OFF_POLICY_NORMALIZE_EVERY if config.algorithm in OFF_POLICY else 0)
         self._norm_at = -IMAGE_NORMALIZE_EVERY  # buffer.total_steps at the last refresh
+        # Fits in this process keep image segments' tensors as the fit process does.
+        self._frames: FrameCache | None = None
+        if image and not config.child_processes:
+            from prefrl_nb.session.fit_process import FrameCache
+
+            self._frames = FrameCache()
         saved_state = checkpoints.latest_reward()
         if saved_state is not None:
             self._ensemble = self.new_ensemble()
@@ -149,7 +155,7 @@ class RewardFitter:
 
             try:
                 fitted = fit_from_db(ensemble, self.db, self.flag, self._rng, normalization,
-                                     patience, stop.is_set)
+                                     patience, stop.is_set, cache=self._frames)
             except FitCancelled:
                 return False  # stopped: nothing was published
         if fitted is None:
@@ -175,7 +181,8 @@ class RewardFitter:
             try:
                 pending.result = fit_from_state(
                     self.new_ensemble(), self.db, self.flag, ensemble.state_dict(),
-                    self._rng.bit_generator.state, None, patience, stop.is_set)
+                    self._rng.bit_generator.state, None, patience, stop.is_set,
+                    cache=self._frames)
             except FitCancelled:
                 pass  # stopped: finish_fit takes nothing up
             return pending

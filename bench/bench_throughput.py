@@ -80,7 +80,22 @@ class MatplotlibRedraws:
 
 
 def session_run(args: argparse.Namespace, seed: int, *, matplotlib: bool = False,
-                ) -> dict[str, Any]:
+                child_nice: int | None = None) -> dict[str, Any]:
+    from prefrl_nb.session.child import CHILD_NICE_ENV
+
+    before = os.environ.get(CHILD_NICE_ENV)
+    if child_nice is not None:
+        os.environ[CHILD_NICE_ENV] = str(child_nice)
+    try:
+        return _session_run(args, seed, matplotlib=matplotlib)
+    finally:
+        if before is None:
+            os.environ.pop(CHILD_NICE_ENV, None)
+        else:
+            os.environ[CHILD_NICE_ENV] = before
+
+
+def _session_run(args: argparse.Namespace, seed: int, *, matplotlib: bool) -> dict[str, Any]:
     from bench.cpu import CpuByThread
     from bench.memory import PeakMemory
     from bench.session_wait import wait_for_phase, wait_until_finished
@@ -188,6 +203,10 @@ def main() -> None:
                         "matplotlib in the process, as before")
     p.add_argument("--record", action="store_true",
                    help="append the summary to docs/results/throughput.jsonl")
+    p.add_argument("--child-nice", type=int, nargs="+", default=None, metavar="N",
+                   help="the fit's and the clips' processes this much below the session's "
+                        "priority (prefrl_nb.session.child.NICE by default); several values: "
+                        "an arm for each in every repeat, the first the row's main one")
     p.add_argument("--threads", action="store_true",
                    help="fit and render in threads, not child processes")
     p.add_argument("--pin", action="store_true",
@@ -195,12 +214,18 @@ def main() -> None:
                         "other threads and processes on the other cores (plain PPO on core 0)")
     args = p.parse_args()
     sessions, plains, mpls = [], [], []
+    nice_first, *nice_others = args.child_nice or [None]
+    by_nice: dict[int, list[dict[str, Any]]] = {n: [] for n in nice_others}
     for rep in range(args.repeats):
-        sessions.append(session_run(args, rep))
+        sessions.append(session_run(args, rep, child_nice=nice_first))
         if args.panel == "both":
-            mpls.append(session_run(args, rep, matplotlib=True))
+            mpls.append(session_run(args, rep, matplotlib=True, child_nice=nice_first))
+        for n in nice_others:
+            by_nice[n].append(session_run(args, rep, child_nice=n))
         plains.append(plain_run(args, rep))
         mpl = f", with matplotlib plots {mpls[-1]['fps']:.0f}" if mpls else ""
+        mpl += "".join(f", children at nice {n}: {runs[-1]['fps']:.0f}"
+                       for n, runs in by_nice.items())
         print(f"repeat {rep}: session {sessions[-1]['fps']:.0f} steps/s{mpl}, plain PPO "
               f"{plains[-1]['fps']:.0f} steps/s", flush=True)
     ratios = [s["fps"] / q["fps"] for s, q in zip(sessions, plains, strict=True)]
@@ -232,7 +257,17 @@ def main() -> None:
         "plain_waits_per_10k_steps": statistics.mean(q["waits_per_10k_steps"] for q in plains),
         "labels": [s["labels"] for s in sessions],
         "panel": args.panel,
+        "child_nice": nice_first,
     }
+    if by_nice:
+        # Other arms of the same repeats: the session with its children at another priority.
+        def arm(n: int, runs: list[dict[str, Any]]) -> dict[str, Any]:
+            r = [s["fps"] / q["fps"] for s, q in zip(runs, plains, strict=True)]
+            return {"child_nice": n, "session_fps": [round(s["fps"]) for s in runs],
+                    "ratio_mean": statistics.mean(r), "ratio_min": min(r),
+                    "cpu_per_10k_steps": _mean_by_key([s["cpu_per_10k_steps"] for s in runs])}
+
+        summary["arms"] = [arm(n, runs) for n, runs in by_nice.items()]
     if mpls:
         mpl_ratios = [s["fps"] / q["fps"] for s, q in zip(mpls, plains, strict=True)]
         summary.update({

@@ -828,14 +828,20 @@ def _throughput(rows: Sequence[dict[str, Any]]) -> list[str]:
                  "matplotlib": "a person's panel, plots redrawn by matplotlib in the kernel"}
         text = shown.get(r.get("panel") or "", "viewer" if r.get("viewer") else "no viewer")
         text += f", an answer every {_fmt(float(r.get('interval') or 1.0))} s"
+        if r.get("child_nice") is not None:
+            text += f", fit and clips at nice +{r['child_nice']}"
         return text + (", pinned" if r.get("pin") else "")
 
-    # A `--panel both` row holds two sessions per repeat: each is a setting of its own.
+    # A `--panel both` row holds two sessions per repeat, and each of a row's `arms` (the
+    # children at another priority) one more: each is a setting of its own.
     rows = [x for r in rows for x in (
         [{**r, "panel": "browser"},
          {**r, "panel": "matplotlib", "session_fps": r.get("mpl_session_fps"),
           "whole_session_time_ratio_mean": None}]
         if r.get("panel") == "both" else [r])]
+    rows = [x for r in rows for x in [r, *(
+        {**r, **arm, "whole_session_time_ratio_mean": None}
+        for arm in (r.get("arms") or []) if r.get("panel") != "matplotlib")]]
 
     def lines(by_day: bool) -> list[str]:
         groups: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)

@@ -115,3 +115,25 @@ def test_a_spare_ends_when_unused_or_dead_and_a_new_child_starts_in_its_place(
     finally:
         fresh.close()
         end_spares()
+
+
+@pytest.mark.parametrize("setting", [None, "0"])
+def test_a_child_runs_at_a_lower_priority_than_its_parent_unless_told_otherwise(
+    setting: str | None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from prefrl_nb.session.child import CHILD_NICE_ENV, NICE
+
+    if setting is None:
+        monkeypatch.delenv(CHILD_NICE_ENV, raising=False)
+    else:
+        monkeypatch.setenv(CHILD_NICE_ENV, setting)
+    child = Child("prefrl-test-nice", "a test", Journal, ("nice", str(tmp_path / "closed")))
+    try:
+        ok, (_, _, pid) = child.call("which pid?")
+        assert ok and pid == child.pid
+        parent = os.getpriority(os.PRIO_PROCESS, 0)
+        lowered = NICE if setting is None else int(setting)
+        assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, parent + lowered)
+    finally:
+        child.close()
+        end_spares()

@@ -54,6 +54,14 @@ _LIVE: weakref.WeakSet[Child] = weakref.WeakSet()
 _SPARES: dict[str, tuple[tuple[Any, ...], Child, threading.Timer]] = {}
 _SPARES_LOCK = threading.Lock()
 _PARKED = ("parked", None)
+NICE = 5
+"""How much lower a child's CPU priority is than its parent's (``os.nice``): where the cores
+are all busy, the agent's thread in the parent goes first, and a fit or a clip takes what it
+leaves. A fit finishes a little later then, a clip a little later ahead of the person; what
+either computes is the same (a lockstep session repeats to the last digit). The environment
+variable ``PREFRL_CHILD_NICE`` overrides it (0: the parent's priority), as
+``bench.bench_throughput --child-nice`` does to measure what it buys."""
+CHILD_NICE_ENV = "PREFRL_CHILD_NICE"
 _VOLATILE_ENV = frozenset({"PYTEST_CURRENT_TEST"})
 """Environment variables that change while a process runs and mean nothing to a child."""
 
@@ -403,7 +411,12 @@ def _work(conn_in: Connection, conn_out: Connection) -> bool:
 if __name__ == "__main__":
     # Served by the module under its own name, so that what the parent pickles as
     # ``prefrl_nb.session.child._Park`` is the class the loop knows (not ``__main__._Park``).
+    from prefrl_nb.session.child import CHILD_NICE_ENV, NICE
     from prefrl_nb.session.child import _serve as serve
 
+    try:
+        os.nice(max(0, int(os.environ.get(CHILD_NICE_ENV, NICE))))
+    except (OSError, ValueError):
+        pass  # a priority that cannot be lowered, or a bad value: run as the parent does
     serve(Connection(int(sys.argv[1]), writable=False),
           Connection(int(sys.argv[2]), readable=False))

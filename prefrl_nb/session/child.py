@@ -55,12 +55,14 @@ _SPARES: dict[str, tuple[tuple[Any, ...], Child, threading.Timer]] = {}
 _SPARES_LOCK = threading.Lock()
 _PARKED = ("parked", None)
 NICE = 5
-"""How much lower a child's CPU priority is than its parent's (``os.nice``): where the cores
-are all busy, the agent's thread in the parent goes first, and a fit or a clip takes what it
-leaves. A fit finishes a little later then, a clip a little later ahead of the person; what
-either computes is the same (a lockstep session repeats to the last digit). The environment
-variable ``PREFRL_CHILD_NICE`` overrides it (0: the parent's priority), as
-``bench.bench_throughput --child-nice`` does to measure what it buys."""
+"""How much lower a concurrent session's children run than its kernel (``os.nice``): where
+the cores are all busy, the agent's thread goes first, and a fit or a clip takes what it
+leaves; a fit finishes a little later then, a clip is ready a little later ahead of the
+person. A lockstep session's children keep the parent's priority: there the agent waits for
+the fit, and a lower priority would only slow the fit against other programs. What either
+computes is the same. The environment variable ``PREFRL_CHILD_NICE`` overrides every
+child's (0: the parent's priority), as ``bench.bench_throughput --child-nice`` does to
+measure what it buys."""
 CHILD_NICE_ENV = "PREFRL_CHILD_NICE"
 _VOLATILE_ENV = frozenset({"PYTEST_CURRENT_TEST"})
 """Environment variables that change while a process runs and mean nothing to a child."""
@@ -75,6 +77,12 @@ def _widen(fd: int, size: int = _PIPE_BYTES) -> None:
         fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
     except (ImportError, OSError):
         pass
+
+
+def child_nice(config: Any) -> int:
+    """The priority a session's children are lowered by: :data:`NICE` where the session runs
+    concurrently (a person's), 0 in lockstep."""
+    return 0 if config.uses_lockstep else NICE
 
 
 def running() -> list[tuple[str, int]]:
@@ -159,6 +167,8 @@ class Child:
     Args:
         name: Names the child in :func:`running`, ``prefrl-<what>``.
         what: Says what the child does, for error messages ("reward fitting").
+        nice: How much lower its CPU priority is than this process's (``os.nice``; see
+            :data:`NICE`); ``PREFRL_CHILD_NICE`` in the environment overrides it.
         setup: A picklable callable (a module-level class or function), called in the
             child with ``args``; returns the handler of requests. A handler with a
             ``close()`` method has it called when the child ends.
@@ -171,12 +181,15 @@ class Child:
 
     def __init__(
         self, name: str, what: str, setup: Callable[..., Callable[[Any], Any]],
-        args: tuple[Any, ...],
+        args: tuple[Any, ...], *, nice: int = 0,
     ) -> None:
         self.name, self.what = name, what
         paths = [p or os.getcwd() for p in sys.path]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths),
                "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        # The priority travels in the environment, so a spare is only taken by a child of
+        # the same priority (the environment is part of its key).
+        env[CHILD_NICE_ENV] = os.environ.get(CHILD_NICE_ENV, str(nice))
         self._key = _fingerprint(paths, env)
         self._busy = False
         self._answered = False  # a first reply shows that the child is set up
@@ -415,7 +428,7 @@ if __name__ == "__main__":
     from prefrl_nb.session.child import _serve as serve
 
     try:
-        os.nice(max(0, int(os.environ.get(CHILD_NICE_ENV, NICE))))
+        os.nice(max(0, int(os.environ.get(CHILD_NICE_ENV, "0"))))
     except (OSError, ValueError):
         pass  # a priority that cannot be lowered, or a bad value: run as the parent does
     serve(Connection(int(sys.argv[1]), writable=False),

@@ -20,13 +20,20 @@ from pathlib import Path
 
 import pytest
 
-BIN_DIRS = ("/usr/lib/postgresql/17/bin", "/usr/lib/postgresql/16/bin",
-            "/usr/lib/postgresql/15/bin")
 SUPERUSER = "prefrl"
 
 
+def _bin_dirs() -> list[str]:
+    """Where the server's programs may be: $PREFRL_POSTGRES_BIN, then Debian's folders,
+    newest version first."""
+    debian = sorted(Path("/usr/lib/postgresql").glob("*/bin"),
+                    key=lambda p: int(p.parent.name) if p.parent.name.isdigit() else 0,
+                    reverse=True)
+    return [os.environ.get("PREFRL_POSTGRES_BIN", ""), *map(str, debian)]
+
+
 def _bin_dir() -> Path | None:
-    for d in (os.environ.get("PREFRL_POSTGRES_BIN", ""), *BIN_DIRS):
+    for d in _bin_dirs():
         if d and (Path(d) / "initdb").is_file() and (Path(d) / "pg_ctl").is_file():
             return Path(d)
     found = shutil.which("initdb")
@@ -74,7 +81,8 @@ def start_server() -> Server | None:
     if bin_dir is None:
         if os.environ.get("PREFRL_REQUIRE_POSTGRES") == "1":
             raise RuntimeError("PREFRL_REQUIRE_POSTGRES=1 but no PostgreSQL binaries (initdb, "
-                               f"pg_ctl) in {', '.join(BIN_DIRS)} or on PATH")
+                               "pg_ctl) in /usr/lib/postgresql/*/bin, $PREFRL_POSTGRES_BIN "
+                               "or on PATH: apt-get install postgresql")
         return None
     folder = Path(tempfile.mkdtemp(prefix="prefrl-pg-"))
     as_user: list[str] = []

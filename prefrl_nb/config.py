@@ -49,8 +49,9 @@ class Experimental:
 
     explore_steps: int = 0
     """Steps the agent first trains on novelty (distance to its rollout's 5th nearest
-    observation) instead of r̂, before any label is asked, as PEBBLE's unsupervised
-    pre-training; counted in ``total_timesteps``. Vector observations only. 0: none."""
+    observation; an off-policy agent's, among a replayed batch's) instead of r̂, before any
+    label is asked, as PEBBLE's unsupervised pre-training; counted in ``total_timesteps``.
+    Vector observations only. 0: none."""
     reward_input_norm: bool = False
     """Standardize the reward model's vector observations and Box actions by the first
     fit's labelled steps."""
@@ -487,9 +488,6 @@ def _check_off_policy(config: Config) -> None:
     if config.normalize_observations:
         raise ValueError(f"normalize_observations is for on-policy agents; {name} reads raw "
                          "observations: set normalize_observations=False")
-    if config.experimental.explore_steps:
-        raise ValueError(f"explore_steps trains on-policy agents on novelty; {name} does "
-                         "not explore so yet: set Experimental(explore_steps=0)")
 
 
 def _optional_number(value: Any, ok: Callable[[float], bool]) -> bool:

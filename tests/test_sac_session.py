@@ -127,8 +127,8 @@ def test_a_failure_is_worth_the_absorbing_state_in_the_target_and_a_time_limit_i
     assert wrapper.lowest_absorbing == -50.0
 
 
-def run_lockstep(path: Path, seed: int = 0) -> dict[str, Any]:
-    with Workbench(sac_config(lockstep=True, seed=seed), path) as wb:
+def run_lockstep(path: Path, seed: int = 0, **kw: Any) -> dict[str, Any]:
+    with Workbench(sac_config(lockstep=True, seed=seed, **kw), path) as wb:
         wb.start()
         wb.teach(PerfectTeacher())
         assert wb.wait(finished=True, timeout=120), wb.status()
@@ -142,6 +142,7 @@ def run_lockstep(path: Path, seed: int = 0) -> dict[str, Any]:
                                if hasattr(v, "numpy"))),
             "comparisons": [(c.label, c.left_id, c.right_id) for c in wb.db.comparisons()],
             "evals": wb.history().eval_returns, "timesteps": agent.num_timesteps,
+            "fit_timesteps": [r.timesteps for _, r in wb.history().fits],
         }
 
 
@@ -168,6 +169,42 @@ def test_a_lockstep_sac_session_repeats_to_the_last_digit_and_resumes_with_its_r
     # 1,000 steps in one buffer: the first run's 800 were loaded, not collected anew.
     assert saved.pos == 1_000 and not saved.full and saved.scorer is None
     assert saved.observations.shape[0] == 5_000
+
+
+def test_while_exploring_a_replayed_batch_is_worth_the_novelty_of_the_states_it_reached(
+) -> None:
+    from prefrl_nb.rl.learned_reward import novelty
+
+    torch.set_num_threads(1)
+    wrapper = wrapped(gym.make("Pendulum-v1"))
+    model: Any = build_agent(Config(env_id="Pendulum-v1", algorithm="sac",
+                                    algorithm_kwargs={**TINY_SAC, "learning_starts": 300}),
+                             wrapper)
+    model.learn(300)
+    wrapper.set_predictor(lambda obs, act: np.ones(len(obs), dtype=np.float32))
+    wrapper.set_exploring(True)
+    wrapper.begin_rollout()
+    _, b = sample(model, 128)
+    np.testing.assert_allclose(b["rewards"][:, 0], novelty(b["next_observations"]), rtol=1e-6)
+    assert abs(b["rewards"].mean() - 1.0) < 1e-5 and b["rewards"].std() > 0.05
+    wrapper.set_exploring(False)
+    wrapper.begin_rollout()  # r̂ takes over, for every step replayed from now on
+    _, b = sample(model, 128)
+    assert (b["rewards"] == 1.0).all()
+
+
+def test_a_sac_session_that_explores_first_is_asked_about_only_after_it_has(
+    tmp_path: Path,
+) -> None:
+    from prefrl_nb.config import Experimental
+
+    a = run_lockstep(tmp_path / "a.sqlite", experimental=Experimental(explore_steps=300))
+    plain = run_lockstep(tmp_path / "b.sqlite")
+    # The first labels and fit wait until the agent has explored 300 steps on novelty.
+    assert a["fit_timesteps"][0] == 300 and plain["fit_timesteps"][0] == 0
+    assert a["timesteps"] == 800 and len(a["comparisons"]) == 6
+    assert a["comparisons"] != plain["comparisons"], "asked on the explorer's clips"
+    assert a["policy"] != plain["policy"]
 
 
 def test_a_concurrent_sac_session_takes_a_persons_answers_and_finishes(tmp_path: Path) -> None:

@@ -252,6 +252,11 @@ class LearnedRewardVecEnv(StepInputsWrapper):
         agent takes it. Never divided by the return's std (``scale_returns`` is for
         on-policy agents; docs/method.md, "Off-policy agents"). 0 before any model.
 
+        While exploring (:meth:`set_exploring`, ``Config.explore_steps``), each transition
+        is worth the :func:`novelty` of the state it reached among the batch's (a batch is
+        a uniform draw of the buffer: the particle estimate of state entropy that APT
+        computes within a batch, and PEBBLE's unsupervised phase); a failure adds nothing.
+
         Args:
             obs: o_t, shape (B, *obs_shape).
             actions: a_t as the env took them, shape (B, *act_shape).
@@ -260,8 +265,7 @@ class LearnedRewardVecEnv(StepInputsWrapper):
             gamma: The agent's discount.
         """
         if self._rollout_exploring:
-            raise ValueError("an off-policy agent does not explore on novelty: "
-                             "set Config(explore_steps=0)")
+            return novelty(next_obs)
         n = len(obs)
         predictor = self._rollout_predictor
         if predictor is None:

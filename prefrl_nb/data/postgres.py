@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import re
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
@@ -46,6 +47,7 @@ SCHEMA_PREFIX = "prefrl_"
 _SESSION_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 _CONNECT_TIMEOUT_S = 10
 _POOL_WAIT_S = 5
+_REPOOL_S = 10.0
 _AFTER_OUTAGE = ("A labeller's kernel reconnects by itself once the server is back; a runner "
                  "stopped by this goes on with Workbench.open(url).start()")
 """Longest wait for a connection of the pool: past it, the server is reported away."""
@@ -299,6 +301,7 @@ class PgConnections:
     def _new_pool(self) -> Any:
         from psycopg_pool import ConnectionPool
 
+        self._pool_born = time.monotonic()
         pool = ConnectionPool(
             self.conninfo, min_size=1, max_size=_POOL_SIZE, open=False,
             kwargs={"autocommit": True, "connect_timeout": _CONNECT_TIMEOUT_S},
@@ -310,9 +313,11 @@ class PgConnections:
 
     def _reconnect(self) -> None:
         """After the server went away: a fresh pool, which tries to connect at once (the
-        old one's retries back off, doubling, past a minute after a longer outage)."""
+        old one's retries back off, doubling, past a minute after a longer outage). Not
+        more often than every :data:`_REPOOL_S`: a pool still making its first connection
+        (slow, on a loaded machine) is let finish it."""
         with self._lock:
-            if self._closed:
+            if self._closed or time.monotonic() - self._pool_born < _REPOOL_S:
                 return
             old, self._pool = self._pool, self._new_pool()
         threading.Thread(target=old.close, kwargs={"timeout": 1.0}, daemon=True,

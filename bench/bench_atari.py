@@ -172,6 +172,8 @@ def main() -> None:
         "fit_seconds_last": [s["fit_seconds_last"] for s in sessions],
         "queue_empty_share": [round(s["queue_empty_share"], 3) for s in sessions],
         "peak_rss_mib_total": max(round(s["peak_rss_mib_total"]) for s in sessions),
+        # What the session holds at its peak, shared pages split between its processes.
+        "peak_total_pss_mib": max(s["peak_total_pss_mib"] for s in sessions),
         "peak_rss_mib": {k: max(s[k] for s in sessions) for k in
                          ("peak_rss_mib", "fit_process_peak_rss_mib",
                           "clip_process_peak_rss_mib")},

@@ -79,7 +79,7 @@ def play_segments(env_id: str, n: int, seed: int, steps_per_segment: int = 25) -
     cfg = Config(env_id=env_id, seed=seed)
     probe = make_env(cfg)
     probe.reset(seed=seed)
-    buffer = make_rollout_buffer(cfg, ATARI_SEGMENT_LENGTH, step_nbytes(probe))
+    buffer = make_rollout_buffer(cfg, ATARI_SEGMENT_LENGTH, step_nbytes(probe), image=True)
     probe.close()
     venv, env = build_vec_env(cfg, buffer)
     env.reset()

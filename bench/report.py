@@ -1002,6 +1002,21 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
                        ("MiB per label", "db_mib_per_label"), ("KiB per step", "step_kib"),
                        ("clip pair, s", "clip_pair_seconds_median"),
                        ("ready queue empty", "queue_empty_share")))),
+    "pixel_fit": (
+        "`bench.bench_pixel_fit --record`: CNN reward fits on an Atari game as the fit "
+        "process makes them, a row per setting: its last fit (at the most labels), CPU "
+        "seconds of one thread, and accuracy on fresh pairs.",
+        lambda rows: _rows_table(
+            [x for r in rows for x in _expand("runs", "env", "labels", "step")(r)],
+            [*_WHEN, *_cols(("game", "env"), ("labels", "labels"), ("refit every", "step"),
+                            ("setting", "variant"), ("CNN", "resolved.cnn"),
+                            ("batch", "resolved.batch_size")),
+             ("epochs", lambda r: (r.get("fits") or [{}])[-1].get("epochs")),
+             ("CPU s an epoch",
+              lambda r: (r.get("fits") or [{}])[-1].get("cpu_seconds_per_epoch")),
+             *_cols(("CPU s", "cpu_seconds_last"), ("test accuracy", "test_accuracy_last"),
+                    ("r̂ ~ true return", "test_correlation_last"),
+                    ("CPU s over all fits", "cpu_seconds_total"))])),
     "label_efficiency": (
         "`bench.bench_label_efficiency`: single sessions with a perfect teacher, lockstep "
         "or asynchronous (the grid's rows above supersede them as results).",

@@ -269,7 +269,8 @@ class Workbench:
         self._paused.clear()
         self._pairs.restart([q.id for q in self.db.pending_queries()])
         # Made here, before any thread, so every process cuts from this run's steps.
-        buffer = make_rollout_buffer(cfg, self.segment_length, self._step_nbytes)
+        buffer = make_rollout_buffer(cfg, self.segment_length, self._step_nbytes,
+                                     image=is_image_space(self.observation_space))
         turns = (Lockstep if self.lockstep else Concurrent)(
             cfg, self.db, self._state, self._asker, self._fitter, buffer)
         actor = Actor(cfg, self._state, self.checkpoints, buffer,

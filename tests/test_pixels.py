@@ -20,7 +20,7 @@ from prefrl_nb.envs.session_env import make_session_env, step_nbytes
 from prefrl_nb.media.mp4 import decode_mp4
 from prefrl_nb.media.render import ClipRenderer
 from prefrl_nb.reward.ensemble import RewardEnsemble
-from prefrl_nb.rl.agent import BUFFER_BYTES, make_rollout_buffer
+from prefrl_nb.rl.agent import BUFFER_BYTES, IMAGE_BUFFER_BYTES, make_rollout_buffer
 from prefrl_nb.teachers import PerfectTeacher, SimulatedTeacher
 from tests.envs_for_tests import make_square_env, square_column
 
@@ -55,8 +55,9 @@ def test_atari_envs_get_the_papers_preprocessing_and_keep_the_score() -> None:
     assert min(scores) == -1.0  # the unclipped game score: the opponent scored
     # A recorded step is bounded: stacked frames and emulator state, ~42 KB.
     assert 30_000 < step_nbytes(env) < 60_000
-    buffer = make_rollout_buffer(Config(env_id=PONG), 25, step_nbytes(env))
-    assert buffer.max_steps * step_nbytes(env) <= BUFFER_BYTES
+    buffer = make_rollout_buffer(Config(env_id=PONG), 25, step_nbytes(env), image=True)
+    assert buffer.max_steps * step_nbytes(env) <= IMAGE_BUFFER_BYTES < BUFFER_BYTES
+    assert buffer.max_steps >= 1_000
 
 
 def test_atari_clips_replay_the_game_frame_for_frame() -> None:

@@ -50,25 +50,30 @@ N_ENVS = 1
 """Envs the agent steps (one: SubprocVecEnv is slower on two cores)."""
 
 
-BUFFER_BYTES = 128 * 2**20
-"""Most memory the recent steps may take: bounds ``Config.buffer_steps`` for big steps
-(an Atari step is ~42 KB: 28 KB of stacked frames and 14 KB of emulator state, so ~3,100
-steps, half a minute of A2C on two cores; a vector step of a few hundred bytes never
-reaches it)."""
+BUFFER_BYTES = 256 * 2**20
+"""Most memory the recent steps may take: bounds ``Config.buffer_steps`` for big steps (a
+vector step of a few hundred bytes never reaches it)."""
+IMAGE_BUFFER_BYTES = 64 * 2**20
+"""The same for image observations: an Atari step is ~42 KB (28 KB of stacked frames and
+14 KB of emulator state), so ~1,500 steps, 60 segments of 25 steps where a query's
+candidates are 20; 256 MiB of them were a fifth of a Pong session's memory."""
 
 
 def make_rollout_buffer(
-    config: Config, segment_length: int, step_nbytes: int = 0,
+    config: Config, segment_length: int, step_nbytes: int = 0, *, image: bool = False,
 ) -> RolloutBuffer:
     """The recent steps the agent's env records, for cutting candidate segments.
 
     Args:
         step_nbytes: Memory of one recorded step (:func:`prefrl_nb.envs.step_nbytes`);
-            the buffer keeps at most :data:`BUFFER_BYTES` of them, and at least 4 segments.
+            the buffer keeps at most :data:`BUFFER_BYTES` of them
+            (:data:`IMAGE_BUFFER_BYTES` for ``image`` observations), and at least 4
+            segments.
     """
     max_steps = config.buffer_steps
     if step_nbytes > 0:
-        max_steps = min(max_steps, max(4 * segment_length, BUFFER_BYTES // step_nbytes))
+        budget = IMAGE_BUFFER_BYTES if image else BUFFER_BYTES
+        max_steps = min(max_steps, max(4 * segment_length, budget // step_nbytes))
     return RolloutBuffer(
         N_ENVS, max_steps=max_steps, env_id=config.env_id,
         has_true_reward=config.true_reward, hold_steps=hold_steps(config, segment_length),

@@ -999,6 +999,7 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
                        ("session steps/s", "session_fps"), ("plain steps/s", "plain_fps"),
                        ("ratio", "ratio_mean"), ("fits", "fits"),
                        ("peak memory, summed MiB", "peak_rss_mib_total"),
+                       ("peak of the summed Pss, MiB", "peak_total_pss_mib"),
                        ("MiB per label", "db_mib_per_label"), ("KiB per step", "step_kib"),
                        ("clip pair, s", "clip_pair_seconds_median"),
                        ("ready queue empty", "queue_empty_share")))),

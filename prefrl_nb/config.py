@@ -48,10 +48,9 @@ class Experimental:
     """
 
     explore_steps: int = 0
-    """Steps the agent first trains on novelty (distance to its rollout's 5th nearest
-    observation; an off-policy agent's, among a replayed batch's) instead of r̂, before any
-    label is asked, as PEBBLE's unsupervised pre-training; counted in ``total_timesteps``.
-    Vector observations only. 0: none."""
+    """Steps the agent first trains on novelty (distance to the 5th nearest observation of
+    its rollout, or SAC's batch) instead of r̂, before any label is asked, as PEBBLE's
+    pre-training; counted in ``total_timesteps``. Vector observations only. 0: none."""
     reward_input_norm: bool = False
     """Standardize the reward model's vector observations and Box actions by the first
     fit's labelled steps."""

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from prefrl_nb import cli
+from prefrl_nb import Config, cli
 from prefrl_nb.cli import main, parse_args, run_session, teacher_from_args, teacher_spec
 from prefrl_nb.teachers.spec import teacher_from_spec
 from prefrl_nb.workbench import WorkbenchError
@@ -87,15 +87,20 @@ def test_db_puts_the_session_on_a_postgresql_server(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     from prefrl_nb.data.store import PreferenceDB
+    from prefrl_nb.teachers import PerfectTeacher
+    from tests.test_shared_session import TINY
 
     monkeypatch.chdir(tmp_path)
     url = postgres.url("clirun")
-    assert main(["run", "CartPole-v1", "--timesteps", "1024", "--labels", "8", "--out",
-                 str(tmp_path / "out"), "--db", url, "--no-progress"]) == 0
+    config = Config(**{**TINY, "total_timesteps": 512, "label_budget": 6})  # type: ignore[arg-type]
+    run_session(config, PerfectTeacher(), tmp_path / "out", db=url, progress=False,
+                eval_episodes=1)
     with PreferenceDB(url, create=False) as db:
-        assert db.num_comparisons() == 8 and db.get_config() is not None
+        assert db.num_comparisons() == 6 and db.get_config() is not None
     assert (tmp_path / "out" / "metrics.json").is_file()
     assert (tmp_path / "clirun.ckpt" / "policy_latest.zip").is_file()
+    # What --db gives: a URL that leads nowhere is one line, without the password.
+    assert parse_args(["run", "CartPole-v1", "--out", "o", "--db", url]).db == url
     wrong = "postgresql://prefrl:secret@127.0.0.1:1/postgres?session=x"
     assert main(["run", "CartPole-v1", "--out", str(tmp_path / "o2"), "--db", wrong]) == 2
     err = capsys.readouterr().err

@@ -320,3 +320,46 @@ def test_new_pairs_reach_a_waiting_labeller_at_once(postgres: Server) -> None:
         print("new pair → labeller:", ", ".join(f"{1000 * t:.0f} ms" for t in took))
         # Announced by NOTIFY: well inside the labeller's 2 s between looks at the pool.
         assert max(took) < 1.0
+
+
+def test_a_killed_runner_frees_the_session_and_its_labellers_are_told(
+    postgres: Server,
+) -> None:
+    from prefrl_nb.joining import RUNNER_AWAY
+    from prefrl_nb.session.runner_lock import ServerRunnerLock, runner_running
+
+    url = postgres.url()
+    a_session(url, 2)
+    script = textwrap.dedent(f"""
+        import time
+        from prefrl_nb.data.store import PreferenceDB
+        from prefrl_nb.session.runner_lock import ServerRunnerLock
+        lock = ServerRunnerLock(PreferenceDB({url!r}))
+        lock.acquire()
+        print("held", flush=True)
+        time.sleep(600)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
+        with PreferenceDB(url) as db:
+            assert runner_running(db)
+            with pytest.raises(SessionBusyError, match=f"running in prefrl-nb runner {proc.pid}@"):
+                ServerRunnerLock(db).acquire()  # named, with its process id
+            with prefrl_nb.join(url, labeller="human:ana") as ana:
+                assert ana.status().phase != RUNNER_AWAY
+                os.kill(proc.pid, signal.SIGKILL)  # the runner's kernel dies
+                proc.wait()
+                deadline = time.monotonic() + 10
+                while runner_running(db) and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert not runner_running(db)  # the server dropped its lock
+                time.sleep(2.5)  # the labeller's next look
+                assert ana.status().phase == RUNNER_AWAY
+            lock = ServerRunnerLock(db)
+            lock.acquire()  # a new runner may start
+            lock.release()
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()

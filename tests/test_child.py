@@ -140,10 +140,9 @@ def test_a_child_runs_at_the_priority_asked_for_unless_the_environment_says_othe
         end_spares()
 
 
-def test_a_persons_session_lowers_its_childrens_priority_and_a_lockstep_one_does_not() -> None:
+def test_a_lockstep_sessions_children_keep_the_kernels_priority() -> None:
     from prefrl_nb import Config
     from prefrl_nb.session.child import NICE, child_nice
 
-    assert NICE > 0
     assert child_nice(Config(env_id="CartPole-v1", lockstep=False)) == NICE
     assert child_nice(Config(env_id="CartPole-v1", lockstep=True)) == 0

@@ -54,15 +54,16 @@ _LIVE: weakref.WeakSet[Child] = weakref.WeakSet()
 _SPARES: dict[str, tuple[tuple[Any, ...], Child, threading.Timer]] = {}
 _SPARES_LOCK = threading.Lock()
 _PARKED = ("parked", None)
-NICE = 5
-"""How much lower a concurrent session's children run than its kernel (``os.nice``): where
-the cores are all busy, the agent's thread goes first, and a fit or a clip takes what it
-leaves; a fit finishes a little later then, a clip is ready a little later ahead of the
-person. A lockstep session's children keep the parent's priority: there the agent waits for
-the fit, and a lower priority would only slow the fit against other programs. What either
-computes is the same. The environment variable ``PREFRL_CHILD_NICE`` overrides every
-child's (0: the parent's priority), as ``bench.bench_throughput --child-nice`` does to
-measure what it buys."""
+NICE = 0
+"""How much lower a concurrent session's children run than its kernel (``os.nice``), so
+that where the cores are all busy the agent's thread would go first and a fit or a clip take
+what it leaves. 0, the kernel's priority: lowered by 5, a person's session (a panel, an
+answer a second, Hopper) ran no faster, 0.673 of plain PPO against 0.672 over four
+interleaved repeats (``bench.bench_throughput --child-nice 5 0``, the ``throughput`` rows of
+2026-12-24): the agent also waits for the pairs the clips make. A lockstep session's
+children keep the kernel's priority whatever this is: there the agent waits for the fit.
+What either computes is the same. ``PREFRL_CHILD_NICE`` in the environment sets every
+child's."""
 CHILD_NICE_ENV = "PREFRL_CHILD_NICE"
 _VOLATILE_ENV = frozenset({"PYTEST_CURRENT_TEST"})
 """Environment variables that change while a process runs and mean nothing to a child."""

@@ -59,11 +59,10 @@ NICE = 0
 that where the cores are all busy the agent's thread would go first and a fit or a clip take
 what it leaves. 0, the kernel's priority: lowered by 5, a person's session (a panel, an
 answer a second, Hopper) ran no faster, 0.673 of plain PPO against 0.672 over four
-interleaved repeats (``bench.bench_throughput --child-nice 5 0``, the ``throughput`` rows of
-2026-12-24): the agent also waits for the pairs the clips make. A lockstep session's
-children keep the kernel's priority whatever this is: there the agent waits for the fit.
-What either computes is the same. ``PREFRL_CHILD_NICE`` in the environment sets every
-child's."""
+interleaved repeats (``bench.bench_throughput --child-nice 5 0``, the ``throughput`` rows
+of 2026-12-24; perhaps the agent waits at times for the pairs the clips make). A lockstep
+session's children keep the kernel's priority whatever this is: there the agent waits for
+the fit. What either computes is the same. ``PREFRL_CHILD_NICE`` sets every child's."""
 CHILD_NICE_ENV = "PREFRL_CHILD_NICE"
 _VOLATILE_ENV = frozenset({"PYTEST_CURRENT_TEST"})
 """Environment variables that change while a process runs and mean nothing to a child."""

@@ -57,10 +57,12 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # fit's tensors, the return correlation on at most 128 of them.
     "small-fast-cache": {"cnn": "small", "evaluate_train": False, "batch_size": 64,
                          "epochs": 20, "refit_epochs": 8, "patience": 1, "cache": True},
-    # What a session does now: Config's defaults (batches of 16), the fit process's cache
-    # and its schedule (IMAGE_FIT_EPOCHS, IMAGE_REFIT_EPOCHS, IMAGE_REFIT_PATIENCE).
+    # What a session does now: Config's defaults (batches of 8), the fit process's cache
+    # and its schedule (IMAGE_FIT_EPOCHS, IMAGE_REFIT_EPOCHS, IMAGE_REFIT_PATIENCE); rows
+    # say which CNN that was ("resolved").
     "session": {"cache": True},
     "session-paper": {"cnn": "paper", "cache": True},
+    "session-small": {"cnn": "small", "cache": True},
 }
 """Named settings: ``RewardEnsemble`` arguments, and the epochs of the first fit and of
 each refit (None: the session's :func:`~prefrl_nb.session.fit_process.fit_epochs`) and the

@@ -213,10 +213,9 @@ class Config:
     """Reward-model ensemble size."""
     reward_hidden_sizes: tuple[int, ...] = (64, 64)
     """Hidden layers of each member's MLP (vector observations)."""
-    reward_cnn: RewardCnn = "small"
-    """Image observations: r̂'s CNN, ``paper`` (the paper's Atari net) or ``small`` (a
-    cheaper one on frames averaged over 2×2 pixels; sessions saved before it existed keep
-    ``paper``)."""
+    reward_cnn: RewardCnn = "paper"
+    """Image observations: r̂'s CNN, ``paper`` (the paper's Atari net) or ``small`` (on
+    frames averaged over 2×2 pixels: a fifth of the CPU a fit, for less accuracy)."""
     reward_lr: float = 3e-4
     """Reward-model learning rate."""
     reward_l2: float = 1e-4

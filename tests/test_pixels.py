@@ -248,14 +248,17 @@ def test_fits_from_the_frame_cache_train_the_model_fits_from_segments_do(
         assert out is not None and out[1] == 19 and len(cache) == 38
 
 
-def test_atari_sessions_saved_before_the_small_cnn_keep_the_papers() -> None:
-    old = Config(env_id=PONG).to_dict()
+def test_atari_sessions_saved_before_the_cnn_was_a_choice_keep_the_papers() -> None:
+    from prefrl_nb.config import migrated as config_migrated
+
+    old = Config(env_id=PONG, reward_cnn="small").to_dict()
     del old["reward_cnn"]
+    assert config_migrated(old)["reward_cnn"] == "paper"  # whatever the default becomes
     assert Config.from_dict(old).reward_cnn == "paper"
-    assert Config(env_id=PONG).reward_cnn == "small"  # a new session's
+    assert Config.from_dict(Config(env_id=PONG, reward_cnn="small").to_dict()).reward_cnn == "small"
     vector = Config(env_id="Hopper-v5").to_dict()
     del vector["reward_cnn"]
-    assert Config.from_dict(vector).reward_cnn == "small"  # means nothing there
+    assert "reward_cnn" not in config_migrated(vector)  # means nothing there
     with pytest.raises(ValueError, match="reward_cnn"):
         Config(reward_cnn="huge")  # type: ignore[arg-type]
 

@@ -42,8 +42,9 @@ class Cnn:
 
 CNNS: dict[str, Cnn] = {
     "paper": Cnn(CONV_LAYERS, CONV_FILTERS, 1),
-    # 42×42 frames, 8 filters: ~4× less CPU per frame than the paper's net for as much
-    # held-out accuracy on Pong (bench/bench_pixel_fit.py, docs/method.md).
+    # 42×42 frames, 8 filters: a fifth of the paper's net's CPU a fit, and less accuracy:
+    # 0.74 against 0.83 on fresh Pong pairs at 200 labels (bench/bench_pixel_fit.py,
+    # docs/method.md).
     "small": Cnn(((5, 2), (3, 2), (3, 1)), 8, 2),
 }
 """The image trunks by name (``RewardEnsemble(cnn=...)``, ``Config.reward_cnn``)."""

@@ -1010,8 +1010,10 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
         lambda rows: _rows_table(
             [x for r in rows for x in _expand("runs", "env", "labels", "step")(r)],
             [*_WHEN, *_cols(("game", "env"), ("labels", "labels"), ("refit every", "step"),
-                            ("setting", "variant"), ("CNN", "resolved.cnn"),
-                            ("batch", "resolved.batch_size")),
+                            ("setting", "variant")),
+             # Rows before "resolved" was recorded name what they set in "settings".
+             *[(header, lambda r, key=key: (r.get("resolved") or r.get("settings") or {})
+                .get(key)) for header, key in (("CNN", "cnn"), ("batch", "batch_size"))],
              ("epochs", lambda r: (r.get("fits") or [{}])[-1].get("epochs")),
              ("CPU s an epoch",
               lambda r: (r.get("fits") or [{}])[-1].get("cpu_seconds_per_epoch")),

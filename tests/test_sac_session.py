@@ -208,8 +208,10 @@ def test_a_sac_session_that_explores_first_is_asked_about_only_after_it_has(
 
 
 def test_a_concurrent_sac_session_takes_a_persons_answers_and_finishes(tmp_path: Path) -> None:
+    # Half the labels first: RL waits for them and a fit on them (one label alone fits
+    # nothing, and 600 SAC steps can end before a later fit does), the rest asked meanwhile.
     cfg = sac_config(lockstep=False, total_timesteps=600, label_budget=4,
-                     child_processes=True)
+                     initial_label_fraction=0.5, child_processes=True)
     with Workbench(cfg, tmp_path / "s.sqlite") as wb:
         wb.start()
         answered = 0

@@ -205,7 +205,7 @@ def main() -> None:
                    help="append the summary to docs/results/throughput.jsonl")
     p.add_argument("--child-nice", type=int, nargs="+", default=None, metavar="N",
                    help="the fit's and the clips' processes this much below the session's "
-                        "priority (prefrl_nb.session.child.NICE by default); several values: "
+                        "priority (PREFRL_CHILD_NICE; unset: the same); several values: "
                         "an arm for each in every repeat, the first the row's main one")
     p.add_argument("--threads", action="store_true",
                    help="fit and render in threads, not child processes")

@@ -117,9 +117,9 @@ def test_a_spare_ends_when_unused_or_dead_and_a_new_child_starts_in_its_place(
         end_spares()
 
 
-@pytest.mark.parametrize(("nice", "setting"), [(0, None), (5, None), (5, "0"), (0, "3")])
-def test_a_child_runs_at_the_priority_asked_for_unless_the_environment_says_otherwise(
-    nice: int, setting: str | None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+@pytest.mark.parametrize("setting", [None, "0", "3"])
+def test_a_child_runs_at_the_priority_the_environment_sets_and_else_at_its_parents(
+    setting: str | None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     from prefrl_nb.session.child import CHILD_NICE_ENV
 
@@ -127,22 +127,13 @@ def test_a_child_runs_at_the_priority_asked_for_unless_the_environment_says_othe
         monkeypatch.delenv(CHILD_NICE_ENV, raising=False)
     else:
         monkeypatch.setenv(CHILD_NICE_ENV, setting)
-    child = Child("prefrl-test-nice", "a test", Journal, ("nice", str(tmp_path / "closed")),
-                  nice=nice)
+    child = Child("prefrl-test-nice", "a test", Journal, ("nice", str(tmp_path / "closed")))
     try:
         ok, (_, _, pid) = child.call("which pid?")
         assert ok and pid == child.pid
         parent = os.getpriority(os.PRIO_PROCESS, 0)
-        lowered = nice if setting is None else int(setting)
+        lowered = 0 if setting is None else int(setting)
         assert os.getpriority(os.PRIO_PROCESS, pid) == min(19, parent + lowered)
     finally:
         child.close()
         end_spares()
-
-
-def test_a_lockstep_sessions_children_keep_the_kernels_priority() -> None:
-    from prefrl_nb import Config
-    from prefrl_nb.session.child import NICE, child_nice
-
-    assert child_nice(Config(env_id="CartPole-v1", lockstep=False)) == NICE
-    assert child_nice(Config(env_id="CartPole-v1", lockstep=True)) == 0

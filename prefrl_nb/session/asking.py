@@ -277,7 +277,6 @@ class QueryMaker:
         """(left, right) MP4s; None when the env turned out not to render; False if stopped."""
         from prefrl_nb.media.pair import render_pair
         from prefrl_nb.media.render import ClipRenderer, ClipsUnavailable, ObservationClips
-        from prefrl_nb.session.child import child_nice
         from prefrl_nb.session.clip_process import ClipProcess
 
         fps = round(self.clip_fps)
@@ -287,13 +286,9 @@ class QueryMaker:
                 if self.clips_from_observations:
                     self._renderer = ObservationClips(width=w, height=h)
                 else:
-                    if self.config.child_processes:
-                        self._renderer = ClipProcess(
-                            self.config.env_id, width=w, height=h,
-                            env_kwargs=self.config.env_kwargs, nice=child_nice(self.config))
-                    else:
-                        self._renderer = ClipRenderer(self.config.env_id, width=w, height=h,
-                                                      env_kwargs=self.config.env_kwargs)
+                    kind = ClipProcess if self.config.child_processes else ClipRenderer
+                    self._renderer = kind(self.config.env_id, width=w, height=h,
+                                          env_kwargs=self.config.env_kwargs)
             if isinstance(self._renderer, ClipProcess):
                 clips = self._renderer.render_pair(left, right, fps, stop)
                 return False if clips is None else clips

@@ -54,16 +54,13 @@ _LIVE: weakref.WeakSet[Child] = weakref.WeakSet()
 _SPARES: dict[str, tuple[tuple[Any, ...], Child, threading.Timer]] = {}
 _SPARES_LOCK = threading.Lock()
 _PARKED = ("parked", None)
-NICE = 0
-"""How much lower a concurrent session's children run than its kernel (``os.nice``), so
-that where the cores are all busy the agent's thread would go first and a fit or a clip take
-what it leaves. 0, the kernel's priority: lowered by 5, a person's session (a panel, an
-answer a second, Hopper) ran no faster, 0.673 of plain PPO against 0.672 over four
-interleaved repeats (``bench.bench_throughput --child-nice 5 0``, the ``throughput`` rows
-of 2026-12-24; perhaps the agent waits at times for the pairs the clips make). A lockstep
-session's children keep the kernel's priority whatever this is: there the agent waits for
-the fit. What either computes is the same. ``PREFRL_CHILD_NICE`` sets every child's."""
 CHILD_NICE_ENV = "PREFRL_CHILD_NICE"
+"""Set to N in the environment, every child process runs N below its parent's CPU priority
+(``os.nice``), so that where the cores are all busy the agent's thread goes first. Unset:
+the parent's priority. Lowered by 5, a person's session (a panel, an answer a second,
+Hopper) ran no faster, 0.673 of plain PPO against 0.672 over four interleaved repeats
+(``bench.bench_throughput --child-nice 5 0``, the ``throughput`` rows of 2026-12-24), so
+nothing sets it but that benchmark. What a child computes is the same either way."""
 _VOLATILE_ENV = frozenset({"PYTEST_CURRENT_TEST"})
 """Environment variables that change while a process runs and mean nothing to a child."""
 
@@ -77,12 +74,6 @@ def _widen(fd: int, size: int = _PIPE_BYTES) -> None:
         fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
     except (ImportError, OSError):
         pass
-
-
-def child_nice(config: Any) -> int:
-    """The priority a session's children are lowered by: :data:`NICE` where the session runs
-    concurrently (a person's), 0 in lockstep."""
-    return 0 if config.uses_lockstep else NICE
 
 
 def running() -> list[tuple[str, int]]:
@@ -167,8 +158,6 @@ class Child:
     Args:
         name: Names the child in :func:`running`, ``prefrl-<what>``.
         what: Says what the child does, for error messages ("reward fitting").
-        nice: How much lower its CPU priority is than this process's (``os.nice``; see
-            :data:`NICE`); ``PREFRL_CHILD_NICE`` in the environment overrides it.
         setup: A picklable callable (a module-level class or function), called in the
             child with ``args``; returns the handler of requests. A handler with a
             ``close()`` method has it called when the child ends.
@@ -181,15 +170,12 @@ class Child:
 
     def __init__(
         self, name: str, what: str, setup: Callable[..., Callable[[Any], Any]],
-        args: tuple[Any, ...], *, nice: int = 0,
+        args: tuple[Any, ...],
     ) -> None:
         self.name, self.what = name, what
         paths = [p or os.getcwd() for p in sys.path]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths),
                "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        # The priority travels in the environment, so a spare is only taken by a child of
-        # the same priority (the environment is part of its key).
-        env[CHILD_NICE_ENV] = os.environ.get(CHILD_NICE_ENV, str(nice))
         self._key = _fingerprint(paths, env)
         self._busy = False
         self._answered = False  # a first reply shows that the child is set up
@@ -424,7 +410,7 @@ def _work(conn_in: Connection, conn_out: Connection) -> bool:
 if __name__ == "__main__":
     # Served by the module under its own name, so that what the parent pickles as
     # ``prefrl_nb.session.child._Park`` is the class the loop knows (not ``__main__._Park``).
-    from prefrl_nb.session.child import CHILD_NICE_ENV, NICE
+    from prefrl_nb.session.child import CHILD_NICE_ENV
     from prefrl_nb.session.child import _serve as serve
 
     try:

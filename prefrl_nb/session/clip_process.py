@@ -21,21 +21,18 @@ class ClipProcess:
         env_id: Gymnasium id of the environment.
         width, height: Clip size in pixels.
         env_kwargs: Extra arguments for ``gymnasium.make``.
-        nice: The child's lower CPU priority (:data:`prefrl_nb.session.child.NICE`).
     """
 
     def __init__(
         self, env_id: str, *, width: int, height: int, env_kwargs: dict[str, Any] | None = None,
-        nice: int = 0,
     ) -> None:
         self._args = (env_id, width, height, dict(env_kwargs or {}))
-        self._nice = nice
         self._child = self._start()
         self.restarts = 0
         """Times the child died and was started again."""
 
     def _start(self) -> Child:
-        return Child("prefrl-clips", "clip rendering", _ClipMaker, self._args, nice=self._nice)
+        return Child("prefrl-clips", "clip rendering", _ClipMaker, self._args)
 
     def render_pair(
         self, left: Segment, right: Segment, fps: int, stop: threading.Event | None = None,

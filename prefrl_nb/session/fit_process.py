@@ -226,10 +226,9 @@ class FitProcess:
         flag: Whether the reward model reads the absorbing-state flag.
     """
 
-    def __init__(self, db_path: str, ensemble_kwargs: dict[str, Any], flag: bool, *,
-                 nice: int = 0) -> None:
+    def __init__(self, db_path: str, ensemble_kwargs: dict[str, Any], flag: bool) -> None:
         self._child = Child("prefrl-fit", "reward fitting", _Fitter,
-                            (db_path, ensemble_kwargs, flag), nice=nice)
+                            (db_path, ensemble_kwargs, flag))
         self._lock = threading.Lock()  # one request at a time: fits and evaluations
 
     def fit(

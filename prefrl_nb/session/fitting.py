@@ -308,11 +308,9 @@ class RewardFitter:
     def open(self) -> None:
         """Start the fit process now, so it has imported torch when the first labels come."""
         if self.config.child_processes and self._process is None:
-            from prefrl_nb.session.child import child_nice
             from prefrl_nb.session.fit_process import FitProcess
 
-            self._process = FitProcess(self.db.source, self.ensemble_kwargs, self.flag,
-                                       nice=child_nice(self.config))
+            self._process = FitProcess(self.db.source, self.ensemble_kwargs, self.flag)
 
     @property
     def evaluates(self) -> bool:

@@ -271,9 +271,11 @@ def make_row(env: str, steps: int, labels: int, seed: int, variant: str) -> Row:
 
 
 # --------------------------------------------------------------------------- the method a row ran
-ABSENT_MEANS: dict[str, Any] = {"scale_agent_reward": False, "agent_absorbing_floor": None}
+ABSENT_MEANS: dict[str, Any] = {"scale_agent_reward": False, "agent_absorbing_floor": None,
+                                "normalize_observations": False}
 """What a saved config without one of these fields ran with: the fields whose default
-changed after they were added. A field missing from an older row otherwise ran with
+changed after they were added (``normalize_observations``: on some tasks, by
+``prefrl_nb.task_defaults``). A field missing from an older row otherwise ran with
 today's default (a new field's default keeps the behaviour from before it)."""
 
 _NOT_METHOD = frozenset({"checkpoint_every", "clip_fps", "clip_size", "prefetch",
@@ -438,7 +440,10 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
         # The zoo's hyperparameters; whether observations are normalized is the variant's.
         fields["algorithm_kwargs"] = {**zoo_agent(row.env)["algorithm_kwargs"],
                                       **fields.get("algorithm_kwargs", {})}
-    if not v.is_baseline:
+    if v.is_baseline:
+        # A baseline is the agent its name says on every task, not the task's session agent.
+        fields.setdefault("task_defaults", False)
+    else:
         # Clips are for people; a PerfectTeacher reads the segments' true rewards.
         fields.setdefault("render_clips", False)
         fields.update(label_budget=row.labels, lockstep=True)

@@ -145,6 +145,10 @@ class Config:
     (``prefrl_nb.envs``); ``env``: the env's own termination (worth 0 after a failure)."""
     absorb_steps: int | None = None
     """Frozen steps appended to a failed episode for segments; None: one segment length."""
+    task_defaults: bool = True
+    """Fields you leave unset take what was measured to pay on this task, when the config
+    is made (``prefrl_nb.task_defaults``: e.g. HalfCheetah's agent is the zoo's tuned PPO on
+    standardized observations); False: the same defaults on every task."""
 
     # --- the agent
     algorithm: Algorithm = "ppo"
@@ -413,6 +417,7 @@ def _init_with_moved_fields(init: Callable[..., None]) -> Callable[..., None]:
 
     @functools.wraps(init)
     def __init__(self: Config, *args: Any, **kwargs: Any) -> None:  # noqa: N807
+        kwargs = {**_task_settings(args, kwargs), **kwargs}
         moved = {k: kwargs.pop(k) for k in sorted(set(kwargs) & EXPERIMENTAL_FIELDS)}
         if moved:
             shown = ", ".join(f"{k}={v!r}" for k, v in moved.items())
@@ -426,6 +431,19 @@ def _init_with_moved_fields(init: Callable[..., None]) -> Callable[..., None]:
         init(self, *args, **kwargs)
 
     return __init__
+
+
+def _task_settings(args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The fields the task's rules set (``Config.task_defaults``) for ``Config(*args,
+    **kwargs)``: none of them given there."""
+    from prefrl_nb.task_defaults import task_settings
+
+    given = dict(zip((f.name for f in dataclasses.fields(Config)), args, strict=False))
+    given.update(kwargs)
+    if not given.get("task_defaults", True) or given.get("env_factory") is not None:
+        return {}
+    return task_settings(given.get("env_id", Config.env_id), given.get("algorithm", "ppo"),
+                         given)
 
 
 Config.__init__ = _init_with_moved_fields(Config.__init__)  # type: ignore[method-assign]

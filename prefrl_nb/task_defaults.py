@@ -1,0 +1,90 @@
+"""Settings a session takes because of its task, where measurements showed they pay.
+
+``Config(env_id=...)`` starts from the same defaults on every task; a rule here replaces
+some of them for the tasks it names, and only when the person set none of the fields the
+rule sets (``Config(normalize_observations=False)`` on HalfCheetah keeps SB3's agent as
+given). ``Config(task_defaults=False)`` takes no rule. The rules are applied when the
+``Config`` is made, so a saved session's config holds the values it ran with, and
+:meth:`Config.from_dict` (a resumed session, a results row) never applies a rule again.
+
+Each rule names the measurement it rests on; ``docs/method.md`` ("Defaults by task
+property") shows them in one table with the defaults every task has.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Collection
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class TaskDefault:
+    """One rule: settings for some tasks, taken when the person set none of ``fields``."""
+
+    name: str
+    families: tuple[str, ...]
+    """Task families it applies to: the env id without its version (``"HalfCheetah"``)."""
+    algorithms: tuple[str, ...]
+    """The agents whose settings these are."""
+    fields: tuple[str, ...]
+    """The ``Config`` fields it sets, all or none."""
+    settings: Callable[[str], dict[str, Any]]
+    """The fields' values for an env id."""
+    what: str
+    """What it does, in a phrase (the method doc's table, a session's summary)."""
+    evidence: str
+    """The measurement it rests on."""
+
+    def applies_to(self, env_id: str, algorithm: str) -> bool:
+        return family(env_id) in self.families and algorithm in self.algorithms
+
+
+def family(env_id: str) -> str:
+    """A task's family: its id without namespace and version (``HalfCheetah-v5`` →
+    ``HalfCheetah``)."""
+    return env_id.split("/")[-1].split("-v")[0]
+
+
+def _zoo_agent(env_id: str) -> dict[str, Any]:
+    from prefrl_nb.rl.hyperparameters import zoo_agent
+
+    return zoo_agent(env_id)
+
+
+TASK_DEFAULTS: tuple[TaskDefault, ...] = (
+    TaskDefault(
+        name="zoo-agent",
+        families=("HalfCheetah",),
+        algorithms=("ppo",),
+        fields=("algorithm_kwargs", "normalize_observations"),
+        settings=_zoo_agent,
+        what="rl-baselines3-zoo's tuned PPO (`zoo_agent(env_id)`) on observations "
+             "standardized by running statistics",
+        evidence="HalfCheetah-v5, 300k steps, 700 labels, tuning seeds 10–16: 4,262 ± 800 "
+                 "(lowest 3,420, 7 runs) and 4,265 ± 414 (5 runs, another machine), against "
+                 "about 1,000 with SB3's defaults; 0.94 and 0.97 of the zoo's tuned PPO on "
+                 "the true reward at the same steps (variant agent-zoo-norm in "
+                 "docs/results/halfcheetah*.jsonl)",
+    ),
+)
+"""The rules, applied in order (no two set the same field)."""
+
+
+def task_settings(env_id: str, algorithm: str, given: Collection[str]) -> dict[str, Any]:
+    """The fields the rules set for a config of ``env_id`` and ``algorithm`` in which the
+    person set the fields ``given``: each rule that applies and of whose fields none is
+    given."""
+    out: dict[str, Any] = {}
+    for rule in TASK_DEFAULTS:
+        if rule.applies_to(env_id, algorithm) and not set(rule.fields) & set(given):
+            out.update(rule.settings(env_id))
+    return out
+
+
+def rules_taken(config: Any) -> list[TaskDefault]:
+    """The rules whose settings ``config`` holds: what its task changed from the defaults
+    every task has (whether the rule set them or the person set the same values)."""
+    return [rule for rule in TASK_DEFAULTS
+            if config.task_defaults and rule.applies_to(config.env_id, config.algorithm)
+            and all(getattr(config, f) == v for f, v in rule.settings(config.env_id).items())]

@@ -175,12 +175,24 @@ def normalized(run: Run, table: Table, floor: Table) -> tuple[float, bool] | Non
     return (run.final - low[0]) / (base[0] - low[0]), base[1] or low[1]
 
 
-def same_agent(variant: str) -> str:
+def same_agent(variant: str, env: str | None = None) -> str:
     """The baseline that trains the session's own agent on the true reward: the zoo's
-    tuned PPO for the ``agent-zoo*`` variants, else the session's algorithm with SB3's
-    defaults (``ppo-default``)."""
+    tuned PPO for the ``agent-zoo*`` variants and for sessions on ``env`` whose task takes
+    the zoo's agent by default (``prefrl_nb.task_defaults``), else the session's algorithm
+    with SB3's defaults (``ppo-default``)."""
     v = VARIANTS.get(variant)
-    return "ppo-tuned" if v is not None and v.agent_settings == "zoo" else "ppo-default"
+    if v is not None and v.agent_settings == "zoo":
+        return "ppo-tuned"
+    if v is not None and v.is_session and env is not None:
+        from bench.grid import Row, build_row_config
+        from prefrl_nb.task_defaults import rules_taken
+
+        # Steps and labels any variant accepts: the agent does not depend on them.
+        row = Row(env=env, steps=10_000_000, labels=100, seed=0, variant=variant)
+        train, _ = build_row_config(row, {})
+        if any(rule.name == "zoo-agent" for rule in rules_taken(train)):
+            return "ppo-tuned"
+    return "ppo-default"
 
 
 def zoo_scores(results_dir: Path) -> dict[str, Any]:
@@ -269,7 +281,7 @@ def lines(runs: dict[tuple[Any, ...], list[Run]], tables: dict[tuple[str, int, s
         floor = strongest(tables, env, None, RANDOM)
         negative = same is not None and np.mean(list(same[1].values())) <= 0
         ratios, at_steps = divided(done, same, floor if negative else None)
-        agent = same_agent(variant)
+        agent = same_agent(variant, env)
         own = (agent, tables[(env, steps, agent)]) if tables.get((env, steps, agent)) else None
         own_agent = divided(done, own, floor if negative else None)[1]
         # A crashed run reaches no share of anything: it counts in every denominator.

@@ -51,6 +51,11 @@ def test_seeds_are_tuning_fresh_or_other() -> None:
 
 
 def test_the_same_agent_is_the_sessions_own_on_the_true_reward() -> None:
+    # HalfCheetah's session agent is the zoo's by default; a variant that sets the
+    # agent's observations keeps SB3's.
+    assert [same_agent(v, "HalfCheetah-v5") for v in ("prefrl", "explore-30k", "obs-norm")] \
+        == ["ppo-tuned", "ppo-tuned", "ppo-default"]
+    assert same_agent("prefrl", "Hopper-v5") == "ppo-default"
     assert [same_agent(v) for v in ("prefrl", "obs-norm", "agent-zoo-norm", "agent-zoo")] == [
         "ppo-default", "ppo-default", "ppo-tuned", "ppo-tuned"]
 

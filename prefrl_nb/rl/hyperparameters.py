@@ -158,7 +158,8 @@ def zoo_agent(env_id: str) -> dict[str, Any]:
     task: its hyperparameters as ``algorithm_kwargs``, and ``normalize_observations`` where
     the zoo trains behind ``VecNormalize`` (its ``n_envs`` is left out: a session steps one
     env; r̂'s scale stays ``Config.scale_agent_reward``'s). Use as
-    ``Config(env_id="HalfCheetah-v5", **zoo_agent("HalfCheetah-v5"))``.
+    ``Config(env_id="Walker2d-v5", **zoo_agent("Walker2d-v5"))``; on HalfCheetah it is
+    the default (``prefrl_nb.task_defaults``).
 
     On HalfCheetah-v5 (300k steps, 700 labels, seeds 10 and 11) a session's agent reached
     4,260 and 4,414 this way, against 885 and 1,496 with SB3's defaults and 733 and 1,073 with

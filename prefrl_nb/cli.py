@@ -54,6 +54,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     run.add_argument("--baseline", action="store_true",
                      help="also train on the true reward with the same settings and report "
                           "the ratio")
+    run.add_argument("--no-task-defaults", action="store_true",
+                     help="the same defaults on every task: no setting chosen by the task "
+                          "(e.g. HalfCheetah's zoo-tuned agent; prefrl_nb.task_defaults)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
                      help="write TensorBoard runs to DIR/<out folder name>/session (and "
@@ -114,6 +117,29 @@ def teacher_from_args(args: argparse.Namespace) -> SimulatedTeacher:
     from prefrl_nb.teachers.spec import teacher_from_spec
 
     return teacher_from_spec(teacher_spec(args.teacher, args.teacher_param), seed=args.seed)
+
+
+def config_from_args(args: argparse.Namespace) -> Any:
+    """The session's ``Config`` from the ``run`` command's arguments."""
+    from prefrl_nb.config import Config
+
+    return Config(
+        env_id=args.env_id, total_timesteps=args.timesteps, label_budget=args.labels,
+        seed=args.seed, algorithm=args.algorithm, segment_length=args.segment_length,
+        query_selection=args.selection, termination=args.termination, render_clips=False,
+        tensorboard_log=None if args.tensorboard is None
+        else str(args.tensorboard / args.out.resolve().name),
+        task_defaults=not args.no_task_defaults,
+    )
+
+
+def task_default_lines(config: Any) -> list[str]:
+    """What the task changed from the defaults every task has, a line per rule taken."""
+    from prefrl_nb.task_defaults import rules_taken
+
+    return [f"{config.env_id}: {rule.what} (chosen by the task, rule {rule.name!r}; "
+            "--no-task-defaults for the same defaults on every task)"
+            for rule in rules_taken(config)]
 
 
 def run_session(
@@ -244,19 +270,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     if args.command == "labellers":
         return add_labeller_command(args)
-    from prefrl_nb.config import Config
     from prefrl_nb.data.errors import DatabaseError
     from prefrl_nb.envs.make import UnsupportedEnvError
 
     try:
         teacher = teacher_from_args(args)
-        config = Config(
-            env_id=args.env_id, total_timesteps=args.timesteps, label_budget=args.labels,
-            seed=args.seed, algorithm=args.algorithm, segment_length=args.segment_length,
-            query_selection=args.selection, termination=args.termination, render_clips=False,
-            tensorboard_log=None if args.tensorboard is None
-            else str(args.tensorboard / args.out.resolve().name),
-        )
+        config = config_from_args(args)
+        for line in task_default_lines(config):
+            print(line)
         metrics = run_session(config, teacher, args.out, baseline=args.baseline,
                               progress=not args.no_progress, db=args.db)
     except (ValueError, UnsupportedEnvError, FileExistsError, ImportError,

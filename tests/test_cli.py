@@ -105,3 +105,16 @@ def test_db_puts_the_session_on_a_postgresql_server(
     assert main(["run", "CartPole-v1", "--out", str(tmp_path / "o2"), "--db", wrong]) == 2
     err = capsys.readouterr().err
     assert "cannot reach the PostgreSQL server" in err and "secret" not in err
+
+
+def test_the_command_line_says_what_the_task_chose_and_can_turn_it_off() -> None:
+    run = ["run", "HalfCheetah-v5", "--out", "unused"]
+    config = cli.config_from_args(parse_args(run))
+    assert config.normalize_observations and config.algorithm_kwargs["n_steps"] == 512
+    (line,) = cli.task_default_lines(config)
+    assert line.startswith("HalfCheetah-v5: rl-baselines3-zoo's tuned PPO") and \
+        "--no-task-defaults" in line
+    plain = cli.config_from_args(parse_args([*run, "--no-task-defaults"]))
+    assert not plain.normalize_observations and plain.algorithm_kwargs == {}
+    assert cli.task_default_lines(plain) == []
+    assert cli.task_default_lines(cli.config_from_args(parse_args(args()))) == []

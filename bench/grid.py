@@ -20,9 +20,11 @@ class Variant:
     """How one row is trained: a learned-reward session, or PPO on the true reward."""
 
     name: str
-    kind: Literal["prefrl", "ppo-default", "ppo-tuned", "imitation", "random"]
+    kind: Literal["prefrl", "ppo-default", "true-reward", "ppo-tuned", "imitation", "random"]
     """``prefrl``: a session with a PerfectTeacher; ``ppo-default``: the session's
-    algorithm with SB3's defaults on the true reward; ``ppo-tuned``: PPO with the
+    algorithm with SB3's defaults on the true reward; ``true-reward``: the algorithm and
+    settings of the variant's ``overrides`` on the true reward (``sac-true``: a SAC
+    session's own agent without the learned reward); ``ppo-tuned``: PPO with the
     published tuned hyperparameters (``prefrl_nb.rl.hyperparameters.TUNED_PPO``);
     ``imitation``: the imitation library's PreferenceComparisons with synthetic labels,
     in its own virtual environment (``bench/vs_imitation.py``); ``random``: uniformly random
@@ -56,7 +58,7 @@ class Variant:
     @property
     def is_baseline(self) -> bool:
         """Trained on the true reward, or on nothing: uses no labels."""
-        return self.kind in ("ppo-default", "ppo-tuned", "random")
+        return self.kind in ("ppo-default", "true-reward", "ppo-tuned", "random")
 
     @property
     def own_fields(self) -> set[str]:
@@ -92,8 +94,26 @@ _MUJOCO = ("Hopper", "HalfCheetah", "Walker2d", "Ant", "Humanoid", "Swimmer", "R
 _SEALS = ("CartPole", "Hopper", "HalfCheetah", "Walker2d", "Ant", "Humanoid", "Swimmer")
 """Tasks seals 0.2 has a fixed-horizon version of."""
 
+SAC_SETTINGS: dict[str, Any] = {
+    "train_freq": 1, "gradient_steps": 1, "batch_size": 256, "learning_starts": 100,
+    "policy_kwargs": {"net_arch": [64, 64]},
+}
+"""The grid's SAC agent (variants ``sac``, ``sac-true`` and ``sac-true-1M``):
+SB3's SAC with a gradient step every env step on 64×64 nets (SB3's default is 256×256),
+chosen by the cost scan ``bench/bench_sac_settings.py`` (method.md, "Off-policy
+sessions")."""
+
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("prefrl", "prefrl", "learned reward, PerfectTeacher, the defaults"),
+    Variant("sac", "prefrl", "an off-policy session: SAC (SAC_SETTINGS: a gradient step "
+            "per env step, 64×64 nets) on a replay buffer scored by the current r̂",
+            overrides={"algorithm": "sac", "algorithm_kwargs": SAC_SETTINGS}),
+    Variant("sac-true", "true-reward", "SAC on the true reward with the sac variant's "
+            "settings (SAC_SETTINGS) and steps: what a SAC session is divided by",
+            overrides={"algorithm": "sac", "algorithm_kwargs": SAC_SETTINGS}),
+    Variant("sac-true-1M", "true-reward", "sac-true for 1M steps: SAC's converged "
+            "reference on these settings", steps=CONVERGED_STEPS,
+            overrides={"algorithm": "sac", "algorithm_kwargs": SAC_SETTINGS}),
     Variant("random-queries", "prefrl", "queries chosen at random, not by disagreement",
             overrides={"query_selection": "random"}),
     Variant("ensemble-1", "prefrl", "one reward model instead of an ensemble of three",

@@ -68,24 +68,35 @@ BASELINES: dict[str, tuple[str, ...]] = {
     "ppo-default": ("ppo-default",),
     "ppo-tuned": ("ppo-tuned", "ppo-paper"),
     "ppo-tuned-1M": ("ppo-tuned-1M", "ppo-paper-1M"),
+    "sac-true": ("sac-true",),
+    "sac-true-1M": ("sac-true-1M",),
 }
 """The ratio columns, in order, and the baseline variants each may be taken against: where
 a file has several for a task, the one with the higher mean final return over its seeds
 (the harder denominator; ``Setting.against`` says which)."""
 CONVERGED = ("ppo-tuned-1M", "ppo-paper-1M")
-"""Converged references: they ran longer, so they are matched by env and seed alone."""
+"""Converged PPO references: they ran longer, so they are matched by env and seed alone."""
+LONGER = (*CONVERGED, "sac-true-1M")
+"""Every converged reference (PPO's and SAC's): matched by env and seed alone."""
+OFF_POLICY_GOALS: dict[str, tuple[str, str]] = {"sac": ("sac-true", "prefrl")}
+"""Per off-policy session variant: its own algorithm on the true reward at the same steps
+and settings, and the on-policy session it is to beat at the same labels and steps
+(:func:`off_policy_goals`)."""
+GOAL_RATIO: dict[int, tuple[float, float | None]] = {100: (0.8, 0.5), 700: (0.9, None)}
+"""Per label budget: the mean ratio to the same algorithm on the true reward an off-policy
+session aims at, and the lowest seed's ratio it must not fall below (None: no floor)."""
 SAME_STEPS = ("ppo-default", "ppo-tuned", "ppo-paper")
 """The baselines the summary's "÷ PPO, same steps" may be taken against: the strongest of
 them by mean final return (the harder denominator), named in each cell."""
 THROUGHPUT_TARGETS: dict[tuple[bool, float], float] = {(False, 1.0): 0.9, (True, 3.0): 0.8}
 """Session ÷ plain PPO that ``bench_throughput`` aims at, by (viewer open, seconds between
 answers): without a viewer, and with one and an answer every 3 s."""
-_ORDER = ("prefrl", "agent-zoo", "scale-reward", "unscaled", "normalize-labels",
+_ORDER = ("prefrl", "sac", "agent-zoo", "scale-reward", "unscaled", "normalize-labels",
           "normalize-labels-only", "explore-30k", "random-queries", "ensemble-1", "no-l2-adapt",
           "offline-labels", "segments-2", "env-termination", "no-early-termination",
           "imitation-basic", "imitation-ensemble", "imitation-basic-seals",
           "imitation-ensemble-seals", "ppo-default", "ppo-tuned", "ppo-paper", "ppo-tuned-1M",
-          "ppo-paper-1M", "random-policy")
+          "ppo-paper-1M", "sac-true", "sac-true-1M", "random-policy")
 
 
 def machine_of(row: dict[str, Any]) -> str:
@@ -262,7 +273,7 @@ def _in_scope(s: Setting, baselines: Sequence[Setting], names: Sequence[str]) ->
     """The baseline settings among ``names`` that ``s`` may be compared with: same env and
     steps (a converged reference: same env)."""
     return [b for b in baselines if b.variant in names and b.env == s.env
-            and (b.variant in CONVERGED or b.steps == s.steps)]
+            and (b.variant in LONGER or b.steps == s.steps)]
 
 
 def _pool(s: Setting, candidates: Sequence[Setting]) -> list[Setting]:
@@ -461,6 +472,116 @@ def versus_imitation(rows: Sequence[dict[str, Any]]) -> list[Versus]:
     return out
 
 
+@dataclass(frozen=True)
+class Goal:
+    """An off-policy session's setting against its goals (:func:`off_policy_goals`)."""
+
+    env: str
+    steps: int
+    labels: int
+    variant: str
+    machine: str
+    finals: Stat | None
+    """The session's final returns, every seed that finished."""
+    true_reward: str
+    """Its algorithm on the true reward (the ratio's denominator)."""
+    ratio: Stat | None
+    """Per seed: final ÷ the true-reward run's final, same seed (positive ones)."""
+    on_policy: str
+    """The on-policy session it is to beat."""
+    on_policy_finals: Stat | None
+    """That session's final returns on the seeds both finished."""
+    own_on_shared: Stat | None
+    """This session's final returns on those same seeds."""
+    target: tuple[float, float | None] | None
+    """:data:`GOAL_RATIO` at this budget; None: the goals name none."""
+
+    @property
+    def ratio_met(self) -> bool | None:
+        if self.target is None or self.ratio is None:
+            return None
+        mean, floor = self.target
+        return self.ratio.mean >= mean and (floor is None or self.ratio.min >= floor)
+
+    @property
+    def beats_on_policy(self) -> bool | None:
+        if self.on_policy_finals is None or self.own_on_shared is None:
+            return None
+        return self.own_on_shared.mean > self.on_policy_finals.mean
+
+    def figures(self) -> dict[str, Any]:
+        def r(stat: Stat | None, what: str) -> float | None:
+            return None if stat is None else round(float(getattr(stat, what)), 3)
+
+        return {"env": self.env, "steps": self.steps, "labels": self.labels,
+                "variant": self.variant, "n": 0 if self.finals is None else self.finals.n,
+                "mean": r(self.finals, "mean"), "sd": r(self.finals, "sd"),
+                "min": r(self.finals, "min"), f"ratio_{self.true_reward}": r(self.ratio, "mean"),
+                f"ratio_{self.true_reward}_min": r(self.ratio, "min"),
+                f"{self.on_policy}_mean": r(self.on_policy_finals, "mean"),
+                "ratio_goal_met": self.ratio_met, "beats_on_policy": self.beats_on_policy}
+
+
+def off_policy_goals(rows: Sequence[dict[str, Any]]) -> list[Goal]:
+    """Each off-policy session setting of a file (:data:`OFF_POLICY_GOALS`) against the
+    issue's goals, per machine: its final return ÷ its own algorithm on the true reward at
+    the same steps, seed by seed (the goal at this budget, :data:`GOAL_RATIO`, on the
+    mean and on the lowest seed), and its mean final return against the on-policy session's
+    at the same labels, steps and seeds (the seeds both finished)."""
+    settings = summarize(rows)
+    out = []
+    for s in settings:
+        if s.variant not in OFF_POLICY_GOALS:
+            continue
+        true_name, on_name = OFF_POLICY_GOALS[s.variant]
+        candidates = [b for b in settings if b.variant == true_name and b.env == s.env
+                      and b.steps == s.steps]
+        _, values, _ = against_baseline(s, candidates, (true_name,))
+        peers = [p for p in _pool(s, [p for p in settings if p.variant == on_name
+                                      and p.env == s.env and p.steps == s.steps
+                                      and p.labels == s.labels])]
+        theirs = {seed: f for p in peers for seed, f in zip(p.seeds, p.finals, strict=True)}
+        shared = [seed for seed in s.seeds if seed in theirs]
+        mine = dict(zip(s.seeds, s.finals, strict=True))
+        out.append(Goal(
+            env=s.env, steps=s.steps, labels=s.labels, variant=s.variant, machine=s.machine,
+            finals=s.final, true_reward=true_name, ratio=Stat.of(values), on_policy=on_name,
+            on_policy_finals=Stat.of([theirs[x] for x in shared]),
+            own_on_shared=Stat.of([mine[x] for x in shared]), target=GOAL_RATIO.get(s.labels)))
+    return out
+
+
+def goals_table(goals: Sequence[Goal]) -> str:
+    """A markdown table of :func:`off_policy_goals`: met or missed, as computed."""
+    def verdict(met: bool | None) -> str:
+        return "—" if met is None else "met" if met else "**missed**"
+
+    lines = ["| task | steps | labels | variant | n | final return | lowest | ÷ true reward, "
+             "same agent | goal | ratio goal | on-policy session, same seeds | above it |",
+             "|" + "---|" * 12]
+    for g in goals:
+        goal = "—" if g.target is None else f"≥ {g.target[0]:.1f}" + (
+            f", no seed < {g.target[1]:.1f}" if g.target[1] is not None else "")
+        ratio = _stat(g.ratio, decimals=2, lowest=True) + f" vs {g.true_reward}" * bool(g.ratio)
+        peer = "—" if g.on_policy_finals is None else (
+            f"{g.on_policy} {_stat(g.on_policy_finals)} (n={g.on_policy_finals.n}; this one "
+            f"{_stat(g.own_on_shared)})")
+        lines.append(
+            f"| {g.env} | {steps_text(g.steps)} | {g.labels} | {g.variant} | "
+            f"{0 if g.finals is None else g.finals.n} | {_stat(g.finals)} | "
+            f"{'—' if g.finals is None else _num(g.finals.min)} | {ratio} | {goal} | "
+            f"{verdict(g.ratio_met)} | {peer} | {verdict(g.beats_on_policy)} |")
+    return "\n".join(lines)
+
+
+GOALS_INTRO = (
+    "Off-policy sessions against their goals: final return ÷ the same agent (algorithm and "
+    "settings) on the true reward at the same steps, per seed, then mean ± sd and the "
+    "lowest seed (goals: ≥ 0.8 at 100 labels with no seed below 0.5, ≥ 0.9 at 700); and the "
+    "mean final return of the on-policy session (PPO, the default) at the same labels, "
+    "steps and seeds beside it (goal: above it). Met or missed as computed from the rows.")
+
+
 def versus_table(entries: Sequence[Versus]) -> str:
     """A markdown table of prefrl-nb ÷ imitation."""
     lines = [
@@ -553,8 +674,9 @@ def table(settings: Sequence[Setting]) -> str:
     lines = [
         "| task | steps | labels | variant | " + "machine | " * several
         + "n | final return | min | second half "
-        "| ÷ own best | ÷ PPO default | ÷ PPO tuned | ÷ tuned 1M | wall time | peak memory |",
-        "|" + "---|" * (14 + several),
+        "| ÷ own best | ÷ PPO default | ÷ PPO tuned | ÷ tuned 1M | ÷ SAC true | ÷ SAC 1M "
+        "| wall time | peak memory |",
+        "|" + "---|" * (16 + several),
     ]
     for s in settings:
         ratios = [_stat(s.ratios[column], decimals=2, of=s.n, lowest=True)
@@ -1111,11 +1233,11 @@ def panels(settings: Sequence[Setting]) -> dict[tuple[str, int, int], list[Setti
     and settings without curves are left out."""
     budgets: dict[tuple[str, int], set[int]] = defaultdict(set)
     for s in settings:
-        if s.labels and s.variant not in CONVERGED:
+        if s.labels and s.variant not in LONGER:
             budgets[(s.env, s.steps)].add(s.labels)
     out: dict[tuple[str, int, int], list[Setting]] = defaultdict(list)
     for s in settings:
-        if s.variant in CONVERGED or not any(s.curves):
+        if s.variant in LONGER or not any(s.curves):
             continue
         for labels in [s.labels] if s.labels else sorted(budgets[(s.env, s.steps)]) or [0]:
             out[(s.env, s.steps, labels)].append(s)
@@ -1295,6 +1417,11 @@ def pages(results_dir: Path, docs: Path) -> tuple[str, str, list[str]]:
         summary_part += [*section(files, results_dir, {p.stem: r for p, r in others}), "",
                          "### By file and machine", "", _fill(SUMMARY_INTRO), "",
                          summary(files)]
+        goal_files = [(name, goals) for name, rows in files
+                      if (goals := off_policy_goals(rows))]
+        for name, goals in goal_files:
+            summary_part += ["", f"#### Off-policy sessions against their goals (`{name}`)", "",
+                             _fill(GOALS_INTRO), "", goals_table(goals)]
 
     page = [f"<!-- Generated by `python -m bench.reproduce report` from "
             f"{results_dir.parent.name}/{results_dir.name}/"
@@ -1319,6 +1446,9 @@ def pages(results_dir: Path, docs: Path) -> tuple[str, str, list[str]]:
                 "prefrl-nb against the imitation library (its rows' `versions`: imitation, "
                 "gymnasium, SB3, torch), per seed at the same task, steps, labels and seed, "
                 "then mean ± sd over seeds:"), "", versus_table(versus), ""]
+        goals = off_policy_goals(rows)
+        if goals:
+            page += [_fill(GOALS_INTRO), "", goals_table(goals), ""]
         runs, older = commands(path.stem, rows)
         if runs:
             page += ["Its rows, run again:", "", "```", *runs, "```", ""]

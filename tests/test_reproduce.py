@@ -15,6 +15,7 @@ from packaging.requirements import Requirement
 
 from bench import vs_imitation
 from bench.grid import (
+    SAC_SETTINGS,
     GridError,
     auto_scales,
     build_row_config,
@@ -30,7 +31,9 @@ from bench.report import (
     aliases,
     commands,
     denominators,
+    goals_table,
     labelled,
+    off_policy_goals,
     panels,
     plot,
     summarize,
@@ -269,9 +272,10 @@ def test_the_report_takes_ratios_against_same_seed_baselines() -> None:
     text = table(summarize(ROWS))
     # Second half: each curve's points from 25k steps on (final / 2 and final), 0.75 of it.
     assert "| CartPole-v1 | 50k | 100 | prefrl | 3 | 323 ± 125 | 200 | 242 ± 94 | 1.00 ± 0.00 " \
-           "| 0.85 ± 0.07, lowest 0.80 (n=2) | 0.75 (n=1) | 0.90 (n=1) | 60 s | 700 MiB |" in text
-    assert "| CartPole-v1 | 20k | — | ppo-default | 1 | 10.0 | 10.0 | 7.5 | 1.00 | — | — | — |" \
-        in text
+           "| 0.85 ± 0.07, lowest 0.80 (n=2) | 0.75 (n=1) | 0.90 (n=1) | — | — | 60 s | 700 MiB |" \
+           in text
+    assert "| CartPole-v1 | 20k | — | ppo-default | 1 | 10.0 | 10.0 | 7.5 | 1.00 | — | — | — | — " \
+        "| — |" in text
 
 
 def test_the_report_says_how_much_of_its_best_a_run_kept() -> None:
@@ -318,7 +322,8 @@ def test_a_ratio_column_takes_the_stronger_of_its_baselines_by_mean_over_seeds()
     settings = {(s.variant, s.steps): s for s in summarize(rows)}
     ours = settings[("prefrl", 50_000)]
     assert ours.against == {"ppo-default": None, "ppo-tuned": "ppo-paper",
-                            "ppo-tuned-1M": "ppo-tuned-1M"}
+                            "ppo-tuned-1M": "ppo-tuned-1M", "sac-true": None,
+                            "sac-true-1M": None}
     tuned = ours.ratios["ppo-tuned"]
     assert tuned is not None and tuned.mean == pytest.approx((0.5 + 0.6) / 2)
     # The weaker baseline is compared with the stronger; the stronger with none.
@@ -864,3 +869,48 @@ def test_a_random_policy_row_trains_nothing_and_is_scored_on_the_standard_task(
     # Random reaching: about −43 an episode (the distance term and the control cost).
     assert -80 < row["final_return"] < -20
     assert done_keys([row]) == {row_key(row)}
+
+
+def test_the_sac_variants_run_sac_with_one_set_of_settings_and_sac_true_uses_no_labels() -> None:
+    session, _ = build_row_config(make_row("Hopper-v5", 100_000, 700, 20, "sac"), {})
+    true, _ = build_row_config(make_row("Hopper-v5", 100_000, 700, 20, "sac-true"), {})
+    assert (session.algorithm, session.label_budget, session.lockstep) == ("sac", 700, True)
+    assert session.algorithm_kwargs == true.algorithm_kwargs == SAC_SETTINGS
+    assert true.algorithm == "sac" and variant_named("sac-true").is_baseline
+    assert make_row("Hopper-v5", 100_000, 700, 20, "sac-true").labels == 0
+    reference = make_row("Hopper-v5", 100_000, 700, 20, "sac-true-1M")
+    assert (reference.steps, reference.labels) == (1_000_000, 0)
+    # The PPO session beside them keeps the default algorithm.
+    ppo, _ = build_row_config(make_row("Hopper-v5", 100_000, 700, 20, "prefrl"), {})
+    assert ppo.algorithm == "ppo"
+
+
+def test_off_policy_sessions_are_held_to_their_goals_against_sac_true_and_the_ppo_session(
+) -> None:
+    rows = [
+        # 100 labels: 900/1000, 400/1000 (a seed below 0.5), 950/1000: mean 0.75, missed.
+        synthetic("sac", 0, 900.0, labels=100), synthetic("sac", 1, 400.0, labels=100),
+        synthetic("sac", 2, 950.0, labels=100),
+        # 700 labels: 950/1000, 920/1000: mean 0.935, met.
+        synthetic("sac", 0, 950.0, labels=700), synthetic("sac", 1, 920.0, labels=700),
+        *[synthetic("sac-true", seed, 1000.0) for seed in (0, 1, 2)],
+        # The PPO session at 100 labels: seeds 0 and 1 only (mean 600 against SAC's 650).
+        synthetic("prefrl", 0, 500.0, labels=100), synthetic("prefrl", 1, 700.0, labels=100),
+        synthetic("prefrl", 0, 990.0, labels=700), synthetic("prefrl", 1, 990.0, labels=700),
+    ]
+    goals = {g.labels: g for g in off_policy_goals(rows)}
+    low, high = goals[100], goals[700]
+    assert low.ratio is not None and low.ratio.mean == pytest.approx(0.75)
+    assert low.ratio.min == pytest.approx(0.4) and low.ratio_met is False
+    assert low.on_policy_finals is not None and low.on_policy_finals.mean == 600.0
+    assert low.own_on_shared is not None and low.own_on_shared.mean == 650.0
+    assert low.beats_on_policy is True
+    assert high.ratio is not None and high.ratio.mean == pytest.approx(0.935)
+    assert high.ratio_met is True and high.beats_on_policy is False
+    assert high.figures()["ratio_sac-true"] == 0.935
+    text = goals_table(list(goals.values()))
+    assert "| 100 | sac | 3 | 750 ± 304 | 400 | 0.75 ± 0.30, lowest 0.40 vs sac-true " \
+           "| ≥ 0.8, no seed < 0.5 | **missed** | prefrl 600 ± 141 (n=2; this one 650 ± 354) " \
+           "| met |" in text
+    assert "| 700 | sac | 2 | 935 ± 21 | 920 | 0.94 ± 0.02, lowest 0.92 vs sac-true | ≥ 0.9 " \
+           "| met |" in text and text.rstrip().endswith("| **missed** |")

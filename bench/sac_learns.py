@@ -1,0 +1,159 @@
+"""Does a SAC session learn a behaviour from a ``reward_fn`` teacher? The measurement
+behind the bar of ``tests/test_sac_session.py``'s learning test, over seeds.
+
+The behaviour: spin Pendulum-v1 counter-clockwise, a task the env's own reward (swing up
+and balance) does not ask for. The teacher is a :class:`~prefrl_nb.teachers.PerfectTeacher`
+whose ``reward_fn`` is the pendulum's angular velocity after each step, so every label
+goes through the path a person's answer takes (queries, ``db.answer``, fits, r̂ scoring
+the replay buffer). Pendulum's torque (at most 2) cannot lift it over the top from rest:
+spinning takes pumping, a learned behaviour. The score is the mean angular velocity
+(rad/s, at most 8) of the session's final policy, deterministic, over ``EVAL_EPISODES``
+episodes of 200 steps from fixed starts; uniformly random actions (the untrained floor)
+are scored on the same starts.
+
+Usage::
+
+    python -m bench.sac_learns --seeds 0 1 2 3 4
+
+Each seed's session and its random-actions score are a row of
+``docs/results/sac_learns.jsonl`` (crashes too); the last line printed is one JSON object:
+the sessions' mean ± sd and lowest, the random floor's, and their seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+EVAL_EPISODES = 5
+"""Episodes of 200 steps the spin is measured over (reset seeds 1000, 1001, ...)."""
+
+
+def spin(obs: Any, action: Any, next_obs: Any, info: Any) -> float:
+    """The teacher's per-step reward: Pendulum's angular velocity after the step."""
+    return float(next_obs[2])
+
+
+def spin_config(seed: int, **overrides: Any) -> Any:
+    """The learning test's session: SAC on Pendulum, lockstep, 3,000 steps, 40 labels."""
+    from prefrl_nb import Config
+
+    fields: dict[str, Any] = dict(
+        env_id="Pendulum-v1", algorithm="sac", total_timesteps=3000, label_budget=40,
+        segment_length=25, lockstep=True, lockstep_rounds=3, render_clips=False,
+        true_reward=False, eval_every=10**9, n_members=2, reward_hidden_sizes=(32, 32),
+        child_processes=False, seed=seed,
+        algorithm_kwargs={"policy_kwargs": {"net_arch": [64, 64]}, "learning_starts": 200,
+                          "batch_size": 128, "train_freq": 1, "gradient_steps": 1})
+    fields.update(overrides)
+    return Config(**fields)
+
+
+def mean_spin(policy: Any, episodes: int = EVAL_EPISODES) -> float:
+    """Mean angular velocity over ``episodes`` episodes of ``policy(obs) -> action``."""
+    import gymnasium as gym
+
+    env = gym.make("Pendulum-v1")
+    total, steps = 0.0, 0
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=1000 + episode)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(policy(obs))
+            total += float(obs[2])
+            steps += 1
+            done = terminated or truncated
+    env.close()
+    return total / steps
+
+
+def session_spin(seed: int, folder: Path, **overrides: Any) -> dict[str, Any]:
+    """Run the session of :func:`spin_config` with the spin teacher; its final policy's
+    :func:`mean_spin`, labels used and seconds."""
+    import torch
+
+    from prefrl_nb import Workbench
+    from prefrl_nb.teachers import PerfectTeacher
+
+    torch.set_num_threads(1)
+    t0 = time.monotonic()
+    with Workbench(spin_config(seed, **overrides), folder / f"spin-{seed}.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher(reward_fn=spin, seed=seed, name="spin"))
+        if not wb.wait(finished=True, timeout=600):
+            raise TimeoutError(f"the spin session of seed {seed} did not finish: "
+                               f"{wb.status()}")
+        status = wb.status()
+        if status.error:
+            raise RuntimeError(status.error)
+        model = wb.agent()
+        labels = wb.num_labels()
+    seconds = time.monotonic() - t0
+    score = mean_spin(lambda obs: model.predict(obs, deterministic=True)[0])
+    return {"spin": round(score, 3), "labels": labels, "seconds": round(seconds, 1)}
+
+
+def random_spin(seed: int) -> float:
+    """:func:`mean_spin` of uniformly random torques (seeded)."""
+    import gymnasium as gym
+
+    space = gym.make("Pendulum-v1").action_space
+    space.seed(seed)
+    return mean_spin(lambda obs: space.sample())
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--no-record", action="store_true", help="print, append no row")
+    args = parser.parse_args(argv)
+
+    from bench.results import machine, record
+
+    sessions: list[float] = []
+    randoms: list[float] = []
+    seconds: list[float] = []
+    for seed in args.seeds:
+        load = machine()["load_1min"]
+        row: dict[str, Any] = {"bench": "sac_learns", "seed": seed,
+                               "config": spin_config(seed).to_dict(),
+                               "eval_episodes": EVAL_EPISODES, "load_1min_before": load}
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                row.update(session_spin(seed, Path(tmp)))
+        except Exception as err:  # a crash is a result too: its row says so
+            row["error"] = f"{type(err).__name__}: {err}"
+        row["random_spin"] = round(random_spin(seed), 3)
+        print("seed", json.dumps({k: v for k, v in row.items() if k != "config"}), flush=True)
+        if not args.no_record:
+            record("sac_learns", row)
+        if "spin" in row:
+            sessions.append(row["spin"])
+            seconds.append(row["seconds"])
+        randoms.append(row["random_spin"])
+
+    def stats(values: list[float]) -> dict[str, Any]:
+        return {"mean": round(statistics.mean(values), 3) if values else None,
+                "sd": round(statistics.stdev(values), 3) if len(values) > 1 else None,
+                "min": min(values, default=None), "max": max(values, default=None),
+                "n": len(values)}
+
+    summary = {"bench": "sac_learns", "seeds": args.seeds, "session_spin": stats(sessions),
+               "random_spin": stats(randoms), "session_seconds": stats(seconds),
+               "crashed": len(args.seeds) - len(sessions)}
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -31,8 +31,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 EVAL_EPISODES = 5

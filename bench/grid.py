@@ -95,13 +95,13 @@ _SEALS = ("CartPole", "Hopper", "HalfCheetah", "Walker2d", "Ant", "Humanoid", "S
 """Tasks seals 0.2 has a fixed-horizon version of."""
 
 SAC_SETTINGS: dict[str, Any] = {
-    "train_freq": 1, "gradient_steps": 1, "batch_size": 256, "learning_starts": 100,
+    "train_freq": 4, "gradient_steps": 1, "batch_size": 256, "learning_starts": 100,
     "policy_kwargs": {"net_arch": [64, 64]},
 }
-"""The grid's SAC agent (variants ``sac``, ``sac-true`` and ``sac-true-1M``):
-SB3's SAC with a gradient step every env step on 64×64 nets (SB3's default is 256×256),
-chosen by the cost scan ``bench/bench_sac_settings.py`` (method.md, "Off-policy
-sessions")."""
+"""The grid's SAC agent (variants ``sac``, ``sac-true`` and ``sac-true-1M``): SB3's SAC
+with a gradient step every four env steps on 64×64 nets (SB3's defaults: every step,
+256×256), what two shared cores afford for 100k-step Hopper rows; the cost scan behind it
+is ``bench/bench_sac_settings.py`` (method.md, "Off-policy agents")."""
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("prefrl", "prefrl", "learned reward, PerfectTeacher, the defaults"),
@@ -557,6 +557,9 @@ GRIDS: dict[str, Grid] = {g.name: g for g in (
          _SEEDS, ("prefrl", *_BASELINES, "ppo-tuned-1M")),
     Grid("labels", "Hopper, 300k steps, label budgets from 175 to 1,400 (the paper's Figure 2)",
          (("Hopper-v5", 300_000, (175, 350, 700, 1400)),), _SEEDS, ("prefrl", *_BASELINES)),
+    Grid("sac-hopper", "Hopper, 100k steps, 700 and 100 labels, fresh seeds 20-22: the "
+         "SAC session, the same SAC on the true reward, and the PPO session",
+         (("Hopper-v5", 100_000, (700, 100)),), (20, 21, 22), ("sac", "sac-true", "prefrl")),
     Grid("ablations", "Hopper, 300k steps, 700 labels: one change to the method at a time",
          (("Hopper-v5", 300_000, (700,)),), _SEEDS,
          ("prefrl", "random-queries", "ensemble-1", "no-l2-adapt", "offline-labels",

@@ -14,6 +14,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb import Config, Workbench
 from prefrl_nb.cli import parse_args, run_session
+from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.envs.session_env import SessionEnv
 from prefrl_nb.rl.agent import build_agent
 from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv
@@ -262,3 +263,28 @@ def test_an_off_policy_agent_on_discrete_actions_is_refused_before_it_starts(
 ) -> None:
     with pytest.raises(ValueError, match="continuous"):
         Workbench(Config(env_id="CartPole-v1", algorithm="sac"), tmp_path / "s.sqlite")
+
+
+SPIN_BAR = 1.5
+"""rad/s. ``python -m bench.sac_learns --seeds 0 1 2 3 4`` (docs/results/sac_learns.jsonl,
+2026-12-24, a loaded two-core machine): the session's mean angular velocity 3.21 ± 0.67
+over seeds 0-4, lowest 2.56 (seed 2; seed 0, run here, 2.57); uniformly random torques on
+the same starts 0.17 ± 0.25, highest 0.53. The bar sits about 1 rad/s from each side."""
+
+
+def test_a_sac_session_learns_to_spin_the_pendulum_from_a_reward_fn_teacher(
+    tmp_path: Path,
+) -> None:
+    from bench.sac_learns import random_spin, session_spin, spin
+
+    # SAC on Pendulum, lockstep, 3,000 steps, 40 labels of a PerfectTeacher judging by
+    # the angular velocity (not the env's reward, which asks to balance upright).
+    result = session_spin(0, tmp_path)
+    assert result["labels"] == 40
+    with PreferenceDB(tmp_path / "spin-0.sqlite") as db:
+        answers = db.comparisons()  # every one of them through db.answer, as a person's
+        assert {c.labeller for c in answers} == {"teacher:spin"} and len(answers) == 40
+        left, right = db.get_segments([answers[-1].left_id, answers[-1].right_id])
+        assert answers[-1].label == PerfectTeacher(reward_fn=spin).judge(left, right)
+    assert result["spin"] > SPIN_BAR
+    assert random_spin(0) < SPIN_BAR

@@ -5,7 +5,8 @@ Each setting trains plain SAC on the env's own reward (``build_agent``, as a ses
 agent is built, with ``learning_starts=100``) for ``--timesteps`` steps, once per seed,
 settings interleaved within a seed so the machine's load falls on all of them. It records
 steps/s of ``model.learn`` and the final deterministic return (``evaluate_model``, the
-evaluation every grid row ends with, ``--eval-episodes`` episodes). A setting is
+evaluation every grid row ends with, ``--eval-episodes`` episodes) and the process's CPU
+seconds per 1,000 steps, which a loaded machine changes far less than steps/s. A setting is
 ``TRAIN_FREQ/GRADIENT_STEPS/WIDTH/BATCH``: ``4/1/64/256`` is a gradient step every four
 env steps on 64×64 nets with batches of 256.
 
@@ -58,13 +59,17 @@ def run_setting(env_id: str, setting: str, seed: int, timesteps: int,
     venv = DummyVecEnv([lambda: make_env(config)])
     venv.seed(seed)
     model = build_agent(config, venv)
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     model.learn(timesteps)
-    seconds = time.monotonic() - t0
+    seconds, cpu = time.monotonic() - t0, time.process_time() - c0
     final = evaluate_model(model, config, episodes=episodes)
     venv.close()
     return {"setting": setting, "seed": seed, "fps": round(model.num_timesteps / seconds, 1),
-            "learn_seconds": round(seconds, 1), "final_return": round(float(final), 2),
+            "learn_seconds": round(seconds, 1),
+            # CPU seconds per 1,000 steps: what a setting costs whatever else the machine
+            # runs (steps/s falls with the load; this one much less).
+            "cpu_per_1k_steps": round(cpu * 1000 / model.num_timesteps, 2),
+            "final_return": round(float(final), 2),
             "load_1min_before": load}
 
 
@@ -104,6 +109,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         finals = [r["final_return"] for r in mine]
         by[setting] = {
             "fps": round(statistics.mean(r["fps"] for r in mine), 1),
+            "cpu_per_1k_steps": round(statistics.mean(r["cpu_per_1k_steps"] for r in mine), 2),
             "final_mean": round(statistics.mean(finals), 1), "final_min": min(finals),
             "final_sd": round(statistics.stdev(finals), 1) if len(finals) > 1 else None,
         }

@@ -123,7 +123,8 @@ Table = dict[tuple[int, str], float]
 def baseline_tables(files: Sequence[tuple[str, Sequence[dict[str, Any]]]]
                     ) -> dict[tuple[str, int, str], Table]:
     """Every baseline on the true reward, by (env, steps, variant)."""
-    runs, _ = pool(files, lambda v: v in SAME_STEPS or v in CONVERGED or v in RANDOM)
+    runs, _ = pool(files, lambda v: v in SAME_STEPS or v in CONVERGED or v in RANDOM
+                   or v in OWN_AGENT)
     out: dict[tuple[str, int, str], Table] = {}
     for (env, steps, _, variant), group in runs.items():
         finals: dict[tuple[int, str], list[float]] = defaultdict(list)
@@ -175,11 +176,17 @@ def normalized(run: Run, table: Table, floor: Table) -> tuple[float, bool] | Non
     return (run.final - low[0]) / (base[0] - low[0]), base[1] or low[1]
 
 
+OWN_AGENT = ("sac-true",)
+"""Baselines that are only some session's own agent on the true reward (:func:`same_agent`)."""
+
+
 def same_agent(variant: str) -> str:
     """The baseline that trains the session's own agent on the true reward: the zoo's
-    tuned PPO for the ``agent-zoo*`` variants, else the session's algorithm with SB3's
-    defaults (``ppo-default``)."""
+    tuned PPO for the ``agent-zoo*`` variants, ``sac-true`` for the SAC session ``sac``,
+    else the session's algorithm with SB3's defaults (``ppo-default``)."""
     v = VARIANTS.get(variant)
+    if v is not None and v.overrides.get("algorithm") == "sac":
+        return "sac-true"
     return "ppo-tuned" if v is not None and v.agent_settings == "zoo" else "ppo-default"
 
 

@@ -51,8 +51,9 @@ def test_seeds_are_tuning_fresh_or_other() -> None:
 
 
 def test_the_same_agent_is_the_sessions_own_on_the_true_reward() -> None:
-    assert [same_agent(v) for v in ("prefrl", "obs-norm", "agent-zoo-norm", "agent-zoo")] == [
-        "ppo-default", "ppo-default", "ppo-tuned", "ppo-tuned"]
+    assert [same_agent(v) for v in ("prefrl", "obs-norm", "agent-zoo-norm", "agent-zoo",
+                                    "sac")] == [
+        "ppo-default", "ppo-default", "ppo-tuned", "ppo-tuned", "sac-true"]
 
 
 def test_the_default_pools_every_run_once_and_counts_crashes_in_every_share(

@@ -56,8 +56,9 @@ def test_the_same_agent_is_the_sessions_own_on_the_true_reward() -> None:
     assert [same_agent(v, "HalfCheetah-v5") for v in ("prefrl", "explore-30k", "obs-norm")] \
         == ["ppo-tuned", "ppo-tuned", "ppo-default"]
     assert same_agent("prefrl", "Hopper-v5") == "ppo-default"
-    assert [same_agent(v) for v in ("prefrl", "obs-norm", "agent-zoo-norm", "agent-zoo")] == [
-        "ppo-default", "ppo-default", "ppo-tuned", "ppo-tuned"]
+    assert [same_agent(v) for v in ("prefrl", "obs-norm", "agent-zoo-norm", "agent-zoo",
+                                    "sac")] == [
+        "ppo-default", "ppo-default", "ppo-tuned", "ppo-tuned", "sac-true"]
 
 
 def test_the_default_pools_every_run_once_and_counts_crashes_in_every_share(

@@ -83,6 +83,10 @@ class Experimental:
     """Lockstep only: rollouts the agent trains on while each fit after the first runs on
     the other core; the new r̂ is taken up that many rollouts after its round. Still
     reproducible. 0: the agent waits for each fit."""
+    labeller_reliability: bool = False
+    """Learn each labeller's rate of flipped answers with r̂ (Dawid–Skene style, see
+    :mod:`prefrl_nb.reward.reliability`): an adversary's answers then count flipped, a
+    random one's for little; ``wb.labellers()`` shows the rates. For many labellers."""
 
     def __post_init__(self) -> None:
         if not _whole(self.explore_steps, lambda n: n >= 0):
@@ -116,6 +120,9 @@ class Experimental:
         if not isinstance(self.lockstep_early_stopping, bool):
             raise ValueError("lockstep_early_stopping must be True or False, "
                              f"got {self.lockstep_early_stopping!r}")
+        if not isinstance(self.labeller_reliability, bool):
+            raise ValueError("labeller_reliability must be True or False, "
+                             f"got {self.labeller_reliability!r}")
         if not _whole(self.lockstep_fit_lag, lambda n: n >= 0):
             raise ValueError("lockstep_fit_lag must be a whole number of rollouts >= 0 "
                              f"(0: the agent waits for each fit), got {self.lockstep_fit_lag!r}")

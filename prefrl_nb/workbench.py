@@ -544,6 +544,8 @@ class Workbench:
         """Every labeller's answers, rate, agreement with the others on pairs both answered
         (``Config.overlap``) and with the published reward model, and a flag for those far
         below the rest (:mod:`prefrl_nb.analysis.crowd`); ``stats_html`` there shows it.
+        With ``Experimental(labeller_reliability=True)``, also each labeller's flip rate ε
+        as the published model learned it.
         For pandas: ``pd.DataFrame(map(dataclasses.asdict, wb.labellers()))``."""
         from prefrl_nb.analysis.crowd import labeller_stats
         from prefrl_nb.reward.encoding import stack_segments
@@ -562,7 +564,8 @@ class Workbench:
                 obs, act = stack_segments(segment_features([g for _, g in group], self._flag))
                 _, returns = ensemble.segment_scores(obs, act)
                 predicted.update(zip([sid for sid, _ in group], returns.tolist(), strict=True))
-        return labeller_stats(comparisons, predicted)
+        noise = ensemble.labeller_noise() if ensemble is not None else {}
+        return labeller_stats(comparisons, predicted, noise or None)
 
     def panel(self, **kwargs: Any) -> Any:
         """The labelling panel for this session (a Jupyter widget).

@@ -54,10 +54,15 @@ class LabellerStats:
     with; None without a model or without such answers."""
     flagged: bool
     """Agreement (with the others, else with the model) far below the rest's."""
+    flip_rate: float | None = None
+    """The rate ε of flipped answers the reward model learned for them
+    (``Experimental.labeller_reliability``; None without it): near 0 a careful
+    labeller, near ½ one who answers at random, near 1 one who answers the other way."""
 
 
 def labeller_stats(
     comparisons: Sequence[Comparison], predicted: Mapping[int, float] | None = None,
+    flip_rates: Mapping[str, float] | None = None,
 ) -> list[LabellerStats]:
     """The table: one row per labeller, in the order of their first answer.
 
@@ -65,6 +70,7 @@ def labeller_stats(
         comparisons: The session's answers.
         predicted: The reward model's predicted return per segment id (None: no model
             column).
+        flip_rates: ε per labeller id as the reward model learned it (None: no column).
     """
     by_labeller: dict[str, list[Comparison]] = defaultdict(list)
     by_pair: dict[frozenset[int], list[Comparison]] = defaultdict(list)
@@ -104,7 +110,7 @@ def labeller_stats(
         rows.append(LabellerStats(
             labeller=who, answers=len(mine), per_minute=per_minute, shared=shared,
             agreement=agree / judged if judged else None, model_agreement=model,
-            flagged=False,
+            flagged=False, flip_rate=None if flip_rates is None else flip_rates.get(who),
         ))
     return _flag(rows)
 
@@ -131,13 +137,16 @@ def stats_html(rows: Sequence[LabellerStats]) -> str:
     def pct(x: float | None) -> str:
         return "–" if x is None or not math.isfinite(x) else f"{100 * x:.0f} %"
 
+    flips = any(r.flip_rate is not None for r in rows)
     head = ("<tr><th>labeller</th><th>answers</th><th>per minute</th><th>shared</th>"
-            "<th>agreement</th><th>with r̂</th><th></th></tr>")
+            "<th>agreement</th><th>with r̂</th>"
+            + ("<th>flipped (ε)</th>" if flips else "") + "<th></th></tr>")
     body = "".join(
         f"<tr><td>{html.escape(r.labeller)}</td><td>{r.answers}</td>"
         f"<td>{'–' if r.per_minute is None else f'{r.per_minute:.1f}'}</td>"
         f"<td>{r.shared}</td><td>{pct(r.agreement)}</td><td>{pct(r.model_agreement)}</td>"
-        f"<td>{'⚠ far below the rest' if r.flagged else ''}</td></tr>"
+        + (f"<td>{pct(r.flip_rate)}</td>" if flips else "")
+        + f"<td>{'⚠ far below the rest' if r.flagged else ''}</td></tr>"
         for r in rows
     )
     return f"<table class='prefrl-labellers'>{head}{body}</table>"

@@ -522,6 +522,19 @@ class PreferenceDB:
         table = np.array(rows, dtype=np.float64).reshape(-1, 3)  # ids < 2**53: exact
         return table[:, 0].astype(np.int64), table[:, 1].astype(np.int64), table[:, 2].copy()
 
+    def training_labellers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        """:meth:`training_ids` and who gave each answer, read in one query: left ids,
+        right ids, μ (all ``(P,)``) and the labeller ids, in the same order."""
+        with self._connections.read() as con:
+            rows = con.execute(
+                f"SELECT left_id, right_id, {_MU_SQL}, labeller FROM comparisons "
+                f"WHERE label NOT IN ({', '.join('?' * len(_CANT_TELL))}) ORDER BY id",
+                _CANT_TELL,
+            ).fetchall()
+        table = np.array([r[:3] for r in rows], dtype=np.float64).reshape(-1, 3)
+        return (table[:, 0].astype(np.int64), table[:, 1].astype(np.int64), table[:, 2].copy(),
+                [str(r[3]) for r in rows])
+
     def training_set(self) -> tuple[list[Segment], list[Segment], np.ndarray]:
         """Left segments, right segments and μ (P,) float64 of every trainable comparison."""
         left, right, mu = self.training_ids()

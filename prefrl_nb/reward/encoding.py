@@ -242,6 +242,9 @@ class Pairs:
     act_r: Tensor
     mu: Tensor
     """μ per pair, ``(P,)``."""
+    labeller: Tensor | None = None
+    """Who answered each pair, an index into the ensemble's labellers, ``(P,)`` int64
+    (None: not known, or not needed)."""
 
 
 def encode_comparisons(

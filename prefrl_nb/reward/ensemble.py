@@ -19,6 +19,7 @@ consistent model, old or new, never a half-trained or half-normalized one.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import threading
 import time
@@ -42,6 +43,7 @@ from prefrl_nb.reward.nets import (
     forward_in_chunks,
 )
 from prefrl_nb.reward.normalization import NormalizationWindow, Snapshot
+from prefrl_nb.reward.reliability import LabellerNoise
 from prefrl_nb.reward.serialization import check_fits, ensemble_state, model_config, net_params
 from prefrl_nb.reward.splits import VAL_FRACTION, member_splits
 from prefrl_nb.reward.stats import correlation as correlation_of
@@ -147,6 +149,9 @@ class RewardEnsemble:
             for the L2 controller's training loss; False: take the mean loss of the
             epoch's batches instead (a pass less over the data, with the weights as they
             were during the epoch). None: True for vectors, False for images.
+        labeller_reliability: Learn each labeller's rate of flipped answers with r̂
+            (:mod:`prefrl_nb.reward.reliability`): :meth:`fit` then needs each answer's
+            labeller, and :meth:`labeller_noise` gives the rates.
     """
 
     def __init__(
@@ -158,6 +163,7 @@ class RewardEnsemble:
         input_norm: bool = False, device: str | torch.device = "cpu", l2_adaptive: bool = True,
         temporal_crop: float | None = None, val_fraction: float = VAL_FRACTION,
         cnn: str = "paper", evaluate_train: bool | None = None,
+        labeller_reliability: bool = False,
     ) -> None:
         if cnn not in CNNS:
             raise ValueError(f"unknown cnn {cnn!r}: use one of {', '.join(map(repr, CNNS))}")
@@ -189,6 +195,8 @@ class RewardEnsemble:
         self._fit_lock = threading.Lock()
         self._state_lock = threading.Lock()
         self._window = NormalizationWindow(self.n_members, self.norm_window)
+        self.labeller_reliability = bool(labeller_reliability)
+        self._noise = LabellerNoise(self.n_members)
         net = self._new_net(torch.Generator().manual_seed(seed))
         ones = torch.ones(self.n_members, 1)
         self._snapshot = Snapshot(net, torch.zeros(self.n_members, 1), ones, 0)
@@ -256,6 +264,12 @@ class RewardEnsemble:
     def version(self) -> int:
         """Counts published models: 0 for the initial random one, +1 per fit or update."""
         return self._snapshot.version
+
+    def labeller_noise(self) -> dict[str, float]:
+        """Each labeller's learned rate of flipped answers ε (the mean over members), by
+        labeller id; empty without ``labeller_reliability`` or before a fit."""
+        with self._state_lock:
+            return self._noise.rates()
 
     @property
     def l2(self) -> tuple[float, ...]:
@@ -407,6 +421,7 @@ class RewardEnsemble:
         self, left: Sequence[Segment], right: Sequence[Segment], mu: np.ndarray | Sequence[float],
         *, epochs: int = 10, rng: np.random.Generator | None = None, warm_start: bool = True,
         patience: int | None = None, cancelled: Callable[[], bool] | None = None,
+        labellers: Sequence[str] | None = None,
     ) -> FitReport:
         """Fit every member to the comparisons (σ_left, σ_right, μ) and publish the result.
 
@@ -429,30 +444,34 @@ class RewardEnsemble:
                 warm refit on a few new labels then costs a few epochs, not ``epochs``.
             cancelled: Asked before every gradient step; True ends the fit with
                 :class:`~prefrl_nb.reward.training.FitCancelled`, nothing published.
+            labellers: Who gave each answer, ``(P,)`` labeller ids; needed with
+                ``labeller_reliability`` (ignored without).
 
         Returns:
             A :class:`FitReport`.
 
         Raises:
             ValueError: no comparisons, mismatched counts or shapes, μ outside [0, 1] or NaN,
-                or NaN/inf in the segments.
+                NaN/inf in the segments, or no ``labellers`` with ``labeller_reliability``.
             FloatingPointError: the loss became NaN or inf; the published model is unchanged.
             FitCancelled: ``cancelled()`` said so; the published model is unchanged.
         """
         start = time.perf_counter()
         _check_fit_args(epochs, patience)
         pairs, keys = encode_comparisons(self._layout, left, right, mu)
+        who = self._labellers(len(pairs.mu), labellers)
         segments = unique_segments(left, right)
         return self._fit(
             pairs, keys, start, epochs=epochs, rng=rng, warm_start=warm_start,
             patience=patience, cancelled=cancelled,
             seed_window=lambda r: self._window.seed(segments, self._layout, r),
-            correlation=lambda: return_correlation(self.predict, segments))
+            correlation=lambda: return_correlation(self.predict, segments), labellers=who)
 
     def fit_encoded(
         self, pairs: Pairs, keys: np.ndarray, steps: EncodedSegments, *, epochs: int = 10,
         rng: np.random.Generator | None = None, warm_start: bool = True,
         patience: int | None = None, cancelled: Callable[[], bool] | None = None,
+        labellers: Sequence[str] | None = None,
     ) -> FitReport:
         """:meth:`fit` on comparisons encoded already (images: a fit process keeps each
         segment's tensors from one fit to the next rather than decoding it again).
@@ -463,10 +482,11 @@ class RewardEnsemble:
             keys: Their content keys ``(P,)`` (:func:`~prefrl_nb.reward.splits.pair_keys`).
             steps: The distinct segments of the pairs, encoded, for the normalization
                 window and the return correlation.
-            epochs, rng, warm_start, patience, cancelled: As :meth:`fit`.
+            epochs, rng, warm_start, patience, cancelled, labellers: As :meth:`fit`.
         """
         start = time.perf_counter()
         _check_fit_args(epochs, patience)
+        who = self._labellers(len(pairs.mu), labellers)
         obs, act = steps.obs.flatten(0, 1), steps.act.flatten(0, 1)
 
         def correlation() -> float | None:
@@ -486,13 +506,25 @@ class RewardEnsemble:
             pairs, keys, start, epochs=epochs, rng=rng, warm_start=warm_start,
             patience=patience, cancelled=cancelled,
             seed_window=lambda r: self._window.seed_encoded(obs, act, r),
-            correlation=correlation)
+            correlation=correlation, labellers=who)
+
+    def _labellers(self, n: int, labellers: Sequence[str] | None) -> list[str] | None:
+        """The labeller of each of ``n`` answers, checked; None without reliability."""
+        if not self.labeller_reliability:
+            return None
+        if labellers is None or len(labellers) != n:
+            got = "none" if labellers is None else f"{len(labellers)}"
+            raise ValueError(
+                f"labeller_reliability needs the labeller of each of the {n} comparisons, "
+                f"got {got}: pass labellers=[...] (PreferenceDB.training_labellers() gives "
+                "them in the order of training_set())")
+        return [str(x) for x in labellers]
 
     def _fit(
         self, pairs: Pairs, keys: np.ndarray, start: float, *, epochs: int,
         rng: np.random.Generator | None, warm_start: bool, patience: int | None,
         cancelled: Callable[[], bool] | None, seed_window: Callable[[np.random.Generator], None],
-        correlation: Callable[[], float | None],
+        correlation: Callable[[], float | None], labellers: list[str] | None = None,
     ) -> FitReport:
         rng = self._rng if rng is None else rng
         with self._fit_lock:
@@ -502,15 +534,27 @@ class RewardEnsemble:
                 net = copy.deepcopy(self._snapshot.net)
             else:
                 net = self._new_net(torch.Generator().manual_seed(int(rng.integers(2**62))))
+            flip = None
+            if self.labeller_reliability:
+                noise = copy.deepcopy(self._noise)
+                if not warm_start:
+                    noise.reset()
+                assert labellers is not None
+                who = noise.indices(labellers)
+                pairs = dataclasses.replace(pairs, labeller=torch.from_numpy(who))
+                flip = noise.logits
             if net.input_norm and not bool(net.in_set):
                 net.set_input_norm(
                     torch.cat([pairs.obs_l, pairs.obs_r]).reshape(-1, *pairs.obs_l.shape[2:]),
                     torch.cat([pairs.act_l, pairs.act_r]).reshape(-1, pairs.act_l.shape[-1]))
             trained = train_members(net, pairs, train, val, self._l2, self.fitting, epochs, rng,
                                     patience, device=self.device, chunk=self._chunk_steps,
-                                    cancelled=cancelled)
+                                    cancelled=cancelled, flip=flip)
             with self._state_lock:
                 self._l2 = trained.l2
+                if trained.flip is not None:
+                    noise.logits = trained.flip
+                    self._noise = noise
                 if self._window.n == 0:
                     seed_window(rng)
                 self._window.rescore(self._raw(net, *self._window.steps()))
@@ -538,7 +582,10 @@ class RewardEnsemble:
         :mod:`~prefrl_nb.reward.serialization`.
         """
         with self._state_lock:
-            return ensemble_state(self._config(), self._snapshot, self._l2, self._window)
+            state = ensemble_state(self._config(), self._snapshot, self._l2, self._window)
+            if self.labeller_reliability:
+                state["labeller_noise"] = self._noise.state()
+            return state
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore what :meth:`state_dict` saved, into an ensemble built for the same spaces.
@@ -562,3 +609,6 @@ class RewardEnsemble:
             self._snapshot = Snapshot(
                 net, state["norm_mean"].clone(), state["norm_std"].clone(), int(state["version"])
             )
+            self._noise = LabellerNoise(self.n_members)
+            if self.labeller_reliability and state.get("labeller_noise") is not None:
+                self._noise.load(state["labeller_noise"])

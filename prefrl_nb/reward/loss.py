@@ -36,9 +36,16 @@ def preference_loss(
     Returns:
         The mean loss (a scalar), or per-pair losses of the broadcast shape.
     """
+    log_p, log_q = log_preferences(left_returns - right_returns, noise)
+    loss = -(mu * log_p + (1.0 - mu) * log_q)
+    return loss.mean() if reduction == "mean" else loss
+
+
+def log_preferences(d: Tensor, noise: float) -> tuple[Tensor, Tensor]:
+    """log P and log(1 − P) of P = (1 − noise) · sigmoid(d) + noise / 2, for return
+    differences ``d`` = R̂_left − R̂_right of any shape; finite for any ``d``."""
     if not 0.0 <= noise < 1.0:
         raise ValueError(f"noise must be in [0, 1), got {noise}")
-    d = left_returns - right_returns
     if noise == 0.0:
         log_p, log_q = F.logsigmoid(d), F.logsigmoid(-d)
     else:
@@ -50,8 +57,7 @@ def preference_loss(
         log_rand = torch.full_like(d, math.log(noise / 2))
         log_p = torch.logaddexp(log_keep + F.logsigmoid(d), log_rand)
         log_q = torch.logaddexp(log_keep + F.logsigmoid(-d), log_rand)
-    loss = -(mu * log_p + (1.0 - mu) * log_q)
-    return loss.mean() if reduction == "mean" else loss
+    return log_p, log_q
 
 
 def preference_probability(return_diff: np.ndarray) -> np.ndarray:

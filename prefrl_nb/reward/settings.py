@@ -30,4 +30,5 @@ def ensemble_kwargs(config: Config, observation_space: gym.Space, action_space: 
         "absorbing_flag": absorbing_flag, "input_norm": exp.reward_input_norm,
         "device": config.torch_device, "temporal_crop": exp.reward_temporal_crop,
         "val_fraction": exp.reward_val_fraction, "cnn": config.reward_cnn,
+        "labeller_reliability": exp.labeller_reliability,
     }

@@ -25,6 +25,7 @@ from prefrl_nb.reward.encoding import Pairs, stack_segments
 from prefrl_nb.reward.l2 import L2_MIN, adapt_l2
 from prefrl_nb.reward.loss import preference_loss
 from prefrl_nb.reward.nets import EnsembleNet
+from prefrl_nb.reward.reliability import FLIP_LR, flip_prior, flipped_loss
 from prefrl_nb.reward.stats import correlation
 
 ABSORBING_LR_SCALE = 10.0
@@ -142,12 +143,15 @@ class Training:
     """Each member's accuracy on its held-out non-tie pairs, ``(M,)`` (NaN: none)."""
     epochs: int
     """Epochs run (fewer than asked when it stopped early)."""
+    flip: Tensor | None = None
+    """Each member's θ per labeller after the fit, ``(M, L)`` (None: not modelled)."""
 
 
 def train_members(
     net: EnsembleNet, pairs: Pairs, train: np.ndarray, val: np.ndarray, l2: np.ndarray,
     settings: FitSettings, epochs: int, rng: np.random.Generator, patience: int | None = None,
     *, device: torch.device, chunk: int, cancelled: Callable[[], bool] | None = None,
+    flip: Tensor | None = None,
 ) -> Training:
     """Train every member of ``net`` in place on its own pairs; adapt λ after every epoch.
 
@@ -166,6 +170,10 @@ def train_members(
         chunk: The most steps in one forward pass when evaluating.
         cancelled: Asked before every gradient step and every evaluated chunk; True
             ends the fit (a session that stops does not wait for a long fit).
+        flip: Each member's θ per labeller at the start, ``(M, L)`` (not modified):
+            learn each labeller's flip rate with the net
+            (:mod:`prefrl_nb.reward.reliability`; ``pairs.labeller`` says whose each
+            answer is). None: every answer is taken as given.
 
     Returns:
         λ and the losses after the last epoch, as a :class:`Training`.
@@ -185,6 +193,13 @@ def train_members(
     groups: list[dict[str, Any]] = [{"params": layers, "lr": settings.lr}]
     if net.absorbing is not None:
         groups.append({"params": [net.absorbing], "lr": settings.lr * ABSORBING_LR_SCALE})
+    theta: Tensor | None = None
+    if flip is not None:
+        if pairs.labeller is None:
+            raise ValueError("learning labellers' flip rates needs each answer's labeller "
+                             "(Pairs.labeller)")
+        theta = flip.detach().clone().to(device).requires_grad_(True)
+        groups.append({"params": [theta], "lr": FLIP_LR})
     optimizer = torch.optim.Adam(groups)
     l2 = l2.copy()
     best, since_best, ran = math.inf, 0, 0
@@ -199,10 +214,19 @@ def train_members(
             crop = None if crop_gen is None else crop_masks(
                 idx.shape, pairs.obs_l.shape[1], settings.temporal_crop, crop_gen)
             r_left, r_right = pair_returns(net, pairs, idx, dropout_gen, crop)
-            data_loss = preference_loss(
-                r_left, r_right, pairs.mu[idx].to(device), noise=settings.noise,
-                reduction="none",
-            ).mean(1)  # (M,)
+            if theta is None:
+                data_loss = preference_loss(
+                    r_left, r_right, pairs.mu[idx].to(device), noise=settings.noise,
+                    reduction="none",
+                ).mean(1)  # (M,)
+            else:
+                assert pairs.labeller is not None
+                who = theta.gather(1, pairs.labeller[idx].to(device))  # (M, B)
+                data_loss = flipped_loss(r_left - r_right, pairs.mu[idx].to(device), who,
+                                         noise=settings.noise).mean(1)
+                # The negative log posterior over the member's n pairs, divided by n (the
+                # batch's mean stands for the pairs' sum / n).
+                data_loss = data_loss + flip_prior(theta) / train.shape[1]
             # Members share no weights, so summing their losses trains each on its own.
             loss = (data_loss + l2_t * net.weight_sq_norms()).sum()
             if not bool(torch.isfinite(loss.detach())):
@@ -216,12 +240,13 @@ def train_members(
             optimizer.step()
             if not settings.evaluate_train:
                 batch_losses.append(data_loss.detach().double().cpu() * idx.shape[1])
+        flip_now = None if theta is None else theta.detach().cpu()
         if settings.evaluate_train:
-            on_train = evaluate(net, pairs, train, settings.noise, chunk, cancelled)
+            on_train = evaluate(net, pairs, train, settings.noise, chunk, cancelled, flip_now)
         else:  # the epoch's mean batch loss: a pass over the data less (images)
             mean = (torch.stack(batch_losses).sum(0) / order.shape[1]).numpy()
             on_train = (mean, np.full(len(mean), np.nan))
-        on_val = evaluate(net, pairs, val, settings.noise, chunk, cancelled)
+        on_val = evaluate(net, pairs, val, settings.noise, chunk, cancelled, flip_now)
         if val.shape[1] > 0:
             if settings.l2_adaptive:
                 l2 = adapt_l2(l2, on_train[0], on_val[0], bounds=(L2_MIN, settings.l2_max))
@@ -234,7 +259,8 @@ def train_members(
                     if since_best >= patience:
                         break
     net.requires_grad_(False)
-    return Training(l2, on_train[0], on_val[0], on_val[1], ran)
+    return Training(l2, on_train[0], on_val[0], on_val[1], ran,
+                    None if theta is None else theta.detach().cpu())
 
 
 def crop_masks(
@@ -273,14 +299,16 @@ def pair_returns(
 
 def evaluate(
     net: EnsembleNet, pairs: Pairs, idx: np.ndarray, noise: float, chunk_steps: int,
-    cancelled: Callable[[], bool] | None = None,
+    cancelled: Callable[[], bool] | None = None, flip: Tensor | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-member mean loss and accuracy on pairs ``idx`` ``(M, n)``: two ``(M,)`` arrays,
     without gradients, ``chunk_steps`` steps at most in one forward pass (``cancelled``:
     as :func:`train_members`', asked before each).
 
     Accuracy counts the non-tie pairs whose predicted return difference has the sign of
-    the answer (an exact 0 counts as wrong); NaN where a member has no such pair.
+    the answer as given (an exact 0 counts as wrong); NaN where a member has no such
+    pair. With ``flip`` (each member's θ per labeller, ``(M, L)``) the loss is that of
+    the labellers' flip rates (:func:`~prefrl_nb.reward.reliability.flipped_loss`).
     """
     m, n = idx.shape
     if n == 0:
@@ -293,7 +321,12 @@ def evaluate(
             parts.append(torch.sub(*pair_returns(net, pairs, torch.from_numpy(part), None)).cpu())
         d = torch.cat(parts, dim=1)  # (M, n)
     mu = pairs.mu[torch.from_numpy(idx)]
-    loss = preference_loss(d, torch.zeros_like(d), mu, noise=noise, reduction="none")
+    if flip is None:
+        loss = preference_loss(d, torch.zeros_like(d), mu, noise=noise, reduction="none")
+    else:
+        assert pairs.labeller is not None
+        who = flip.gather(1, pairs.labeller[torch.from_numpy(idx)])
+        loss = flipped_loss(d, mu, who, noise=noise)
     correct = ((d > 0) & (mu > 0.5)) | ((d < 0) & (mu < 0.5))
     with np.errstate(invalid="ignore", divide="ignore"):
         acc = correct.sum(1).double().numpy() / (mu != 0.5).sum(1).double().numpy()

@@ -79,12 +79,19 @@ def fit_from_db(
     """
     if cache is not None:
         return cache.fit(ensemble, db, rng, normalization, patience, cancelled, epochs)
-    left, right, mu = db.training_set()
+    who: list[str] | None = None
+    if ensemble.labeller_reliability:  # who gave each answer, read with the answers
+        left_ids, right_ids, mu, who = db.training_labellers()
+        segs = db.get_segments(np.concatenate([left_ids, right_ids]).tolist())
+        left, right = segs[: len(left_ids)], segs[len(left_ids):]
+    else:
+        left, right, mu = db.training_set()
     if len(mu) < 2:
         return None
     report = ensemble.fit(
         segment_features(left, flag), segment_features(right, flag), mu,
         epochs=epochs or fit_epochs(len(mu)), rng=rng, patience=patience, cancelled=cancelled,
+        labellers=who,
     )
     if normalization is not None:
         ensemble.update_normalization(*normalization)
@@ -133,7 +140,11 @@ class FrameCache:
         from prefrl_nb.reward.ensemble import EncodedSegments
         from prefrl_nb.reward.splits import pair_keys
 
-        left, right, mu = db.training_ids()
+        who: list[str] | None = None
+        if ensemble.labeller_reliability:
+            left, right, mu, who = db.training_labellers()
+        else:
+            left, right, mu = db.training_ids()
         if len(mu) < 2:
             return None
         if not np.all(np.isfinite(mu)) or mu.min() < 0 or mu.max() > 1:
@@ -165,7 +176,8 @@ class FrameCache:
             patience = min(patience, IMAGE_REFIT_PATIENCE)
         report = ensemble.fit_encoded(
             pairs, keys, steps, rng=rng, patience=patience, cancelled=cancelled,
-            epochs=epochs or (IMAGE_FIT_EPOCHS if patience is None else IMAGE_REFIT_EPOCHS))
+            epochs=epochs or (IMAGE_FIT_EPOCHS if patience is None else IMAGE_REFIT_EPOCHS),
+            labellers=who)
         if normalization is not None:
             ensemble.update_normalization(*normalization)
         return report, len(mu)

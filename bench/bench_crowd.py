@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from bench.results import record
+from prefrl_nb.data.segments import Segment
 
 ENV = "Pendulum-v1"
 STEPS = 25
@@ -42,15 +43,13 @@ CROWD = (("perfect", 0.0, 4), ("mistake(0.3)", 0.3, 2), ("adversary", 1.0, 1))
 """Kinds of labeller: name, flip probability, how many."""
 
 
-def segments(n: int, seed: int) -> list[Any]:
+def segments(n: int, seed: int) -> list[Segment]:
     """``n`` segments of random-action Pendulum episodes, with their true rewards."""
     import gymnasium as gym
 
-    from prefrl_nb.data.segments import Segment
-
     env = gym.make(ENV)
     rng = np.random.default_rng(seed)
-    out = []
+    out: list[Segment] = []
     obs, _ = env.reset(seed=seed)
     while len(out) < n:
         o, a, o2, r = [], [], [], []
@@ -109,7 +108,7 @@ def fit_accuracy(path: Path, reliability: bool, seed: int, test: tuple[Any, Any,
         done = fit_from_db(ensemble, db, False, np.random.default_rng(seed), None)
     assert done is not None
     (lo, la), (ro, ra), diff = test
-    d = ensemble.segment_returns(lo, la) - ensemble.segment_returns(ro, ra)
+    d = ensemble.segment_scores(lo, la)[1] - ensemble.segment_scores(ro, ra)[1]
     return float(np.mean(np.sign(d) == np.sign(diff))), ensemble.labeller_noise(), done[1]
 
 
@@ -122,7 +121,7 @@ def run_seed(seed: int, n_labels: int, folder: Path) -> dict[str, Any]:
     train_segs = segments(max(200, n_labels // 2), seed)
     test_segs = segments(400, 10_000 + seed)
     # The same pairs for every variant.
-    pairs = set()
+    pairs: set[tuple[int, int]] = set()
     while len(pairs) < n_labels:
         i, j = (int(x) for x in rng.choice(len(train_segs), size=2, replace=False))
         if (j, i) not in pairs:

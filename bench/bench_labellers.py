@@ -165,6 +165,26 @@ def _memory(procs: list[tuple[subprocess.Popen[bytes], Path]], server_pid: int |
     return out
 
 
+def _cpu(labellers: list[tuple[subprocess.Popen[bytes], Path]]) -> tuple[float, float]:
+    """CPU seconds so far of the runner's own process, and of its children (the fit and
+    clip processes) other than the labellers."""
+    import psutil
+
+    me = psutil.Process()
+    skip = {p.pid for p, _ in labellers}
+    own = me.cpu_times()
+    children = 0.0
+    for child in me.children(recursive=True):
+        if child.pid in skip:
+            continue
+        try:
+            t = child.cpu_times()
+        except psutil.Error:
+            continue
+        children += t.user + t.system
+    return own.user + own.system, children
+
+
 def _server_pid(folder: Path) -> int | None:
     try:
         return int((folder / "data" / "postmaster.pid").read_text().split()[0])
@@ -186,7 +206,7 @@ def prefill(wb: Any, pairs: int, seed: int = 0) -> int:
     n_segments = max(40, min(2_000, pairs // 4))
     env = gym.make(ENV)
     rng = np.random.default_rng(seed)
-    segments = []
+    segments: list[Segment] = []
     obs, _ = env.reset(seed=seed)
     while len(segments) < n_segments:
         o, a, o2, r = [], [], [], []
@@ -237,6 +257,7 @@ def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
     procs = _spawn(url, n, pace, seconds, folder, tag)
     # The window: from the last labeller's start to the first one's end.
     t0, steps0 = time.monotonic(), wb.status().timesteps
+    cpu0 = _cpu(procs)
     memory: list[dict[str, Any]] = []
     window_end = t0 + max(1.0, seconds - (pace if pace else 1.0) - 5.0)
     next_sample = t0
@@ -249,13 +270,14 @@ def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
         if wb.status().error:
             break
     t1, steps1 = time.monotonic(), wb.status().timesteps
+    cpu1 = _cpu(procs)
     for p, _ in procs:
         p.wait(timeout=seconds + 120)
     status = wb.status()
     fits = len(wb.history().fits)
     wb.stop()
     wb.close()
-    outs = []
+    outs: list[dict[str, Any]] = []
     for p, out in procs:
         outs.append(json.loads(out.read_text()) if out.exists()
                     else {"errors": [f"labeller exited {p.returncode} without output"],
@@ -283,7 +305,8 @@ def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
                 if latencies else None)
 
     row = {
-        "labellers": n, "pace": "fast" if pace == 0 else "person", "pace_s": pace, "pool_pairs": n_pairs,
+        "labellers": n, "pace": "fast" if pace == 0 else "person", "pace_s": pace,
+        "pool_pairs": n_pairs,
         "seconds": seconds, "answers": len(acked),
         "answers_per_s": round(len(acked) / span, 2),
         "latency_p50_ms": pct(0.50), "latency_p95_ms": pct(0.95), "latency_max_ms": pct(1.0),
@@ -293,6 +316,10 @@ def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
         "labeller_errors": [e for o in outs for e in o["errors"]][:3],
         "runner_steps_per_s": round((steps1 - steps0) / max(1e-9, t1 - t0), 1),
         "runner_window_s": round(t1 - t0, 1), "runner_error": status.error,
+        # Steps per CPU second of the runner's process: what the labellers cost it,
+        # whatever else the (shared, loaded) machine runs meanwhile.
+        "runner_steps_per_cpu_s": round((steps1 - steps0) / max(1e-9, cpu1[0] - cpu0[0]), 1),
+        "runner_children_cpu_s": round(cpu1[1] - cpu0[1], 1),
         "fits": fits, "labels": status.labels,
         "labeller_torch_imported": any(o.get("torch_imported") for o in outs),
         "labeller_mujoco_imported": any(o.get("mujoco_imported") for o in outs),
@@ -341,15 +368,16 @@ def main() -> None:
             row["duration_s"] = round(time.time() - start, 1)
             mem = row.get("memory") or []
             if len(mem) >= 3:  # growth: last sample against the one a third of the way in
-                base = mem[len(mem) // 3]
-                row["rss_growth_mib"] = {k: round(mem[-1][k] - base[k], 1) for k in mem[-1]
-                                         if k in base and isinstance(mem[-1][k], float)}
+                third = mem[len(mem) // 3]
+                row["rss_growth_mib"] = {k: round(mem[-1][k] - third[k], 1) for k in mem[-1]
+                                         if k in third and isinstance(mem[-1][k], float)}
             record("labellers", row)
             rows.append(row)
         else:
             for pace_name in args.paces:
                 pace = PERSON_S if pace_name == "person" else 0.0
                 base: float | None = None
+                base_cpu: float | None = None
                 for n in args.labellers:
                     try:
                         row = run_session(server, n, pace, args.seconds, folder)
@@ -358,6 +386,10 @@ def main() -> None:
                                "crash": traceback.format_exc()}
                     if n == 1 and base is None and "runner_steps_per_s" in row:
                         base = row["runner_steps_per_s"]  # a later 1 shows the drift
+                        base_cpu = row["runner_steps_per_cpu_s"]
+                    row["runner_cpu_vs_one_labeller"] = (
+                        round(row["runner_steps_per_cpu_s"] / base_cpu, 3)
+                        if base_cpu and "runner_steps_per_cpu_s" in row else None)
                     row["runner_vs_one_labeller"] = (
                         round(row["runner_steps_per_s"] / base, 3)
                         if base and "runner_steps_per_s" in row else None)

@@ -42,6 +42,7 @@ import json
 import math
 import os
 import shlex
+import statistics
 import sys
 import textwrap
 from collections import defaultdict
@@ -938,6 +939,61 @@ def _profile(rows: Sequence[dict[str, Any]]) -> list[str]:
                               *[(f"{p}, ms", piece(p)) for p in pieces]])
 
 
+def _crowd(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """A line per seed, then mean ± sd (lowest) over the seeds of each label count."""
+    variants = (("crowd", "crowd"), ("with reliability", "crowd_reliability"),
+                ("perfect only", "perfect"), ("the perfect ones' answers alone",
+                                              "perfect_subset"))
+
+    def eps(r: dict[str, Any], kind: str, how: Callable[[list[float]], float]) -> Any:
+        rates = [v for k, v in ((r.get("crowd_reliability") or {}).get("flip_rate") or {}
+                                ).items() if k.rsplit("-", 1)[0] == kind]
+        return how(rates) if rates else None
+
+    ok = [r for r in rows if "crash" not in r]
+    columns: list[Column] = [
+        *_WHEN, *_cols(("seed", "seed"), ("labels", "labels")),
+        *[(name, _get(f"{key}.accuracy")) for name, key in variants],
+        ("ε adversary", lambda r: eps(r, "adversary", max)),
+        ("ε noisy, mean", lambda r: eps(r, "mistake(0.3)", statistics.fmean)),
+        ("ε perfect, highest", lambda r: eps(r, "perfect", max))]
+    out = _rows_table(ok, columns)
+    for n in sorted({int(r.get("labels") or 0) for r in ok}):
+        mine = [r for r in ok if r.get("labels") == n]
+        cells = [_stat(Stat.of([float((r.get(key) or {}).get("accuracy", math.nan))
+                                for r in mine]),
+                       decimals=3, lowest=True) for _, key in variants]
+        out += ["", f"Over {len(mine)} seeds at {n} labels, r̂'s accuracy on fresh pairs "
+                "(mean ± sd, lowest): " + "; ".join(
+                    f"{name} {cell}" for (name, _), cell in zip(variants, cells, strict=True))
+                + "."]
+    crashed = [r.get("seed") for r in rows if "crash" in r]
+    return out + (["", f"Crashed: seeds {_fmt(crashed)}."] if crashed else [])
+
+
+def _labellers(rows: Sequence[dict[str, Any]]) -> list[str]:
+    def growth(r: dict[str, Any], who: str) -> Any:
+        g = r.get("rss_growth_mib") or {}
+        values = [v for k, v in g.items() if k.startswith(who)]
+        return max(values) if values else None
+
+    return _rows_table(rows, [
+        *_WHEN, *_cols(("labellers", "labellers"), ("pace", "pace"),
+                       ("seconds", "seconds")),
+        ("soak", lambda r: bool(r.get("soak"))),
+        *_cols(("answers/s", "answers_per_s"), ("p50 ms", "latency_p50_ms"),
+               ("p95 ms", "latency_p95_ms"), ("lost", "lost"), ("duplicated", "duplicated"),
+               ("runner steps/s", "runner_steps_per_s"),
+               ("÷ one labeller", "runner_vs_one_labeller"),
+               ("runner steps per CPU s", "runner_steps_per_cpu_s"),
+               ("÷ one labeller", "runner_cpu_vs_one_labeller"), ("fits", "fits"),
+               ("load at end", "load_1min_end")),
+        ("labeller MiB, peak", _get("labeller_peak_rss_mib_max")),
+        ("MiB growth, runner", lambda r: growth(r, "runner")),
+        ("MiB growth, a labeller (most)", lambda r: growth(r, "labeller")),
+        ("crashed", lambda r: "crash" in r)])
+
+
 BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list[str]]]] = {
     "throughput": (
         "`bench.bench_throughput --record`: steps per second of a whole session ÷ plain PPO "
@@ -1084,6 +1140,20 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
     "refit_settings": (
         "`bench.bench_refit_settings`: a session's answers cross-validated under other "
         "reward-model settings.", _refit_settings),
+    "crowd": (
+        "`bench.bench_crowd`: a synthetic crowd (4 perfect, 2 `MistakeTeacher(0.3)`, 1 "
+        "adversary) answering one session's pairs of Pendulum segments, one labeller a "
+        "pair; r̂'s accuracy on fresh pairs against the true reward, fitted on the crowd "
+        "with and without `Experimental(labeller_reliability=True)`, on the same pairs "
+        "answered by perfect labellers only, and on the perfect labellers' answers alone; "
+        "the flip rates ε it learned.", _crowd),
+    "labellers": (
+        "`bench.bench_labellers`: labeller processes joined to one PostgreSQL session "
+        "(a throwaway cluster on this machine), answering from the stored segments' true "
+        "rewards at a person's pace (3 s) or as fast as they can; answer → next pair "
+        "latency, every acknowledged answer checked against the database, the runner's "
+        "steps/s against the 1-labeller session of the same invocation and pace; soak "
+        "rows: memory growth from a third of the way in to the end.", _labellers),
     "small_data_fit": (
         "`bench.bench_small_data_fit`: correlation of a fresh fit's predicted segment "
         "returns with the true ones on held-out segments.", _small_data_fit),

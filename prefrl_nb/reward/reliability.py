@@ -53,14 +53,14 @@ def flipped_loss(d: Tensor, mu: Tensor, flip_logit: Tensor, *, noise: float) -> 
     Returns:
         Per-pair losses, ``(M, B)``.
 
-    >>> d = torch.tensor([[2.0]]); mu = torch.tensor([1.0])
+    >>> d, mu = torch.tensor([[2.0]]), torch.tensor([1.0])  # left better, by 2
     >>> never, always = torch.tensor([[-1e4]]), torch.tensor([[1e4]])
-    >>> float(flipped_loss(d, mu, never, noise=0.0)) == float(F.softplus(-d))
-    True
-    >>> round(float(flipped_loss(d, mu, always, noise=0.0)), 4) == round(float(F.softplus(d)), 4)
-    True
-    >>> round(float(flipped_loss(d, mu, torch.zeros(1, 1), noise=0.0)), 6)  # ε = ½: log 2
-    0.693147
+    >>> round(float(flipped_loss(d, mu, never, noise=0.0)), 4)  # −log σ(2)
+    0.1269
+    >>> round(float(flipped_loss(d, mu, always, noise=0.0)), 4)  # −log σ(−2)
+    2.1269
+    >>> round(float(flipped_loss(d, mu, torch.zeros(1, 1), noise=0.0)), 4)  # ε = ½: log 2
+    0.6931
     """
     log_p, log_q = log_preferences(d, noise)
     log_keep, log_flip = F.logsigmoid(-flip_logit), F.logsigmoid(flip_logit)

@@ -9,12 +9,15 @@ Run from the repository root::
 
 A throwaway PostgreSQL cluster is started (as the tests start theirs). For each count of
 labellers and each pace, a runner (``Workbench(cfg, url)`` on Pendulum-v1 with PPO, as a
-lecturer's kernel runs it: it collects, asks pairs, fits r̂ in its fit process and trains
-the agent) gets a session of its own, and that many labeller processes join it with
-``prefrl_nb.join``, each answering what it is handed out from the stored segments' true
-rewards (the better true return; no clips are rendered, and a labeller process imports
-neither torch nor a simulator: the checks are in its output). At a person's pace a
-labeller answers 3 s after it was shown a pair; as fast as it can, at once.
+lecturer's kernel runs it: it fits r̂ in its fit process on every answer as they come
+and trains the agent) gets a session of its own, its pool filled before it starts with
+enough pairs of random-action Pendulum segments for every labeller at its pace (so the
+figures are the store's and the runner's, not the label schedule's), and that many
+labeller processes join it with ``prefrl_nb.join``, each answering what it is handed out
+from the stored segments' true rewards (the better true return; no clips are rendered,
+and a labeller process imports neither torch nor a simulator: the checks are in its
+output). At a person's pace a labeller answers 3 s after it was shown a pair; as fast as
+it can, at once.
 
 Per labeller process: every acknowledged answer (``answer()`` returned its comparison),
 and the latency from calling ``answer()`` to holding the next pair (the commit, plus the
@@ -22,8 +25,10 @@ wait for a pair when its prefetched ones ran out). At the end every acknowledged
 looked up in the database (same comparison id, pair, labeller and label): one missing is
 a lost answer; a pair answered more often than handed out (no overlap: once), or an answer
 in the database that nobody acknowledged, is a duplicate. The runner's steps/s are its
-agent's timesteps over the labelling window; the 1-labeller session at the same pace,
-run in the same invocation, is the baseline of the ratio.
+agent's timesteps over the labelling window, and its steps per CPU second of the runner's
+own process (what the labellers cost it, whatever else the machine runs); the first
+1-labeller session at the same pace, run in the same invocation, is the baseline of both
+ratios (a second one at the end shows how far the machine drifted meanwhile).
 
 With ``--soak-minutes``, one session of ``--labellers`` labellers at a person's pace runs
 that long; the memory (RSS and PSS) of every process (runner, its child processes,

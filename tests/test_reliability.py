@@ -20,9 +20,9 @@ import torch.nn.functional as F
 from prefrl_nb import Config, Experimental, Workbench
 from prefrl_nb.data.segments import Label, Segment
 from prefrl_nb.data.store import PreferenceDB
+from prefrl_nb.reward import reliability
 from prefrl_nb.reward.ensemble import RewardEnsemble
 from prefrl_nb.reward.loss import preference_loss
-from prefrl_nb.reward import reliability
 from prefrl_nb.reward.reliability import FLIP_START, flipped_loss
 from prefrl_nb.session.fit_process import fit_from_db
 from prefrl_nb.teachers import MistakeTeacher, PerfectTeacher
@@ -246,3 +246,18 @@ def test_a_lockstep_session_with_reliability_repeats_to_the_last_digit(tmp_path:
     assert one["table"] == one["noise"]
     assert one["noise"]["teacher:adversary"] > max(one["noise"]["teacher:a"],
                                                    one["noise"]["teacher:b"])
+
+
+def test_the_labeller_table_shows_each_labellers_learned_rate() -> None:
+    from prefrl_nb.analysis.crowd import labeller_stats, stats_html
+    from prefrl_nb.data.segments import Comparison
+
+    comps = [Comparison(left_id=1, right_id=2, label="left", labeller=who, created_at=t)
+             for t, who in enumerate(("human:ana", "human:bo"))]
+    plain = labeller_stats(comps)
+    assert [r.flip_rate for r in plain] == [None, None]
+    assert "flipped" not in stats_html(plain)
+    rows = labeller_stats(comps, flip_rates={"human:ana": 0.02, "human:bo": 0.91})
+    assert [(r.labeller, r.flip_rate) for r in rows] == [("human:ana", 0.02), ("human:bo", 0.91)]
+    page = stats_html(rows)
+    assert "<th>flipped (ε)</th>" in page and "<td>2 %</td>" in page and "<td>91 %</td>" in page

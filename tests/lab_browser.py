@@ -173,35 +173,72 @@ class LabSession:
         with urllib.request.urlopen(url, timeout=5) as r:
             return json.loads(r.read() or b"null")
 
-    def open_browser(self, url_path: str, viewport: tuple[int, int] = (1280, 1400)) -> Any:
+    def add_notebook(self, name: str, cells: Sequence[str]) -> Path:
+        """Another notebook in the served folder (each page that opens one gets a kernel of
+        its own)."""
+        path = self.workdir / name
+        write_notebook(path, cells)
+        return path
+
+    def _launch(self) -> Any:
         from playwright.sync_api import sync_playwright
 
-        exe = chromium_path()
-        if exe is None:
-            raise RuntimeError(MISSING_CHROMIUM)
-        self._pw = sync_playwright().start()
-        self.browser = self._pw.chromium.launch(executable_path=exe, args=CHROMIUM_FLAGS)
-        self.page = self.browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
-        self.page.on("console", lambda m: self.console.append(f"{m.type}: {m.text}"))
-        self.page.on("pageerror", lambda e: self.console.append(f"pageerror: {e}"))
-        self.page.goto(f"{self.base_url}/{url_path}?token={self.token}")
-        return self.page
+        if self.browser is None:
+            exe = chromium_path()
+            if exe is None:
+                raise RuntimeError(MISSING_CHROMIUM)
+            self._pw = sync_playwright().start()
+            self.browser = self._pw.chromium.launch(executable_path=exe, args=CHROMIUM_FLAGS)
+        return self.browser
 
-    def open_notebook(self, ui: str = "lab") -> Any:
-        """Open the notebook in JupyterLab (``ui="lab"``) or Notebook 7 and run all cells."""
+    def new_page(self, url_path: str, viewport: tuple[int, int] = (1280, 1400)) -> Any:
+        """A new page at ``url_path`` of the server (the first one is also :attr:`page`);
+        its console messages go to :attr:`console`, prefixed by ``url_path`` from the
+        second page on."""
+        browser = self._launch()
+        page = browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
+        tag = f"[{url_path}] " if self.page is not None else ""
+        page.on("console", lambda m: self.console.append(f"{tag}{m.type}: {m.text}"))
+        page.on("pageerror", lambda e: self.console.append(f"{tag}pageerror: {e}"))
+        page.goto(f"{self.base_url}/{url_path}?token={self.token}")
+        if self.page is None:
+            self.page = page
+        return page
+
+    def open_browser(self, url_path: str, viewport: tuple[int, int] = (1280, 1400)) -> Any:
+        return self.new_page(url_path, viewport)
+
+    def kernel_of(self, name: str) -> dict[str, Any] | None:
+        """The kernel of the notebook called ``name``, as the server reports it."""
+        try:
+            sessions = self.api("sessions")
+        except OSError:  # the server is busy starting the kernel: ask again
+            return None
+        for session in sessions or []:
+            if Path(session.get("path", "")).name == name:
+                kernel: dict[str, Any] = session["kernel"]
+                return kernel
+        return None
+
+    def open_notebook(self, ui: str = "lab", notebook: Path | None = None,
+                      viewport: tuple[int, int] = (1280, 1400)) -> Any:
+        """Open a notebook (default: the one this session was made with) in JupyterLab
+        (``ui="lab"``) or Notebook 7 in a new page, and run all its cells."""
+        name = (notebook or self.notebook).name
         path = {"lab": "lab/tree", "notebook": "notebooks"}[ui]
-        page = self.open_browser(f"{path}/{self.notebook.name}")
+        if ui == "lab" and notebook not in (None, self.notebook):
+            # A workspace of its own: the default one would reopen every notebook opened
+            # so far, in tabs of this page.
+            path = f"lab/workspaces/{Path(name).stem}/tree"
+        page = self.new_page(f"{path}/{name}", viewport)
         page.wait_for_selector(".jp-Notebook .jp-Cell", timeout=90_000)
         # Run All before the page's kernel connection is up runs nothing: wait for the
         # server to see the page connected to an idle kernel, and try again if need be.
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
-            try:
-                kernels = self.api("kernels")
-            except OSError:  # the server is busy starting the kernel: ask again
-                kernels = None
-            if kernels and kernels[0]["connections"] > 0 and (
-                kernels[0]["execution_state"] == "idle"
+            kernel = self.kernel_of(name)
+            if kernel and kernel.get("connections", 0) > 0 and (
+                kernel.get("execution_state") == "idle"
             ):
                 break
             time.sleep(0.3)
@@ -217,7 +254,7 @@ class LabSession:
                 return page
             except Exception:  # noqa: BLE001 - not started yet: click again
                 page.keyboard.press("Escape")
-        raise RuntimeError("the notebook's cells did not start running")
+        raise RuntimeError(f"the cells of {name} did not start running")
 
     def kernel_connection_file(self) -> Path:
         sessions = self.api("sessions")

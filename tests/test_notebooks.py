@@ -17,7 +17,13 @@ from pathlib import Path
 
 import pytest
 
+from prefrl_nb.data.local_server import find_postgres
+
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
+NEEDS_POSTGRES = {"08_class_session"}
+"""Notebooks that start a throwaway PostgreSQL server (:mod:`prefrl_nb.data.local_server`):
+skipped where PostgreSQL is not installed, as the other server tests are, unless
+``PREFRL_REQUIRE_POSTGRES=1``; then the notebook runs and fails with its own message."""
 
 
 def test_there_are_notebooks() -> None:
@@ -29,6 +35,9 @@ def test_there_are_notebooks() -> None:
 @pytest.mark.timeout(1500)
 @pytest.mark.parametrize("notebook", NOTEBOOKS, ids=[nb.stem for nb in NOTEBOOKS])
 def test_notebook_runs_unattended(notebook: Path, tmp_path: Path) -> None:
+    if notebook.stem in NEEDS_POSTGRES and find_postgres() is None and (
+            os.environ.get("PREFRL_REQUIRE_POSTGRES") != "1"):
+        pytest.skip("PostgreSQL is not installed (set PREFRL_REQUIRE_POSTGRES=1 to fail)")
     work = tmp_path / notebook.name
     shutil.copy(notebook, work)
     env = {**os.environ, "PREFRL_AUTO_TEACHER": "perfect", "PREFRL_QUICK": "1", "MUJOCO_GL": "egl"}

@@ -27,3 +27,20 @@ def test_the_table_follows_the_answers_and_stops_when_closed(tmp_path: Path) -> 
         finally:
             view.close()
         assert not view._thread.is_alive()
+
+
+def test_the_table_stays_as_it_was_once_the_session_is_closed(tmp_path: Path) -> None:
+    wb = Workbench(line_config(child_processes=False), tmp_path / "s.sqlite")
+    a, b = wb.db.add_segments([tiny_segment(0.0), tiny_segment(1.0)])
+    wb.db.add_comparison(a, b, "left", "human:ana")
+    view = LabellerTable(wb, every=0.05)
+    try:
+        assert "human:ana" in view.table.value
+        wb.close()  # the notebook's last cell closes the session before the table
+        deadline = time.monotonic() + 10
+        while view.refreshing and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert not view.refreshing
+        assert "human:ana" in view.table.value and view.error.value == ""  # no error shown
+    finally:
+        view.close()

@@ -180,7 +180,7 @@ def start_local_server(*, port: int | None = None) -> LocalServer:
             "no PostgreSQL server programs (initdb, pg_ctl) on this machine, so no local "
             f"server can start: {INSTALL_HINT}. (Or give the URL of a running server.)")
     as_user: list[str] = []
-    if getattr(os, "geteuid", lambda: -1)() == 0:  # initdb refuses root: the cluster belongs to postgres
+    if getattr(os, "geteuid", lambda: -1)() == 0:  # initdb refuses root: postgres owns it
         if shutil.which("runuser") is None or _no_user("postgres"):
             raise PostgresNotInstalledError(
                 "as root a local PostgreSQL server must run as the 'postgres' user (initdb "

@@ -153,6 +153,11 @@ class PreferenceDB:
         """Close every connection. Idempotent; later calls to other methods raise."""
         self._connections.close()
 
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._connections.closed
+
     def __enter__(self) -> PreferenceDB:
         return self
 

@@ -2,8 +2,9 @@
 
 ``LabellerTable(wb)`` is a Jupyter widget showing :meth:`Workbench.labellers
 <prefrl_nb.workbench.Workbench.labellers>` (answers, rate, agreement, flags) as a table,
-redrawn every ``every`` seconds by a daemon thread of its own while the table changed. An
-error in that thread is shown under the table, not swallowed.
+redrawn every ``every`` seconds by a daemon thread of its own while the table changed, until
+:meth:`LabellerTable.stop` or the workbench's database is closed (the table then stays as it
+last was). An error in that thread is shown under the table, not swallowed.
 """
 
 from __future__ import annotations
@@ -50,22 +51,35 @@ class LabellerTable(ipywidgets.VBox):
         if text != self.table.value:
             self.table.value = text
 
+    @property
+    def refreshing(self) -> bool:
+        """Whether the table still follows the answers."""
+        return self._thread.is_alive()
+
     def _run(self) -> None:
         while not self._closed.wait(self.every):
+            if self.wb.db.closed:
+                return  # the session was closed: the table stays as it last was
             try:
                 self.refresh()
                 self.error.value = ""
             except Exception:  # noqa: BLE001 - shown under the table
+                if self.wb.db.closed:
+                    return  # closed while reading: not an error to show
                 self.error.value = (
                     "<details open><summary>Error refreshing the labeller table</summary>"
                     f"<pre>{html.escape(traceback.format_exc())}</pre></details>")
 
-    def close(self) -> None:
-        """Stop refreshing and close the widget."""
+    def stop(self) -> None:
+        """Stop refreshing; the widget stays on show as it last was."""
         closed = getattr(self, "_closed", None)
         if closed is not None:
             closed.set()
         thread = getattr(self, "_thread", None)
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=self.every + 5.0)
+
+    def close(self) -> None:
+        """Stop refreshing and close the widget."""
+        self.stop()
         super().close()

@@ -37,6 +37,8 @@ class LabellerTable(ipywidgets.VBox):
         self.every = float(every)
         self.table = ipywidgets.HTML()
         self.table.add_class("prefrl-labellers")
+        # JupyterLab's and Notebook 7's look for tables, as display(HTML(...)) gets it.
+        self.table.add_class("jp-RenderedHTMLCommon")
         self.error = ipywidgets.HTML()
         super().__init__([self.table, self.error])
         self._closed = threading.Event()

@@ -17,6 +17,8 @@ from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from typing import Any
 
+from prefrl_nb.zoo import zoo_agent
+
 
 @dataclass(frozen=True)
 class TaskDefault:
@@ -46,19 +48,13 @@ def family(env_id: str) -> str:
     return env_id.split("/")[-1].split("-v")[0]
 
 
-def _zoo_agent(env_id: str) -> dict[str, Any]:
-    from prefrl_nb.rl.hyperparameters import zoo_agent
-
-    return zoo_agent(env_id)
-
-
 TASK_DEFAULTS: tuple[TaskDefault, ...] = (
     TaskDefault(
         name="zoo-agent",
         families=("HalfCheetah",),
         algorithms=("ppo",),
         fields=("algorithm_kwargs", "normalize_observations"),
-        settings=_zoo_agent,
+        settings=zoo_agent,
         what="rl-baselines3-zoo's tuned PPO (`zoo_agent(env_id)`) on observations "
              "standardized by running statistics",
         evidence="HalfCheetah-v5, 300k steps, 700 labels, tuning seeds 10–16: 4,262 ± 800 "

@@ -12,7 +12,8 @@ import pytest
 PACKAGE = Path(__file__).resolve().parent.parent / "prefrl_nb"
 
 LAYERS: dict[str, int] = {
-    "_lazy": 0, "_moved": 0, "config": 0, "data": 0, "envs": 0,
+    "_lazy": 0, "_moved": 0, "config": 0, "task_defaults": 0, "zoo": 0, "data": 0,
+    "envs": 0,
     "reward": 1, "teachers": 1,
     "rl": 2, "media": 2,
     "session": 3,

@@ -200,7 +200,8 @@ class LabSession:
         tag = f"[{url_path}] " if self.page is not None else ""
         page.on("console", lambda m: self.console.append(f"{tag}{m.type}: {m.text}"))
         page.on("pageerror", lambda e: self.console.append(f"{tag}pageerror: {e}"))
-        page.goto(f"{self.base_url}/{url_path}?token={self.token}")
+        # JupyterLab's page loads slowly on a loaded machine, more so beside other pages.
+        page.goto(f"{self.base_url}/{url_path}?token={self.token}", timeout=120_000)
         if self.page is None:
             self.page = page
         return page
@@ -231,7 +232,7 @@ class LabSession:
             # so far, in tabs of this page.
             path = f"lab/workspaces/{Path(name).stem}/tree"
         page = self.new_page(f"{path}/{name}", viewport)
-        page.wait_for_selector(".jp-Notebook .jp-Cell", timeout=90_000)
+        page.wait_for_selector(".jp-Notebook .jp-Cell", timeout=180_000)
         # Run All before the page's kernel connection is up runs nothing: wait for the
         # server to see the page connected to an idle kernel, and try again if need be.
         deadline = time.monotonic() + 90

@@ -25,7 +25,7 @@ _LONGEST_FIRST = (
     "test_notebook_runs_unattended[06_research_session]",  # 143
     "test_notebook_runs_unattended[04_new_behaviour]",  # 138
     "test_notebook_runs_unattended[07_take_it_elsewhere]",  # 118 alone (2026-12-23)
-    "test_browser_class.py",  # 120 at load 30 (2026-12-24)
+    "test_browser_class.py",  # 120 at load 30, 223 at load 20-36 (2026-12-24)
     "test_notebook_runs_unattended[08_class_session]",  # 128 at load 25-75 (2026-12-24)
     "test_cartpole_learns_from_a_perfect_teacher",  # 59
     "test_browser_run_all.py",  # 39 and 38

@@ -511,7 +511,8 @@ class Goal:
 
     def figures(self) -> dict[str, Any]:
         def r(stat: Stat | None, what: str) -> float | None:
-            return None if stat is None else round(float(getattr(stat, what)), 3)
+            value = None if stat is None else getattr(stat, what)
+            return None if value is None else round(float(value), 3)  # sd of one seed: None
 
         return {"env": self.env, "steps": self.steps, "labels": self.labels,
                 "variant": self.variant, "n": 0 if self.finals is None else self.finals.n,

@@ -908,6 +908,10 @@ def test_off_policy_sessions_are_held_to_their_goals_against_sac_true_and_the_pp
     assert high.ratio is not None and high.ratio.mean == pytest.approx(0.935)
     assert high.ratio_met is True and high.beats_on_policy is False
     assert high.figures()["ratio_sac-true"] == 0.935
+    one = off_policy_goals([synthetic("sac", 0, 500.0, labels=100),
+                            synthetic("sac-true", 0, 1000.0)])[0].figures()
+    assert (one["n"], one["sd"], one["ratio_sac-true"], one["beats_on_policy"]) == (
+        1, None, 0.5, None)
     text = goals_table(list(goals.values()))
     assert "| 100 | sac | 3 | 750 ± 304 | 400 | 0.75 ± 0.30, lowest 0.40 vs sac-true " \
            "| ≥ 0.8, no seed < 0.5 | **missed** | prefrl 600 ± 141 (n=2; this one 650 ± 354) " \

@@ -496,10 +496,20 @@ class Goal:
     """This session's final returns on those same seeds."""
     target: tuple[float, float | None] | None
     """:data:`GOAL_RATIO` at this budget; None: the goals name none."""
+    true_finals: Stat | None = None
+    """The true-reward runs' final returns (every seed that finished)."""
+
+    @property
+    def denominator_learned(self) -> bool:
+        """Whether the true-reward agent learned at least what the on-policy session did:
+        a ratio to an agent that did not says nothing of label efficiency, so the ratio
+        goal is not judged then."""
+        return (self.true_finals is None or self.on_policy_finals is None
+                or self.true_finals.mean >= self.on_policy_finals.mean)
 
     @property
     def ratio_met(self) -> bool | None:
-        if self.target is None or self.ratio is None:
+        if self.target is None or self.ratio is None or not self.denominator_learned:
             return None
         mean, floor = self.target
         return self.ratio.mean >= mean and (floor is None or self.ratio.min >= floor)
@@ -549,7 +559,8 @@ def off_policy_goals(rows: Sequence[dict[str, Any]]) -> list[Goal]:
             env=s.env, steps=s.steps, labels=s.labels, variant=s.variant, machine=s.machine,
             finals=s.final, true_reward=true_name, ratio=Stat.of(values), on_policy=on_name,
             on_policy_finals=Stat.of([theirs[x] for x in shared]),
-            own_on_shared=Stat.of([mine[x] for x in shared]), target=GOAL_RATIO.get(s.labels)))
+            own_on_shared=Stat.of([mine[x] for x in shared]), target=GOAL_RATIO.get(s.labels),
+            true_finals=Stat.of([f for b in candidates for f in b.finals])))
     return out
 
 
@@ -568,11 +579,14 @@ def goals_table(goals: Sequence[Goal]) -> str:
         peer = "—" if g.on_policy_finals is None else (
             f"{g.on_policy} {_stat(g.on_policy_finals)} (n={g.on_policy_finals.n}; this one "
             f"{_stat(g.own_on_shared)})")
+        judged = verdict(g.ratio_met) if g.denominator_learned else (
+            f"not judged: {g.true_reward} reached {_stat(g.true_finals)}, below the on-policy "
+            "session")
         lines.append(
             f"| {g.env} | {steps_text(g.steps)} | {g.labels} | {g.variant} | "
             f"{0 if g.finals is None else g.finals.n} | {_stat(g.finals)} | "
             f"{'—' if g.finals is None else _num(g.finals.min)} | {ratio} | {goal} | "
-            f"{verdict(g.ratio_met)} | {peer} | {verdict(g.beats_on_policy)} |")
+            f"{judged} | {peer} | {verdict(g.beats_on_policy)} |")
     return "\n".join(lines)
 
 
@@ -581,7 +595,9 @@ GOALS_INTRO = (
     "settings) on the true reward at the same steps, per seed, then mean ± sd and the "
     "lowest seed (goals: ≥ 0.8 at 100 labels with no seed below 0.5, ≥ 0.9 at 700); and the "
     "mean final return of the on-policy session (PPO, the default) at the same labels, "
-    "steps and seeds beside it (goal: above it). Met or missed as computed from the rows.")
+    "steps and seeds beside it (goal: above it). Met or missed as computed from the rows; "
+    "the ratio goal is not judged where the true-reward agent learned less than the "
+    "on-policy session (a ratio to an agent that did not learn says nothing).")
 
 
 def versus_table(entries: Sequence[Versus]) -> str:

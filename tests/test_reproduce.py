@@ -918,3 +918,11 @@ def test_off_policy_sessions_are_held_to_their_goals_against_sac_true_and_the_pp
            "| met |" in text
     assert "| 700 | sac | 2 | 935 ± 21 | 920 | 0.94 ± 0.02, lowest 0.92 vs sac-true | ≥ 0.9 " \
            "| met |" in text and text.rstrip().endswith("| **missed** |")
+    # A true-reward agent that learned less than the PPO session: a ratio to it is not a
+    # verdict on the labels.
+    weak = off_policy_goals([synthetic("sac", 0, 300.0, labels=700),
+                             synthetic("sac-true", 0, 240.0),
+                             synthetic("prefrl", 0, 1500.0, labels=700)])[0]
+    assert weak.ratio is not None and weak.ratio.mean == pytest.approx(1.25)
+    assert not weak.denominator_learned and weak.ratio_met is None
+    assert "not judged: sac-true reached 240, below the on-policy session" in goals_table([weak])

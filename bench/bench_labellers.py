@@ -375,7 +375,8 @@ def main() -> None:
             if len(mem) >= 3:  # growth: last sample against the one a third of the way in
                 third = mem[len(mem) // 3]
                 row["rss_growth_mib"] = {k: round(mem[-1][k] - third[k], 1) for k in mem[-1]
-                                         if k in third and isinstance(mem[-1][k], float)}
+                                         if k in third and k != "t"
+                                         and isinstance(mem[-1][k], float)}
             record("labellers", row)
             rows.append(row)
         else:

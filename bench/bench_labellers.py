@@ -352,11 +352,12 @@ def main() -> None:
         url, name, pace, seconds, out = args.as_labeller
         labeller_main(url, name, float(pace), float(seconds), out)
         return
-    from tests.postgres_for_tests import start_server
+    from prefrl_nb.data.local_server import PostgresNotInstalledError, start_local_server
 
-    server = start_server()
-    if server is None:
-        raise SystemExit("PostgreSQL is not installed: apt-get install postgresql")
+    try:
+        server = start_local_server()
+    except PostgresNotInstalledError as err:
+        raise SystemExit(str(err)) from None
     folder = Path(tempfile.mkdtemp(prefix="prefrl-labellers-"))
     os.chdir(folder)  # a server session's checkpoints are kept beside the runner (NAME.ckpt)
     rows: list[dict[str, Any]] = []
@@ -404,7 +405,7 @@ def main() -> None:
                     print(json.dumps({k: v for k, v in row.items() if k != "memory"}),
                           flush=True)
     finally:
-        server.stop()
+        server.close()
     summary = [{k: r.get(k) for k in ("labellers", "pace", "answers_per_s", "latency_p50_ms",
                                        "latency_p95_ms", "lost", "duplicated",
                                        "runner_vs_one_labeller", "duration_s")} for r in rows]

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.random_segments import random_action_segments
 from bench.results import record
 from prefrl_nb.data.segments import Segment
 
@@ -45,27 +46,7 @@ CROWD = (("perfect", 0.0, 4), ("mistake(0.3)", 0.3, 2), ("adversary", 1.0, 1))
 
 def segments(n: int, seed: int) -> list[Segment]:
     """``n`` segments of random-action Pendulum episodes, with their true rewards."""
-    import gymnasium as gym
-
-    env = gym.make(ENV)
-    rng = np.random.default_rng(seed)
-    out: list[Segment] = []
-    obs, _ = env.reset(seed=seed)
-    while len(out) < n:
-        o, a, o2, r = [], [], [], []
-        for _ in range(STEPS):
-            act = rng.uniform(-2, 2, size=(1,)).astype(np.float32)
-            nxt, rew, term, trunc, _ = env.step(act)
-            o.append(obs)
-            a.append(act)
-            o2.append(nxt)
-            r.append(rew)
-            obs = nxt
-            if term or trunc:
-                obs, _ = env.reset()
-        out.append(Segment(obs=np.array(o), actions=np.array(a), next_obs=np.array(o2),
-                           true_rewards=np.array(r, dtype=np.float64), env_id=ENV))
-    return out
+    return random_action_segments(ENV, n, STEPS, seed)
 
 
 def crowd(seed: int) -> list[Any]:

@@ -202,32 +202,15 @@ def prefill(wb: Any, pairs: int, seed: int = 0) -> int:
     session's pool before it starts, so that labellers never wait for the runner's
     schedule (the runner then asks no more until its schedule passes them). Returns the
     number of segments stored."""
-    import gymnasium as gym
     import numpy as np
 
-    from prefrl_nb.data.segments import Segment
+    from bench.random_segments import random_action_segments
 
     k = wb.segment_length
     n_segments = max(40, min(2_000, pairs // 4))
-    env = gym.make(ENV)
-    rng = np.random.default_rng(seed)
-    segments: list[Segment] = []
-    obs, _ = env.reset(seed=seed)
-    while len(segments) < n_segments:
-        o, a, o2, r = [], [], [], []
-        for _ in range(k):
-            act = rng.uniform(-2, 2, size=(1,)).astype(np.float32)
-            nxt, rew, term, trunc, _ = env.step(act)
-            o.append(obs)
-            a.append(act)
-            o2.append(nxt)
-            r.append(rew)
-            obs = nxt
-            if term or trunc:
-                obs, _ = env.reset()
-        segments.append(Segment(obs=np.array(o), actions=np.array(a), next_obs=np.array(o2),
-                                true_rewards=np.array(r, dtype=np.float64), env_id=ENV))
+    segments = random_action_segments(ENV, n_segments, k, seed)
     ids = wb.db.add_segments(segments)
+    rng = np.random.default_rng(seed)
     seen: set[tuple[int, int]] = set()
     chosen: list[tuple[int, int, float | None]] = []
     while len(chosen) < pairs:

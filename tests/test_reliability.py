@@ -17,6 +17,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from bench.random_segments import random_action_segments
 from prefrl_nb import Config, Experimental, Workbench
 from prefrl_nb.data.segments import Label, Segment
 from prefrl_nb.data.store import PreferenceDB
@@ -32,25 +33,7 @@ PENDULUM = "Pendulum-v1"
 
 def pendulum_segments(n: int, seed: int, k: int = 25) -> list[Segment]:
     """``n`` segments of random-action Pendulum episodes, with the env's true rewards."""
-    env = gym.make(PENDULUM)
-    rng = np.random.default_rng(seed)
-    out: list[Segment] = []
-    obs, _ = env.reset(seed=seed)
-    while len(out) < n:
-        o, a, o2, r = [], [], [], []
-        for _ in range(k):
-            act = rng.uniform(-2, 2, size=(1,)).astype(np.float32)
-            nxt, rew, term, trunc, _ = env.step(act)
-            o.append(obs)
-            a.append(act)
-            o2.append(nxt)
-            r.append(float(rew))
-            obs = nxt
-            if term or trunc:
-                obs, _ = env.reset()
-        out.append(Segment(obs=np.array(o), actions=np.array(a), next_obs=np.array(o2),
-                           true_rewards=np.array(r), env_id=PENDULUM))
-    return out
+    return random_action_segments(PENDULUM, n, k, seed)
 
 
 # --------------------------------------------------------------------------- the loss

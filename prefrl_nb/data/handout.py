@@ -116,18 +116,20 @@ def claim(db: PreferenceDB, labeller: str, query_id: int, seconds: float) -> boo
     qid = _index(query_id, "query id")
     params = {"me": labeller, "s": _seconds(seconds), "id": qid}
     with _server(db).raw() as con, con.transaction():
+        # The row lock is waited for, not skipped: a labeller leasing this very pair at this
+        # moment (this labeller's own prefetch among them) holds it for a few milliseconds,
+        # and the lease it commits decides. Skipping it would refuse a pair that is free, or
+        # already this labeller's.
+        if con.execute("SELECT q.id FROM queries q WHERE q.id = %(id)s FOR UPDATE",
+                       params).fetchone() is None:
+            return False
         mine = con.execute(
             f"UPDATE leases SET expires_at = {_NOW} + %(s)s WHERE query_id = %(id)s "
             f"AND labeller = %(me)s AND expires_at > {_NOW} RETURNING query_id", params,
         ).fetchone()
         if mine is not None:
             return True
-        row = con.execute(
-            f"SELECT q.id FROM queries q WHERE q.id = %(id)s AND {_FREE} "
-            "FOR UPDATE SKIP LOCKED", params,
-        ).fetchone()
-        return (row is not None and _still_free(con, params)
-                and con.execute(_LEASE, params).fetchone() is not None)
+        return _still_free(con, params) and con.execute(_LEASE, params).fetchone() is not None
 
 
 def _still_free(con: Any, params: dict[str, object]) -> bool:

@@ -518,14 +518,8 @@ class PreferenceDB:
 
         "Can't tell" answers are left out; ``equal`` gives μ = 0.5. Ordered by comparison id.
         """
-        with self._connections.read() as con:
-            rows = con.execute(
-                f"SELECT left_id, right_id, {_MU_SQL} FROM comparisons "
-                f"WHERE label NOT IN ({', '.join('?' * len(_CANT_TELL))}) ORDER BY id",
-                _CANT_TELL,
-            ).fetchall()
-        table = np.array(rows, dtype=np.float64).reshape(-1, 3)  # ids < 2**53: exact
-        return table[:, 0].astype(np.int64), table[:, 1].astype(np.int64), table[:, 2].copy()
+        left, right, mu, _ = self.training_labellers()
+        return left, right, mu
 
     def training_labellers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
         """:meth:`training_ids` and who gave each answer, read in one query: left ids,
@@ -536,7 +530,7 @@ class PreferenceDB:
                 f"WHERE label NOT IN ({', '.join('?' * len(_CANT_TELL))}) ORDER BY id",
                 _CANT_TELL,
             ).fetchall()
-        table = np.array([r[:3] for r in rows], dtype=np.float64).reshape(-1, 3)
+        table = np.array([r[:3] for r in rows], dtype=np.float64).reshape(-1, 3)  # ids < 2**53
         return (table[:, 0].astype(np.int64), table[:, 1].astype(np.int64), table[:, 2].copy(),
                 [str(r[3]) for r in rows])
 

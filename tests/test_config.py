@@ -6,6 +6,8 @@ import ast
 import dataclasses
 import inspect
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -112,3 +114,24 @@ def test_a_session_saved_before_the_group_opens_and_goes_on(tmp_path: Path) -> N
         wb.stop()
         assert wb.num_labels() == 8 and wb.status().timesteps >= 2_048
         assert wb.status().error is None
+
+
+def test_making_and_reading_a_config_imports_neither_torch_nor_sb3() -> None:
+    code = ("import sys; from prefrl_nb import Config, Experimental; "
+            "c = Config(env_id='Hopper-v5', experimental=Experimental(explore_steps=10)); "
+            "Config.from_dict(c.to_dict()); "
+            "bad = [m for m in ('torch', 'stable_baselines3') if m in sys.modules]; "
+            "print(bad); sys.exit(bool(bad))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_the_config_names_keep_their_import_path() -> None:
+    import prefrl_nb.config as config
+    from prefrl_nb.config.experimental import Experimental as moved
+
+    assert config.Experimental is moved is Experimental
+    assert config.Config is Config
+    for name in ("ALGORITHMS", "OFF_POLICY", "AUTO_TEACHER_ENV", "QuerySelection",
+                 "Termination", "EXPERIMENTAL_FIELDS", "flat", "migrated"):
+        assert hasattr(config, name), name

@@ -1,12 +1,5 @@
-"""What a session is made of: ``Config``, the settings a person chooses, and ``Experimental``,
-the options still being measured.
-
-Each field says what it does; what it was measured to do, and where it pays, is in
-``docs/method.md`` (summary tables generated in ``docs/benchmarks.md``, every row in
-``docs/results/README.md``). Each rule about a value is checked once, where the value is
-defined: in ``Experimental`` for its own fields, in ``Config.__post_init__`` for the rest and
-for rules that join the two.
-"""
+"""``Config``: everything that defines a session, the settings a person chooses; saved in the
+session's database (:meth:`Config.to_dict`) so it can be resumed."""
 
 from __future__ import annotations
 
@@ -22,10 +15,13 @@ from typing import Any, Literal
 
 import gymnasium as gym
 
+from prefrl_nb.config.checks import optional_number
+from prefrl_nb.config.experimental import EXPERIMENTAL_FIELDS, Experimental
+from prefrl_nb.config.migration import migrated
+
 Algorithm = Literal["ppo", "a2c", "trpo", "sac", "td3"]
 Termination = Literal["absorb", "env"]
 QuerySelection = Literal["disagreement", "random"]
-NormalizeOn = Literal["recent", "recent+labels", "labels"]
 RewardCnn = Literal["paper", "small"]
 
 ALGORITHMS: tuple[str, ...] = ("ppo", "a2c", "trpo", "sac", "td3")
@@ -36,101 +32,6 @@ _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?|mps")
 AUTO_TEACHER_ENV = "PREFRL_AUTO_TEACHER"
 """Environment variable naming a synthetic teacher that answers every labelling panel
 (unattended notebooks); sessions run in lockstep while it is set (``Config.lockstep``)."""
-
-
-@dataclass(frozen=True)
-class Experimental:
-    """Options under measurement: each changes the method, none is the default yet.
-
-    Set them as ``Config(experimental=Experimental(explore_steps=30_000))``. Every field's
-    default is the method as the benchmarks report it; ``docs/method.md`` says what each
-    option was measured to do and where it pays.
-    """
-
-    explore_steps: int = 0
-    """Steps the agent first trains on novelty (distance to the 5th nearest observation of
-    its rollout, or SAC's batch) instead of r̂, before any label is asked, as PEBBLE's
-    pre-training; counted in ``total_timesteps``. Vector observations only. 0: none."""
-    reward_input_norm: bool = False
-    """Standardize the reward model's vector observations and Box actions by the first
-    fit's labelled steps."""
-    reward_temporal_crop: float | None = None
-    """SURF's temporal crop: while fitting, a pair's segments are cut to one random length
-    of at least this fraction, each at its own start. None: whole segments."""
-    reward_val_fraction: float = 1.0 / math.e
-    """Share of the labels each reward-model member holds out to adapt its L2 coefficient
-    (the paper's 1/e); the rest is the member's bootstrap pool."""
-    reward_l2_max: float = 1.0
-    """Upper bound of the adapted L2 coefficient."""
-    reward_l2_adapt: bool = True
-    """Adapt the L2 coefficient at every epoch (the paper's refinement); False: it stays
-    ``Config.reward_l2``."""
-    normalize_on: NormalizeOn = "recent"
-    """Steps r̂'s normalization is computed on: ``recent`` (the agent's recent steps),
-    ``recent+labels`` (those and as many labelled steps) or ``labels`` (labelled steps
-    only)."""
-    agent_absorbing_ceiling: float | None = None
-    """After a failure, the agent's r̂ of the absorbing state is at most −C, C this (in
-    standard deviations of r̂; no more than ``Config.agent_absorbing_floor``). None: as
-    fitted."""
-    agent_absorbing_value: float | None = None
-    """An ablation: the agent's r̂ of the absorbing state fixed at this value (normalized
-    units; floor and ceiling then do not apply). None: as fitted."""
-    lockstep_early_stopping: bool = False
-    """Lockstep only: fits after the first stop early as fits beside a running agent do
-    (``Config.fit_patience``); still reproducible, but not the full fits."""
-    lockstep_fit_lag: int = 0
-    """Lockstep only: rollouts the agent trains on while each fit after the first runs on
-    the other core; the new r̂ is taken up that many rollouts after its round. Still
-    reproducible. 0: the agent waits for each fit."""
-    labeller_reliability: bool = False
-    """Learn each labeller's rate of flipped answers with r̂ (Dawid–Skene style, see
-    :mod:`prefrl_nb.reward.reliability`): an adversary's answers then count flipped, a
-    random one's for little; ``wb.labellers()`` shows the rates. For many labellers."""
-
-    def __post_init__(self) -> None:
-        if not _whole(self.explore_steps, lambda n: n >= 0):
-            raise ValueError("explore_steps must be a whole number of steps >= 0 (0: no "
-                             f"exploration), got {self.explore_steps!r}")
-        if not isinstance(self.reward_input_norm, bool):
-            raise ValueError(
-                f"reward_input_norm must be True or False, got {self.reward_input_norm!r}")
-        if not _optional_number(self.reward_temporal_crop, lambda x: 0 < x <= 1):
-            raise ValueError("reward_temporal_crop must be a fraction in (0, 1] (the shortest "
-                             f"crop of a segment) or None, got {self.reward_temporal_crop!r}")
-        if not _number(self.reward_val_fraction, lambda x: 0 < x < 1):
-            raise ValueError("reward_val_fraction must be the share of labels each member "
-                             "holds out, in (0, 1) (the paper's 1/e ≈ 0.37), "
-                             f"got {self.reward_val_fraction!r}")
-        if not _number(self.reward_l2_max, lambda x: 1e-6 <= x < math.inf):
-            raise ValueError(f"reward_l2_max must be a number >= 1e-6, got {self.reward_l2_max}")
-        if not isinstance(self.reward_l2_adapt, bool):
-            raise ValueError(
-                f"reward_l2_adapt must be True or False, got {self.reward_l2_adapt!r}")
-        if self.normalize_on not in ("recent", "recent+labels", "labels"):
-            raise ValueError("normalize_on must be 'recent', 'recent+labels' or 'labels', "
-                             f"got {self.normalize_on!r}")
-        if not _optional_number(self.agent_absorbing_ceiling, lambda x: 0 < x < math.inf):
-            raise ValueError("agent_absorbing_ceiling must be a positive number (standard "
-                             "deviations of r̂) no larger than agent_absorbing_floor, or None, "
-                             f"got {self.agent_absorbing_ceiling!r}")
-        if not _optional_number(self.agent_absorbing_value, math.isfinite):
-            raise ValueError("agent_absorbing_value must be a finite number (standard "
-                             f"deviations of r̂) or None, got {self.agent_absorbing_value!r}")
-        if not isinstance(self.lockstep_early_stopping, bool):
-            raise ValueError("lockstep_early_stopping must be True or False, "
-                             f"got {self.lockstep_early_stopping!r}")
-        if not isinstance(self.labeller_reliability, bool):
-            raise ValueError("labeller_reliability must be True or False, "
-                             f"got {self.labeller_reliability!r}")
-        if not _whole(self.lockstep_fit_lag, lambda n: n >= 0):
-            raise ValueError("lockstep_fit_lag must be a whole number of rollouts >= 0 "
-                             f"(0: the agent waits for each fit), got {self.lockstep_fit_lag!r}")
-
-
-EXPERIMENTAL_FIELDS: frozenset[str] = frozenset(f.name for f in dataclasses.fields(Experimental))
-"""Names of the ``Experimental`` fields (flat ``Config`` fields in sessions saved before
-the group existed)."""
 
 
 @dataclass
@@ -300,7 +201,7 @@ class Config:
             raise ValueError(
                 f"query_selection must be 'disagreement' or 'random', got {self.query_selection!r}"
             )
-        if not _optional_number(self.agent_absorbing_floor, lambda x: 0 < x < math.inf):
+        if not optional_number(self.agent_absorbing_floor, lambda x: 0 < x < math.inf):
             raise ValueError("agent_absorbing_floor must be a positive number (standard "
                              f"deviations of r̂) or None, got {self.agent_absorbing_floor!r}")
         if not (isinstance(self.scale_agent_reward, bool) or self.scale_agent_reward == "auto"):
@@ -456,50 +357,6 @@ def _task_settings(args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, A
 Config.__init__ = _init_with_moved_fields(Config.__init__)  # type: ignore[method-assign]
 
 
-def migrated(data: dict[str, Any]) -> dict[str, Any]:
-    """A saved config (:meth:`Config.to_dict`) in today's structure:
-
-    - ``Experimental``'s fields, flat keys before the group existed, go into
-      ``experimental`` (before 2026-12-23);
-    - ``reward_dropout``, never used, is dropped (it was always 0);
-    - ``normalize_on_labels=True`` (before 2026-12-15) is ``normalize_on="recent+labels"``;
-    - without ``reward_cnn`` (before 2026-12-24) an Atari game's r̂ had the paper's CNN
-      (the field means nothing to vector observations, so their configs stay as saved).
-    """
-    data = dict(data)
-    if "reward_cnn" not in data and str(data.get("env_id", "")).startswith("ALE/"):
-        data["reward_cnn"] = "paper"
-    experimental = dict(data.pop("experimental", None) or {})
-    if "normalize_on_labels" in data:
-        if data.pop("normalize_on_labels"):
-            experimental["normalize_on"] = "recent+labels"
-    dropout = data.pop("reward_dropout", 0.0)
-    if dropout:
-        raise ValueError(f"reward_dropout={dropout!r}: dropout in the reward model is no longer "
-                         "a Config option; open this session with a version that had it")
-    for name in EXPERIMENTAL_FIELDS & set(data):
-        experimental[name] = data.pop(name)
-    data["experimental"] = experimental
-    return data
-
-
-def flat(data: dict[str, Any]) -> dict[str, Any]:
-    """A saved config, of any age, with the ``Experimental`` fields as top-level keys: the
-    form in which configs are compared field by field (``bench/grid.py``)."""
-    data = migrated(data)
-    return {**{k: v for k, v in data.items() if k != "experimental"}, **data["experimental"]}
-
-
-def _whole(value: Any, ok: Callable[[int], bool]) -> bool:
-    """Whether ``value`` is an int (not a bool) for which ``ok`` holds."""
-    return isinstance(value, int) and not isinstance(value, bool) and bool(ok(value))
-
-
-def _number(value: Any, ok: Callable[[float], bool]) -> bool:
-    """Whether ``value`` is a real number (not a bool, not None) for which ``ok`` holds."""
-    return value is not None and _optional_number(value, ok)
-
-
 def _check_off_policy(config: Config) -> None:
     """What an off-policy agent (SAC, TD3) does not do yet, said before it starts."""
     name = config.algorithm
@@ -511,10 +368,3 @@ def _check_off_policy(config: Config) -> None:
     if config.normalize_observations:
         raise ValueError(f"normalize_observations is for on-policy agents; {name} reads raw "
                          "observations: set normalize_observations=False")
-
-
-def _optional_number(value: Any, ok: Callable[[float], bool]) -> bool:
-    """Whether ``value`` is None, or a real number (not a bool) for which ``ok`` holds."""
-    if value is None:
-        return True
-    return not isinstance(value, bool) and isinstance(value, int | float) and bool(ok(value))

@@ -4,7 +4,8 @@
 :class:`InputLayout` checks a batch of steps against the environment's spaces and encodes
 it: vector observations and Box actions flattened to float32, discrete ones one-hot, uint8
 images kept as uint8 frames of shape ``(C, H, W)``; :func:`encode_comparisons` turns labelled
-pairs into the :class:`Pairs` a fit trains on. :func:`standardization` gives the shift and
+pairs into the :class:`Pairs` a fit trains on, and :class:`EncodedSegments` holds the
+distinct segments of those pairs encoded once. :func:`standardization` gives the shift and
 scale of the optional input normalization (the net applies them).
 """
 
@@ -245,6 +246,18 @@ class Pairs:
     labeller: Tensor | None = None
     """Who answered each pair, an index into the ensemble's labellers, ``(P,)`` int64
     (None: not known, or not needed)."""
+
+
+@dataclass(frozen=True)
+class EncodedSegments:
+    """Distinct segments as the reward net reads them (S segments of k steps)."""
+
+    obs: Tensor
+    """Encoded observations, ``(S, k, ...)``."""
+    act: Tensor
+    """Encoded actions, ``(S, k, A)``."""
+    true_returns: np.ndarray | None
+    """True return of each, ``(S,)`` float64; None where some segment has none."""
 
 
 def encode_comparisons(

@@ -24,7 +24,6 @@ import functools
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -33,7 +32,7 @@ import torch
 from torch import Tensor
 
 from prefrl_nb.data.segments import Segment
-from prefrl_nb.reward.encoding import InputLayout, Pairs, encode_comparisons
+from prefrl_nb.reward.encoding import EncodedSegments, InputLayout, Pairs, encode_comparisons
 from prefrl_nb.reward.loss import preference_probability
 from prefrl_nb.reward.nets import (
     CNNS,
@@ -62,18 +61,6 @@ three members, whose activations held ~1 GiB at the peak of a fit's backward pas
 ~0.14 GiB with the small CNN."""
 CORRELATION_SEGMENTS = 128
 """The most segments :meth:`RewardEnsemble.fit_encoded` reports its return correlation on."""
-
-
-@dataclass(frozen=True)
-class EncodedSegments:
-    """Distinct segments as the reward net reads them (S segments of k steps)."""
-
-    obs: Tensor
-    """Encoded observations, ``(S, k, ...)``."""
-    act: Tensor
-    """Encoded actions, ``(S, k, A)``."""
-    true_returns: np.ndarray | None
-    """True return of each, ``(S,)`` float64; None where some segment has none."""
 
 
 def _check_fit_args(epochs: int, patience: int | None) -> None:

@@ -273,7 +273,9 @@ class Labeller:
 
     def my_answers(self) -> int:
         """Answers this labeller has in the session (across every kernel it joined from)."""
-        return sum(1 for c in self.db.comparisons() if c.labeller == self.labeller)
+        # Counted on the server (an index on the labeller): the panel asks twice a second,
+        # and reading every answer of the session each time grew with the session.
+        return self.db.num_comparisons(labeller=self.labeller)
 
     # ------------------------------------------------------------------ what the panel reads
     @property

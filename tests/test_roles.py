@@ -14,7 +14,7 @@ from prefrl_nb.data.roles import add_labeller
 from prefrl_nb.data.store import PreferenceDB
 from tests.postgres_for_tests import Server
 from tests.segments_for_tests import tiny_segment
-from tests.test_shared_session import TINY
+from tests.test_shared_session import TINY, answered_flags
 
 
 def test_a_labellers_role_answers_as_itself_and_nothing_else(postgres: Server) -> None:
@@ -60,6 +60,10 @@ def test_a_labellers_role_answers_as_itself_and_nothing_else(postgres: Server) -
                           f"DELETE FROM {schema}.queries",
                           f"UPDATE {schema}.queries SET timestep = 0",
                           f"UPDATE {schema}.queries SET created_at = 0",  # may lock, not change
+                          # Its answers mark their queries answered through a trigger of the
+                          # owner's; the flag itself, or the trigger's function, are not its.
+                          f"UPDATE {schema}.queries SET answered = true",
+                          f"SELECT {schema}.mark_answered()",
                           f"DROP TABLE {schema}.meta",
                           f"TRUNCATE {schema}.comparisons"):
             with pytest.raises(psycopg.errors.InsufficientPrivilege):
@@ -67,6 +71,8 @@ def test_a_labellers_role_answers_as_itself_and_nothing_else(postgres: Server) -
     with PreferenceDB(url) as owner:
         assert [(c.labeller, c.label) for c in owner.comparisons()] == [
             ("human:bo", "left"), ("human:ana", "right")]
+    # The answer, undo and answer again made under ana's role kept the flag right.
+    assert answered_flags(url) == {q.id: True, q2.id: False, q3.id: True}
 
 
 def test_a_wrong_password_is_one_clear_error(postgres: Server) -> None:

@@ -87,6 +87,58 @@ def test_a_second_opinion_goes_to_two_different_labellers(postgres: Server) -> N
         assert twin is not None and twin.id == copy2.id
 
 
+def answered_flags(url: str) -> dict[int, bool]:
+    """Each query's ``answered`` flag, read as the session's owner; checked against its
+    comparisons (the truth the flag stands for) on the way."""
+    import psycopg
+
+    with psycopg.connect(url.split("?")[0], autocommit=True) as con:
+        rows = con.execute(
+            f"SELECT q.id, q.answered, EXISTS (SELECT 1 FROM prefrl_{url.rsplit('=', 1)[1]}"
+            ".comparisons c WHERE c.query_id = q.id) FROM "
+            f"prefrl_{url.rsplit('=', 1)[1]}.queries q ORDER BY q.id").fetchall()
+    assert [flag for _, flag, _ in rows] == [truth for _, _, truth in rows], rows
+    return {int(qid): bool(flag) for qid, flag, _ in rows}
+
+
+def test_the_answered_flag_follows_answers_undos_and_second_opinions(
+    postgres: Server, tmp_path: Path,
+) -> None:
+    url = postgres.url()
+    with PreferenceDB(url) as db:
+        db.set_config(Config(**TINY).to_dict())  # type: ignore[arg-type]
+        copy1, copy2, other = db.add_pairs(
+            [(scored(0.0), scored(1.0), None, 0), (scored(2.0), scored(3.0), None, 0)],
+            second_opinions=[True, False])
+        assert answered_flags(url) == {copy1.id: False, copy2.id: False, other.id: False}
+        first = db.answer(copy1.id, "left", "human:ana")
+        assert answered_flags(url) == {copy1.id: True, copy2.id: False, other.id: False}
+        with pytest.raises(AlreadyAnsweredError):  # a refused answer changes nothing
+            db.answer(copy1.id, "right", "human:bo")
+        twin = handout.lease_next(db, "human:bo", 60)
+        assert twin is not None and twin.id == copy2.id  # the second opinion, for bo
+        second = db.answer(copy2.id, "right", "human:bo")
+        assert answered_flags(url)[copy2.id] and db.num_queries(pending_only=True) == 1
+        assert db.undo(first.id or 0) == copy1  # pending again, to be handed out again
+        assert answered_flags(url) == {copy1.id: False, copy2.id: True, other.id: False}
+        assert [q.id for q in db.pending_queries()] == [copy1.id, other.id]
+        assert handout.lease_next(db, "human:bo", 60) == other  # bo answered copy1's twin
+        again = handout.lease_next(db, "human:cleo", 60)
+        assert again is not None and again.id == copy1.id
+        db.answer(copy1.id, "equal", "human:cleo")
+        db.undo(second.id or 0)
+        db.add_comparison(other.left_id, other.right_id, "left", "human:dan")  # no query
+        assert answered_flags(url) == {copy1.id: True, copy2.id: False, other.id: False}
+        assert handout.free_ids(db) == {copy2.id}  # other is bo's lease
+        exported = db.export(tmp_path / "export")
+    # An import answers the queries it brings with their comparisons, in the same way.
+    into = postgres.url()
+    with PreferenceDB(into) as db:
+        db.import_from(exported)
+        assert len(db.comparisons()) == 2
+    assert sorted(answered_flags(into).values()) == [True]
+
+
 def test_labellers_asking_at_once_each_get_pairs_of_their_own(postgres: Server) -> None:
     url = postgres.url()
     ids = a_session(url, 300)

@@ -20,6 +20,11 @@ class SchemaTooNewError(DatabaseError):
     """The file was written by a newer version of prefrl-nb than the one running."""
 
 
+class SchemaTooOldError(DatabaseError):
+    """The session on a server was made by an older prefrl-nb, and only its runner (the
+    owner of its tables) may upgrade it: a labeller's role is told to wait for that."""
+
+
 class CorruptDatabaseError(DatabaseError):
     """The file is a preference database but parts of it are damaged."""
 

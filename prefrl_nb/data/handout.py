@@ -40,11 +40,14 @@ _NOW = "extract(epoch FROM clock_timestamp())"
 
 # A query ``q`` that may be handed to labeller %(me)s: unanswered, not leased to anyone
 # now, and not a pair this labeller has answered or holds (a second opinion's first copy).
+# ``answered`` is kept by a trigger in each answer's and undo's transaction (schema version
+# 2, :mod:`prefrl_nb.data.postgres`): the oldest free query is read from the partial index
+# of the unanswered ones, so a lease costs the same however many answers the session has.
 _FREE = f"""
-    NOT EXISTS (SELECT 1 FROM comparisons c WHERE c.query_id = q.id)
+    NOT q.answered
     AND NOT EXISTS (SELECT 1 FROM leases l WHERE l.query_id = q.id AND l.expires_at > {_NOW})
-    AND NOT EXISTS (SELECT 1 FROM comparisons c WHERE c.left_id = q.left_id
-                    AND c.right_id = q.right_id AND c.labeller = %(me)s)
+    AND NOT EXISTS (SELECT 1 FROM comparisons c WHERE c.labeller = %(me)s
+                    AND c.left_id = q.left_id AND c.right_id = q.right_id)
     AND NOT EXISTS (SELECT 1 FROM leases l JOIN queries o ON o.id = l.query_id
                     WHERE o.left_id = q.left_id AND o.right_id = q.right_id
                     AND l.labeller = %(me)s AND l.expires_at > {_NOW})
@@ -150,8 +153,8 @@ def taken_elsewhere(db: PreferenceDB, labeller: str, query_ids: Iterable[int]) -
         return set()
     with _server(db).raw() as con:
         rows = con.execute(
-            "SELECT q.id FROM queries q WHERE q.id = ANY(%s) AND (EXISTS (SELECT 1 FROM "
-            "comparisons c WHERE c.query_id = q.id) OR EXISTS (SELECT 1 FROM leases l WHERE "
+            "SELECT q.id FROM queries q WHERE q.id = ANY(%s) AND (q.answered OR EXISTS "
+            "(SELECT 1 FROM leases l WHERE "
             f"l.query_id = q.id AND l.labeller <> %s AND l.expires_at > {_NOW}))",
             (ids, labeller),
         ).fetchall()
@@ -172,9 +175,8 @@ def free_ids(db: PreferenceDB) -> set[int]:
     """Pending queries that nobody holds now (any labeller may take some of them)."""
     with _server(db).raw() as con:
         rows = con.execute(
-            "SELECT q.id FROM queries q WHERE NOT EXISTS (SELECT 1 FROM comparisons c "
-            "WHERE c.query_id = q.id) AND NOT EXISTS (SELECT 1 FROM leases l WHERE "
-            f"l.query_id = q.id AND l.expires_at > {_NOW})"
+            "SELECT q.id FROM queries q WHERE NOT q.answered AND NOT EXISTS (SELECT 1 FROM "
+            f"leases l WHERE l.query_id = q.id AND l.expires_at > {_NOW})"
         ).fetchall()
     return {int(r[0]) for r in rows}
 

@@ -6,7 +6,10 @@ holds any number of sessions, each in a schema of its own, ``prefrl_<NAME>``, wi
 tables an SQLite file holds (:mod:`prefrl_nb.data.schema`) and two more that only a
 shared session needs: ``schema_info`` (the schema version, what ``PRAGMA user_version``
 is to a file) and ``leases`` (which labeller holds which pair until when, see
-:mod:`prefrl_nb.data.handout`).
+:mod:`prefrl_nb.data.handout`), and a column more, ``queries.answered``, kept by a trigger
+for handing pairs out fast. A session made by an older prefrl-nb is upgraded in place, in
+one transaction, when a user who owns its tables (its runner) opens it; a labeller's role
+is told to wait for that (:class:`~prefrl_nb.data.errors.SchemaTooOldError`).
 
 The store's promises hold as they do on SQLite, kept by the server: an answer is durable
 before the call returns (each write is a transaction, committed with the server's
@@ -35,6 +38,7 @@ from prefrl_nb.data.errors import (
     NotADatabaseError,
     PermissionDeniedError,
     SchemaTooNewError,
+    SchemaTooOldError,
     ServerAwayError,
 )
 from prefrl_nb.data.schema import SCHEMA_VERSION
@@ -52,6 +56,7 @@ _AFTER_OUTAGE = ("A labeller's kernel reconnects by itself once the server is ba
                  "stopped by this goes on with Workbench.open(url).start()")
 """Longest wait for a connection of the pool: past it, the server is reported away."""
 _POOL_SIZE = 4
+_UPGRADE_TRIES = 3
 _WITH_ID = ("segments", "queries", "comparisons", "checkpoints")
 _INSERT_INTO = re.compile(r"\s*INSERT INTO (\w+)", re.IGNORECASE)
 
@@ -141,7 +146,57 @@ ALTER TABLE queries ENABLE ROW LEVEL SECURITY;
 CREATE POLICY read ON queries FOR SELECT USING (true);
 CREATE POLICY lock_only ON queries FOR UPDATE USING (true) WITH CHECK (false);
 """
+"""Version 1's tables, as version 1 made them: a new session gets these, then every step of
+:data:`_UPGRADES` in turn, as an old session does when its runner opens it."""
 _MINE = "labeller = (SELECT l.labeller FROM labellers l WHERE l.role = current_user)"
+
+_UPGRADES: dict[int, tuple[str, ...]] = {
+    # 2: whether a query is answered, as a column of its own row, so handing a pair out
+    # reads the unanswered queries through a partial index instead of passing every
+    # answered one (a lease cost a time that grew with the answers: issue 35). A trigger
+    # keeps the flag in each answer's (and each undo's) own transaction. It runs as the
+    # session's owner (SECURITY DEFINER): a labeller's role answers and undoes under row-
+    # level security and has no right to change a query's row, which it keeps not having.
+    # Its search_path names pg_temp last, so no temporary table of a caller's is used.
+    2: (
+        "ALTER TABLE queries ADD COLUMN answered BOOLEAN NOT NULL DEFAULT false",
+        "UPDATE queries q SET answered = true "
+        "WHERE EXISTS (SELECT 1 FROM comparisons c WHERE c.query_id = q.id)",
+        "CREATE INDEX queries_unanswered ON queries(id) WHERE NOT answered",
+        # A labeller's own answers on a pair (a second opinion's other copy is not theirs).
+        "CREATE INDEX comparisons_by_labeller ON comparisons(labeller, left_id, right_id)",
+        """CREATE FUNCTION mark_answered() RETURNS trigger LANGUAGE plpgsql SECURITY DEFINER
+        SET search_path = {schema}, pg_temp AS $$
+        DECLARE
+            ids BIGINT[] := '{{}}';
+        BEGIN
+            IF TG_OP <> 'DELETE' THEN ids := ids || NEW.query_id; END IF;
+            IF TG_OP <> 'INSERT' THEN ids := ids || OLD.query_id; END IF;
+            UPDATE queries q SET answered = NOT q.answered WHERE q.id = ANY(ids)
+                AND q.answered <> EXISTS (SELECT 1 FROM comparisons c WHERE c.query_id = q.id);
+            RETURN NULL;
+        END $$""",
+        "REVOKE ALL ON FUNCTION mark_answered() FROM PUBLIC",
+        "CREATE TRIGGER answered AFTER INSERT OR DELETE OR UPDATE OF query_id ON comparisons "
+        "FOR EACH ROW EXECUTE FUNCTION mark_answered()",
+    ),
+}
+"""For each version after the first, the statements that take a session to it from the one
+before ({schema}: the session's schema)."""
+assert sorted(_UPGRADES) == list(range(2, SCHEMA_VERSION + 1)), "an upgrade per version"
+
+
+def _first_version() -> list[str]:
+    """The statements that made a session of version 1, in its schema (the search path),
+    ending with its ``schema_info`` row."""
+    from prefrl_nb.data.segments import LABELS
+
+    ddl = _PG_SCHEMA.replace("{labels}", ", ".join(f"'{x}'" for x in LABELS))
+    ddl = ddl.replace("{mine}", _MINE)
+    # Comments dropped first: a ';' in one must not split a statement.
+    ddl = "\n".join(line for line in ddl.splitlines() if not line.lstrip().startswith("--"))
+    return [statement for statement in ddl.split(";") if statement.strip()] + [
+        "INSERT INTO schema_info (id, application, version) VALUES (1, 'prefrl-nb', 1)"]
 
 
 def is_url(location: object) -> bool:
@@ -274,6 +329,8 @@ class PgConnections:
             false) holds no such session.
         NotADatabaseError: the session's schema exists but is not a session's.
         SchemaTooNewError: the session was written by a newer prefrl-nb.
+        SchemaTooOldError: the session was made by an older prefrl-nb and this user (a
+            labeller's role) may not upgrade it; its owner (the runner) upgrades it in place.
     """
 
     def __init__(self, url: str, *, create: bool = True) -> None:
@@ -329,66 +386,102 @@ class PgConnections:
         con.execute(sql.SQL("SET search_path TO {}").format(sql.Identifier(self.schema)))
 
     def _prepare(self, con: psycopg.Connection[Any], create: bool) -> None:
-        """Check the session's schema, or create it (once, even with several at once)."""
+        """Check the session's schema, or create it (once, even with several at once), and
+        upgrade one made by an older prefrl-nb."""
         import psycopg
+
+        for attempt in range(_UPGRADE_TRIES):
+            try:
+                with con.transaction():
+                    self._check_or_create(con, create)
+                return
+            except psycopg.errors.InsufficientPrivilege as e:
+                raise DatabaseError(
+                    f"{self.shown}: {' '.join(str(e).split())}; the runner's user must be "
+                    "allowed to create schemas in this database (GRANT CREATE ON DATABASE …), "
+                    "or create the session once as the database's owner"
+                ) from None
+            except psycopg.errors.DeadlockDetected:
+                # An upgrade locks the tables that labellers of the old version may be
+                # using this moment; the server broke a deadlock by undoing the upgrade.
+                if attempt == _UPGRADE_TRIES - 1:
+                    raise DatabaseError(
+                        f"{self.shown}: upgrading the session deadlocked with its labellers "
+                        f"{_UPGRADE_TRIES} times; open it again") from None
+            except psycopg.Error as e:
+                raise DatabaseError(_describe(e, self.shown)) from None
+
+    def _check_or_create(self, con: psycopg.Connection[Any], create: bool) -> None:
         from psycopg import sql
 
-        from prefrl_nb.data.segments import LABELS
-
-        try:
-            with con.transaction():
-                # Two runners creating one session at once: the second waits, then sees it.
-                con.execute("SELECT pg_advisory_xact_lock(hashtext(%s))", (self.schema,))
-                exists = con.execute(
-                    "SELECT 1 FROM pg_namespace WHERE nspname = %s", (self.schema,)
-                ).fetchone() is not None
-                if not exists:
-                    if not create:
-                        names = self._sessions(con)
-                        raise DatabaseError(
-                            f"no session {self.session!r} in {self.shown.split('?')[0]}: "
-                            + (f"its sessions are {', '.join(names)}" if names else
-                               "it holds no session yet (the runner's Workbench creates one)")
-                            + "; check session= in the URL"
-                        )
-                    con.execute(sql.SQL("CREATE SCHEMA {}").format(sql.Identifier(self.schema)))
-                    self._configure(con)
-                    ddl = _PG_SCHEMA.replace("{labels}", ", ".join(f"'{x}'" for x in LABELS))
-                    ddl = ddl.replace("{mine}", _MINE)
-                    # Comments dropped first: a ';' in one must not split a statement.
-                    ddl = "\n".join(line for line in ddl.splitlines()
-                                    if not line.lstrip().startswith("--"))
-                    for statement in ddl.split(";"):
-                        if statement.strip():
-                            con.execute(statement)
-                    con.execute("INSERT INTO schema_info (id, application, version) "
-                                "VALUES (1, 'prefrl-nb', %s)", (SCHEMA_VERSION,))
-                    return
-                self._configure(con)
-                has_info = con.execute(
-                    "SELECT 1 FROM pg_tables WHERE schemaname = %s AND tablename = "
-                    "'schema_info'", (self.schema,)).fetchone() is not None
-                row = con.execute(
-                    "SELECT application, version FROM schema_info WHERE id = 1"
-                ).fetchone() if has_info else None
-        except psycopg.errors.InsufficientPrivilege as e:
-            raise DatabaseError(
-                f"{self.shown}: {' '.join(str(e).split())}; the runner's user must be allowed "
-                "to create schemas in this database (GRANT CREATE ON DATABASE …), or create "
-                "the session once as the database's owner"
-            ) from None
-        except psycopg.Error as e:
-            raise DatabaseError(_describe(e, self.shown)) from None
+        # Two runners creating (or upgrading) one session at once: the second waits, then
+        # sees it done.
+        con.execute("SELECT pg_advisory_xact_lock(hashtext(%s))", (self.schema,))
+        exists = con.execute(
+            "SELECT 1 FROM pg_namespace WHERE nspname = %s", (self.schema,)
+        ).fetchone() is not None
+        if not exists:
+            if not create:
+                names = self._sessions(con)
+                raise DatabaseError(
+                    f"no session {self.session!r} in {self.shown.split('?')[0]}: "
+                    + (f"its sessions are {', '.join(names)}" if names else
+                       "it holds no session yet (the runner's Workbench creates one)")
+                    + "; check session= in the URL"
+                )
+            con.execute(sql.SQL("CREATE SCHEMA {}").format(sql.Identifier(self.schema)))
+            self._configure(con)
+            for statement in _first_version():
+                con.execute(statement)
+            self._upgrade(con, 1)
+            return
+        self._configure(con)
+        has_info = con.execute(
+            "SELECT 1 FROM pg_tables WHERE schemaname = %s AND tablename = "
+            "'schema_info'", (self.schema,)).fetchone() is not None
+        row = con.execute(
+            "SELECT application, version FROM schema_info WHERE id = 1"
+        ).fetchone() if has_info else None
         if row is None or row[0] != "prefrl-nb":
             raise NotADatabaseError(
                 f"the schema {self.schema} of {self.shown.split('?')[0]} is not a prefrl-nb "
                 "session (it has no schema_info); choose another session name"
             )
-        if row[1] > SCHEMA_VERSION:
+        version = int(row[1])
+        if version > SCHEMA_VERSION:
             raise SchemaTooNewError(
-                f"the session {self.shown} has schema version {row[1]} but this prefrl-nb "
+                f"the session {self.shown} has schema version {version} but this prefrl-nb "
                 f"reads versions up to {SCHEMA_VERSION}; upgrade prefrl-nb to open it"
             )
+        if version < SCHEMA_VERSION:
+            owner = con.execute(
+                "SELECT pg_has_role(current_user, c.relowner, 'USAGE') FROM pg_class c "
+                "WHERE c.oid = 'queries'::regclass").fetchone()
+            if not (owner and owner[0]):
+                raise SchemaTooOldError(
+                    f"the session {self.shown} has schema version {version}, made by an "
+                    f"older prefrl-nb; this one works on version {SCHEMA_VERSION}, to which "
+                    "the session is upgraded when its runner opens it (Workbench.open(url)) "
+                    "with this prefrl-nb. A labeller's role may not change its tables: ask "
+                    "whoever runs the session to open it once, then join again (or join "
+                    "with the prefrl-nb that made it)"
+                )
+            self._upgrade(con, version)
+
+    def _upgrade(self, con: psycopg.Connection[Any], version: int) -> None:
+        """Take the session from ``version`` to :data:`SCHEMA_VERSION`, in the caller's
+        transaction: all of it or, should anything fail, none."""
+        from psycopg import sql
+
+        if version == SCHEMA_VERSION:
+            return
+        # Every table an upgrade may change, locked at once before any is changed: answers
+        # of the old version's labellers wait a moment, rather than see half of it.
+        con.execute("LOCK TABLE queries, comparisons, leases IN ACCESS EXCLUSIVE MODE")
+        for step in range(version + 1, SCHEMA_VERSION + 1):
+            for statement in _UPGRADES[step]:
+                con.execute(sql.SQL(statement).format(schema=sql.Identifier(self.schema)))
+        con.execute("UPDATE schema_info SET version = %s WHERE id = 1", (SCHEMA_VERSION,))
 
     @staticmethod
     def _sessions(con: psycopg.Connection[Any]) -> list[str]:

@@ -1,7 +1,7 @@
 """The file's layout: its tables, how a file is told to be ours, and rows ↔ values.
 
 A file is ours when its ``PRAGMA application_id`` is :data:`APPLICATION_ID`; its
-``PRAGMA user_version`` is the :data:`SCHEMA_VERSION` that wrote it. An existing file is
+``PRAGMA user_version`` is the layout's version (:data:`FILE_SCHEMA_VERSION`). An existing file is
 checked before anything is written to it (:func:`_validate_existing`), and a new one gets
 its tables in one transaction (:func:`_create_tables`). The helpers at the end turn rows
 into :class:`Comparison` and :class:`Query` values and check values before they are bound.
@@ -27,9 +27,19 @@ from prefrl_nb.data.segments import LABELS, Comparison, Query, label_to_mu
 if TYPE_CHECKING:
     from prefrl_nb.data.connections import Connection
 
-SCHEMA_VERSION = 1
-"""Version of the file layout, stored as ``PRAGMA user_version``. Bump it (and add a
-migration) whenever a table changes."""
+SCHEMA_VERSION = 2
+"""Version of a session's layout, on either engine. Bump it whenever a table changes, with
+an upgrade: a server session's in :data:`prefrl_nb.data.postgres._UPGRADES`, a file's
+beside :data:`FILE_SCHEMA_VERSION`. Version 2 added ``queries.answered`` (kept by a
+trigger) and two indexes to a session on a server, for handing out pairs to many
+labellers."""
+
+FILE_SCHEMA_VERSION = 1
+"""The ``PRAGMA user_version`` a new file gets: the newest :data:`SCHEMA_VERSION` that
+changed a file's tables. Version 2 changed a server session's only (a file has one
+labeller and hands no pairs out; its pending queries are found through the comparisons'
+``UNIQUE (query_id)`` index), so files are written, and read, as before, and prefrl-nb
+of version 1 opens them still. A file of any version up to :data:`SCHEMA_VERSION` is read."""
 
 APPLICATION_ID = 0x50524546
 """``PRAGMA application_id`` of our files ("PREF"): tells our files from other SQLite files."""
@@ -198,7 +208,7 @@ def _create_tables(con: sqlite3.Connection) -> None:
                 if statement.strip():
                     con.execute(statement)
             con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
-            con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            con.execute(f"PRAGMA user_version = {FILE_SCHEMA_VERSION}")
         con.execute("COMMIT")
     except BaseException:
         if con.in_transaction:

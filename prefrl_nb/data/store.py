@@ -111,6 +111,8 @@ class PreferenceDB:
     Raises:
         NotADatabaseError: the file (or the schema) is not a preference database.
         SchemaTooNewError: the file was written by a newer prefrl-nb.
+        SchemaTooOldError: a labeller's role opened a session on a server made by an
+            older prefrl-nb, which its runner upgrades when it opens it.
         CorruptDatabaseError: the file is damaged.
         DatabaseError: the server cannot be reached or refuses the login, or holds no
             such session (``create=False``).
@@ -141,6 +143,10 @@ class PreferenceDB:
         # Row locks are the server's way to keep two answers to one query apart; SQLite's
         # single writer already does (and has no FOR UPDATE).
         self._for_update = " FOR UPDATE" if self.engine == "postgresql" else ""
+        # A server session keeps whether a query is answered in its row (schema version 2),
+        # which a partial index finds; a file asks its comparisons' UNIQUE (query_id) index.
+        self._pending = ("NOT q.answered" if self.engine == "postgresql" else
+                         "NOT EXISTS (SELECT 1 FROM comparisons c WHERE c.query_id = q.id)")
 
     @property
     def engine(self) -> str:
@@ -362,15 +368,14 @@ class PreferenceDB:
         """Queries without an answer yet, oldest first."""
         with self._connections.read() as con:
             rows = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries q WHERE NOT EXISTS "
-                "(SELECT 1 FROM comparisons c WHERE c.query_id = q.id) ORDER BY id"
+                f"SELECT {_QUERY_COLUMNS} FROM queries q WHERE {self._pending} ORDER BY id"
             ).fetchall()
         return [_query_from_row(r) for r in rows]
 
     def num_queries(self, *, pending_only: bool = False) -> int:
         sql = "SELECT count(*) FROM queries q"
         if pending_only:
-            sql += " WHERE NOT EXISTS (SELECT 1 FROM comparisons c WHERE c.query_id = q.id)"
+            sql += f" WHERE {self._pending}"
         with self._connections.read() as con:
             return int(con.execute(sql).fetchone()[0])
 
@@ -503,13 +508,21 @@ class PreferenceDB:
             rows = con.execute(sql + " ORDER BY id", params).fetchall()
         return [_comparison_from_row(r) for r in rows]
 
-    def num_comparisons(self, *, trainable_only: bool = False) -> int:
-        """Number of comparisons; ``trainable_only``: leave out "can't tell" answers."""
-        sql = "SELECT count(*) FROM comparisons"
+    def num_comparisons(
+        self, *, trainable_only: bool = False, labeller: str | None = None,
+    ) -> int:
+        """Number of comparisons; ``trainable_only``: leave out "can't tell" answers;
+        ``labeller``: only this labeller's."""
+        where: list[str] = []
         params: list[str] = []
         if trainable_only:
-            sql += f" WHERE label NOT IN ({', '.join('?' * len(_CANT_TELL))})"
-            params = _CANT_TELL
+            where.append(f"label NOT IN ({', '.join('?' * len(_CANT_TELL))})")
+            params += _CANT_TELL
+        if labeller is not None:
+            where.append("labeller = ?")
+            params.append(check_labeller(labeller))
+        sql = "SELECT count(*) FROM comparisons" + (" WHERE " + " AND ".join(where)
+                                                     if where else "")
         with self._connections.read() as con:
             return int(con.execute(sql, params).fetchone()[0])
 

@@ -7,9 +7,11 @@ Run from the repository root::
 For each count, a fresh session on a throwaway local server (``prefrl_nb.data.local_server``)
 is filled with that many answered queries, by 20 labellers, and 200 more that are pending
 (rows written straight into the session's tables: the statement under test reads only
-ids, pairs, answers and leases). Then ``prefrl_nb.data.handout.lease_next`` is timed for
-``--leases`` calls, each by one of the labellers in turn, and the plan of its ``SELECT``
-is read with ``EXPLAIN ANALYZE`` (how many queries it walks past).
+ids, pairs, answers and leases; from schema version 2 on, the session's trigger marks each
+query answered as its comparison is written, as it does for an answer). Then
+``prefrl_nb.data.handout.lease_next`` is timed for ``--leases`` calls, each by one of the
+labellers in turn, and the plan of its ``SELECT`` is read with ``EXPLAIN (ANALYZE,
+BUFFERS)``, once right after the fill: how many queries it reads, and how many pages.
 
 A lease should not cost more as a session grows: the figures show whether it does. Rows
 go to ``docs/results/lease.jsonl``; the figures are printed last as one JSON line.
@@ -47,19 +49,22 @@ def fill(con: Any, answered: int) -> None:
     con.execute("ANALYZE")
 
 
-def walked(con: Any, labeller: str) -> tuple[int | None, float | None]:
-    """Rows the lease's ``SELECT`` reads from ``queries`` and its execution time (ms)."""
+def walked(con: Any, labeller: str) -> tuple[int | None, float | None, int | None]:
+    """Rows the lease's ``SELECT`` reads from ``queries``, its execution time (ms), and the
+    pages (buffers) it touched."""
     from prefrl_nb.data import handout
 
     plan = [r[0] for r in con.execute(
-        f"EXPLAIN ANALYZE SELECT {handout._QUERY_COLUMNS} FROM queries q WHERE "
+        f"EXPLAIN (ANALYZE, BUFFERS) SELECT {handout._QUERY_COLUMNS} FROM queries q WHERE "
         f"{handout._FREE} AND NOT (q.id = ANY(%(skip)s)) ORDER BY q.id LIMIT 1 "
         "FOR UPDATE SKIP LOCKED", {"me": labeller, "skip": []}).fetchall()]
     rows = [int(m.group(1)) for line in plan if " on queries q" in line
             and (m := re.search(r"actual time=\S+ rows=(\d+)", line))]
     ms = next((float(m.group(1)) for line in plan
                if (m := re.search(r"Execution Time: ([\d.]+) ms", line))), None)
-    return (rows[0] if rows else None), ms
+    pages = next((sum(int(n) for n in re.findall(r"(?:hit|read)=(\d+)", line))
+                  for line in plan if line.strip().startswith("Buffers:")), None)
+    return (rows[0] if rows else None), ms, pages
 
 
 def measure(server: Any, answered: int, leases: int) -> dict[str, Any]:
@@ -74,7 +79,7 @@ def measure(server: Any, answered: int, leases: int) -> dict[str, Any]:
         with psycopg.connect(server.url(name).split("?")[0], autocommit=True) as con:
             con.execute(f"SET search_path TO prefrl_{name}")
             fill(con, answered)
-            rows_walked, plan_ms = walked(con, "human:l3")
+            rows_walked, plan_ms, plan_pages = walked(con, "human:l3")
         times = []
         for i in range(leases):
             start = time.perf_counter()
@@ -89,7 +94,7 @@ def measure(server: Any, answered: int, leases: int) -> dict[str, Any]:
             "lease_ms_p50": round(times[len(times) // 2], 2),
             "lease_ms_p95": round(times[int(0.95 * (len(times) - 1))], 2),
             "lease_ms_mean": round(statistics.fmean(times), 2),
-            "queries_walked": rows_walked, "plan_ms": plan_ms}
+            "queries_walked": rows_walked, "plan_ms": plan_ms, "plan_pages": plan_pages}
 
 
 def main() -> None:

@@ -11,7 +11,9 @@ ids, pairs, answers and leases; from schema version 2 on, the session's trigger 
 query answered as its comparison is written, as it does for an answer). Then
 ``prefrl_nb.data.handout.lease_next`` is timed for ``--leases`` calls, each by one of the
 labellers in turn, and the plan of its ``SELECT`` is read with ``EXPLAIN (ANALYZE,
-BUFFERS)``, once right after the fill: how many queries it reads, and how many pages.
+BUFFERS)``, right after the fill (how many queries it reads, and how many pages) and again
+after the timed leases (``plan_pages_then``: an answer leaves its query's old row version
+behind, for the first scan that passes it, or VACUUM, to clear).
 
 A lease should not cost more as a session grows: the figures show whether it does. Rows
 go to ``docs/results/lease.jsonl``; the figures are printed last as one JSON line.
@@ -87,6 +89,9 @@ def measure(server: Any, answered: int, leases: int) -> dict[str, Any]:
             times.append(1000 * (time.perf_counter() - start))
             if got is None:
                 raise RuntimeError(f"no pair was free after {i} leases of {PENDING} pending")
+        with psycopg.connect(server.url(name).split("?")[0], autocommit=True) as con:
+            con.execute(f"SET search_path TO prefrl_{name}")
+            pages_then = walked(con, "human:l3")[2]
     finally:
         db.close()
     times.sort()
@@ -94,7 +99,8 @@ def measure(server: Any, answered: int, leases: int) -> dict[str, Any]:
             "lease_ms_p50": round(times[len(times) // 2], 2),
             "lease_ms_p95": round(times[int(0.95 * (len(times) - 1))], 2),
             "lease_ms_mean": round(statistics.fmean(times), 2),
-            "queries_walked": rows_walked, "plan_ms": plan_ms, "plan_pages": plan_pages}
+            "queries_walked": rows_walked, "plan_ms": plan_ms, "plan_pages": plan_pages,
+            "plan_pages_then": pages_then}
 
 
 def main() -> None:

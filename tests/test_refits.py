@@ -11,6 +11,7 @@ import pytest
 
 from prefrl_nb.analysis.calibration import return_correlation
 from prefrl_nb.analysis.refits import cross_validate, fit_offline, fold_of_pairs
+from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.reward.ensemble import RewardEnsemble
 from tests.analysis_for_tests import ACT, OBS, toy_pairs
 
@@ -47,6 +48,44 @@ def test_fit_offline_and_cross_validate_learn_a_toy_reward() -> None:
     shuffled = np.random.default_rng(0).permutation(mu)
     chance = cross_validate(kwargs, left, right, shuffled, folds=3, epochs=30, seed=0)
     assert chance.accuracy < 0.7  # measured 0.50
+
+
+def test_fit_offline_and_cross_validate_on_a_session_with_labeller_reliability(
+    tmp_path: Path,
+) -> None:
+    # A session's answers, stored: 120 pairs, a quarter of them by an adversary who always
+    # answers the other way, read back with who gave each (as the live fit reads them).
+    n = 120
+    left, right, mu = toy_pairs(n)
+    who = [("teacher:a", "teacher:a", "teacher:b", "teacher:adversary")[i % 4] for i in range(n)]
+    with PreferenceDB(tmp_path / "crowd.sqlite") as db:
+        ids = db.add_segments(left + right)
+        queries = db.add_queries([(ids[i], ids[n + i], None) for i in range(n)], timestep=0)
+        for q, m, w in zip(queries, mu, who, strict=True):
+            db.answer(q.id, "left" if (m == 1.0) != (w == "teacher:adversary") else "right", w)
+        stored_left, stored_right, stored_mu, stored_who = db.training_set_with_labellers()
+    assert stored_who == who and len(stored_left) == len(stored_right) == n
+    kwargs = {"observation_space": OBS, "action_space": ACT, "n_members": 2,
+              "hidden_sizes": (16,), "lr": 3e-3, "seed": 0, "labeller_reliability": True}
+    with pytest.raises(ValueError, match="labellers=.*training_set_with_labellers"):
+        fit_offline(kwargs, stored_left, stored_right, stored_mu, epochs=1)
+
+    model = fit_offline(kwargs, stored_left, stored_right, stored_mu, epochs=200, seed=0,
+                        labellers=stored_who)
+    plain = fit_offline({**kwargs, "labeller_reliability": False}, stored_left, stored_right,
+                        stored_mu, epochs=200, seed=0)
+    eps = model.labeller_noise()
+    # Measured over fit seeds 0-3: the adversary's ε 0.80-0.83, the others' at most 0.0005;
+    # r̂'s return correlation 0.99 against 0.68-0.89 for the plain fit of the same answers.
+    assert eps["teacher:adversary"] > 0.6 and max(eps["teacher:a"], eps["teacher:b"]) < 0.05
+    assert return_correlation(model, left + right) > return_correlation(plain, left + right) + 0.05
+
+    cv = cross_validate(kwargs, stored_left, stored_right, stored_mu, folds=3, epochs=200,
+                        seed=0, labellers=stored_who)
+    assert np.all(np.isfinite(cv.p_hat)) and cv.return_correlation > 0.7  # measured 0.77-0.99
+    with pytest.raises(ValueError, match="119 labellers for 120 comparisons"):
+        cross_validate(kwargs, stored_left, stored_right, stored_mu, epochs=1,
+                       labellers=stored_who[:-1])
 
 
 def test_reward_l2_reaches_the_reward_model(tmp_path: Path) -> None:

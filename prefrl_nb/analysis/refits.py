@@ -28,9 +28,13 @@ from prefrl_nb.reward.features import segment_features
 
 def fit_offline(
     ensemble_kwargs: Mapping[str, Any], left: Sequence[Segment], right: Sequence[Segment],
-    mu: np.ndarray, *, epochs: int, seed: int = 0,
+    mu: np.ndarray, *, epochs: int, seed: int = 0, labellers: Sequence[str] | None = None,
 ) -> RewardEnsemble:
     """A fresh ensemble fitted from scratch on stored comparisons.
+
+    On a session with ``Experimental(labeller_reliability=True)`` the ensemble learns each
+    labeller's rate of flipped answers with r̂, as the live fit does, and needs to know who
+    gave each answer: read both at once with ``db.training_set_with_labellers()``.
 
     Args:
         ensemble_kwargs: Arguments of :class:`RewardEnsemble`, e.g.
@@ -40,11 +44,17 @@ def fit_offline(
         mu: μ per pair, shape ``(P,)``.
         epochs: Passes over the data.
         seed: Seeds the bootstrap draws and the batch order.
+        labellers: Who gave each answer, ``(P,)`` labeller ids; needed with
+            ``labeller_reliability`` in ``ensemble_kwargs``, ignored without.
+
+    Raises:
+        ValueError: ``labeller_reliability`` without ``labellers`` (or as many as pairs).
     """
     ensemble = RewardEnsemble(**ensemble_kwargs)
     flag = ensemble.absorbing_flag
     ensemble.fit(segment_features(left, flag), segment_features(right, flag), mu,
-                 epochs=epochs, rng=np.random.default_rng(seed), warm_start=False)
+                 epochs=epochs, rng=np.random.default_rng(seed), warm_start=False,
+                 labellers=labellers)
     return ensemble
 
 
@@ -101,6 +111,7 @@ def fold_of_pairs(
 def cross_validate(
     ensemble_kwargs: Mapping[str, Any], left: Sequence[Segment], right: Sequence[Segment],
     mu: np.ndarray, *, folds: int = 3, epochs: int, seed: int = 0,
+    labellers: Sequence[str] | None = None,
 ) -> CrossValidation:
     """Fit one setting ``folds`` times, each time holding out a share of the pairs.
 
@@ -117,9 +128,13 @@ def cross_validate(
         folds: Parts, at least 2.
         epochs: Passes over the data per fit.
         seed: Seeds the split and every fit.
+        labellers: Who gave each answer, ``(P,)``, as :func:`fit_offline` takes them (each
+            fold's fit gets those of its pairs).
     """
     mu = np.asarray(mu, dtype=np.float64)
     n = len(mu)
+    if labellers is not None and len(labellers) != n:
+        raise ValueError(f"{len(labellers)} labellers for {n} comparisons: give one each")
     fold = fold_of_pairs(left, right, folds=folds, seed=seed)
     p_hat = np.full(n, np.nan)
     corrs = []
@@ -129,6 +144,7 @@ def cross_validate(
         model = fit_offline(
             ensemble_kwargs, [left[i] for i in train], [right[i] for i in train], mu[train],
             epochs=epochs, seed=seed + f,
+            labellers=None if labellers is None else [labellers[i] for i in train],
         )
         test_left, test_right = [left[i] for i in test.tolist()], [right[i] for i in test.tolist()]
         p_hat[test] = predicted_preferences(model, test_left, test_right)

@@ -553,6 +553,15 @@ class PreferenceDB:
         segs = self.get_segments(np.concatenate([left, right]).tolist())
         return segs[: len(left)], segs[len(left) :], mu
 
+    def training_set_with_labellers(
+        self,
+    ) -> tuple[list[Segment], list[Segment], np.ndarray, list[str]]:
+        """:meth:`training_set` and who gave each answer (P labeller ids), read in one
+        query: what a fit with ``labeller_reliability`` takes, even while answers arrive."""
+        left, right, mu, who = self.training_labellers()
+        segs = self.get_segments(np.concatenate([left, right]).tolist())
+        return segs[: len(left)], segs[len(left) :], mu, who
+
     # -- config, meta, checkpoints -------------------------------------------------------
 
     def set_config(self, config: Mapping[str, Any]) -> None:

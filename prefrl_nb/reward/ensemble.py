@@ -516,8 +516,8 @@ class RewardEnsemble:
             got = "none" if labellers is None else f"{len(labellers)}"
             raise ValueError(
                 f"labeller_reliability needs the labeller of each of the {n} comparisons, "
-                f"got {got}: pass labellers=[...] (PreferenceDB.training_labellers() gives "
-                "them in the order of training_set())")
+                f"got {got}: pass labellers=[...] (PreferenceDB.training_set_with_labellers() "
+                "reads them with the comparisons)")
         return [str(x) for x in labellers]
 
     def _fit(

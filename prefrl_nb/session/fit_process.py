@@ -81,9 +81,7 @@ def fit_from_db(
         return cache.fit(ensemble, db, rng, normalization, patience, cancelled, epochs)
     who: list[str] | None = None
     if ensemble.labeller_reliability:  # who gave each answer, read with the answers
-        left_ids, right_ids, mu, who = db.training_labellers()
-        segs = db.get_segments(np.concatenate([left_ids, right_ids]).tolist())
-        left, right = segs[: len(left_ids)], segs[len(left_ids):]
+        left, right, mu, who = db.training_set_with_labellers()
     else:
         left, right, mu = db.training_set()
     if len(mu) < 2:

@@ -543,9 +543,10 @@ class Workbench:
     def labellers(self) -> list[LabellerStats]:
         """Every labeller's answers, rate, agreement with the others on pairs both answered
         (``Config.overlap``) and with the published reward model, and a flag for those far
-        below the rest (:mod:`prefrl_nb.analysis.crowd`); ``stats_html`` there shows it.
-        With ``Experimental(labeller_reliability=True)``, also each labeller's flip rate ε
-        as the published model learned it.
+        below the rest, with the reason (:mod:`prefrl_nb.analysis.crowd`); ``stats_html``
+        there shows it. With ``Experimental(labeller_reliability=True)``, also each
+        labeller's flip rate ε as the published model learned it, and a flag for one far
+        above the rest's.
         For pandas: ``pd.DataFrame(map(dataclasses.asdict, wb.labellers()))``."""
         from prefrl_nb.analysis.crowd import labeller_stats
         from prefrl_nb.reward.encoding import stack_segments

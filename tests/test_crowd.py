@@ -1,5 +1,6 @@
 """The labeller table: counts, rates and agreement worked out by hand, and a labeller who
-always answers the other way flagged."""
+always answers the other way flagged, by agreement or by the flip rate the model learned,
+with the reason."""
 
 from __future__ import annotations
 
@@ -43,6 +44,42 @@ def test_a_labeller_who_always_flips_is_flagged() -> None:
     rows = {r.labeller: r for r in labeller_stats(comps)}
     assert rows["human:flip"].agreement == 0.0 and rows["human:flip"].flagged
     assert rows["human:a"].agreement == pytest.approx(2 / 3)
-    assert not any(rows[w].flagged for w in ("human:a", "human:b", "human:c"))
+    assert not any(rows[w].flagged or rows[w].why for w in ("human:a", "human:b", "human:c"))
     assert rows["human:a"].model_agreement is None  # no model given
-    assert "far below the rest" in stats_html(list(rows.values()))
+    # Each of a, b, c agrees with 2 of the 3 others on every pair: the rest's median 2/3.
+    assert rows["human:flip"].why == ("agreement with the others 0 %, the rest 67 %",)
+    assert ("⚠ far below the rest: agreement with the others 0 %, the rest 67 %"
+            in stats_html(list(rows.values())))
+
+
+def test_a_learned_flip_rate_far_above_the_rest_flags_too() -> None:
+    # No pair answered twice and no model: agreement says nothing; ε alone flags.
+    counts = {"human:a": 6, "human:b": 6, "human:c": 6, "human:adv": 5,
+              "human:new": 2}  # new: too few answers to be flagged
+    comps = [answer(100 * k + 2 * i, 100 * k + 2 * i + 1, "left", who, 10.0 * i)
+             for k, (who, n) in enumerate(counts.items()) for i in range(n)]
+    flips = {"human:a": 0.01, "human:b": 0.005, "human:c": 0.02, "human:adv": 0.9,
+             "human:new": 0.8}
+    rows = {r.labeller: r for r in labeller_stats(comps, flip_rates=flips)}
+    assert {w for w, r in rows.items() if r.flagged} == {"human:adv"}
+    # The rest's median: of 0.005, 0.01, 0.02 and 0.8 (new's, counted though not flagged).
+    assert rows["human:adv"].why == ("flipped answers (ε) 90 %, the rest 2 %",)
+    assert rows["human:adv"].agreement is None and rows["human:adv"].answers == 5
+    page = stats_html(list(rows.values()))
+    assert "<td>90 %</td><td>⚠ far below the rest: flipped answers (ε) 90 %, the rest 2 %" in page
+    # The gap is FLAG_GAP above the rest's median: 0.2 above 0.015 is not yet flagged.
+    near = labeller_stats(comps, flip_rates={**flips, "human:adv": 0.2})
+    assert not any(r.flagged for r in near)
+
+
+def test_a_labeller_far_behind_on_both_yardsticks_gets_both_reasons() -> None:
+    comps = []
+    for pair in range(6):
+        for i, who in enumerate(("human:a", "human:b", "human:c")):
+            comps.append(answer(2 * pair, 2 * pair + 1, "left", who, pair * 10.0 + i))
+        comps.append(answer(2 * pair, 2 * pair + 1, "right", "human:adv", pair * 10.0 + 5))
+    flips = {"human:a": 0.0, "human:b": 0.01, "human:c": 0.02, "human:adv": 0.95}
+    rows = {r.labeller: r for r in labeller_stats(comps, flip_rates=flips)}
+    assert rows["human:adv"].why == ("agreement with the others 0 %, the rest 67 %",
+                                     "flipped answers (ε) 95 %, the rest 1 %")
+    assert [w for w, r in rows.items() if r.flagged] == ["human:adv"]

@@ -44,3 +44,20 @@ def test_the_table_stays_as_it_was_once_the_session_is_closed(tmp_path: Path) ->
         assert "human:ana" in view.table.value and view.error.value == ""  # no error shown
     finally:
         view.close()
+
+
+def test_the_table_says_why_a_labeller_is_flagged(tmp_path: Path) -> None:
+    with Workbench(line_config(child_processes=False), tmp_path / "s.sqlite") as wb:
+        for i in range(5):  # five pairs, each answered by three careful labellers and one not
+            a, b = wb.db.add_segments([tiny_segment(float(i)), tiny_segment(i + 0.5)])
+            for who in ("human:ana", "human:bo", "human:cleo"):
+                wb.db.add_comparison(a, b, "left", who)
+            wb.db.add_comparison(a, b, "right", "human:flip")
+        view = LabellerTable(wb, every=60)
+        try:
+            flagged = [r for r in wb.labellers() if r.flagged]
+            assert [r.labeller for r in flagged] == ["human:flip"]
+            assert ("⚠ far below the rest: agreement with the others 0 %, the rest 67 %"
+                    in view.table.value)
+        finally:
+            view.close()

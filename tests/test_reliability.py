@@ -217,6 +217,7 @@ def lockstep_crowd(path: Path) -> dict[str, Any]:
             "noise": reward.labeller_noise(),
             "policy": digest(*(p.detach().numpy() for p in wb.agent().policy.parameters())),
             "table": {r.labeller: r.flip_rate for r in rows},
+            "flagged": {r.labeller: r.why for r in rows if r.flagged},
         }
 
 
@@ -229,6 +230,10 @@ def test_a_lockstep_session_with_reliability_repeats_to_the_last_digit(tmp_path:
     assert one["table"] == one["noise"]
     assert one["noise"]["teacher:adversary"] > max(one["noise"]["teacher:a"],
                                                    one["noise"]["teacher:b"])
+    # 8 answers each: the prior holds the adversary's ε near 0.12, short of the flag's gap,
+    # but r̂ (which learned to read them flipped) disagrees with most of them.
+    assert list(one["flagged"]) == ["teacher:adversary"]
+    assert one["flagged"]["teacher:adversary"][0].startswith("agreement with r̂")
 
 
 def test_the_labeller_table_shows_each_labellers_learned_rate() -> None:

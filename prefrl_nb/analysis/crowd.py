@@ -6,7 +6,9 @@ model's predicted segment returns); ``Workbench.labellers()`` calls it on the se
 database with its published model. A pair answered by two labellers (a second opinion,
 ``Config.overlap``) is the only place their agreement shows; the reward model gives every
 answer a yardstick, but it was fitted on these answers too: it is not held out, and a
-labeller it fits worse is not proven wrong.
+labeller it fits worse is not proven wrong. With ``Experimental(labeller_reliability=True)``
+the model's learned rate of flipped answers per labeller is a third yardstick. A labeller
+far behind the rest on one of them is flagged, with the reason (:data:`FLAG_GAP`).
 
 Example:
     >>> from prefrl_nb.data.segments import Comparison
@@ -29,7 +31,10 @@ from dataclasses import dataclass
 from prefrl_nb.data.segments import Comparison
 
 FLAG_GAP = 0.2
-"""A labeller is flagged when their agreement is this far below the median of the rest."""
+"""A labeller is flagged when their agreement is this far below the median of the rest's,
+or the rate of flipped answers ε the reward model learned for them
+(``Experimental.labeller_reliability``) this far above the median of the rest's (the same
+gap: a labeller flipping a share ε of answers agrees with careful ones on about 1 − ε)."""
 FLAG_MIN_ANSWERS = 5
 """…and rests on at least this many answers."""
 _MIRROR = {"left": "right", "right": "left", "equal": "equal", "cant_tell": "cant_tell"}
@@ -53,11 +58,15 @@ class LabellerStats:
     """Share of their left/right answers that the reward model's predicted returns agree
     with; None without a model or without such answers."""
     flagged: bool
-    """Agreement (with the others, else with the model) far below the rest's."""
+    """Agreement (with the others, else with the model) far below the rest's, or a learned
+    flip rate far above the rest's (see :data:`FLAG_GAP`); ``why`` says which."""
     flip_rate: float | None = None
     """The rate ε of flipped answers the reward model learned for them
     (``Experimental.labeller_reliability``; None without it): near 0 a careful
     labeller, near ½ one who answers at random, near 1 one who answers the other way."""
+    why: tuple[str, ...] = ()
+    """Why they are flagged, one reason per yardstick, with their figure and the rest's
+    median (e.g. ``"flipped answers (ε) 91 %, the rest 1 %"``); empty when not flagged."""
 
 
 def labeller_stats(
@@ -123,20 +132,29 @@ def _flag(rows: list[LabellerStats]) -> list[LabellerStats]:
 
     out = []
     for r in rows:
-        rest = [s for o in rows if o is not r and (s := score(o)) is not None]
-        mine = score(r)
-        flagged = (mine is not None and len(rest) >= 1 and r.answers >= FLAG_MIN_ANSWERS
-                   and mine < statistics.median(rest) - FLAG_GAP)
-        out.append(replace(r, flagged=flagged))
+        why = []
+        if r.answers >= FLAG_MIN_ANSWERS:
+            mine = score(r)
+            rest = [s for o in rows if o is not r and (s := score(o)) is not None]
+            if mine is not None and rest and mine < statistics.median(rest) - FLAG_GAP:
+                yardstick = "the others" if r.agreement is not None else "r̂"
+                why.append(f"agreement with {yardstick} {_pct(mine)}, "
+                           f"the rest {_pct(statistics.median(rest))}")
+            flips = [o.flip_rate for o in rows if o is not r and o.flip_rate is not None]
+            if (r.flip_rate is not None and flips
+                    and r.flip_rate > statistics.median(flips) + FLAG_GAP):
+                why.append(f"flipped answers (ε) {_pct(r.flip_rate)}, "
+                           f"the rest {_pct(statistics.median(flips))}")
+        out.append(replace(r, flagged=bool(why), why=tuple(why)))
     return out
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{100 * x:.0f} %"
 
 
 def stats_html(rows: Sequence[LabellerStats]) -> str:
     """The table as HTML, for a notebook (``IPython.display.HTML``)."""
-
-    def pct(x: float | None) -> str:
-        return "–" if x is None or not math.isfinite(x) else f"{100 * x:.0f} %"
-
     flips = any(r.flip_rate is not None for r in rows)
     head = ("<tr><th>labeller</th><th>answers</th><th>per minute</th><th>shared</th>"
             "<th>agreement</th><th>with r̂</th>"
@@ -144,9 +162,15 @@ def stats_html(rows: Sequence[LabellerStats]) -> str:
     body = "".join(
         f"<tr><td>{html.escape(r.labeller)}</td><td>{r.answers}</td>"
         f"<td>{'–' if r.per_minute is None else f'{r.per_minute:.1f}'}</td>"
-        f"<td>{r.shared}</td><td>{pct(r.agreement)}</td><td>{pct(r.model_agreement)}</td>"
-        + (f"<td>{pct(r.flip_rate)}</td>" if flips else "")
-        + f"<td>{'⚠ far below the rest' if r.flagged else ''}</td></tr>"
+        f"<td>{r.shared}</td><td>{_pct(r.agreement)}</td><td>{_pct(r.model_agreement)}</td>"
+        + (f"<td>{_pct(r.flip_rate)}</td>" if flips else "")
+        + f"<td>{_why_html(r)}</td></tr>"
         for r in rows
     )
     return f"<table class='prefrl-labellers'>{head}{body}</table>"
+
+
+def _why_html(r: LabellerStats) -> str:
+    if not r.flagged:
+        return ""
+    return "⚠ far below the rest: " + "; ".join(html.escape(w) for w in r.why)

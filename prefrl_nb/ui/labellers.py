@@ -1,7 +1,7 @@
 """The lecturer's view of a shared session: the labeller table, kept up to date.
 
 ``LabellerTable(wb)`` is a Jupyter widget showing :meth:`Workbench.labellers
-<prefrl_nb.workbench.Workbench.labellers>` (answers, rate, agreement, flags) as a table,
+<prefrl_nb.workbench.Workbench.labellers>` (answers, rate, agreement, flags and why) as a table,
 redrawn every ``every`` seconds by a daemon thread of its own while the table changed, until
 :meth:`LabellerTable.stop` or the workbench's database is closed (the table then stays as it
 last was). An error in that thread is shown under the table, not swallowed.

@@ -413,15 +413,20 @@ class Labeller:
         """Keep ``prefetch`` pairs leased, read and (for a viewer) rendered."""
         lease = self.config.lease_seconds
         renderer: Any = None
+        unsure = False  # a round broke off: leases may be held that the queue lacks
         try:
             while not self._closed.is_set():
                 try:
+                    if unsure:
+                        self._take_in_own_leases()
+                        unsure = False
                     renderer = self._round(lease, renderer)
                     self._away = None
                 except ServerAwayError as err:
                     # The server restarts or the network is gone: say so, and try again
                     # (the pool reconnects by itself); leases held run out meanwhile.
                     self._away = str(err)
+                    unsure = True
                     self._closed.wait(1.0)
         except Exception:  # noqa: BLE001 - shown in the panel and by wait()
             self._error = traceback.format_exc()
@@ -452,6 +457,18 @@ class Labeller:
                 self._closed.wait(1.0)  # the server went away: listen again once it is back
             finally:
                 con.close()
+
+    def _take_in_own_leases(self) -> None:
+        """Queue the pairs leased to this labeller that its queue does not hold: a lease
+        committed as the connection dropped, or one whose segments could not be read
+        then. Otherwise nobody would be handed them until their lease ran out."""
+        known = self._pairs.held_ids() | self._pairs.waiting_ids()
+        lost = sorted(qid for qid, (who, _) in handout.leases(self.db).items()
+                      if who == self.labeller and qid not in known)
+        for qid in lost:
+            query = self.db.get_query(qid)
+            left, right = self.db.get_segments([query.left_id, query.right_id])
+            self._pairs.put(self._ready(qid, left, right, query.disagreement))
 
     def _round(self, lease: float, renderer: Any) -> Any:
         """One look at the pool; returns the renderer (made on first use)."""

@@ -218,6 +218,10 @@ class Config:
     lease_seconds: float = 120.0
     """On a shared session, how long a pair handed to a labeller stays theirs unanswered
     (a closed laptop, an idle panel) before it goes back to the pool, for another."""
+    server_away_seconds: float = 300.0
+    """On a shared session, how long the runner waits for its database server when it
+    cannot be reached (a restart, a cut network) before it stops; back within it, the
+    session goes on by itself."""
 
     # --- the reward model
     n_members: int = 3
@@ -324,6 +328,9 @@ class Config:
                              f"asked of two labellers), got {self.overlap!r}")
         if not (self.lease_seconds > 0 and math.isfinite(self.lease_seconds)):
             raise ValueError(f"lease_seconds must be a positive number, got {self.lease_seconds!r}")
+        if not (self.server_away_seconds > 0 and math.isfinite(self.server_away_seconds)):
+            raise ValueError("server_away_seconds must be a positive number of seconds, got "
+                             f"{self.server_away_seconds!r}")
         if self.lockstep not in (None, True, False):
             raise ValueError(f"lockstep must be True, False or None, got {self.lockstep!r}")
         if not isinstance(self.device, str) or not _DEVICE.fullmatch(self.device):

@@ -29,7 +29,8 @@ import numpy as np
 
 from prefrl_nb.config import Config
 from prefrl_nb.data import handout
-from prefrl_nb.data.postgres import is_url, parse_url
+from prefrl_nb.data.errors import AlreadyAnsweredError, ServerAwayError
+from prefrl_nb.data.postgres import PgConnections, is_url, parse_url
 from prefrl_nb.data.segments import Comparison, check_labeller, label_to_mu
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.envs.make import (
@@ -53,6 +54,7 @@ from prefrl_nb.session.blocking import WaitProgress, in_kernel, ui_polling
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
 from prefrl_nb.session.labellers import TeacherThread
+from prefrl_nb.session.outage import ServerWatch
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.runner_lock import RunnerLock, ServerRunnerLock, SessionBusyError
 from prefrl_nb.session.schedule import queries_allowed
@@ -167,12 +169,14 @@ class Workbench:
             fits=SessionState.fits_from_saved(self.db.get_meta("fits", [])),
         )
         self._pairs = PairQueue()
+        # Whether a shared session's server can be reached (inert on a file).
+        self._watch = ServerWatch(self.location, config.server_away_seconds)
         self._flag = flag
         self._atari = is_atari(config.env_id) and config.env_factory is None
         # Pictures with no emulator to replay are their own clips.
         self._observation_clips = is_image_space(self.observation_space) and not self._atari
         self._fitter = RewardFitter(config, self.db, self._state, self.checkpoints,
-                                    self.reward_model_kwargs(), flag)
+                                    self.reward_model_kwargs(), flag, watch=self._watch)
         # Encoded at a whole number of frames per second.
         self.clip_fps = float(round(config.clip_fps or self.segment_length / 1.5))
         self._asker = QueryMaker(
@@ -182,13 +186,14 @@ class Workbench:
                 f"{config.env_id} cannot render images (no 'rgb_array' render mode), so no "
                 "clips can be shown; a synthetic teacher can still answer."
             ),
-            clips_from_observations=self._observation_clips,
+            clips_from_observations=self._observation_clips, watch=self._watch,
         )
         self._tensorboard: TensorBoardLog | None = None
         self._actor: Actor | None = None  # this run's agent (made by start())
         self._workers: Workers | None = None
         self._paused = threading.Event()
         self._teacher: TeacherThread | None = None
+        self._baseline: tuple[tuple[Any, ...], ...] = ()  # History.baseline_returns
 
     # ------------------------------------------------------------------ public API
     @classmethod
@@ -256,6 +261,7 @@ class Workbench:
         if self._state.error is not None:
             raise WorkbenchError(f"this session stopped with an error:\n{self._state.error}")
         self._lock.acquire()
+        self._watch.reset()
         try:
             self._start_workers()
         except BaseException:
@@ -272,15 +278,21 @@ class Workbench:
         buffer = make_rollout_buffer(cfg, self.segment_length, self._step_nbytes,
                                      image=is_image_space(self.observation_space))
         turns = (Lockstep if self.lockstep else Concurrent)(
-            cfg, self.db, self._state, self._asker, self._fitter, buffer)
+            cfg, self.db, self._state, self._asker, self._fitter, buffer, self._watch)
         actor = Actor(cfg, self._state, self.checkpoints, buffer,
                       segment_length=self.segment_length, flag=self._flag, turns=turns,
                       hold=self._hold_rl,
                       remote_eval=self._fitter.evaluate if self._fitter.evaluates else None,
-                      tensorboard=self.tensorboard_folder)
+                      tensorboard=self.tensorboard_folder, watch=self._watch)
         self._actor = actor
         workers = Workers(self._state.fail)
         self._workers = workers
+        lock = self._lock
+        if isinstance(lock, ServerRunnerLock):
+            # Keeps the runner's lock, and says when the server is away and back.
+            server = self.db._connections
+            assert isinstance(server, PgConnections)
+            workers.spawn("server", lambda stop: self._watch.run(stop, lock, server))
         if self.tensorboard_folder is not None:
             self._tensorboard = TensorBoardLog(
                 self.tensorboard_folder, self._state, self._pairs.depth,
@@ -326,10 +338,18 @@ class Workbench:
         try:
             while True:
                 left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                if self._watch.away and not self._watch.wait(timeout=left):
+                    return None  # no pair can be leased while the server is away
                 q = self._pairs.take(left, viewable=with_clips)
                 if q is None:
                     return None
-                if handout.claim(self.db, labeller, q.id, self.config.lease_seconds):
+                try:
+                    claimed = handout.claim(self.db, labeller, q.id, self.config.lease_seconds)
+                except ServerAwayError as err:
+                    self._watch.lost(err)
+                    self._pairs.give_back(q.id)
+                    continue
+                if claimed:
                     return q
                 passed.append(q.id)
         finally:
@@ -363,15 +383,42 @@ class Workbench:
         """
         label_to_mu(label)
         check_labeller(labeller)
-        comparison = self.db.answer(query_id, label, labeller, response_time)
+        try:
+            comparison = self.db.answer(query_id, label, labeller, response_time)
+        except ServerAwayError as err:
+            self._watch.lost(err)
+            raise
         q = self._pairs.answered(query_id, comparison.id or -1)
         if (
             q is not None and labeller.startswith("human:")
             and q.true_preference in ("left", "right") and label in ("left", "right")
         ):
             self._state.human_answered(label == q.true_preference)
-        self._state.labels_changed(self.db.num_comparisons())
+        try:
+            labels = self.db.num_comparisons()
+        except ServerAwayError as err:  # committed already: counted again once it is back
+            self._watch.lost(err)
+            labels = self._state.labels + 1
+        self._state.labels_changed(labels)
         return comparison
+
+    def _answer_patiently(self, query_id: int, label: str, **kwargs: Any) -> Comparison | None:
+        """A synthetic teacher's answer, given again once the server is back if it was
+        away (a person sees the error in the panel and answers again)."""
+        again = False
+        while True:
+            try:
+                return self.answer(query_id, label, **kwargs)
+            except AlreadyAnsweredError:
+                if not again:
+                    raise
+                self._pairs.discard({query_id})  # committed as the connection dropped
+                return None
+            except ServerAwayError:
+                again = True
+                workers = self._workers
+                if not self._watch.wait(None if workers is None else workers.stop_event):
+                    return None  # the session stops: the pair stays unanswered
 
     def undo(self, comparison_id: int) -> ReadyQuery | None:
         """Delete an answer; returns its pair, ready to be judged again, if still recent."""
@@ -408,7 +455,8 @@ class Workbench:
             return
         who = teacher.labeller
         self._teacher = TeacherThread(
-            teacher, take=lambda t: self.next_query(t, labeller=who), answer=self.answer,
+            teacher, take=lambda t: self.next_query(t, labeller=who),
+            answer=self._answer_patiently,
             n=n, interval=interval,
             running=lambda: self._workers is not None and not self._workers.stop_event.is_set(),
             on_error=self._on_teacher_error,
@@ -493,9 +541,14 @@ class Workbench:
             self._tensorboard.close()  # everything reported until the workers stopped
             self._tensorboard = None
         if self._lock.held:
-            self._fitter.save()  # the latest normalization statistics, too
-            self.checkpoints.save_progress(self._state.saved())
+            # Not while the server is away: the files and index of the last checkpoint
+            # stand, and the normalization is computed again on the next start.
+            self._watch.call(self._save_on_stop, None)
         self._lock.release()
+
+    def _save_on_stop(self) -> None:
+        self._fitter.save()  # the latest normalization statistics, too
+        self.checkpoints.save_progress(self._state.saved())
 
     def close(self) -> None:
         """Stop and close the database."""
@@ -528,14 +581,20 @@ class Workbench:
             # return is no measure of it: show none.
             last_true_return=p.last_true_return if self.config.true_reward else None,
             error=p.error, clips_unavailable=self.clips_unavailable, lockstep=self.lockstep,
+            server_away=self._watch.notice(),
         )
 
     def history(self) -> History:
         """Series for the live plots."""
         s = self._state.series()
+        if not self._watch.away:
+            try:
+                self._baseline = tuple(tuple(x) for x in self.db.get_meta("baseline_returns", []))
+            except ServerAwayError as err:  # the last ones read, until it is back
+                self._watch.lost(err)
         return History(
             returns=s.returns, eval_returns=s.eval_returns,
-            baseline_returns=tuple(tuple(x) for x in self.db.get_meta("baseline_returns", [])),
+            baseline_returns=self._baseline,
             labels=s.labels, fits=s.fits, segment_returns=s.segment_returns,
             episode_rewards=self._episode_rewards(), has_true_reward=self.config.true_reward,
         )

@@ -34,6 +34,19 @@ def test_the_waiting_text_says_why_no_pair_is_open() -> None:
     assert "Label budget reached (10 / 10)" in waiting_text(status(labels=10))
 
 
+def test_a_server_away_is_said_first_and_clears_when_it_is_back() -> None:
+    notice = ("the database server cannot be reached since 12 s; the session goes on by "
+              "itself when it is back (the runner stops after 300 s away: "
+              "Config.server_away_seconds)")
+    away = status(server_away=notice)
+    assert waiting_text(away) == "T" + notice[1:] + "."
+    assert status_html(away, held=0, teacher=None, teacher_left=None).startswith(
+        f"<b>database server away</b>: {notice} · <b>labels</b> 3 / 10")
+    assert "error" in waiting_text(status(server_away=notice, phase="error"))
+    assert "database server" not in status_html(STATUS, held=0, teacher=None,
+                                                teacher_left=None)
+
+
 def test_the_status_line_by_hand() -> None:
     line = status_html(STATUS, held=1, teacher=None, teacher_left=None)
     assert line == (

@@ -22,6 +22,7 @@ turns their ``?`` placeholders into psycopg's and gives an ``INSERT`` its new id
 
 from __future__ import annotations
 
+import logging
 import re
 import threading
 import time
@@ -47,10 +48,12 @@ SCHEMA_PREFIX = "prefrl_"
 _SESSION_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 _CONNECT_TIMEOUT_S = 10
 _POOL_WAIT_S = 5
-_REPOOL_S = 10.0
-_AFTER_OUTAGE = ("A labeller's kernel reconnects by itself once the server is back; a runner "
-                 "stopped by this goes on with Workbench.open(url).start()")
 """Longest wait for a connection of the pool: past it, the server is reported away."""
+_REPOOL_S = 10.0
+_AFTER_OUTAGE = ("A labeller's kernel and a running session's runner reconnect by themselves "
+                 "once the server is back (a runner waits Config.server_away_seconds, then "
+                 "stops: go on with Workbench.open(url).start())")
+"""What an outage message adds: who goes on by themselves, and what to do otherwise."""
 _POOL_SIZE = 4
 _WITH_ID = ("segments", "queries", "comparisons", "checkpoints")
 _INSERT_INTO = re.compile(r"\s*INSERT INTO (\w+)", re.IGNORECASE)
@@ -142,6 +145,20 @@ CREATE POLICY read ON queries FOR SELECT USING (true);
 CREATE POLICY lock_only ON queries FOR UPDATE USING (true) WITH CHECK (false);
 """
 _MINE = "labeller = (SELECT l.labeller FROM labellers l WHERE l.role = current_user)"
+
+
+class _QuietRetries(logging.Filter):
+    """Drops psycopg_pool's warning at each failed try of one of this package's pools to
+    connect (about one a second while a server restarts): the outage is said once, by the
+    runner (:mod:`prefrl_nb.session.outage`) or in the labeller's status."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        args = record.args if isinstance(record.args, tuple) else ()
+        return not (record.msg == "error connecting in %r: %s" and len(args) > 0
+                    and str(args[0]).startswith("prefrl-"))
+
+
+_QUIET = _QuietRetries()
 
 
 def is_url(location: object) -> bool:
@@ -302,6 +319,7 @@ class PgConnections:
         from psycopg_pool import ConnectionPool
 
         self._pool_born = time.monotonic()
+        logging.getLogger("psycopg.pool").addFilter(_QUIET)  # once: a filter is a set
         pool = ConnectionPool(
             self.conninfo, min_size=1, max_size=_POOL_SIZE, open=False,
             kwargs={"autocommit": True, "connect_timeout": _CONNECT_TIMEOUT_S},
@@ -311,17 +329,32 @@ class PgConnections:
         pool.open(wait=False)
         return pool
 
-    def _reconnect(self) -> None:
+    def _reconnect(self, *, now: bool = False) -> None:
         """After the server went away: a fresh pool, which tries to connect at once (the
         old one's retries back off, doubling, past a minute after a longer outage). Not
-        more often than every :data:`_REPOOL_S`: a pool still making its first connection
-        (slow, on a loaded machine) is let finish it."""
+        more often than every :data:`_REPOOL_S` unless ``now``: a pool still making its
+        first connection (slow, on a loaded machine) is let finish it."""
         with self._lock:
-            if self._closed or time.monotonic() - self._pool_born < _REPOOL_S:
+            if self._closed or (not now and time.monotonic() - self._pool_born < _REPOOL_S):
                 return
             old, self._pool = self._pool, self._new_pool()
         threading.Thread(target=old.close, kwargs={"timeout": 1.0}, daemon=True,
                          name="prefrl-pool-close").start()
+
+    def renew(self) -> None:
+        """Replace the pool now, once the server is known to be back (its connections
+        were ended by its restart): the fresh pool connects at once, where the old one
+        may be waiting out its retries' back-off."""
+        self._reconnect(now=True)
+
+    def ping(self) -> None:
+        """One statement on a pooled connection.
+
+        Raises:
+            ServerAwayError: the server cannot be reached.
+        """
+        with self.read() as con:
+            con.execute("SELECT 1")
 
     def _configure(self, con: psycopg.Connection[Any]) -> None:
         from psycopg import sql
@@ -414,6 +447,23 @@ class PgConnections:
         if self._closed:
             raise DatabaseError(f"the database {self.shown} is closed; open it again")
 
+    def _pooled(self) -> tuple[Any, psycopg.Connection[Any]]:
+        """A connection of the pool, and that pool, within :data:`_POOL_WAIT_S`. A pool
+        replaced while this waited (:meth:`renew`, :meth:`_reconnect`) fails its waiting
+        clients: the new one is asked then, as nothing was done yet."""
+        from psycopg_pool import PoolClosed, PoolTimeout
+
+        deadline = time.monotonic() + _POOL_WAIT_S
+        while True:
+            pool = self._pool
+            try:
+                return pool, pool.getconn(timeout=max(0.0, deadline - time.monotonic()))
+            except PoolClosed:
+                if self._closed or pool is self._pool:
+                    raise
+                if time.monotonic() >= deadline:
+                    raise PoolTimeout(f"no connection within {_POOL_WAIT_S} s") from None
+
     @contextmanager
     def _connection(self) -> Iterator[psycopg.Connection[Any]]:
         import psycopg
@@ -421,8 +471,12 @@ class PgConnections:
 
         self._check_open()
         try:
-            with self._pool.connection(timeout=_POOL_WAIT_S) as con:
-                yield con
+            pool, con = self._pooled()
+            try:
+                with con:  # committed, or rolled back, and given back to its pool
+                    yield con
+            finally:
+                pool.putconn(con)
         except PoolTimeout:
             self._reconnect()
             raise ServerAwayError(

@@ -26,6 +26,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
 from prefrl_nb.config import Config
+from prefrl_nb.data.errors import ServerAwayError
 from prefrl_nb.rl.agent import (
     build_agent,
     build_vec_env,
@@ -35,7 +36,8 @@ from prefrl_nb.rl.agent import (
 )
 from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv, Predictor
 from prefrl_nb.rl.rollouts import RolloutBuffer
-from prefrl_nb.session.checkpoints import Checkpoints
+from prefrl_nb.session.checkpoints import Checkpoints, Saved
+from prefrl_nb.session.outage import ServerWatch
 from prefrl_nb.session.state import SessionState
 
 CHECK_EVERY = 8
@@ -67,7 +69,9 @@ class TrainingHooks:
     evaluate: Callable[[int, BaseAlgorithm], None]
     """Evaluate the model's deterministic policy as it is at that timestep (the return is
     reported when known, see :class:`Evaluations`)."""
-    checkpoint: Callable[[BaseAlgorithm], None]
+    checkpoint: Callable[[BaseAlgorithm], bool]
+    """Save a checkpoint; False when none could be saved now (the next rollout's end tries
+    again)."""
     explored: Callable[[threading.Event], None]
     """Called once, at the first rollout from ``explore_until`` on, if the agent explored:
     the initial labels are asked and r̂ takes over (``Config.explore_steps``)."""
@@ -159,9 +163,10 @@ class SessionCallback(BaseCallback):
             for name, value in (("mean", rewards.mean()), ("std", rewards.std()),
                                 ("min", rewards.min()), ("max", rewards.max())):
                 self.logger.record(f"reward/{name}", float(value))
-        if time.monotonic() - self._last_ckpt > self.hooks.checkpoint_every:
-            self._last_ckpt = time.monotonic()
-            self.hooks.checkpoint(self.model)
+        now = time.monotonic()
+        if now - self._last_ckpt > self.hooks.checkpoint_every and self.hooks.checkpoint(
+                self.model):
+            self._last_ckpt = now
 
 
 Remote = Callable[[bytes, int, int, threading.Event], "float | None"]
@@ -284,13 +289,15 @@ class Actor:
             None: in the agent's thread.
         tensorboard: The session's TensorBoard run folder, for SB3's own scalars; None:
             none are written.
+        watch: Whether the session's database server can be reached
+            (:mod:`prefrl_nb.session.outage`); None: a session in a file.
     """
 
     def __init__(
         self, config: Config, state: SessionState, checkpoints: Checkpoints,
         buffer: RolloutBuffer, *, segment_length: int, flag: bool, turns: Turns,
         hold: Callable[[], bool], remote_eval: Remote | None = None,
-        tensorboard: Path | None = None,
+        tensorboard: Path | None = None, watch: ServerWatch | None = None,
     ) -> None:
         self.config = config
         self.state = state
@@ -302,6 +309,7 @@ class Actor:
         self.hold = hold
         self.remote_eval = remote_eval
         self.tensorboard = tensorboard
+        self.watch = watch or ServerWatch()
         self._wrapper: LearnedRewardVecEnv | None = None
         self.rollouts = 0
         """Rollouts started on r̂ in this run (each takes the newest published model)."""
@@ -350,7 +358,7 @@ class Actor:
         finally:
             evaluations.finish(stop)  # before the fit process may close
             self.turns.close()
-            self._checkpoint(model)
+            self._last_checkpoint(model, stop)
             venv.close()
         if not stop.is_set():
             # Only now: whoever waits for "finished" finds the final policy saved.
@@ -401,12 +409,40 @@ class Actor:
         if seen is not None:
             update_observation_stats(model, np.concatenate(seen))
 
-    def _checkpoint(self, model: BaseAlgorithm) -> None:
-        if self._wrapper is not None and self._wrapper.scale_returns:
-            self.checkpoints.db.set_meta(RETURN_STATS_KEY, self._wrapper.scale_state())
-        self.checkpoints.save_replay(model)  # before the policy it goes with
-        self.checkpoints.save_policy(model)
+    def _checkpoint(self, model: BaseAlgorithm) -> bool:
+        """A checkpoint while the agent trains: its files, then their index and the
+        session's progress in the database. False, with nothing written, while the
+        database server cannot be reached: the agent trains on, and tries again at the end
+        of a later rollout."""
+        if self.watch.away:
+            return False
+        saved = self._write_files(model)
+        try:
+            self._record(saved)
+        except ServerAwayError as err:
+            self.watch.lost(err)
+            return False
+        return True
+
+    def _last_checkpoint(self, model: BaseAlgorithm, stop: threading.Event) -> None:
+        """The checkpoint at the end of a run: its files at once, their index once the
+        database server can be reached (waited for, unless the session is stopping: the
+        index then keeps the previous checkpoint's, and the files are newer)."""
+        if self.watch.taken:
+            return  # another runner holds the session: its checkpoints are not to be touched
+        saved = self._write_files(model)
+        self.watch.call(lambda: self._record(saved), stop)
+
+    def _write_files(self, model: BaseAlgorithm) -> tuple[Saved | None, Saved]:
+        # The replay buffer before the policy it goes with.
+        saved = (self.checkpoints.write_replay(model), self.checkpoints.write_policy(model))
         # The agent reports its timesteps every few steps: saved with its own count, a
         # resumed session's status starts where the policy does.
         self.state.report_timesteps(int(model.num_timesteps))
+        return saved
+
+    def _record(self, saved: tuple[Saved | None, Saved]) -> None:
+        if self._wrapper is not None and self._wrapper.scale_returns:
+            self.checkpoints.db.set_meta(RETURN_STATS_KEY, self._wrapper.scale_state())
+        self.checkpoints.record(*saved)
         self.checkpoints.save_progress(self.state.saved())

@@ -20,11 +20,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from prefrl_nb.config import Config
+from prefrl_nb.data.errors import ServerAwayError
 from prefrl_nb.data.segments import Segment
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.reward.features import segment_features
 from prefrl_nb.rl.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import session_rng
+from prefrl_nb.session.outage import ServerWatch
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.state import SessionState
 
@@ -58,12 +60,15 @@ class QueryMaker:
         clips_unavailable: Why clips cannot be rendered, if known already.
         clips_from_observations: The observations are pictures with no state to replay:
             clips show them (:class:`prefrl_nb.media.render.ObservationClips`).
+        watch: Whether the session's database server can be reached
+            (:mod:`prefrl_nb.session.outage`); None: a session in a file.
     """
 
     def __init__(
         self, config: Config, db: PreferenceDB, state: SessionState, pairs: PairQueue, *,
         segment_length: int, flag: bool, published: Callable[[], RewardEnsemble | None],
         clip_fps: float, clips_unavailable: str | None, clips_from_observations: bool = False,
+        watch: ServerWatch | None = None,
     ) -> None:
         self.config = config
         self.db = db
@@ -85,6 +90,8 @@ class QueryMaker:
         self.shared = db.engine == "postgresql"
         self._pairs_asked = state.queries_made
         self._next_sync = 0.0
+        self.watch = watch or ServerWatch()
+        self._unsure = False  # pairs were stored, or not: the server went away meanwhile
 
     # ------------------------------------------------------------------ one round
     def ask(self, buffer: RolloutBuffer, want: int, stop: threading.Event) -> int:
@@ -94,6 +101,8 @@ class QueryMaker:
             How many were asked (0 while there are no episodes to cut from).
         """
         cfg = self.config
+        if self._unsure:
+            self._read_back()
         if want <= 0 or buffer.episodes == 0:
             return 0
         pool = buffer.sample(min(2 * want * cfg.oversampling, MAX_POOL), self.segment_length,
@@ -120,8 +129,14 @@ class QueryMaker:
         pairs = [(pool[c.left], pool[c.right], c.disagreement,
                   max(pool[c.left].timestep, pool[c.right].timestep)) for c in choices]
         twice = self._second_opinions(len(pairs)) if self.shared else [False] * len(pairs)
-        queries = iter(self.db.add_pairs(pairs, meta={RNG_KEY: self._rng.bit_generator.state},
-                                         second_opinions=twice))
+        try:
+            stored = self.db.add_pairs(pairs, meta={RNG_KEY: self._rng.bit_generator.state},
+                                       second_opinions=twice)
+        except ServerAwayError:
+            # Committed or not, as the connection dropped: read back before the next round.
+            self._unsure = True
+            raise
+        queries = iter(stored)
         asked = 0
         for (left, right, dis, _), again in zip(pairs, twice, strict=True):
             for _ in range(2 if again else 1):
@@ -138,8 +153,21 @@ class QueryMaker:
         return [math.floor((j + 1) * share) > math.floor(j * share)
                 for j in range(first, first + n)]
 
+    def _read_back(self) -> None:
+        """After pairs whose transaction may or may not have committed (the server went
+        away during it): the query count and the generator as the database has them, as a
+        resumed session takes them. Pairs that were stored are free in the pool, and come
+        to the queue by :meth:`sync_shared`."""
+        self._rng = session_rng(self.db, self.config.seed, 0, RNG_KEY)
+        self.state.queries_counted(self.db.num_queries())
+        self._pairs_asked = self.state.queries_made
+        self._next_sync = 0.0
+        self._unsure = False
+
     def render_pending(self, stop: threading.Event) -> None:
         """Render again the pairs asked before a stop (or undone long ago), first."""
+        if self._unsure:
+            self._read_back()
         if self.shared:
             self.sync_shared()
         while not stop.is_set():
@@ -225,11 +253,17 @@ class QueryMaker:
         torch.set_num_threads(1)
         try:
             while not stop.is_set():
-                self.render_pending(stop)
-                self.render_ahead(stop)
-                want = min(self.config.prefetch - self.pairs.depth(),
-                           allowed() - self.state.queries_made)
-                if self.ask(buffer, want, stop) == 0 and not stop.is_set():
+                try:
+                    self.render_pending(stop)
+                    self.render_ahead(stop)
+                    want = min(self.config.prefetch - self.pairs.depth(),
+                               allowed() - self.state.queries_made)
+                    asked = self.ask(buffer, want, stop)
+                except ServerAwayError as err:  # the round is made again once it is back
+                    self.watch.lost(err)
+                    self.watch.wait(stop)
+                    continue
+                if asked == 0 and not stop.is_set():
                     # Until a pair is taken (or a while: the schedule allows more queries
                     # as the agent trains, and a viewer may open). Not a fast poll: each
                     # wake-up takes the interpreter lock from the agent.

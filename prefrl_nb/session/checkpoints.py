@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -16,6 +17,17 @@ if TYPE_CHECKING:
 
 class NoPolicyError(RuntimeError):
     """The session has no saved policy yet; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class Saved:
+    """A checkpoint file written, to be indexed in the database (:meth:`Checkpoints.record`)."""
+
+    kind: str
+    """``policy`` or ``replay``."""
+    path: str
+    """As the index keeps it (see :meth:`Checkpoints.resolve`)."""
+    timesteps: int
 
 
 class Checkpoints:
@@ -69,22 +81,37 @@ class Checkpoints:
         return state
 
     def save_policy(self, model: Any) -> None:
-        self._save_agent("policy", "zip", model.save, int(model.num_timesteps))
+        self.record(self.write_policy(model))
 
-    def _save_agent(self, kind: str, suffix: str, save: Any, timesteps: int) -> None:
+    def write_policy(self, model: Any) -> Saved:
+        """The policy's file (its index in the database is :meth:`record`'s)."""
+        return self._write_agent("policy", "zip", model.save, int(model.num_timesteps))
+
+    def _write_agent(self, kind: str, suffix: str, save: Any, timesteps: int) -> Saved:
         self.folder.mkdir(parents=True, exist_ok=True)
         path = self.folder / f"{kind}_latest.{suffix}"
         tmp = self.folder / f"{kind}_tmp.{suffix}"
         save(tmp)
         os.replace(tmp, path)  # a crash mid-write never leaves a half file as "latest"
-        self.db.add_checkpoint(kind, self._relative(path), timesteps)
+        return Saved(kind, self._relative(path), timesteps)
+
+    def record(self, *saved: Saved | None) -> None:
+        """Index checkpoint files written (None: nothing was) in the database."""
+        for s in saved:
+            if s is not None:
+                self.db.add_checkpoint(s.kind, s.path, s.timesteps)
 
     def save_replay(self, model: Any) -> None:
         """An off-policy agent's replay buffer (its filled steps; nothing for PPO), beside
         the policy: a resumed agent trains on what it collected before."""
-        if getattr(model, "replay_buffer", None) is not None:
-            self._save_agent("replay", "pkl", model.save_replay_buffer,
-                             int(model.num_timesteps))
+        self.record(self.write_replay(model))
+
+    def write_replay(self, model: Any) -> Saved | None:
+        """The replay buffer's file, as :meth:`save_replay` (None for PPO)."""
+        if getattr(model, "replay_buffer", None) is None:
+            return None
+        return self._write_agent("replay", "pkl", model.save_replay_buffer,
+                                 int(model.num_timesteps))
 
     def replay_path(self) -> Path | None:
         """The latest saved replay buffer, or None (none saved, or an on-policy agent)."""

@@ -9,6 +9,9 @@ lets another process read while this one writes), so only the reward model cross
 pipe: the parent sends its current state with each request, the child fits it and sends
 the new state back, serialized with ``torch.save`` and loaded with ``weights_only=True``.
 The parent stays the one owner of the model: it publishes, normalizes and checkpoints.
+A fit that finds a shared session's database server away says so in its reply, and the
+parent raises the same :class:`~prefrl_nb.data.errors.ServerAwayError` a read of its own
+would: it waits for the server and fits again (:mod:`prefrl_nb.session.outage`).
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from prefrl_nb.data.errors import ServerAwayError
+from prefrl_nb.data.postgres import PgConnections
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.reward.ensemble import RewardEnsemble
 from prefrl_nb.reward.features import segment_features
@@ -229,6 +234,10 @@ def _map_leaves(value: Any, fn: Callable[[Any], Any]) -> Any:
     return fn(value)
 
 
+_SERVER_AWAY = "server away"
+"""A fit's reply that says the database server could not be reached, with its message."""
+
+
 class FitProcess:
     """A child process that fits a reward ensemble on request.
 
@@ -256,6 +265,8 @@ class FitProcess:
         Raises:
             prefrl_nb.session.child.ChildError: the fit raised (with the child's traceback), or
                 the child died.
+            ServerAwayError: the child could not read the labels: the session's database
+                server cannot be reached.
         """
         with self._lock:
             done, payload = self._child.call(
@@ -263,6 +274,8 @@ class FitProcess:
             )
         if not done or payload is None:
             return None
+        if payload[0] == _SERVER_AWAY:
+            raise ServerAwayError(payload[1])
         report, data, labels, new_rng_state = payload
         return FitResult(report, state_from_bytes(data), labels, new_rng_state)
 
@@ -296,13 +309,22 @@ class _Fitter:
                    else PreferenceDB(db_path, verify=False, cache_bytes=0))
         self.flag = flag
         self._evaluator: Any = None
+        self._renew = False
 
     def __call__(self, request: tuple[Any, ...]) -> Any:
         if request[0] == "evaluate":
             return self._evaluate(*request[1:])
         _, data, rng_state, normalization, patience = request
-        fitted = fit_from_state(self.ensemble, self.db, self.flag, state_from_bytes(data),
-                                rng_state, normalization, patience, cache=self.cache)
+        if self._renew:  # its pool may be waiting out the back-off of its reconnections
+            self._renew = False
+            if isinstance(self.db._connections, PgConnections):
+                self.db._connections.renew()
+        try:
+            fitted = fit_from_state(self.ensemble, self.db, self.flag, state_from_bytes(data),
+                                    rng_state, normalization, patience, cache=self.cache)
+        except ServerAwayError as err:
+            self._renew = True
+            return _SERVER_AWAY, str(err)
         if fitted is None:
             return None
         return fitted.report, state_to_bytes(fitted.state), fitted.labels, fitted.rng_state

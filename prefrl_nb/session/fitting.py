@@ -27,10 +27,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from prefrl_nb.config import OFF_POLICY, Config
+from prefrl_nb.data.errors import ServerAwayError
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.reward.features import with_flag
 from prefrl_nb.rl.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints, session_rng
+from prefrl_nb.session.outage import ServerWatch
 from prefrl_nb.session.state import SessionState
 
 if TYPE_CHECKING:
@@ -82,11 +84,13 @@ class RewardFitter:
         checkpoints: Where the fitted model is saved.
         ensemble_kwargs: Arguments of :class:`prefrl_nb.reward.ensemble.RewardEnsemble`.
         flag: Whether the reward model reads the absorbing-state flag.
+        watch: Whether the session's database server can be reached
+            (:mod:`prefrl_nb.session.outage`); None: a session in a file.
     """
 
     def __init__(
         self, config: Config, db: PreferenceDB, state: SessionState, checkpoints: Checkpoints,
-        ensemble_kwargs: dict[str, Any], flag: bool,
+        ensemble_kwargs: dict[str, Any], flag: bool, watch: ServerWatch | None = None,
     ) -> None:
         self.config = config
         self.db = db
@@ -94,6 +98,7 @@ class RewardFitter:
         self.checkpoints = checkpoints
         self.ensemble_kwargs = ensemble_kwargs
         self.flag = flag
+        self.watch = watch or ServerWatch()
         self._rng = session_rng(db, config.seed, 1, RNG_KEY)
         self._ensemble: RewardEnsemble | None = None
         self._published: RewardEnsemble | None = None
@@ -278,30 +283,36 @@ class RewardFitter:
 
         try:
             while not stop.is_set():
-                n = self.db.num_comparisons(trainable_only=True)
-                if n >= 2 and n != self.fitted_labels and taken():
-                    alongside = beside_rl()
-                    t0 = time.monotonic()
-                    # A refit beside the agent stops when it stops improving; the fit the
-                    # agent waits for (the initial labels) runs in full.
-                    patience = self.config.fit_patience if alongside else None
-                    if not self.fit_now(buffer, stop, patience=patience):
+                try:
+                    n = self.db.num_comparisons(trainable_only=True)
+                    if n >= 2 and n != self.fitted_labels and taken():
+                        alongside = beside_rl()
+                        t0 = time.monotonic()
+                        # A refit beside the agent stops when it stops improving; the fit
+                        # the agent waits for (the initial labels) runs in full.
+                        patience = self.config.fit_patience if alongside else None
+                        if not self.fit_now(buffer, stop, patience=patience):
+                            stop.wait(IDLE_WAIT_S)
+                            continue
+                        count = rollouts() if alongside and rollouts is not None else None
+                        published_at = None if count is None else (count, time.monotonic())
+                        if alongside and (not self.config.child_processes or _cores() <= 2):
+                            # Fitting beside the agent takes at most half a core where the
+                            # agent and the clip renderer need the rest (two cores), or
+                            # where it shares the agent's interpreter (a thread). Labels
+                            # that arrive meanwhile are all in the next fit. A fit that ran
+                            # while RL waited for it (the initial labels) is followed at
+                            # once by the next.
+                            stop.wait(time.monotonic() - t0)
+                    elif (self.fitted_labels > 0
+                          and time.monotonic() - last_norm > NORMALIZE_EVERY_S):
+                        self.refresh_normalization(buffer)
+                        last_norm = time.monotonic()
+                    else:
                         stop.wait(IDLE_WAIT_S)
-                        continue
-                    count = rollouts() if alongside and rollouts is not None else None
-                    published_at = None if count is None else (count, time.monotonic())
-                    if alongside and (not self.config.child_processes or _cores() <= 2):
-                        # Fitting beside the agent takes at most half a core where the agent
-                        # and the clip renderer need the rest (two cores), or where it
-                        # shares the agent's interpreter (a thread). Labels that arrive
-                        # meanwhile are all in the next fit. A fit that ran while RL waited
-                        # for it (the initial labels) is followed at once by the next.
-                        stop.wait(time.monotonic() - t0)
-                elif self.fitted_labels > 0 and time.monotonic() - last_norm > NORMALIZE_EVERY_S:
-                    self.refresh_normalization(buffer)
-                    last_norm = time.monotonic()
-                else:
-                    stop.wait(IDLE_WAIT_S)
+                except ServerAwayError as err:  # fitted again once it is back
+                    self.watch.lost(err)
+                    self.watch.wait(stop)
         finally:
             self.close()
 

@@ -17,6 +17,7 @@ import socket
 from pathlib import Path
 from typing import IO, Any
 
+from prefrl_nb.data.errors import DatabaseError, ServerAwayError
 from prefrl_nb.data.postgres import PgConnections
 from prefrl_nb.data.store import PreferenceDB
 
@@ -84,11 +85,14 @@ class ServerRunnerLock:
     advisory lock, held on a connection of its own while the session runs. The server
     releases it when that connection ends (the runner stopped, its process died, or its
     machine went away), so a crash never leaves the session locked, and runners on
-    different machines are kept apart."""
+    different machines are kept apart. A restart of the server ends the connection too:
+    :meth:`keep` takes the lock again once the server is back."""
 
     def __init__(self, db: PreferenceDB) -> None:
         self.db = db
         self._con: Any = None
+        self._name = f"prefrl-nb runner {os.getpid()}@{socket.gethostname()}"[:63]
+        self._backend = -1  # the server's process of the lock's connection, once taken
 
     @property
     def held(self) -> bool:
@@ -98,27 +102,79 @@ class ServerRunnerLock:
         """Take the hold, or raise :class:`SessionBusyError` naming who has it."""
         if self._con is not None:
             return
+        holder, _ = self._take()
+        if holder is not None:
+            raise SessionBusyError(
+                f"the session {self.db.location} is already running in {holder} (stop it "
+                "there with wb.stop(), or end that process). Only one runner may train a "
+                "session; you can still read it here, or label it with prefrl_nb.join(url)."
+            )
+
+    def keep(self) -> bool:
+        """Make sure the hold is still this runner's: its connection answers, or (the
+        server ended it, and the lock with it: a restart) the lock is taken again.
+
+        Returns:
+            True when the lock was taken again.
+
+        Raises:
+            ServerAwayError: the server cannot be reached (or still holds this runner's
+                old connection); the lock is not held now.
+            SessionBusyError: another runner took the session while the lock was not held.
+        """
+        import psycopg
+
+        con = self._con
+        if con is not None:
+            try:
+                con.execute("SELECT 1")
+                return False
+            except psycopg.Error:
+                self._con = None
+                con.close()
+        lost = self._backend
+        try:
+            holder, backend = self._take()
+        except (DatabaseError, psycopg.Error) as err:  # away, or starting up, still
+            raise ServerAwayError(" ".join(str(err).split())) from None
+        if holder is not None and backend == lost:
+            # A cut network rather than a restart: the server has not yet noticed that
+            # this runner's old connection is gone, and holds the lock for it.
+            raise ServerAwayError(f"the server of {self.db.location} still holds this "
+                                  "runner's lock on a connection it lost")
+        if holder is not None:
+            raise SessionBusyError(
+                f"while the database server of {self.db.location} could not be reached, "
+                f"another runner took the session: {holder}. This runner stopped without "
+                "saving, so as not to write over that runner's checkpoints; every "
+                "acknowledged answer is on the server. Go on in that runner, or stop it "
+                "there (wb.stop()) and start this session again here with "
+                "Workbench.open(url).start()."
+            )
+        return True
+
+    def _take(self) -> tuple[str | None, int]:
+        """Try to take the lock on a new connection: (None, its server process) when
+        taken, else (the holder's name, its process and machine; its server process)."""
         server = _server(self.db)
-        name = f"prefrl-nb runner {os.getpid()}@{socket.gethostname()}"[:63]
-        con = server.dedicated(application_name=name)
+        con = server.dedicated(application_name=self._name)
         try:
             got = con.execute("SELECT pg_try_advisory_lock(%s, hashtext(%s))",
                               (_ADVISORY_KEY, server.schema)).fetchone()
-            if not (got and got[0]):
-                holder = con.execute(
-                    "SELECT a.application_name FROM pg_locks l JOIN pg_stat_activity a "
-                    "ON a.pid = l.pid WHERE " + _RUNNER_LOCK, (_ADVISORY_KEY, server.schema),
-                ).fetchone()
-                raise SessionBusyError(
-                    f"the session {self.db.location} is already running in "
-                    f"{(holder and holder[0]) or 'another process'} (stop it there with "
-                    "wb.stop(), or end that process). Only one runner may train a session; "
-                    "you can still read it here, or label it with prefrl_nb.join(url)."
-                )
+            if got and got[0]:
+                self._con, self._backend = con, int(con.info.backend_pid)
+                return None, self._backend
+            holder = con.execute(
+                "SELECT a.application_name, l.pid FROM pg_locks l JOIN pg_stat_activity a "
+                "ON a.pid = l.pid WHERE " + _RUNNER_LOCK, (_ADVISORY_KEY, server.schema),
+            ).fetchone()
         except BaseException:
             con.close()
             raise
-        self._con = con
+        con.close()
+        if holder is None:
+            return "another process", -2
+        return str(holder[0] or "another process"), int(holder[1])
 
     def release(self) -> None:
         con, self._con = self._con, None

@@ -164,6 +164,12 @@ class SessionState:
         with self._lock:
             self._queries_made += 1
 
+    def queries_counted(self, queries: int) -> None:
+        """The database holds ``queries`` queries (counted again after the server went
+        away while some were being stored)."""
+        with self._lock:
+            self._queries_made = int(queries)
+
     @property
     def queries_made(self) -> int:
         with self._lock:

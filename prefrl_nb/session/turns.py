@@ -26,6 +26,7 @@ from prefrl_nb.rl.learned_reward import Predictor
 from prefrl_nb.rl.rollouts import RolloutBuffer
 from prefrl_nb.session.asking import QueryMaker
 from prefrl_nb.session.fitting import PendingFit, RewardFitter
+from prefrl_nb.session.outage import ServerWatch
 from prefrl_nb.session.schedule import lockstep_queries
 from prefrl_nb.session.state import SessionState
 
@@ -42,13 +43,16 @@ class Turns(Protocol):
 
 class _Shared:
     def __init__(self, config: Config, db: PreferenceDB, state: SessionState,
-                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer) -> None:
+                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer,
+                 watch: ServerWatch | None = None) -> None:
         self.config = config
         self.db = db
         self.state = state
         self.asker = asker
         self.fitter = fitter
         self.buffer = buffer
+        # Each turn that finds the database server away waits for it, then is taken again.
+        self.watch = watch or ServerWatch()
 
     def predictor(self) -> Predictor | None:
         published = self.fitter.published
@@ -74,7 +78,8 @@ class Concurrent(_Shared):
             return
         self.state.set_phase("waiting_for_labels")
         needed = min(self.config.initial_labels, self.config.label_budget)
-        while not stop.is_set() and (self.state.labels < needed or self._fit_due()):
+        while not stop.is_set() and (self.state.labels < needed
+                                     or self.watch.call(self._fit_due, stop)):
             stop.wait(0.05)
 
     def before_rollout(self, timesteps: int, stop: threading.Event) -> None:
@@ -89,8 +94,9 @@ class Lockstep(_Shared):
     """
 
     def __init__(self, config: Config, db: PreferenceDB, state: SessionState,
-                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer) -> None:
-        super().__init__(config, db, state, asker, fitter, buffer)
+                 asker: QueryMaker, fitter: RewardFitter, buffer: RolloutBuffer,
+                 watch: ServerWatch | None = None) -> None:
+        super().__init__(config, db, state, asker, fitter, buffer, watch)
         self.lag = self.config.experimental.lockstep_fit_lag
         self._rollouts = 0
         self._pending: PendingFit | None = None
@@ -102,10 +108,12 @@ class Lockstep(_Shared):
     def close(self) -> None:
         pending, self._pending = self._pending, None
         try:
-            if pending is not None and self._stop is not None and not self._stop.is_set():
+            stop = self._stop
+            if pending is not None and stop is not None and not stop.is_set():
                 # Training ended before the last fit was due: its labels still make the
                 # session's final reward model.
-                self.fitter.finish_fit(pending, self.buffer, self._stop)
+                self.watch.call(lambda: self.fitter.finish_fit(pending, self.buffer, stop),
+                                stop)
         except Exception:  # noqa: BLE001 - the policy is still saved after this
             self.state.fail("fit", traceback.format_exc())
         finally:
@@ -116,11 +124,14 @@ class Lockstep(_Shared):
 
     def before_training(self, stop: threading.Event) -> None:
         self._stop = stop
-        self._round(self.config.initial_labels, stop)
+        self.watch.call(lambda: self._round(self.config.initial_labels, stop), stop)
 
     def before_rollout(self, timesteps: int, stop: threading.Event) -> None:
         self._stop = stop
         self._rollouts += 1
+        self.watch.call(lambda: self._turn(timesteps, stop), stop)
+
+    def _turn(self, timesteps: int, stop: threading.Event) -> None:
         target = lockstep_queries(self.config, timesteps)
         round_due = target > self.state.queries_made
         if self._pending is not None:
@@ -137,6 +148,14 @@ class Lockstep(_Shared):
         else:
             self.fitter.refresh_normalization(self.buffer)
 
+    def _unanswered(self, stop: threading.Event) -> bool:
+        """Whether a query waits for its answer still; if so, its pairs are made ready."""
+        if self.db.num_queries(pending_only=True) == 0:
+            return False
+        self.asker.render_pending(stop)  # an answer undone long ago is asked again
+        self.asker.render_ahead(stop)  # clips for the pairs a viewer shows next
+        return True
+
     def _round(self, target: int, stop: threading.Event) -> None:
         """Ask up to ``target`` queries in all, wait for every answer, then fit."""
         self.asker.render_pending(stop)
@@ -149,9 +168,7 @@ class Lockstep(_Shared):
         self.state.set_phase("waiting_for_labels")
         # Every query asked is answered (a second opinion on an old pair adds an answer
         # without asking anything of this round, so answers are not counted).
-        while not stop.is_set() and self.db.num_queries(pending_only=True) > 0:
-            self.asker.render_pending(stop)  # an answer undone long ago is asked again
-            self.asker.render_ahead(stop)  # clips for the pairs a viewer shows next
+        while not stop.is_set() and self.watch.call(lambda: self._unanswered(stop), stop):
             stop.wait(0.02)
         if not stop.is_set() and self._fit_due():
             # The first fit runs in full; later ones start from the last model, and with

@@ -43,6 +43,9 @@ class Status:
     """Whether the processes take turns (reproducible) rather than run at once."""
     own_labels: int | None = None
     """A labeller who joined a shared session: their own answers (None for the runner)."""
+    server_away: str | None = None
+    """While a shared session's database server cannot be reached: since when, and what
+    the runner does meanwhile; None while it can."""
 
 
 @dataclass(frozen=True)

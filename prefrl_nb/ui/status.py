@@ -25,6 +25,8 @@ def waiting_text(status: Status) -> str:
         return f"Training {status.phase}: no more pairs to judge."
     if status.phase == "created":
         return "The workbench has not started yet: run wb.start()."
+    if status.server_away:
+        return status.server_away[0].upper() + status.server_away[1:] + "."
     if status.phase == "server_away":
         return ("The session's database server cannot be reached: this panel reconnects by "
                 "itself once it is back; every answer it acknowledged is kept.")
@@ -58,7 +60,9 @@ def status_html(
         teacher: The synthetic teacher answering through the panel, if any.
         teacher_left: Answers it still gives; None: every pair.
     """
-    parts = [
+    parts = [] if status.server_away is None else [
+        f"<b>database server away</b>: {html.escape(status.server_away)}"]
+    parts += [
         f"<b>labels</b> {status.labels} / {status.label_budget}"
         + ("" if status.own_labels is None else f" ({status.own_labels} yours)"),
         f"<b>ready</b> {status.queue_depth} queued + {held} here",

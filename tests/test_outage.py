@@ -113,6 +113,7 @@ def test_a_restart_of_the_server_mid_session_is_ridden_out(
         wb.start()
         ana = prefrl_nb.join(url, labeller="teacher:ana")
         acked = Acknowledged(ana)
+        wb.teach(PerfectTeacher(), interval=0.2)  # the runner's kernel labels too
         try:
             # Mid-session: the agent trains on r̂, and most labels are still to come.
             assert until(lambda: wb.status().phase == "training" and wb.status().labels >= 8,
@@ -149,12 +150,15 @@ def test_a_restart_of_the_server_mid_session_is_ridden_out(
             final = wb.status()
             assert final.error is None and final.timesteps == cfg.total_timesteps
         finally:
+            wb.teach(None)
             acked.stop()
             ana.close()
         assert acked.errors == []
     took = time.monotonic() - started
     stored = check_every_acknowledged_answer_is_stored_once(url, acked)
     assert stored == cfg.label_budget
+    with PreferenceDB(url) as db:
+        assert {c.labeller for c in db.comparisons()} == {"teacher:ana", "teacher:perfect"}
     assert any(t < stopped for t, _ in acked.answers)  # acknowledged before the outage
     assert any(t > restarted for t, _ in acked.answers)  # and after: ana reconnected
     lost = [r for r in caplog.records if "cannot be reached" in r.getMessage()]

@@ -91,7 +91,7 @@ class ServerWatch:
             log.warning("the database server of %s cannot be reached (%s); the runner waits "
                         "for it for up to %.0f s and goes on by itself when it is back",
                         self.location, self._why, self.limit_s)
-        self._wake.set()
+            self._wake.set()  # the watch's thread looks at once, then every LOOK_EVERY_S
 
     def wait(self, stop: threading.Event | None = None, timeout: float | None = None) -> bool:
         """Block while the server is away.

@@ -517,7 +517,8 @@ class PgConnections:
                 con.execute("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ, READ ONLY")
                 yield PgConnection(con)
 
-    def dedicated(self, application_name: str = "prefrl-nb") -> psycopg.Connection[Any]:
+    def dedicated(self, application_name: str = "prefrl-nb", *,
+                  connect_timeout: int = _CONNECT_TIMEOUT_S) -> psycopg.Connection[Any]:
         """A connection of its own, outside the pool (autocommit, the session's schema),
         for a hold that lasts as long as the connection: the caller closes it."""
         import psycopg
@@ -525,7 +526,7 @@ class PgConnections:
         self._check_open()
         try:
             con = psycopg.connect(self.conninfo, autocommit=True,
-                                  connect_timeout=_CONNECT_TIMEOUT_S,
+                                  connect_timeout=connect_timeout,
                                   application_name=application_name)
         except psycopg.Error as e:
             raise DatabaseError(_describe(e, self.shown)) from None

@@ -80,9 +80,6 @@ class Checkpoints:
         state: dict[str, Any] = torch.load(self.resolve(ref["path"]), weights_only=True)
         return state
 
-    def save_policy(self, model: Any) -> None:
-        self.record(self.write_policy(model))
-
     def write_policy(self, model: Any) -> Saved:
         """The policy's file (its index in the database is :meth:`record`'s)."""
         return self._write_agent("policy", "zip", model.save, int(model.num_timesteps))
@@ -101,13 +98,10 @@ class Checkpoints:
             if s is not None:
                 self.db.add_checkpoint(s.kind, s.path, s.timesteps)
 
-    def save_replay(self, model: Any) -> None:
-        """An off-policy agent's replay buffer (its filled steps; nothing for PPO), beside
-        the policy: a resumed agent trains on what it collected before."""
-        self.record(self.write_replay(model))
-
     def write_replay(self, model: Any) -> Saved | None:
-        """The replay buffer's file, as :meth:`save_replay` (None for PPO)."""
+        """An off-policy agent's replay buffer (its filled steps; None for PPO), beside the
+        policy: a resumed agent trains on what it collected before. Its index is
+        :meth:`record`'s."""
         if getattr(model, "replay_buffer", None) is None:
             return None
         return self._write_agent("replay", "pkl", model.save_replay_buffer,

@@ -78,6 +78,8 @@ class RunnerLock:
 
 
 _ADVISORY_KEY = 0x50524546  # "PREF": our advisory locks, apart from other programs' ones
+_RETAKE_TIMEOUT_S = 3
+"""Seconds a try to take the lock back may wait for a connection (libpq's least is 2)."""
 
 
 class ServerRunnerLock:
@@ -134,7 +136,8 @@ class ServerRunnerLock:
                 con.close()
         lost = self._backend
         try:
-            holder, backend = self._take()
+            # Not long per try: the runner's stop() waits for whoever tries.
+            holder, backend = self._take(connect_timeout=_RETAKE_TIMEOUT_S)
         except (DatabaseError, psycopg.Error) as err:  # away, or starting up, still
             raise ServerAwayError(" ".join(str(err).split())) from None
         if holder is not None and backend == lost:
@@ -153,11 +156,11 @@ class ServerRunnerLock:
             )
         return True
 
-    def _take(self) -> tuple[str | None, int]:
+    def _take(self, **connect: Any) -> tuple[str | None, int]:
         """Try to take the lock on a new connection: (None, its server process) when
         taken, else (the holder's name, its process and machine; its server process)."""
         server = _server(self.db)
-        con = server.dedicated(application_name=self._name)
+        con = server.dedicated(application_name=self._name, **connect)
         try:
             got = con.execute("SELECT pg_try_advisory_lock(%s, hashtext(%s))",
                               (_ADVISORY_KEY, server.schema)).fetchone()

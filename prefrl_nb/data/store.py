@@ -21,7 +21,8 @@ Three promises shape the implementation:
 
 The parts of the database each have their module: the segment blob in
 :mod:`prefrl_nb.data.codec`, the cache of decoded segments in :mod:`prefrl_nb.data.cache`,
-the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`, the writer
+the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`, segments as
+rows (written, read back, checked) in :mod:`prefrl_nb.data.segment_rows`, the writer
 and the pool of readers in :mod:`prefrl_nb.data.connections`, the PostgreSQL engine (a URL
 where a path goes: several labellers on one session) in :mod:`prefrl_nb.data.postgres`,
 handing pairs out to them in :mod:`prefrl_nb.data.handout`, export and import in
@@ -42,21 +43,17 @@ from __future__ import annotations
 
 import json
 import os
-import struct
 import time
-import zlib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
 from prefrl_nb.data.cache import SegmentCache
-from prefrl_nb.data.codec import decode_segment, encode_segment
 from prefrl_nb.data.connections import Connection, Connections
 from prefrl_nb.data.errors import (
     AlreadyAnsweredError,
-    CorruptDatabaseError,
     NotFoundError,
     PermissionDeniedError,
 )
@@ -67,7 +64,6 @@ from prefrl_nb.data.schema import (
     _COMPARISON_COLUMNS,
     _MU_SQL,
     _QUERY_COLUMNS,
-    _SEGMENT_COLUMNS,
     _comparison_from_row,
     _index,
     _insert_comparison,
@@ -76,10 +72,16 @@ from prefrl_nb.data.schema import (
     _query_from_row,
     _to_json,
 )
+from prefrl_nb.data.segment_rows import (
+    _count_segments,
+    _decode_row,
+    _insert_segments,
+    _require_segments,
+    _segment_rows,
+    _select_segments,
+)
 from prefrl_nb.data.segments import Comparison, Label, Query, Segment, check_labeller, label_to_mu
 from prefrl_nb.data.transfer import ImportResult, export_db, import_into
-
-_IN_CHUNK = 500  # ids per "IN (...)" query, well under SQLite's bound-parameter limit
 
 
 class PreferenceDB:
@@ -181,9 +183,9 @@ class PreferenceDB:
 
     def add_segments(self, segs: Sequence[Segment]) -> list[int]:
         """Store segments in one transaction; returns their ids in order."""
-        rows = self._segment_rows(segs)  # encoded before taking the write lock
+        rows = _segment_rows(segs)  # encoded before taking the write lock
         with self._connections.write() as con:
-            ids = self._insert_segments(con, rows)
+            ids = _insert_segments(con, rows)
         self._cache.put_many(zip(ids, segs, strict=True))
         return ids
 
@@ -201,11 +203,11 @@ class PreferenceDB:
                 same two segments, returned right after the first (``Config.overlap``; on
                 a shared session two labellers answer them)."""
         segs = [seg for left, right, _, _ in pairs for seg in (left, right)]
-        rows = self._segment_rows(segs)
+        rows = _segment_rows(segs)
         texts = {key: _meta_text(key, value) for key, value in (meta or {}).items()}
         now = time.time()
         with self._connections.write() as con:
-            ids = self._insert_segments(con, rows)
+            ids = _insert_segments(con, rows)
             twice = list(second_opinions) + [False] * (len(pairs) - len(second_opinions))
             queries = self._insert_queries(con, [
                 row
@@ -218,30 +220,6 @@ class PreferenceDB:
             self._notify_new_pairs(con, queries)
         self._cache.put_many(zip(ids, segs, strict=True))
         return queries
-
-    def _segment_rows(self, segs: Sequence[Segment]) -> list[tuple[Any, ...]]:
-        now = time.time()
-        rows = []
-        for seg in segs:
-            if not isinstance(seg, Segment):
-                raise TypeError(f"add_segments takes Segment objects, got {type(seg).__name__}")
-            blob = encode_segment(seg)
-            rows.append((
-                str(seg.env_id), _index(seg.timestep, "segment timestep"),
-                _index(seg.episode, "segment episode"), _index(seg.start, "segment start"),
-                len(seg), now, zlib.crc32(blob), blob,
-            ))
-        return rows
-
-    @staticmethod
-    def _insert_segments(con: Connection, rows: Sequence[tuple[Any, ...]]) -> list[int]:
-        return [
-            cast(int, con.execute(
-                "INSERT INTO segments (env_id, timestep, episode, start, length, "
-                "created_at, checksum, data) VALUES (?, ?, ?, ?, ?, ?, ?, ?)", row,
-            ).lastrowid)
-            for row in rows
-        ]
 
     def get_segment(self, segment_id: int) -> Segment:
         """One stored segment (read-only arrays; the same object while it stays cached).
@@ -258,15 +236,9 @@ class PreferenceDB:
         found = self._cache.get_many(wanted)
         missing = sorted(set(wanted) - found.keys())
         if missing:
-            rows = []
             with self._connections.read() as con:
-                for k in range(0, len(missing), _IN_CHUNK):
-                    chunk = missing[k : k + _IN_CHUNK]
-                    rows += con.execute(
-                        f"SELECT {_SEGMENT_COLUMNS} FROM segments "
-                        f"WHERE id IN ({', '.join('?' * len(chunk))})", chunk,
-                    ).fetchall()
-            decoded = [(row[0], self._decode_row(row)) for row in rows]
+                rows = _select_segments(con, missing)
+            decoded = [(row[0], _decode_row(row, self.location)) for row in rows]
             found.update(decoded)
             self._cache.put_many(decoded, protect=found.keys())
             absent = [i for i in missing if i not in found]
@@ -277,39 +249,9 @@ class PreferenceDB:
                 )
         return [found[i] for i in wanted]
 
-    def _decode_row(self, row: Sequence[Any]) -> Segment:
-        sid, env_id, timestep, episode, start, checksum, blob = row
-        if zlib.crc32(blob) != checksum:
-            raise CorruptDatabaseError(
-                f"segment {sid} in {self.location} is damaged (checksum mismatch); "
-                "restore the file from a backup or an export"
-            )
-        try:
-            return decode_segment(
-                blob, env_id=env_id, timestep=timestep, episode=episode, start=start
-            )
-        except (ValueError, KeyError, TypeError, struct.error) as e:
-            raise CorruptDatabaseError(
-                f"segment {sid} in {self.location} cannot be decoded: {e}"
-            ) from e
-
     def num_segments(self) -> int:
         with self._connections.read() as con:
-            return int(con.execute("SELECT count(*) FROM segments").fetchone()[0])
-
-    def _require_segments(self, con: Connection, ids: Iterable[int]) -> None:
-        need = sorted(set(ids))
-        have = {
-            r[0] for r in con.execute(
-                f"SELECT id FROM segments WHERE id IN ({', '.join('?' * len(need))})", need
-            )
-        }
-        absent = [i for i in need if i not in have]
-        if absent:
-            raise NotFoundError(
-                f"no segment with id {', '.join(map(str, absent))} in {self.location}; "
-                "store segments with add_segment before referring to them"
-            )
+            return _count_segments(con)
 
     # -- queries --------------------------------------------------------------------------
 
@@ -332,7 +274,8 @@ class PreferenceDB:
         ]
         with self._connections.write() as con:
             if rows:
-                self._require_segments(con, [r[0] for r in rows] + [r[1] for r in rows])
+                _require_segments(con, [r[0] for r in rows] + [r[1] for r in rows],
+                                  self.location)
             queries = self._insert_queries(con, rows)
             self._notify_new_pairs(con, queries)
             return queries
@@ -454,8 +397,8 @@ class PreferenceDB:
                 )
         with self._connections.write() as con:
             if comps:
-                self._require_segments(
-                    con, [c.left_id for c in comps] + [c.right_id for c in comps]
+                _require_segments(
+                    con, [c.left_id for c in comps] + [c.right_id for c in comps], self.location
                 )
             return [_insert_comparison(con, c) for c in comps]
 

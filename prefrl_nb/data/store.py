@@ -22,7 +22,8 @@ Three promises shape the implementation:
 The parts of the database each have their module: the segment blob in
 :mod:`prefrl_nb.data.codec`, the cache of decoded segments in :mod:`prefrl_nb.data.cache`,
 the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`, segments as
-rows (written, read back, checked) in :mod:`prefrl_nb.data.segment_rows`, the writer
+rows (written, read back, checked) in :mod:`prefrl_nb.data.segment_rows`, the queries and
+which of them are pending in :mod:`prefrl_nb.data.queries`, the writer
 and the pool of readers in :mod:`prefrl_nb.data.connections`, the PostgreSQL engine (a URL
 where a path goes: several labellers on one session) in :mod:`prefrl_nb.data.postgres`,
 handing pairs out to them in :mod:`prefrl_nb.data.handout`, export and import in
@@ -59,6 +60,13 @@ from prefrl_nb.data.errors import (
 )
 from prefrl_nb.data.parquet import export_parquet, import_parquet
 from prefrl_nb.data.postgres import PgConnections, is_url
+from prefrl_nb.data.queries import (
+    _count_queries,
+    _insert_queries,
+    _notify_new_pairs,
+    _pending_queries,
+    _select_query,
+)
 from prefrl_nb.data.schema import (
     _CANT_TELL,
     _COMPARISON_COLUMNS,
@@ -145,10 +153,6 @@ class PreferenceDB:
         # Row locks are the server's way to keep two answers to one query apart; SQLite's
         # single writer already does (and has no FOR UPDATE).
         self._for_update = " FOR UPDATE" if self.engine == "postgresql" else ""
-        # A server session keeps whether a query is answered in its row (schema version 2),
-        # which a partial index finds; a file asks its comparisons' UNIQUE (query_id) index.
-        self._pending = ("NOT q.answered" if self.engine == "postgresql" else
-                         "NOT EXISTS (SELECT 1 FROM comparisons c WHERE c.query_id = q.id)")
 
     @property
     def engine(self) -> str:
@@ -209,7 +213,7 @@ class PreferenceDB:
         with self._connections.write() as con:
             ids = _insert_segments(con, rows)
             twice = list(second_opinions) + [False] * (len(pairs) - len(second_opinions))
-            queries = self._insert_queries(con, [
+            queries = _insert_queries(con, [
                 row
                 for i, (_, _, dis, ts) in enumerate(pairs)
                 for row in [(ids[2 * i], ids[2 * i + 1], _opt_float(dis, "disagreement"),
@@ -217,7 +221,7 @@ class PreferenceDB:
             ])
             for key, text in texts.items():
                 self._put_meta(con, key, text)
-            self._notify_new_pairs(con, queries)
+            _notify_new_pairs(con, self._connections, queries)
         self._cache.put_many(zip(ids, segs, strict=True))
         return queries
 
@@ -276,51 +280,26 @@ class PreferenceDB:
             if rows:
                 _require_segments(con, [r[0] for r in rows] + [r[1] for r in rows],
                                   self.location)
-            queries = self._insert_queries(con, rows)
-            self._notify_new_pairs(con, queries)
+            queries = _insert_queries(con, rows)
+            _notify_new_pairs(con, self._connections, queries)
             return queries
-
-    def _notify_new_pairs(self, con: Connection, queries: Sequence[Query]) -> None:
-        """On a server, tell the labellers listening that pairs came (delivered when the
-        transaction commits): they lease them at once instead of at their next look."""
-        if queries and isinstance(self._connections, PgConnections):
-            con.execute("SELECT pg_notify(?, 'pairs')", (self._connections.channel,))
-
-    @staticmethod
-    def _insert_queries(con: Connection, rows: Sequence[tuple[Any, ...]]) -> list[Query]:
-        out = []
-        for row in rows:
-            qid = con.execute(
-                "INSERT INTO queries (left_id, right_id, disagreement, timestep, created_at) "
-                "VALUES (?, ?, ?, ?, ?)", row,
-            ).lastrowid
-            out.append(_query_from_row((qid, *row)))
-        return out
 
     def get_query(self, query_id: int) -> Query:
         qid = _index(query_id, "query id")
         with self._connections.read() as con:
-            row = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id = ?", (qid,)
-            ).fetchone()
-        if row is None:
+            query = _select_query(con, qid)
+        if query is None:
             raise NotFoundError(f"no query with id {qid} in {self.location}")
-        return _query_from_row(row)
+        return query
 
     def pending_queries(self) -> list[Query]:
         """Queries without an answer yet, oldest first."""
         with self._connections.read() as con:
-            rows = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries q WHERE {self._pending} ORDER BY id"
-            ).fetchall()
-        return [_query_from_row(r) for r in rows]
+            return _pending_queries(con, self.engine)
 
     def num_queries(self, *, pending_only: bool = False) -> int:
-        sql = "SELECT count(*) FROM queries q"
-        if pending_only:
-            sql += f" WHERE {self._pending}"
         with self._connections.read() as con:
-            return int(con.execute(sql).fetchone()[0])
+            return _count_queries(con, self.engine, pending_only=pending_only)
 
     # -- comparisons ------------------------------------------------------------------------
 
@@ -435,10 +414,7 @@ class PreferenceDB:
                     "labeller may undo only their own answers")
             if row[0] is None:
                 return None
-            qrow = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id = ?", (row[0],)
-            ).fetchone()
-        return _query_from_row(qrow)
+            return _select_query(con, row[0])
 
     def comparisons(self, *, include_cant_tell: bool = True) -> list[Comparison]:
         """All comparisons ordered by id."""

@@ -23,7 +23,8 @@ The parts of the database each have their module: the segment blob in
 :mod:`prefrl_nb.data.codec`, the cache of decoded segments in :mod:`prefrl_nb.data.cache`,
 the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`, segments as
 rows (written, read back, checked) in :mod:`prefrl_nb.data.segment_rows`, the queries and
-which of them are pending in :mod:`prefrl_nb.data.queries`, the writer
+which of them are pending in :mod:`prefrl_nb.data.queries`, answers (recorded once,
+undone, read as training data) in :mod:`prefrl_nb.data.answers`, the writer
 and the pool of readers in :mod:`prefrl_nb.data.connections`, the PostgreSQL engine (a URL
 where a path goes: several labellers on one session) in :mod:`prefrl_nb.data.postgres`,
 handing pairs out to them in :mod:`prefrl_nb.data.handout`, export and import in
@@ -51,13 +52,17 @@ from typing import Any, cast
 
 import numpy as np
 
+from prefrl_nb.data.answers import (
+    _answer_query,
+    _count_comparisons,
+    _delete_comparison,
+    _select_comparison,
+    _select_comparisons,
+    _training_labellers,
+)
 from prefrl_nb.data.cache import SegmentCache
 from prefrl_nb.data.connections import Connection, Connections
-from prefrl_nb.data.errors import (
-    AlreadyAnsweredError,
-    NotFoundError,
-    PermissionDeniedError,
-)
+from prefrl_nb.data.errors import NotFoundError
 from prefrl_nb.data.parquet import export_parquet, import_parquet
 from prefrl_nb.data.postgres import PgConnections, is_url
 from prefrl_nb.data.queries import (
@@ -68,16 +73,10 @@ from prefrl_nb.data.queries import (
     _select_query,
 )
 from prefrl_nb.data.schema import (
-    _CANT_TELL,
-    _COMPARISON_COLUMNS,
-    _MU_SQL,
-    _QUERY_COLUMNS,
-    _comparison_from_row,
     _index,
     _insert_comparison,
     _meta_text,
     _opt_float,
-    _query_from_row,
     _to_json,
 )
 from prefrl_nb.data.segment_rows import (
@@ -150,9 +149,6 @@ class PreferenceDB:
             self.source = self.location = str(self.path)
             self.name = self.path.name
             self._connections = Connections(self.path, verify=verify)
-        # Row locks are the server's way to keep two answers to one query apart; SQLite's
-        # single writer already does (and has no FOR UPDATE).
-        self._for_update = " FOR UPDATE" if self.engine == "postgresql" else ""
 
     @property
     def engine(self) -> str:
@@ -328,28 +324,8 @@ class PreferenceDB:
         rt = _opt_float(response_time, "response time")
         now = time.time()
         with self._connections.write() as con:
-            row = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id = ?{self._for_update}", (qid,)
-            ).fetchone()
-            if row is None:
-                raise NotFoundError(f"no query with id {qid} in {self.location}")
-            query = _query_from_row(row)
-            prior = con.execute(
-                "SELECT id, label, labeller FROM comparisons WHERE query_id = ?", (qid,)
-            ).fetchone()
-            if prior is not None:
-                raise AlreadyAnsweredError(
-                    f"query {qid} already has an answer ({prior[1]!r} by {prior[2]}, "
-                    f"comparison {prior[0]}); undo that comparison first to change it"
-                )
-            comp = Comparison(
-                left_id=query.left_id, right_id=query.right_id, label=cast(Label, label),
-                labeller=labeller, created_at=now, response_time=rt,
-                disagreement=query.disagreement, timestep=query.timestep, query_id=qid,
-            )
-            if self.engine == "postgresql":  # the pair's lease ends with its answer
-                con.execute("DELETE FROM leases WHERE query_id = ?", (qid,))
-            return _insert_comparison(con, comp)
+            return _answer_query(con, qid, label, labeller, rt, now, engine=self.engine,
+                                 location=self.location)
 
     def add_comparison(
         self, left_id: int, right_id: int, label: str, labeller: str, *,
@@ -384,12 +360,10 @@ class PreferenceDB:
     def get_comparison(self, comparison_id: int) -> Comparison:
         cid = _index(comparison_id, "comparison id")
         with self._connections.read() as con:
-            row = con.execute(
-                f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE id = ?", (cid,)
-            ).fetchone()
-        if row is None:
+            comp = _select_comparison(con, cid)
+        if comp is None:
             raise NotFoundError(f"no comparison with id {cid} in {self.location}")
-        return _comparison_from_row(row)
+        return comp
 
     def undo(self, comparison_id: int) -> Query | None:
         """Delete exactly this comparison; returns its query, pending again, if it had one.
@@ -399,51 +373,24 @@ class PreferenceDB:
         """
         cid = _index(comparison_id, "comparison id")
         with self._connections.write() as con:
-            row = con.execute(
-                "SELECT query_id FROM comparisons WHERE id = ?", (cid,)
-            ).fetchone()
-            if row is None:
-                raise NotFoundError(f"no comparison with id {cid} in {self.location} to undo")
-            if self.engine == "sqlite":
-                con.execute("DELETE FROM comparisons WHERE id = ?", (cid,))
-            elif con.execute("DELETE FROM comparisons WHERE id = ? RETURNING id",
-                             (cid,)).fetchone() is None:
-                # Row-level security hides the row from a labeller's DELETE: not theirs.
-                raise PermissionDeniedError(
-                    f"comparison {cid} in {self.location} is another labeller's answer: a "
-                    "labeller may undo only their own answers")
-            if row[0] is None:
+            qid = _delete_comparison(con, cid, engine=self.engine, location=self.location)
+            if qid is None:
                 return None
-            return _select_query(con, row[0])
+            return _select_query(con, qid)
 
     def comparisons(self, *, include_cant_tell: bool = True) -> list[Comparison]:
         """All comparisons ordered by id."""
-        sql = f"SELECT {_COMPARISON_COLUMNS} FROM comparisons"
-        params: list[str] = []
-        if not include_cant_tell:
-            sql += f" WHERE label NOT IN ({', '.join('?' * len(_CANT_TELL))})"
-            params = _CANT_TELL
         with self._connections.read() as con:
-            rows = con.execute(sql + " ORDER BY id", params).fetchall()
-        return [_comparison_from_row(r) for r in rows]
+            return _select_comparisons(con, include_cant_tell=include_cant_tell)
 
     def num_comparisons(
         self, *, trainable_only: bool = False, labeller: str | None = None,
     ) -> int:
         """Number of comparisons; ``trainable_only``: leave out "can't tell" answers;
         ``labeller``: only this labeller's."""
-        where: list[str] = []
-        params: list[str] = []
-        if trainable_only:
-            where.append(f"label NOT IN ({', '.join('?' * len(_CANT_TELL))})")
-            params += _CANT_TELL
-        if labeller is not None:
-            where.append("labeller = ?")
-            params.append(check_labeller(labeller))
-        sql = "SELECT count(*) FROM comparisons" + (" WHERE " + " AND ".join(where)
-                                                     if where else "")
+        who = None if labeller is None else check_labeller(labeller)
         with self._connections.read() as con:
-            return int(con.execute(sql, params).fetchone()[0])
+            return _count_comparisons(con, trainable_only=trainable_only, labeller=who)
 
     def training_ids(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The training data as ids: left ids (P,) int64, right ids (P,) int64, μ (P,) float64.
@@ -457,14 +404,7 @@ class PreferenceDB:
         """:meth:`training_ids` and who gave each answer, read in one query: left ids,
         right ids, μ (all ``(P,)``) and the labeller ids, in the same order."""
         with self._connections.read() as con:
-            rows = con.execute(
-                f"SELECT left_id, right_id, {_MU_SQL}, labeller FROM comparisons "
-                f"WHERE label NOT IN ({', '.join('?' * len(_CANT_TELL))}) ORDER BY id",
-                _CANT_TELL,
-            ).fetchall()
-        table = np.array([r[:3] for r in rows], dtype=np.float64).reshape(-1, 3)  # ids < 2**53
-        return (table[:, 0].astype(np.int64), table[:, 1].astype(np.int64), table[:, 2].copy(),
-                [str(r[3]) for r in rows])
+            return _training_labellers(con)
 
     def training_set(self) -> tuple[list[Segment], list[Segment], np.ndarray]:
         """Left segments, right segments and μ (P,) float64 of every trainable comparison."""

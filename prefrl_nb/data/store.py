@@ -24,7 +24,8 @@ The parts of the database each have their module: the segment blob in
 the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`, segments as
 rows (written, read back, checked) in :mod:`prefrl_nb.data.segment_rows`, the queries and
 which of them are pending in :mod:`prefrl_nb.data.queries`, answers (recorded once,
-undone, read as training data) in :mod:`prefrl_nb.data.answers`, the writer
+undone, read as training data) in :mod:`prefrl_nb.data.answers`, the run configuration,
+metadata and checkpoint records in :mod:`prefrl_nb.data.run_records`, the writer
 and the pool of readers in :mod:`prefrl_nb.data.connections`, the PostgreSQL engine (a URL
 where a path goes: several labellers on one session) in :mod:`prefrl_nb.data.postgres`,
 handing pairs out to them in :mod:`prefrl_nb.data.handout`, export and import in
@@ -43,7 +44,6 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -61,7 +61,7 @@ from prefrl_nb.data.answers import (
     _training_labellers,
 )
 from prefrl_nb.data.cache import SegmentCache
-from prefrl_nb.data.connections import Connection, Connections
+from prefrl_nb.data.connections import Connections
 from prefrl_nb.data.errors import NotFoundError
 from prefrl_nb.data.parquet import export_parquet, import_parquet
 from prefrl_nb.data.postgres import PgConnections, is_url
@@ -71,6 +71,14 @@ from prefrl_nb.data.queries import (
     _notify_new_pairs,
     _pending_queries,
     _select_query,
+)
+from prefrl_nb.data.run_records import (
+    _get_config,
+    _get_meta,
+    _insert_checkpoint,
+    _put_config,
+    _put_meta,
+    _select_checkpoints,
 )
 from prefrl_nb.data.schema import (
     _index,
@@ -216,7 +224,7 @@ class PreferenceDB:
                              _index(ts, "timestep"), now)] * (2 if twice[i] else 1)
             ])
             for key, text in texts.items():
-                self._put_meta(con, key, text)
+                _put_meta(con, key, text)
             _notify_new_pairs(con, self._connections, queries)
         self._cache.put_many(zip(ids, segs, strict=True))
         return queries
@@ -432,35 +440,22 @@ class PreferenceDB:
             )
         value = _to_json(dict(config), "config")
         with self._connections.write() as con:
-            con.execute(
-                "INSERT INTO config (id, value, updated_at) VALUES (1, ?, ?) ON CONFLICT(id) "
-                "DO UPDATE SET value = excluded.value, updated_at = excluded.updated_at",
-                (value, time.time()),
-            )
+            _put_config(con, value)
 
     def get_config(self) -> dict[str, Any] | None:
         """The stored run configuration, or ``None`` if none was set."""
         with self._connections.read() as con:
-            row = con.execute("SELECT value FROM config WHERE id = 1").fetchone()
-        return None if row is None else cast(dict[str, Any], json.loads(row[0]))
+            return _get_config(con)
 
     def set_meta(self, key: str, value: Any) -> None:
         """Store a JSON value under ``key`` (counters, UI state)."""
         text = _meta_text(key, value)
         with self._connections.write() as con:
-            self._put_meta(con, key, text)
-
-    @staticmethod
-    def _put_meta(con: Connection, key: str, text: str) -> None:
-        con.execute(
-            "INSERT INTO meta (key, value) VALUES (?, ?) "
-            "ON CONFLICT(key) DO UPDATE SET value = excluded.value", (key, text),
-        )
+            _put_meta(con, key, text)
 
     def get_meta(self, key: str, default: Any = None) -> Any:
         with self._connections.read() as con:
-            row = con.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
-        return default if row is None else json.loads(row[0])
+            return _get_meta(con, key, default)
 
     def add_checkpoint(
         self, kind: str, path: str, timestep: int, extra: Mapping[str, Any] | None = None
@@ -469,21 +464,12 @@ class PreferenceDB:
         row = (str(kind), os.fspath(path), _index(timestep, "timestep"), time.time(),
                _to_json(dict(extra or {}), "checkpoint extra"))
         with self._connections.write() as con:
-            return cast(int, con.execute(
-                "INSERT INTO checkpoints (kind, path, timestep, created_at, extra) "
-                "VALUES (?, ?, ?, ?, ?)", row,
-            ).lastrowid)
+            return _insert_checkpoint(con, row)
 
     def checkpoints(self, kind: str | None = None) -> list[dict[str, Any]]:
         """Checkpoint records, oldest first, optionally of one kind."""
-        sql = "SELECT id, kind, path, timestep, created_at, extra FROM checkpoints"
-        params: tuple[str, ...] = ()
-        if kind is not None:
-            sql, params = sql + " WHERE kind = ?", (kind,)
         with self._connections.read() as con:
-            rows = con.execute(sql + " ORDER BY id", params).fetchall()
-        keys = ("id", "kind", "path", "timestep", "created_at", "extra")
-        return [dict(zip(keys, (*r[:5], json.loads(r[5])), strict=True)) for r in rows]
+            return _select_checkpoints(con, kind)
 
     def latest_checkpoint(self, kind: str) -> dict[str, Any] | None:
         """The most recently recorded checkpoint of ``kind``:

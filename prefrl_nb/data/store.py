@@ -19,17 +19,22 @@ Three promises shape the implementation:
 * **Readers never wait for writers.** The labelling UI writes answers while the reward
   fitter reads the whole training set; WAL gives each reader a consistent snapshot.
 
-The parts of the database each have their module: the segment blob in
-:mod:`prefrl_nb.data.codec`, the cache of decoded segments in :mod:`prefrl_nb.data.cache`,
-the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`, segments as
-rows (written, read back, checked) in :mod:`prefrl_nb.data.segment_rows`, the queries and
-which of them are pending in :mod:`prefrl_nb.data.queries`, answers (recorded once,
-undone, read as training data) in :mod:`prefrl_nb.data.answers`, the run configuration,
-metadata and checkpoint records in :mod:`prefrl_nb.data.run_records`, the writer
-and the pool of readers in :mod:`prefrl_nb.data.connections`, the PostgreSQL engine (a URL
-where a path goes: several labellers on one session) in :mod:`prefrl_nb.data.postgres`,
-handing pairs out to them in :mod:`prefrl_nb.data.handout`, export and import in
-:mod:`prefrl_nb.data.transfer`, the errors in :mod:`prefrl_nb.data.errors`.
+:class:`PreferenceDB` is the interface: its methods check their arguments, keep the cache
+of decoded segments and open the transactions (a write is always one); the statements they
+run are in the modules of their tables. The parts of the database each have their module:
+
+* the segment blob in :mod:`prefrl_nb.data.codec`, the cache of decoded segments in
+  :mod:`prefrl_nb.data.cache`;
+* the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`;
+* segments as rows (written, read back, checked) in :mod:`prefrl_nb.data.segment_rows`,
+  the queries and which of them are pending in :mod:`prefrl_nb.data.queries`, answers
+  (recorded once, undone, read as training data) in :mod:`prefrl_nb.data.answers`, the run
+  configuration, metadata and checkpoint records in :mod:`prefrl_nb.data.run_records`;
+* the writer and the pool of readers in :mod:`prefrl_nb.data.connections`, the PostgreSQL
+  engine (a URL where a path goes: several labellers on one session) in
+  :mod:`prefrl_nb.data.postgres`, handing pairs out to them in :mod:`prefrl_nb.data.handout`;
+* export and import in :mod:`prefrl_nb.data.transfer` (as one Parquet file in
+  :mod:`prefrl_nb.data.parquet`), the errors in :mod:`prefrl_nb.data.errors`.
 
 Example:
     >>> import tempfile, numpy as np

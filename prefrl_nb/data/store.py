@@ -19,13 +19,22 @@ Three promises shape the implementation:
 * **Readers never wait for writers.** The labelling UI writes answers while the reward
   fitter reads the whole training set; WAL gives each reader a consistent snapshot.
 
-The parts of the database each have their module: the segment blob in
-:mod:`prefrl_nb.data.codec`, the cache of decoded segments in :mod:`prefrl_nb.data.cache`,
-the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`, the writer
-and the pool of readers in :mod:`prefrl_nb.data.connections`, the PostgreSQL engine (a URL
-where a path goes: several labellers on one session) in :mod:`prefrl_nb.data.postgres`,
-handing pairs out to them in :mod:`prefrl_nb.data.handout`, export and import in
-:mod:`prefrl_nb.data.transfer`, the errors in :mod:`prefrl_nb.data.errors`.
+:class:`PreferenceDB` is the interface: its methods check their arguments, keep the cache
+of decoded segments and open the transactions (a write is always one); the statements they
+run are in the modules of their tables. The parts of the database each have their module:
+
+* the segment blob in :mod:`prefrl_nb.data.codec`, the cache of decoded segments in
+  :mod:`prefrl_nb.data.cache`;
+* the tables and the checks of an existing file in :mod:`prefrl_nb.data.schema`;
+* segments as rows (written, read back, checked) in :mod:`prefrl_nb.data.segment_rows`,
+  the queries and which of them are pending in :mod:`prefrl_nb.data.queries`, answers
+  (recorded once, undone, read as training data) in :mod:`prefrl_nb.data.answers`, the run
+  configuration, metadata and checkpoint records in :mod:`prefrl_nb.data.run_records`;
+* the writer and the pool of readers in :mod:`prefrl_nb.data.connections`, the PostgreSQL
+  engine (a URL where a path goes: several labellers on one session) in
+  :mod:`prefrl_nb.data.postgres`, handing pairs out to them in :mod:`prefrl_nb.data.handout`;
+* export and import in :mod:`prefrl_nb.data.transfer` (as one Parquet file in
+  :mod:`prefrl_nb.data.parquet`), the errors in :mod:`prefrl_nb.data.errors`.
 
 Example:
     >>> import tempfile, numpy as np
@@ -40,46 +49,59 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
-import struct
 import time
-import zlib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
-from prefrl_nb.data.cache import SegmentCache
-from prefrl_nb.data.codec import decode_segment, encode_segment
-from prefrl_nb.data.connections import Connection, Connections
-from prefrl_nb.data.errors import (
-    AlreadyAnsweredError,
-    CorruptDatabaseError,
-    NotFoundError,
-    PermissionDeniedError,
+from prefrl_nb.data.answers import (
+    _answer_query,
+    _count_comparisons,
+    _delete_comparison,
+    _select_comparison,
+    _select_comparisons,
+    _training_labellers,
 )
+from prefrl_nb.data.cache import SegmentCache
+from prefrl_nb.data.connections import Connections
+from prefrl_nb.data.errors import NotFoundError
 from prefrl_nb.data.parquet import export_parquet, import_parquet
 from prefrl_nb.data.postgres import PgConnections, is_url
+from prefrl_nb.data.queries import (
+    _count_queries,
+    _insert_queries,
+    _notify_new_pairs,
+    _pending_queries,
+    _select_query,
+)
+from prefrl_nb.data.run_records import (
+    _get_config,
+    _get_meta,
+    _insert_checkpoint,
+    _put_config,
+    _put_meta,
+    _select_checkpoints,
+)
 from prefrl_nb.data.schema import (
-    _CANT_TELL,
-    _COMPARISON_COLUMNS,
-    _MU_SQL,
-    _QUERY_COLUMNS,
-    _SEGMENT_COLUMNS,
-    _comparison_from_row,
     _index,
     _insert_comparison,
     _meta_text,
     _opt_float,
-    _query_from_row,
     _to_json,
+)
+from prefrl_nb.data.segment_rows import (
+    _count_segments,
+    _decode_row,
+    _insert_segments,
+    _require_segments,
+    _segment_rows,
+    _select_segments,
 )
 from prefrl_nb.data.segments import Comparison, Label, Query, Segment, check_labeller, label_to_mu
 from prefrl_nb.data.transfer import ImportResult, export_db, import_into
-
-_IN_CHUNK = 500  # ids per "IN (...)" query, well under SQLite's bound-parameter limit
 
 
 class PreferenceDB:
@@ -140,13 +162,6 @@ class PreferenceDB:
             self.source = self.location = str(self.path)
             self.name = self.path.name
             self._connections = Connections(self.path, verify=verify)
-        # Row locks are the server's way to keep two answers to one query apart; SQLite's
-        # single writer already does (and has no FOR UPDATE).
-        self._for_update = " FOR UPDATE" if self.engine == "postgresql" else ""
-        # A server session keeps whether a query is answered in its row (schema version 2),
-        # which a partial index finds; a file asks its comparisons' UNIQUE (query_id) index.
-        self._pending = ("NOT q.answered" if self.engine == "postgresql" else
-                         "NOT EXISTS (SELECT 1 FROM comparisons c WHERE c.query_id = q.id)")
 
     @property
     def engine(self) -> str:
@@ -181,9 +196,9 @@ class PreferenceDB:
 
     def add_segments(self, segs: Sequence[Segment]) -> list[int]:
         """Store segments in one transaction; returns their ids in order."""
-        rows = self._segment_rows(segs)  # encoded before taking the write lock
+        rows = _segment_rows(segs)  # encoded before taking the write lock
         with self._connections.write() as con:
-            ids = self._insert_segments(con, rows)
+            ids = _insert_segments(con, rows)
         self._cache.put_many(zip(ids, segs, strict=True))
         return ids
 
@@ -201,47 +216,23 @@ class PreferenceDB:
                 same two segments, returned right after the first (``Config.overlap``; on
                 a shared session two labellers answer them)."""
         segs = [seg for left, right, _, _ in pairs for seg in (left, right)]
-        rows = self._segment_rows(segs)
+        rows = _segment_rows(segs)
         texts = {key: _meta_text(key, value) for key, value in (meta or {}).items()}
         now = time.time()
         with self._connections.write() as con:
-            ids = self._insert_segments(con, rows)
+            ids = _insert_segments(con, rows)
             twice = list(second_opinions) + [False] * (len(pairs) - len(second_opinions))
-            queries = self._insert_queries(con, [
+            queries = _insert_queries(con, [
                 row
                 for i, (_, _, dis, ts) in enumerate(pairs)
                 for row in [(ids[2 * i], ids[2 * i + 1], _opt_float(dis, "disagreement"),
                              _index(ts, "timestep"), now)] * (2 if twice[i] else 1)
             ])
             for key, text in texts.items():
-                self._put_meta(con, key, text)
-            self._notify_new_pairs(con, queries)
+                _put_meta(con, key, text)
+            _notify_new_pairs(con, self._connections, queries)
         self._cache.put_many(zip(ids, segs, strict=True))
         return queries
-
-    def _segment_rows(self, segs: Sequence[Segment]) -> list[tuple[Any, ...]]:
-        now = time.time()
-        rows = []
-        for seg in segs:
-            if not isinstance(seg, Segment):
-                raise TypeError(f"add_segments takes Segment objects, got {type(seg).__name__}")
-            blob = encode_segment(seg)
-            rows.append((
-                str(seg.env_id), _index(seg.timestep, "segment timestep"),
-                _index(seg.episode, "segment episode"), _index(seg.start, "segment start"),
-                len(seg), now, zlib.crc32(blob), blob,
-            ))
-        return rows
-
-    @staticmethod
-    def _insert_segments(con: Connection, rows: Sequence[tuple[Any, ...]]) -> list[int]:
-        return [
-            cast(int, con.execute(
-                "INSERT INTO segments (env_id, timestep, episode, start, length, "
-                "created_at, checksum, data) VALUES (?, ?, ?, ?, ?, ?, ?, ?)", row,
-            ).lastrowid)
-            for row in rows
-        ]
 
     def get_segment(self, segment_id: int) -> Segment:
         """One stored segment (read-only arrays; the same object while it stays cached).
@@ -258,15 +249,9 @@ class PreferenceDB:
         found = self._cache.get_many(wanted)
         missing = sorted(set(wanted) - found.keys())
         if missing:
-            rows = []
             with self._connections.read() as con:
-                for k in range(0, len(missing), _IN_CHUNK):
-                    chunk = missing[k : k + _IN_CHUNK]
-                    rows += con.execute(
-                        f"SELECT {_SEGMENT_COLUMNS} FROM segments "
-                        f"WHERE id IN ({', '.join('?' * len(chunk))})", chunk,
-                    ).fetchall()
-            decoded = [(row[0], self._decode_row(row)) for row in rows]
+                rows = _select_segments(con, missing)
+            decoded = [(row[0], _decode_row(row, self.location)) for row in rows]
             found.update(decoded)
             self._cache.put_many(decoded, protect=found.keys())
             absent = [i for i in missing if i not in found]
@@ -277,39 +262,9 @@ class PreferenceDB:
                 )
         return [found[i] for i in wanted]
 
-    def _decode_row(self, row: Sequence[Any]) -> Segment:
-        sid, env_id, timestep, episode, start, checksum, blob = row
-        if zlib.crc32(blob) != checksum:
-            raise CorruptDatabaseError(
-                f"segment {sid} in {self.location} is damaged (checksum mismatch); "
-                "restore the file from a backup or an export"
-            )
-        try:
-            return decode_segment(
-                blob, env_id=env_id, timestep=timestep, episode=episode, start=start
-            )
-        except (ValueError, KeyError, TypeError, struct.error) as e:
-            raise CorruptDatabaseError(
-                f"segment {sid} in {self.location} cannot be decoded: {e}"
-            ) from e
-
     def num_segments(self) -> int:
         with self._connections.read() as con:
-            return int(con.execute("SELECT count(*) FROM segments").fetchone()[0])
-
-    def _require_segments(self, con: Connection, ids: Iterable[int]) -> None:
-        need = sorted(set(ids))
-        have = {
-            r[0] for r in con.execute(
-                f"SELECT id FROM segments WHERE id IN ({', '.join('?' * len(need))})", need
-            )
-        }
-        absent = [i for i in need if i not in have]
-        if absent:
-            raise NotFoundError(
-                f"no segment with id {', '.join(map(str, absent))} in {self.location}; "
-                "store segments with add_segment before referring to them"
-            )
+            return _count_segments(con)
 
     # -- queries --------------------------------------------------------------------------
 
@@ -332,52 +287,28 @@ class PreferenceDB:
         ]
         with self._connections.write() as con:
             if rows:
-                self._require_segments(con, [r[0] for r in rows] + [r[1] for r in rows])
-            queries = self._insert_queries(con, rows)
-            self._notify_new_pairs(con, queries)
+                _require_segments(con, [r[0] for r in rows] + [r[1] for r in rows],
+                                  self.location)
+            queries = _insert_queries(con, rows)
+            _notify_new_pairs(con, self._connections, queries)
             return queries
-
-    def _notify_new_pairs(self, con: Connection, queries: Sequence[Query]) -> None:
-        """On a server, tell the labellers listening that pairs came (delivered when the
-        transaction commits): they lease them at once instead of at their next look."""
-        if queries and isinstance(self._connections, PgConnections):
-            con.execute("SELECT pg_notify(?, 'pairs')", (self._connections.channel,))
-
-    @staticmethod
-    def _insert_queries(con: Connection, rows: Sequence[tuple[Any, ...]]) -> list[Query]:
-        out = []
-        for row in rows:
-            qid = con.execute(
-                "INSERT INTO queries (left_id, right_id, disagreement, timestep, created_at) "
-                "VALUES (?, ?, ?, ?, ?)", row,
-            ).lastrowid
-            out.append(_query_from_row((qid, *row)))
-        return out
 
     def get_query(self, query_id: int) -> Query:
         qid = _index(query_id, "query id")
         with self._connections.read() as con:
-            row = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id = ?", (qid,)
-            ).fetchone()
-        if row is None:
+            query = _select_query(con, qid)
+        if query is None:
             raise NotFoundError(f"no query with id {qid} in {self.location}")
-        return _query_from_row(row)
+        return query
 
     def pending_queries(self) -> list[Query]:
         """Queries without an answer yet, oldest first."""
         with self._connections.read() as con:
-            rows = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries q WHERE {self._pending} ORDER BY id"
-            ).fetchall()
-        return [_query_from_row(r) for r in rows]
+            return _pending_queries(con, self.engine)
 
     def num_queries(self, *, pending_only: bool = False) -> int:
-        sql = "SELECT count(*) FROM queries q"
-        if pending_only:
-            sql += f" WHERE {self._pending}"
         with self._connections.read() as con:
-            return int(con.execute(sql).fetchone()[0])
+            return _count_queries(con, self.engine, pending_only=pending_only)
 
     # -- comparisons ------------------------------------------------------------------------
 
@@ -406,28 +337,8 @@ class PreferenceDB:
         rt = _opt_float(response_time, "response time")
         now = time.time()
         with self._connections.write() as con:
-            row = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id = ?{self._for_update}", (qid,)
-            ).fetchone()
-            if row is None:
-                raise NotFoundError(f"no query with id {qid} in {self.location}")
-            query = _query_from_row(row)
-            prior = con.execute(
-                "SELECT id, label, labeller FROM comparisons WHERE query_id = ?", (qid,)
-            ).fetchone()
-            if prior is not None:
-                raise AlreadyAnsweredError(
-                    f"query {qid} already has an answer ({prior[1]!r} by {prior[2]}, "
-                    f"comparison {prior[0]}); undo that comparison first to change it"
-                )
-            comp = Comparison(
-                left_id=query.left_id, right_id=query.right_id, label=cast(Label, label),
-                labeller=labeller, created_at=now, response_time=rt,
-                disagreement=query.disagreement, timestep=query.timestep, query_id=qid,
-            )
-            if self.engine == "postgresql":  # the pair's lease ends with its answer
-                con.execute("DELETE FROM leases WHERE query_id = ?", (qid,))
-            return _insert_comparison(con, comp)
+            return _answer_query(con, qid, label, labeller, rt, now, engine=self.engine,
+                                 location=self.location)
 
     def add_comparison(
         self, left_id: int, right_id: int, label: str, labeller: str, *,
@@ -454,20 +365,18 @@ class PreferenceDB:
                 )
         with self._connections.write() as con:
             if comps:
-                self._require_segments(
-                    con, [c.left_id for c in comps] + [c.right_id for c in comps]
+                _require_segments(
+                    con, [c.left_id for c in comps] + [c.right_id for c in comps], self.location
                 )
             return [_insert_comparison(con, c) for c in comps]
 
     def get_comparison(self, comparison_id: int) -> Comparison:
         cid = _index(comparison_id, "comparison id")
         with self._connections.read() as con:
-            row = con.execute(
-                f"SELECT {_COMPARISON_COLUMNS} FROM comparisons WHERE id = ?", (cid,)
-            ).fetchone()
-        if row is None:
+            comp = _select_comparison(con, cid)
+        if comp is None:
             raise NotFoundError(f"no comparison with id {cid} in {self.location}")
-        return _comparison_from_row(row)
+        return comp
 
     def undo(self, comparison_id: int) -> Query | None:
         """Delete exactly this comparison; returns its query, pending again, if it had one.
@@ -477,54 +386,24 @@ class PreferenceDB:
         """
         cid = _index(comparison_id, "comparison id")
         with self._connections.write() as con:
-            row = con.execute(
-                "SELECT query_id FROM comparisons WHERE id = ?", (cid,)
-            ).fetchone()
-            if row is None:
-                raise NotFoundError(f"no comparison with id {cid} in {self.location} to undo")
-            if self.engine == "sqlite":
-                con.execute("DELETE FROM comparisons WHERE id = ?", (cid,))
-            elif con.execute("DELETE FROM comparisons WHERE id = ? RETURNING id",
-                             (cid,)).fetchone() is None:
-                # Row-level security hides the row from a labeller's DELETE: not theirs.
-                raise PermissionDeniedError(
-                    f"comparison {cid} in {self.location} is another labeller's answer: a "
-                    "labeller may undo only their own answers")
-            if row[0] is None:
+            qid = _delete_comparison(con, cid, engine=self.engine, location=self.location)
+            if qid is None:
                 return None
-            qrow = con.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries WHERE id = ?", (row[0],)
-            ).fetchone()
-        return _query_from_row(qrow)
+            return _select_query(con, qid)
 
     def comparisons(self, *, include_cant_tell: bool = True) -> list[Comparison]:
         """All comparisons ordered by id."""
-        sql = f"SELECT {_COMPARISON_COLUMNS} FROM comparisons"
-        params: list[str] = []
-        if not include_cant_tell:
-            sql += f" WHERE label NOT IN ({', '.join('?' * len(_CANT_TELL))})"
-            params = _CANT_TELL
         with self._connections.read() as con:
-            rows = con.execute(sql + " ORDER BY id", params).fetchall()
-        return [_comparison_from_row(r) for r in rows]
+            return _select_comparisons(con, include_cant_tell=include_cant_tell)
 
     def num_comparisons(
         self, *, trainable_only: bool = False, labeller: str | None = None,
     ) -> int:
         """Number of comparisons; ``trainable_only``: leave out "can't tell" answers;
         ``labeller``: only this labeller's."""
-        where: list[str] = []
-        params: list[str] = []
-        if trainable_only:
-            where.append(f"label NOT IN ({', '.join('?' * len(_CANT_TELL))})")
-            params += _CANT_TELL
-        if labeller is not None:
-            where.append("labeller = ?")
-            params.append(check_labeller(labeller))
-        sql = "SELECT count(*) FROM comparisons" + (" WHERE " + " AND ".join(where)
-                                                     if where else "")
+        who = None if labeller is None else check_labeller(labeller)
         with self._connections.read() as con:
-            return int(con.execute(sql, params).fetchone()[0])
+            return _count_comparisons(con, trainable_only=trainable_only, labeller=who)
 
     def training_ids(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The training data as ids: left ids (P,) int64, right ids (P,) int64, μ (P,) float64.
@@ -538,14 +417,7 @@ class PreferenceDB:
         """:meth:`training_ids` and who gave each answer, read in one query: left ids,
         right ids, μ (all ``(P,)``) and the labeller ids, in the same order."""
         with self._connections.read() as con:
-            rows = con.execute(
-                f"SELECT left_id, right_id, {_MU_SQL}, labeller FROM comparisons "
-                f"WHERE label NOT IN ({', '.join('?' * len(_CANT_TELL))}) ORDER BY id",
-                _CANT_TELL,
-            ).fetchall()
-        table = np.array([r[:3] for r in rows], dtype=np.float64).reshape(-1, 3)  # ids < 2**53
-        return (table[:, 0].astype(np.int64), table[:, 1].astype(np.int64), table[:, 2].copy(),
-                [str(r[3]) for r in rows])
+            return _training_labellers(con)
 
     def training_set(self) -> tuple[list[Segment], list[Segment], np.ndarray]:
         """Left segments, right segments and μ (P,) float64 of every trainable comparison."""
@@ -573,35 +445,22 @@ class PreferenceDB:
             )
         value = _to_json(dict(config), "config")
         with self._connections.write() as con:
-            con.execute(
-                "INSERT INTO config (id, value, updated_at) VALUES (1, ?, ?) ON CONFLICT(id) "
-                "DO UPDATE SET value = excluded.value, updated_at = excluded.updated_at",
-                (value, time.time()),
-            )
+            _put_config(con, value)
 
     def get_config(self) -> dict[str, Any] | None:
         """The stored run configuration, or ``None`` if none was set."""
         with self._connections.read() as con:
-            row = con.execute("SELECT value FROM config WHERE id = 1").fetchone()
-        return None if row is None else cast(dict[str, Any], json.loads(row[0]))
+            return _get_config(con)
 
     def set_meta(self, key: str, value: Any) -> None:
         """Store a JSON value under ``key`` (counters, UI state)."""
         text = _meta_text(key, value)
         with self._connections.write() as con:
-            self._put_meta(con, key, text)
-
-    @staticmethod
-    def _put_meta(con: Connection, key: str, text: str) -> None:
-        con.execute(
-            "INSERT INTO meta (key, value) VALUES (?, ?) "
-            "ON CONFLICT(key) DO UPDATE SET value = excluded.value", (key, text),
-        )
+            _put_meta(con, key, text)
 
     def get_meta(self, key: str, default: Any = None) -> Any:
         with self._connections.read() as con:
-            row = con.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
-        return default if row is None else json.loads(row[0])
+            return _get_meta(con, key, default)
 
     def add_checkpoint(
         self, kind: str, path: str, timestep: int, extra: Mapping[str, Any] | None = None
@@ -610,21 +469,12 @@ class PreferenceDB:
         row = (str(kind), os.fspath(path), _index(timestep, "timestep"), time.time(),
                _to_json(dict(extra or {}), "checkpoint extra"))
         with self._connections.write() as con:
-            return cast(int, con.execute(
-                "INSERT INTO checkpoints (kind, path, timestep, created_at, extra) "
-                "VALUES (?, ?, ?, ?, ?)", row,
-            ).lastrowid)
+            return _insert_checkpoint(con, row)
 
     def checkpoints(self, kind: str | None = None) -> list[dict[str, Any]]:
         """Checkpoint records, oldest first, optionally of one kind."""
-        sql = "SELECT id, kind, path, timestep, created_at, extra FROM checkpoints"
-        params: tuple[str, ...] = ()
-        if kind is not None:
-            sql, params = sql + " WHERE kind = ?", (kind,)
         with self._connections.read() as con:
-            rows = con.execute(sql + " ORDER BY id", params).fetchall()
-        keys = ("id", "kind", "path", "timestep", "created_at", "extra")
-        return [dict(zip(keys, (*r[:5], json.loads(r[5])), strict=True)) for r in rows]
+            return _select_checkpoints(con, kind)
 
     def latest_checkpoint(self, kind: str) -> dict[str, Any] | None:
         """The most recently recorded checkpoint of ``kind``:

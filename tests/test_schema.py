@@ -152,7 +152,7 @@ def a_version_1_session(server: Server) -> tuple[str, str, list[int]]:
     import psycopg
     from psycopg import sql
 
-    from prefrl_nb.data import postgres, roles
+    from prefrl_nb.data import pg_schema, roles
     from prefrl_nb.data.codec import encode_segment
 
     url = server.url()
@@ -161,7 +161,7 @@ def a_version_1_session(server: Server) -> tuple[str, str, list[int]]:
     with psycopg.connect(url.split("?")[0], autocommit=True) as con, con.transaction():
         con.execute(sql.SQL("CREATE SCHEMA {}").format(sql.Identifier(schema)))
         con.execute(sql.SQL("SET search_path TO {}").format(sql.Identifier(schema)))
-        for statement in postgres._first_version():
+        for statement in pg_schema._first_version():
             con.execute(statement)
         con.execute("INSERT INTO config (id, value, updated_at) VALUES (1, %s, 0)",
                     (json.dumps(Config(**TINY).to_dict()),))  # type: ignore[arg-type]
@@ -198,9 +198,9 @@ def test_a_version_1_session_on_a_server_is_upgraded_when_its_runner_opens_it(
     import prefrl_nb
 
     # A hash of version 1's statements: an upgrade changes a session, never them.
-    from prefrl_nb.data import postgres as pg
+    from prefrl_nb.data import pg_schema
 
-    assert hashlib.sha256(pg._PG_SCHEMA.encode()).hexdigest()[:16] == "849b0bc2a250981e", (
+    assert hashlib.sha256(pg_schema._PG_SCHEMA.encode()).hexdigest()[:16] == "849b0bc2a250981e", (
         "version 1's statements changed: leave them as they were and add an upgrade")
     url, ana_url, (q1, q2, q3, q4) = a_version_1_session(postgres)
 

@@ -41,7 +41,7 @@ _NOW = "extract(epoch FROM clock_timestamp())"
 # A query ``q`` that may be handed to labeller %(me)s: unanswered, not leased to anyone
 # now, and not a pair this labeller has answered or holds (a second opinion's first copy).
 # ``answered`` is kept by a trigger in each answer's and undo's transaction (schema version
-# 2, :mod:`prefrl_nb.data.postgres`): the oldest free query is read from the partial index
+# 2, :mod:`prefrl_nb.data.pg_schema`): the oldest free query is read from the partial index
 # of the unanswered ones, so a lease costs the same however many answers the session has.
 _FREE = f"""
     NOT q.answered

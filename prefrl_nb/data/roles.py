@@ -5,7 +5,7 @@ that may read the session (config, segments, queries, answers, leases, progress)
 write only what labelling needs, and only under their own name: answers (and undoing
 them) and leases on pairs. GRANTs leave everything else read-only or unreadable, and
 row-level security (the policies made with the session's tables,
-:mod:`prefrl_nb.data.postgres`) binds each row a labeller writes to the labeller name
+:mod:`prefrl_nb.data.pg_schema`) binds each row a labeller writes to the labeller name
 their role was given. The config, models, checkpoints and other labellers' answers are
 out of their reach; the server refuses, and the store says so
 (:class:`~prefrl_nb.data.errors.PermissionDeniedError`).

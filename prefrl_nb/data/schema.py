@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 
 SCHEMA_VERSION = 2
 """Version of a session's layout, on either engine. Bump it whenever a table changes, with
-an upgrade: a server session's in :data:`prefrl_nb.data.postgres._UPGRADES`, a file's
+an upgrade: a server session's in :data:`prefrl_nb.data.pg_schema._UPGRADES`, a file's
 beside :data:`FILE_SCHEMA_VERSION`. Version 2 added ``queries.answered`` (kept by a
 trigger) and two indexes to a session on a server, for handing out pairs to many
 labellers."""

@@ -23,7 +23,8 @@ turns their ``?`` placeholders into psycopg's and gives an ``INSERT`` its new id
 ``sqlite3``'s ``lastrowid`` does.
 
 The engine's parts have modules of their own: the session's tables and their upgrades in
-:mod:`prefrl_nb.data.pg_schema`.
+:mod:`prefrl_nb.data.pg_schema`, the URL (read, shown without its password) and the schema's
+name in :mod:`prefrl_nb.data.pg_urls` (its names are imported from here still).
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
-from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 from prefrl_nb.data.errors import (
     DatabaseError,
@@ -46,14 +46,15 @@ from prefrl_nb.data.errors import (
     ServerAwayError,
 )
 from prefrl_nb.data.pg_schema import _UPGRADES, _first_version
+from prefrl_nb.data.pg_urls import SCHEMA_PREFIX, parse_url, schema_name
+from prefrl_nb.data.pg_urls import URL_SCHEMES as URL_SCHEMES
+from prefrl_nb.data.pg_urls import is_url as is_url
+from prefrl_nb.data.pg_urls import redact as redact
 from prefrl_nb.data.schema import SCHEMA_VERSION
 
 if TYPE_CHECKING:
     import psycopg
 
-URL_SCHEMES = ("postgresql", "postgres")
-SCHEMA_PREFIX = "prefrl_"
-_SESSION_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 _CONNECT_TIMEOUT_S = 10
 _POOL_WAIT_S = 5
 """Longest wait for a connection of the pool: past it, the server is reported away."""
@@ -82,12 +83,6 @@ class _QuietRetries(logging.Filter):
 _QUIET = _QuietRetries()
 
 
-def is_url(location: object) -> bool:
-    """Whether ``location`` names a PostgreSQL session (a URL) rather than a file."""
-    return isinstance(location, str) and location.split("://", 1)[0] in URL_SCHEMES \
-        and "://" in location
-
-
 def _require_psycopg() -> None:
     try:
         import psycopg  # noqa: F401
@@ -97,45 +92,6 @@ def _require_psycopg() -> None:
             "a PostgreSQL session needs psycopg 3 and psycopg_pool: "
             "pip install 'prefrl-nb[postgres]'"
         ) from None
-
-
-def parse_url(url: str) -> tuple[str, str, str]:
-    """``(conninfo, session, shown)``: the URL libpq takes (without ``session``), the
-    session's name, and the URL without its password (for messages).
-
-    Raises:
-        ValueError: no ``session=NAME``, or a name that is not a lowercase identifier.
-    """
-    parts = urlsplit(url)
-    query = parse_qsl(parts.query, keep_blank_values=True)
-    sessions = [v for k, v in query if k == "session"]
-    if not sessions:
-        raise ValueError(
-            f"the PostgreSQL URL {redact(url)} names no session: add ?session=NAME "
-            "(e.g. postgresql://host/dbname?session=pendulum); one database holds many"
-        )
-    session = sessions[-1]
-    if not _SESSION_NAME.fullmatch(session):
-        raise ValueError(
-            f"session name {session!r} in {redact(url)}: use 1 to 40 lowercase letters, "
-            "digits and underscores, starting with a letter"
-        )
-    rest = [(k, v) for k, v in query if k != "session"]
-    conninfo = urlunsplit((parts.scheme, parts.netloc, parts.path, urlencode(rest), ""))
-    return conninfo, session, redact(url)
-
-
-def redact(url: str) -> str:
-    """``url`` with its password replaced by ``***``."""
-    parts = urlsplit(url)
-    if parts.password is None:
-        return url
-    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
-    return urlunsplit(parts._replace(netloc=netloc))
-
-
-def schema_name(session: str) -> str:
-    return SCHEMA_PREFIX + session
 
 
 class PgCursor:

@@ -39,7 +39,7 @@ class Cursor(Protocol):
 
 class Connection(Protocol):
     """A connection the store's statements run on: an ``sqlite3.Connection``, or a
-    :class:`prefrl_nb.data.postgres.PgConnection` on a server."""
+    :class:`prefrl_nb.data.pg_adapters.PgConnection` on a server."""
 
     def execute(self, sql: str, parameters: Any = ..., /) -> Cursor: ...
 

@@ -18,22 +18,24 @@ read is one ``REPEATABLE READ`` transaction); a schema that is not a session's i
 written to. Connections come from a pool (psycopg_pool) that checks each one before use,
 so a restarted server is reconnected to by itself.
 
-The statements of :mod:`prefrl_nb.data.store` are shared with SQLite: :class:`PgConnection`
-turns their ``?`` placeholders into psycopg's and gives an ``INSERT`` its new id, as
-``sqlite3``'s ``lastrowid`` does.
+The statements of the store's tables (:mod:`~prefrl_nb.data.segment_rows`,
+:mod:`~prefrl_nb.data.queries`, :mod:`~prefrl_nb.data.answers`,
+:mod:`~prefrl_nb.data.run_records`) are shared with SQLite:
+:class:`~prefrl_nb.data.pg_adapters.PgConnection` turns their ``?`` placeholders into
+psycopg's and gives an ``INSERT`` its new id, as ``sqlite3``'s ``lastrowid`` does.
 
 The engine's parts have modules of their own: the session's tables and their upgrades in
 :mod:`prefrl_nb.data.pg_schema`, the URL (read, shown without its password) and the schema's
-name in :mod:`prefrl_nb.data.pg_urls` (its names are imported from here still).
+name in :mod:`prefrl_nb.data.pg_urls` (its names are imported from here still), the
+statements' connection and cursor in :mod:`prefrl_nb.data.pg_adapters`.
 """
 
 from __future__ import annotations
 
 import logging
-import re
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
@@ -45,6 +47,8 @@ from prefrl_nb.data.errors import (
     SchemaTooOldError,
     ServerAwayError,
 )
+from prefrl_nb.data.pg_adapters import PgConnection
+from prefrl_nb.data.pg_adapters import PgCursor as PgCursor
 from prefrl_nb.data.pg_schema import _UPGRADES, _first_version
 from prefrl_nb.data.pg_urls import SCHEMA_PREFIX, parse_url, schema_name
 from prefrl_nb.data.pg_urls import URL_SCHEMES as URL_SCHEMES
@@ -65,8 +69,6 @@ _AFTER_OUTAGE = ("A labeller's kernel and a running session's runner reconnect b
 """What an outage message adds: who goes on by themselves, and what to do otherwise."""
 _POOL_SIZE = 4
 _UPGRADE_TRIES = 3
-_WITH_ID = ("segments", "queries", "comparisons", "checkpoints")
-_INSERT_INTO = re.compile(r"\s*INSERT INTO (\w+)", re.IGNORECASE)
 
 
 class _QuietRetries(logging.Filter):
@@ -92,44 +94,6 @@ def _require_psycopg() -> None:
             "a PostgreSQL session needs psycopg 3 and psycopg_pool: "
             "pip install 'prefrl-nb[postgres]'"
         ) from None
-
-
-class PgCursor:
-    """What a statement returned, read as from an ``sqlite3`` cursor."""
-
-    def __init__(self, cursor: psycopg.Cursor[Any], lastrowid: int | None) -> None:
-        self._cursor = cursor
-        self.lastrowid = lastrowid
-
-    def fetchone(self) -> Any:
-        return self._cursor.fetchone()
-
-    def fetchall(self) -> list[Any]:
-        return self._cursor.fetchall()
-
-    def __iter__(self) -> Iterator[Any]:
-        return iter(self._cursor.fetchall())
-
-
-class PgConnection:
-    """A psycopg connection that runs the store's SQLite-style statements."""
-
-    def __init__(self, con: psycopg.Connection[Any]) -> None:
-        self.raw = con
-
-    def execute(self, sql: str, parameters: Sequence[Any] = ()) -> PgCursor:
-        # The store's statements hold no '%' and no '?' inside literals.
-        sql = sql.replace("?", "%s")
-        match = _INSERT_INTO.match(sql)
-        returning = match is not None and match.group(1).lower() in _WITH_ID
-        if returning:
-            sql += " RETURNING id"
-        cur = self.raw.execute(sql, tuple(parameters))
-        lastrowid = None
-        if returning:
-            row = cur.fetchone()
-            lastrowid = None if row is None else int(row[0])
-        return PgCursor(cur, lastrowid)
 
 
 def _describe(e: Exception, shown: str) -> str:

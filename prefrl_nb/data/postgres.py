@@ -27,7 +27,8 @@ psycopg's and gives an ``INSERT`` its new id, as ``sqlite3``'s ``lastrowid`` doe
 The engine's parts have modules of their own: the session's tables and their upgrades in
 :mod:`prefrl_nb.data.pg_schema`, the URL (read, shown without its password) and the schema's
 name in :mod:`prefrl_nb.data.pg_urls` (its names are imported from here still), the
-statements' connection and cursor in :mod:`prefrl_nb.data.pg_adapters`.
+statements' connection and cursor in :mod:`prefrl_nb.data.pg_adapters`, what the server's
+errors are told as in :mod:`prefrl_nb.data.pg_errors`.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from prefrl_nb.data.errors import (
 )
 from prefrl_nb.data.pg_adapters import PgConnection
 from prefrl_nb.data.pg_adapters import PgCursor as PgCursor
+from prefrl_nb.data.pg_errors import _AFTER_OUTAGE, _describe
 from prefrl_nb.data.pg_schema import _UPGRADES, _first_version
 from prefrl_nb.data.pg_urls import SCHEMA_PREFIX, parse_url, schema_name
 from prefrl_nb.data.pg_urls import URL_SCHEMES as URL_SCHEMES
@@ -63,10 +65,6 @@ _CONNECT_TIMEOUT_S = 10
 _POOL_WAIT_S = 5
 """Longest wait for a connection of the pool: past it, the server is reported away."""
 _REPOOL_S = 10.0
-_AFTER_OUTAGE = ("A labeller's kernel and a running session's runner reconnect by themselves "
-                 "once the server is back (a runner waits Config.server_away_seconds, then "
-                 "stops: go on with Workbench.open(url).start())")
-"""What an outage message adds: who goes on by themselves, and what to do otherwise."""
 _POOL_SIZE = 4
 _UPGRADE_TRIES = 3
 
@@ -94,24 +92,6 @@ def _require_psycopg() -> None:
             "a PostgreSQL session needs psycopg 3 and psycopg_pool: "
             "pip install 'prefrl-nb[postgres]'"
         ) from None
-
-
-def _describe(e: Exception, shown: str) -> str:
-    msg = " ".join(str(e).split())
-    if "password authentication failed" in msg:
-        return (f"PostgreSQL refused the password for {shown} ({msg}); check the user and "
-                "password in the URL (a labeller's URL comes from 'prefrl-nb labellers add')")
-    if "does not exist" in msg and "database" in msg:
-        return (f"{shown}: {msg}; create the database first (createdb NAME) or fix the "
-                "database name in the URL")
-    if "role" in msg and "does not exist" in msg:
-        return f"{shown}: {msg}; check the user name in the URL"
-    import psycopg
-
-    if not isinstance(e, psycopg.OperationalError):
-        return f"{shown}: the server says: {msg}"
-    return (f"cannot reach the PostgreSQL server of {shown} ({msg}); check the host and port "
-            "in the URL and that the server is running")
 
 
 class PgConnections:

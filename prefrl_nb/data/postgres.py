@@ -28,7 +28,8 @@ The engine's parts have modules of their own: the session's tables and their upg
 :mod:`prefrl_nb.data.pg_schema`, the URL (read, shown without its password) and the schema's
 name in :mod:`prefrl_nb.data.pg_urls` (its names are imported from here still), the
 statements' connection and cursor in :mod:`prefrl_nb.data.pg_adapters`, what the server's
-errors are told as in :mod:`prefrl_nb.data.pg_errors`.
+errors are told as in :mod:`prefrl_nb.data.pg_errors`, the pool's log kept quiet during an
+outage in :mod:`prefrl_nb.data.pg_logging`.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from prefrl_nb.data.errors import (
 from prefrl_nb.data.pg_adapters import PgConnection
 from prefrl_nb.data.pg_adapters import PgCursor as PgCursor
 from prefrl_nb.data.pg_errors import _AFTER_OUTAGE, _describe
+from prefrl_nb.data.pg_logging import _QUIET
 from prefrl_nb.data.pg_schema import _UPGRADES, _first_version
 from prefrl_nb.data.pg_urls import SCHEMA_PREFIX, parse_url, schema_name
 from prefrl_nb.data.pg_urls import URL_SCHEMES as URL_SCHEMES
@@ -67,20 +69,6 @@ _POOL_WAIT_S = 5
 _REPOOL_S = 10.0
 _POOL_SIZE = 4
 _UPGRADE_TRIES = 3
-
-
-class _QuietRetries(logging.Filter):
-    """Drops psycopg_pool's warning at each failed try of one of this package's pools to
-    connect (about one a second while a server restarts): the outage is said once, by the
-    runner (:mod:`prefrl_nb.session.outage`) or in the labeller's status."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        args = record.args if isinstance(record.args, tuple) else ()
-        return not (record.msg == "error connecting in %r: %s" and len(args) > 0
-                    and str(args[0]).startswith("prefrl-"))
-
-
-_QUIET = _QuietRetries()
 
 
 def _require_psycopg() -> None:

@@ -32,28 +32,18 @@ from prefrl_nb.data import handout
 from prefrl_nb.data.errors import AlreadyAnsweredError, ServerAwayError
 from prefrl_nb.data.postgres import PgConnections, is_url, parse_url
 from prefrl_nb.data.segments import Comparison, check_labeller, label_to_mu
-from prefrl_nb.data.store import PreferenceDB
-from prefrl_nb.envs.make import (
-    default_segment_length,
-    episode_limit,
-    is_atari,
-    is_image_space,
-    make_env,
-)
-from prefrl_nb.envs.session_env import step_nbytes
-from prefrl_nb.reward.features import (
-    reward_observation_space,
-    step_features,
-    uses_failure_flag,
-)
+from prefrl_nb.envs.make import is_atari, is_image_space, make_env
+from prefrl_nb.reward.features import reward_observation_space, step_features
 from prefrl_nb.reward.settings import ensemble_kwargs
-from prefrl_nb.rl.agent import check_agent_settings, make_rollout_buffer
+from prefrl_nb.rl.agent import make_rollout_buffer
 from prefrl_nb.session.acting import Actor
 from prefrl_nb.session.asking import QueryMaker
 from prefrl_nb.session.blocking import WaitProgress, in_kernel, ui_polling
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
 from prefrl_nb.session.labellers import TeacherThread
+from prefrl_nb.session.opening import IMAGE_CACHE_BYTES as IMAGE_CACHE_BYTES  # its old path
+from prefrl_nb.session.opening import open_database, probe_task, saved_config
 from prefrl_nb.session.outage import ServerWatch
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.runner_lock import RunnerLock, ServerRunnerLock, SessionBusyError
@@ -71,9 +61,6 @@ if TYPE_CHECKING:
     from prefrl_nb.analysis.crowd import LabellerStats
     from prefrl_nb.reward.ensemble import RewardEnsemble
     from prefrl_nb.teachers.simulated import SimulatedTeacher
-
-IMAGE_CACHE_BYTES = 32 * 2**20
-"""The session's cache of decoded segments on images (``PreferenceDB(cache_bytes=...)``)."""
 
 
 __all__ = [
@@ -120,39 +107,15 @@ class Workbench:
             require_tensorboard()  # now, not in a worker
             self.tensorboard_folder = run_folder(config.tensorboard_log, self.db_path)
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
-        probe = make_env(config)
-        try:
-            limit = episode_limit(probe)
-            self.segment_length = config.segment_length or default_segment_length(probe)
-            if limit is not None and self.segment_length > limit:
-                raise ValueError(
-                    f"segment_length {self.segment_length} is longer than {config.env_id}'s "
-                    f"episode limit of {limit} steps; choose segment_length <= {limit}"
-                )
-            self.observation_space = probe.observation_space
-            self.action_space = probe.action_space
-            # Not later, in a thread.
-            check_agent_settings(config, probe.observation_space, probe.action_space)
-            flag = uses_failure_flag(config.termination, probe.observation_space)
-            can_render = "rgb_array" in probe.metadata.get("render_modes", [])
-            probe.reset(seed=config.seed)
-            self._step_nbytes = step_nbytes(probe)
-        finally:
-            probe.close()
-        # A decoded Atari segment is ~1 MiB: the few the queries and clips in flight read.
-        where = db_path if shared else self.db_path
-        self.db = (PreferenceDB(where, cache_bytes=IMAGE_CACHE_BYTES)
-                   if is_image_space(self.observation_space) else PreferenceDB(where))
-        saved = self.db.get_config()
-        if saved is None:
-            self.db.set_config(config.to_dict())
-        elif not _resume:
-            self.db.close()
-            raise ValueError(
-                f"{self.location} already holds a session; continue it with "
-                f"Workbench.open({self.location!r}) or choose a new "
-                + ("session name" if shared else "db_path")
-            )
+        task = probe_task(config)
+        self.segment_length = task.segment_length
+        self.observation_space = task.observation_space
+        self.action_space = task.action_space
+        flag, can_render = task.flag, task.can_render
+        self._step_nbytes = task.step_nbytes
+        self.db = open_database(db_path if shared else self.db_path, config,
+                                self.observation_space, resume=_resume,
+                                location=self.location, shared=shared)
         self.ckpt_dir = self.db_path.with_suffix(".ckpt")
         # A server session's checkpoints are on this machine, not beside the database:
         # their paths are kept whole, so a runner started elsewhere finds them or says so.
@@ -208,20 +171,8 @@ class Workbench:
             **overrides: Config fields to change (e.g. ``env_factory=...``, which is not
                 saved, or a larger ``total_timesteps``).
         """
-        if is_url(db_path):
-            with PreferenceDB(db_path, create=False) as db:
-                saved, where = db.get_config(), db.location
-            if saved is None:
-                raise ValueError(f"{where} is a preference database without a session config")
-            return cls(Config.from_dict(saved, **overrides), db_path, _resume=True)
-        path = Path(db_path)
-        if not path.exists():
-            raise FileNotFoundError(f"no session at {path}: check the path")
-        with PreferenceDB(path) as db:
-            saved = db.get_config()
-        if saved is None:
-            raise ValueError(f"{path} is a preference database without a session config")
-        return cls(Config.from_dict(saved, **overrides), path, _resume=True)
+        saved, where = saved_config(db_path)
+        return cls(Config.from_dict(saved, **overrides), where, _resume=True)
 
     @property
     def render_clips(self) -> bool:

@@ -25,15 +25,13 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from prefrl_nb.config import Config
 from prefrl_nb.data import handout
 from prefrl_nb.data.errors import AlreadyAnsweredError, ServerAwayError
 from prefrl_nb.data.postgres import PgConnections, is_url, parse_url
 from prefrl_nb.data.segments import Comparison, check_labeller, label_to_mu
 from prefrl_nb.envs.make import is_atari, is_image_space, make_env
-from prefrl_nb.reward.features import reward_observation_space, step_features
+from prefrl_nb.reward.features import reward_observation_space
 from prefrl_nb.reward.settings import ensemble_kwargs
 from prefrl_nb.rl.agent import make_rollout_buffer
 from prefrl_nb.session.acting import Actor
@@ -51,7 +49,7 @@ from prefrl_nb.session.schedule import queries_allowed
 from prefrl_nb.session.state import RECENT_SEGMENTS, SessionState
 from prefrl_nb.session.tensorboard import TensorBoardLog, require_tensorboard, run_folder
 from prefrl_nb.session.turns import Concurrent, Lockstep
-from prefrl_nb.session.views import History, Status
+from prefrl_nb.session.views import History, Status, episode_rewards, predicted_returns
 from prefrl_nb.session.workers import Workers
 
 if TYPE_CHECKING:
@@ -547,7 +545,8 @@ class Workbench:
             returns=s.returns, eval_returns=s.eval_returns,
             baseline_returns=self._baseline,
             labels=s.labels, fits=s.fits, segment_returns=s.segment_returns,
-            episode_rewards=self._episode_rewards(), has_true_reward=self.config.true_reward,
+            episode_rewards=episode_rewards(self._actor, self._fitter.published, self._flag),
+            has_true_reward=self.config.true_reward,
         )
 
     def labellers(self) -> list[LabellerStats]:
@@ -559,22 +558,11 @@ class Workbench:
         above the rest's.
         For pandas: ``pd.DataFrame(map(dataclasses.asdict, wb.labellers()))``."""
         from prefrl_nb.analysis.crowd import labeller_stats
-        from prefrl_nb.reward.encoding import stack_segments
-        from prefrl_nb.reward.features import segment_features
 
         comparisons = self.db.comparisons()
         ensemble = self._fitter.published
-        predicted: dict[int, float] | None = None
-        if ensemble is not None:
-            ids = sorted({c.left_id for c in comparisons} | {c.right_id for c in comparisons})
-            by_length: dict[int, list[tuple[int, Any]]] = {}
-            for sid, seg in zip(ids, self.db.get_segments(ids), strict=True):
-                by_length.setdefault(len(seg), []).append((sid, seg))
-            predicted = {}
-            for group in by_length.values():  # one batch per segment length
-                obs, act = stack_segments(segment_features([g for _, g in group], self._flag))
-                _, returns = ensemble.segment_scores(obs, act)
-                predicted.update(zip([sid for sid, _ in group], returns.tolist(), strict=True))
+        predicted = (None if ensemble is None
+                     else predicted_returns(self.db, comparisons, ensemble, self._flag))
         noise = ensemble.labeller_noise() if ensemble is not None else {}
         return labeller_stats(comparisons, predicted, noise or None)
 
@@ -687,13 +675,3 @@ class Workbench:
         if self._teacher is not None:
             self._teacher.stop()
             self._teacher = None
-
-    def _episode_rewards(self) -> np.ndarray:
-        ens = self._fitter.published
-        actor = self._actor
-        steps = actor.buffer.recent_episode() if actor is not None else None
-        if steps is None or ens is None:
-            return np.zeros((0, 2))
-        true = np.zeros(len(steps)) if steps.true_rewards is None else steps.true_rewards
-        pred = ens.predict(*step_features(steps, self._flag))
-        return np.stack([true, pred], axis=1)

@@ -40,6 +40,7 @@ from prefrl_nb.session.blocking import WaitProgress, in_kernel, ui_polling
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
 from prefrl_nb.session.labellers import TeacherThread
+from prefrl_nb.session.leases import take_leased
 from prefrl_nb.session.opening import IMAGE_CACHE_BYTES as IMAGE_CACHE_BYTES  # its old path
 from prefrl_nb.session.opening import open_database, probe_task, saved_config
 from prefrl_nb.session.outage import ServerWatch
@@ -277,33 +278,8 @@ class Workbench:
         """
         if not self._asker.shared:
             return self._pairs.take(timeout, viewable=with_clips)
-        return self._take_leased(timeout, with_clips, labeller)
-
-    def _take_leased(
-        self, timeout: float | None, with_clips: bool, labeller: str,
-    ) -> ReadyQuery | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        passed: list[int] = []  # pairs this labeller may not have: left for others
-        try:
-            while True:
-                left = None if deadline is None else max(0.0, deadline - time.monotonic())
-                if self._watch.away and not self._watch.wait(timeout=left):
-                    return None  # no pair can be leased while the server is away
-                q = self._pairs.take(left, viewable=with_clips)
-                if q is None:
-                    return None
-                try:
-                    claimed = handout.claim(self.db, labeller, q.id, self.config.lease_seconds)
-                except ServerAwayError as err:
-                    self._watch.lost(err)
-                    self._pairs.give_back(q.id)
-                    continue
-                if claimed:
-                    return q
-                passed.append(q.id)
-        finally:
-            for qid in passed:
-                self._pairs.give_back(qid)
+        return take_leased(self._pairs, self.db, self._watch, labeller,
+                           self.config.lease_seconds, timeout, with_clips)
 
     def add_viewer(self) -> None:
         """Say that a view showing clips is open (the panel does): from now on the next

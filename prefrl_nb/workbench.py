@@ -51,7 +51,7 @@ from prefrl_nb.session.state import RECENT_SEGMENTS, SessionState
 from prefrl_nb.session.tensorboard import TensorBoardLog, require_tensorboard, run_folder
 from prefrl_nb.session.turns import Concurrent, Lockstep
 from prefrl_nb.session.views import History, Status, episode_rewards, predicted_returns
-from prefrl_nb.session.workers import Workers
+from prefrl_nb.session.workers import WorkbenchError, Workers
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -66,10 +66,6 @@ __all__ = [
     "RECENT_SEGMENTS", "History", "NoPolicyError", "ReadyQuery", "SessionBusyError",
     "Status", "Workbench", "WorkbenchError",
 ]
-
-
-class WorkbenchError(RuntimeError):
-    """The session stopped because a worker failed; the message holds the traceback."""
 
 
 class Workbench:

@@ -1,10 +1,15 @@
-"""Background threads with one owner: started together, stopped together, errors reported."""
+"""Background threads with one owner: started together, stopped together, errors reported
+(:class:`WorkbenchError`, how the person is told of one)."""
 
 from __future__ import annotations
 
 import threading
 import traceback
 from collections.abc import Callable
+
+
+class WorkbenchError(RuntimeError):
+    """The session stopped because a worker failed; the message holds the traceback."""
 
 
 class Workers:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import os
 import threading
-import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -36,7 +35,7 @@ from prefrl_nb.reward.settings import ensemble_kwargs
 from prefrl_nb.rl.agent import make_rollout_buffer
 from prefrl_nb.session.acting import Actor
 from prefrl_nb.session.asking import QueryMaker
-from prefrl_nb.session.blocking import WaitProgress, in_kernel, ui_polling
+from prefrl_nb.session.blocking import wait_for
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
 from prefrl_nb.session.labellers import TeacherThread
@@ -404,36 +403,10 @@ class Workbench:
         Raises:
             WorkbenchError: a worker failed.
         """
-        deadline = None if timeout is None else time.monotonic() + timeout
-        # In a kernel the panel's clicks are handled at each poll, so often; elsewhere
-        # rarely: every wake-up takes the interpreter lock from the agent for a moment.
-        interval = 0.05 if in_kernel() else 0.25
-        bars = WaitProgress(steps=timesteps or self.config.total_timesteps,
-                            labels=labels or self.config.label_budget, enabled=progress)
-        p = self._state.progress()
-        try:
-            with ui_polling() as poll:
-                while True:
-                    p = self._state.progress()
-                    if p.error is not None:
-                        raise WorkbenchError(f"the session stopped with an error:\n{p.error}")
-                    bars.update(p.timesteps, p.labels, p.phase)
-                    done = (
-                        (labels is None or p.labels >= labels)
-                        and (timesteps is None or p.timesteps >= timesteps)
-                        and (not finished or p.phase == "finished")
-                    )
-                    if done:
-                        return True
-                    if p.phase in ("finished", "stopped"):
-                        return False
-                    if deadline is not None and time.monotonic() > deadline:
-                        return False
-                    poll()
-                    time.sleep(interval)
-        finally:
-            bars.update(p.timesteps, p.labels, p.phase, force=True)
-            bars.close()
+        return wait_for(self._state, labels=labels, timesteps=timesteps, timeout=timeout,
+                        finished=finished, progress=progress,
+                        total_timesteps=self.config.total_timesteps,
+                        label_budget=self.config.label_budget)
 
     def pause(self) -> None:
         """Pause RL (labelling and reward fitting go on)."""

@@ -4,7 +4,8 @@ While a cell runs, ipykernel handles no widget messages, so a panel shown above 
 blocking ``wb.wait()`` would receive no answers. Inside a kernel, :func:`ui_polling`
 uses jupyter-ui-poll to process pending UI events (comm messages) from inside the wait;
 requests to run other cells (Run All) are kept and run after this cell, in order.
-Outside a kernel (scripts, tests) it does nothing.
+Outside a kernel (scripts, tests) it does nothing. :func:`wait_for` is the wait itself,
+with its progress bars (:class:`WaitProgress`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,12 @@ import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from prefrl_nb.session.workers import WorkbenchError
+
+if TYPE_CHECKING:
+    from prefrl_nb.session.state import SessionState
 
 
 def in_kernel() -> bool:
@@ -100,3 +106,53 @@ class WaitProgress:
             for bar in self._bars:
                 bar.close()
             self._bars = None
+
+
+def wait_for(
+    state: SessionState, *, labels: int | None, timesteps: int | None, timeout: float | None,
+    finished: bool, progress: bool, total_timesteps: int, label_budget: int,
+) -> bool:
+    """What :meth:`Workbench.wait <prefrl_nb.workbench.Workbench.wait>` does: poll the
+    session's progress until the condition is met, with the panel kept live.
+
+    Args:
+        total_timesteps: The bar of steps when ``timesteps`` is None.
+        label_budget: The bar of labels when ``labels`` is None.
+
+    Returns:
+        True when the condition was met, False on timeout or when the session ended
+        before it could be.
+
+    Raises:
+        prefrl_nb.session.workers.WorkbenchError: a worker failed.
+    """
+    deadline = None if timeout is None else time.monotonic() + timeout
+    # In a kernel the panel's clicks are handled at each poll, so often; elsewhere
+    # rarely: every wake-up takes the interpreter lock from the agent for a moment.
+    interval = 0.05 if in_kernel() else 0.25
+    bars = WaitProgress(steps=timesteps or total_timesteps,
+                        labels=labels or label_budget, enabled=progress)
+    p = state.progress()
+    try:
+        with ui_polling() as poll:
+            while True:
+                p = state.progress()
+                if p.error is not None:
+                    raise WorkbenchError(f"the session stopped with an error:\n{p.error}")
+                bars.update(p.timesteps, p.labels, p.phase)
+                done = (
+                    (labels is None or p.labels >= labels)
+                    and (timesteps is None or p.timesteps >= timesteps)
+                    and (not finished or p.phase == "finished")
+                )
+                if done:
+                    return True
+                if p.phase in ("finished", "stopped"):
+                    return False
+                if deadline is not None and time.monotonic() > deadline:
+                    return False
+                poll()
+                time.sleep(interval)
+    finally:
+        bars.update(p.timesteps, p.labels, p.phase, force=True)
+        bars.close()

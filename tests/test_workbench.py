@@ -126,7 +126,11 @@ def test_start_stop_twenty_times_leaks_no_threads(tmp_path: Path) -> None:
     for _ in range(20):
         wb.start()
         time.sleep(0.05)
-        wb.stop(timeout=5)
+        # The first stop comes while the process's first agent is built, and torch imports
+        # torch._dynamo on its first optimizer: ~2-3 s on an idle machine, past 5 s at a
+        # load of 10, and no thread can interrupt an import. Later stops take ~0.2 s. This
+        # test is about leaked threads; how soon stop() returns is tests/test_stop.py's.
+        wb.stop(timeout=30)
         assert prefrl_threads() == []
     wb.close()
     with PreferenceDB(tmp_path / "s.sqlite") as db:

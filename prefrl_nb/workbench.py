@@ -45,7 +45,7 @@ from prefrl_nb.session.opening import open_database, probe_task, saved_config
 from prefrl_nb.session.outage import ServerWatch
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.runner_lock import RunnerLock, ServerRunnerLock, SessionBusyError
-from prefrl_nb.session.schedule import queries_allowed
+from prefrl_nb.session.schedule import labeller_behind, queries_allowed
 from prefrl_nb.session.state import RECENT_SEGMENTS, SessionState
 from prefrl_nb.session.tensorboard import TensorBoardLog, require_tensorboard, run_folder
 from prefrl_nb.session.turns import Concurrent, Lockstep
@@ -605,11 +605,7 @@ class Workbench:
         """Whether RL must wait now: paused, or the labeller too far behind."""
         if self._paused.is_set():
             return True
-        behind = self.config.max_labels_behind
-        if behind is None or self.lockstep:
-            return False
-        asked = self._state.queries_made
-        return asked - self._state.labels > behind and asked < self.config.label_budget
+        return labeller_behind(self.config, self._state.queries_made, self._state.labels)
 
     def _on_teacher_error(self, text: str) -> None:
         self._state.fail("teacher", text)

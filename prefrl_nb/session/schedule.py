@@ -5,7 +5,8 @@ untrained policy before RL starts; the rest at a decreasing rate, the number ask
 growing like √t until ``labels_done_at`` of the run (with ``Config.explore_steps``, t
 counts from the end of the agent's exploration). Lockstep sessions ask the same
 schedule in ``lockstep_rounds`` equal rounds, so that each round's fit is worth its cost.
-Pure functions of the config and the point in training.
+Pure functions of the config and the point in training; and when RL waits for the
+labeller (:func:`labeller_behind`).
 """
 
 from __future__ import annotations
@@ -70,3 +71,18 @@ def lockstep_queries(config: Config, timesteps: int) -> int:
         return config.label_budget
     size = lockstep_round_size(config)
     return initial + size * ((allowed - initial) // size)
+
+
+def labeller_behind(config: Config, asked: int, labels: int) -> bool:
+    """Whether the labeller is too far behind for RL to go on: more than
+    ``Config.max_labels_behind`` asked queries wait for an answer, and more are to come
+    (never in lockstep, where the turns keep labels and steps in step).
+
+    >>> cfg = Config(label_budget=100, max_labels_behind=5, lockstep=False)
+    >>> [labeller_behind(cfg, asked, 10) for asked in (15, 16, 100)]
+    [False, True, False]
+    """
+    behind = config.max_labels_behind
+    if behind is None or config.uses_lockstep:
+        return False
+    return asked - labels > behind and asked < config.label_budget

@@ -21,48 +21,36 @@ from __future__ import annotations
 
 import os
 import threading
-import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-
-import numpy as np
 
 from prefrl_nb.config import Config
 from prefrl_nb.data import handout
 from prefrl_nb.data.errors import AlreadyAnsweredError, ServerAwayError
 from prefrl_nb.data.postgres import PgConnections, is_url, parse_url
 from prefrl_nb.data.segments import Comparison, check_labeller, label_to_mu
-from prefrl_nb.data.store import PreferenceDB
-from prefrl_nb.envs.make import (
-    default_segment_length,
-    episode_limit,
-    is_atari,
-    is_image_space,
-    make_env,
-)
-from prefrl_nb.envs.session_env import step_nbytes
-from prefrl_nb.reward.features import (
-    reward_observation_space,
-    step_features,
-    uses_failure_flag,
-)
+from prefrl_nb.envs.make import is_atari, is_image_space, make_env
+from prefrl_nb.reward.features import reward_observation_space
 from prefrl_nb.reward.settings import ensemble_kwargs
-from prefrl_nb.rl.agent import check_agent_settings, make_rollout_buffer
+from prefrl_nb.rl.agent import make_rollout_buffer
 from prefrl_nb.session.acting import Actor
 from prefrl_nb.session.asking import QueryMaker
-from prefrl_nb.session.blocking import WaitProgress, in_kernel, ui_polling
+from prefrl_nb.session.blocking import wait_for
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
 from prefrl_nb.session.fitting import RewardFitter
 from prefrl_nb.session.labellers import TeacherThread
+from prefrl_nb.session.leases import take_leased
+from prefrl_nb.session.opening import IMAGE_CACHE_BYTES as IMAGE_CACHE_BYTES  # its old path
+from prefrl_nb.session.opening import open_database, probe_task, saved_config
 from prefrl_nb.session.outage import ServerWatch
 from prefrl_nb.session.pairs import PairQueue, ReadyQuery
 from prefrl_nb.session.runner_lock import RunnerLock, ServerRunnerLock, SessionBusyError
-from prefrl_nb.session.schedule import queries_allowed
+from prefrl_nb.session.schedule import labeller_behind, queries_allowed
 from prefrl_nb.session.state import RECENT_SEGMENTS, SessionState
 from prefrl_nb.session.tensorboard import TensorBoardLog, require_tensorboard, run_folder
 from prefrl_nb.session.turns import Concurrent, Lockstep
-from prefrl_nb.session.views import History, Status
-from prefrl_nb.session.workers import Workers
+from prefrl_nb.session.views import History, Status, episode_rewards, predicted_returns
+from prefrl_nb.session.workers import WorkbenchError, Workers
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -72,18 +60,11 @@ if TYPE_CHECKING:
     from prefrl_nb.reward.ensemble import RewardEnsemble
     from prefrl_nb.teachers.simulated import SimulatedTeacher
 
-IMAGE_CACHE_BYTES = 32 * 2**20
-"""The session's cache of decoded segments on images (``PreferenceDB(cache_bytes=...)``)."""
-
 
 __all__ = [
     "RECENT_SEGMENTS", "History", "NoPolicyError", "ReadyQuery", "SessionBusyError",
     "Status", "Workbench", "WorkbenchError",
 ]
-
-
-class WorkbenchError(RuntimeError):
-    """The session stopped because a worker failed; the message holds the traceback."""
 
 
 class Workbench:
@@ -120,39 +101,15 @@ class Workbench:
             require_tensorboard()  # now, not in a worker
             self.tensorboard_folder = run_folder(config.tensorboard_log, self.db_path)
         self.db_path.parent.mkdir(parents=True, exist_ok=True)
-        probe = make_env(config)
-        try:
-            limit = episode_limit(probe)
-            self.segment_length = config.segment_length or default_segment_length(probe)
-            if limit is not None and self.segment_length > limit:
-                raise ValueError(
-                    f"segment_length {self.segment_length} is longer than {config.env_id}'s "
-                    f"episode limit of {limit} steps; choose segment_length <= {limit}"
-                )
-            self.observation_space = probe.observation_space
-            self.action_space = probe.action_space
-            # Not later, in a thread.
-            check_agent_settings(config, probe.observation_space, probe.action_space)
-            flag = uses_failure_flag(config.termination, probe.observation_space)
-            can_render = "rgb_array" in probe.metadata.get("render_modes", [])
-            probe.reset(seed=config.seed)
-            self._step_nbytes = step_nbytes(probe)
-        finally:
-            probe.close()
-        # A decoded Atari segment is ~1 MiB: the few the queries and clips in flight read.
-        where = db_path if shared else self.db_path
-        self.db = (PreferenceDB(where, cache_bytes=IMAGE_CACHE_BYTES)
-                   if is_image_space(self.observation_space) else PreferenceDB(where))
-        saved = self.db.get_config()
-        if saved is None:
-            self.db.set_config(config.to_dict())
-        elif not _resume:
-            self.db.close()
-            raise ValueError(
-                f"{self.location} already holds a session; continue it with "
-                f"Workbench.open({self.location!r}) or choose a new "
-                + ("session name" if shared else "db_path")
-            )
+        task = probe_task(config)
+        self.segment_length = task.segment_length
+        self.observation_space = task.observation_space
+        self.action_space = task.action_space
+        flag, can_render = task.flag, task.can_render
+        self._step_nbytes = task.step_nbytes
+        self.db = open_database(db_path if shared else self.db_path, config,
+                                self.observation_space, resume=_resume,
+                                location=self.location, shared=shared)
         self.ckpt_dir = self.db_path.with_suffix(".ckpt")
         # A server session's checkpoints are on this machine, not beside the database:
         # their paths are kept whole, so a runner started elsewhere finds them or says so.
@@ -208,20 +165,8 @@ class Workbench:
             **overrides: Config fields to change (e.g. ``env_factory=...``, which is not
                 saved, or a larger ``total_timesteps``).
         """
-        if is_url(db_path):
-            with PreferenceDB(db_path, create=False) as db:
-                saved, where = db.get_config(), db.location
-            if saved is None:
-                raise ValueError(f"{where} is a preference database without a session config")
-            return cls(Config.from_dict(saved, **overrides), db_path, _resume=True)
-        path = Path(db_path)
-        if not path.exists():
-            raise FileNotFoundError(f"no session at {path}: check the path")
-        with PreferenceDB(path) as db:
-            saved = db.get_config()
-        if saved is None:
-            raise ValueError(f"{path} is a preference database without a session config")
-        return cls(Config.from_dict(saved, **overrides), path, _resume=True)
+        saved, where = saved_config(db_path)
+        return cls(Config.from_dict(saved, **overrides), where, _resume=True)
 
     @property
     def render_clips(self) -> bool:
@@ -328,33 +273,8 @@ class Workbench:
         """
         if not self._asker.shared:
             return self._pairs.take(timeout, viewable=with_clips)
-        return self._take_leased(timeout, with_clips, labeller)
-
-    def _take_leased(
-        self, timeout: float | None, with_clips: bool, labeller: str,
-    ) -> ReadyQuery | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        passed: list[int] = []  # pairs this labeller may not have: left for others
-        try:
-            while True:
-                left = None if deadline is None else max(0.0, deadline - time.monotonic())
-                if self._watch.away and not self._watch.wait(timeout=left):
-                    return None  # no pair can be leased while the server is away
-                q = self._pairs.take(left, viewable=with_clips)
-                if q is None:
-                    return None
-                try:
-                    claimed = handout.claim(self.db, labeller, q.id, self.config.lease_seconds)
-                except ServerAwayError as err:
-                    self._watch.lost(err)
-                    self._pairs.give_back(q.id)
-                    continue
-                if claimed:
-                    return q
-                passed.append(q.id)
-        finally:
-            for qid in passed:
-                self._pairs.give_back(qid)
+        return take_leased(self._pairs, self.db, self._watch, labeller,
+                           self.config.lease_seconds, timeout, with_clips)
 
     def add_viewer(self) -> None:
         """Say that a view showing clips is open (the panel does): from now on the next
@@ -483,36 +403,10 @@ class Workbench:
         Raises:
             WorkbenchError: a worker failed.
         """
-        deadline = None if timeout is None else time.monotonic() + timeout
-        # In a kernel the panel's clicks are handled at each poll, so often; elsewhere
-        # rarely: every wake-up takes the interpreter lock from the agent for a moment.
-        interval = 0.05 if in_kernel() else 0.25
-        bars = WaitProgress(steps=timesteps or self.config.total_timesteps,
-                            labels=labels or self.config.label_budget, enabled=progress)
-        p = self._state.progress()
-        try:
-            with ui_polling() as poll:
-                while True:
-                    p = self._state.progress()
-                    if p.error is not None:
-                        raise WorkbenchError(f"the session stopped with an error:\n{p.error}")
-                    bars.update(p.timesteps, p.labels, p.phase)
-                    done = (
-                        (labels is None or p.labels >= labels)
-                        and (timesteps is None or p.timesteps >= timesteps)
-                        and (not finished or p.phase == "finished")
-                    )
-                    if done:
-                        return True
-                    if p.phase in ("finished", "stopped"):
-                        return False
-                    if deadline is not None and time.monotonic() > deadline:
-                        return False
-                    poll()
-                    time.sleep(interval)
-        finally:
-            bars.update(p.timesteps, p.labels, p.phase, force=True)
-            bars.close()
+        return wait_for(self._state, labels=labels, timesteps=timesteps, timeout=timeout,
+                        finished=finished, progress=progress,
+                        total_timesteps=self.config.total_timesteps,
+                        label_budget=self.config.label_budget)
 
     def pause(self) -> None:
         """Pause RL (labelling and reward fitting go on)."""
@@ -596,7 +490,8 @@ class Workbench:
             returns=s.returns, eval_returns=s.eval_returns,
             baseline_returns=self._baseline,
             labels=s.labels, fits=s.fits, segment_returns=s.segment_returns,
-            episode_rewards=self._episode_rewards(), has_true_reward=self.config.true_reward,
+            episode_rewards=episode_rewards(self._actor, self._fitter.published, self._flag),
+            has_true_reward=self.config.true_reward,
         )
 
     def labellers(self) -> list[LabellerStats]:
@@ -608,22 +503,11 @@ class Workbench:
         above the rest's.
         For pandas: ``pd.DataFrame(map(dataclasses.asdict, wb.labellers()))``."""
         from prefrl_nb.analysis.crowd import labeller_stats
-        from prefrl_nb.reward.encoding import stack_segments
-        from prefrl_nb.reward.features import segment_features
 
         comparisons = self.db.comparisons()
         ensemble = self._fitter.published
-        predicted: dict[int, float] | None = None
-        if ensemble is not None:
-            ids = sorted({c.left_id for c in comparisons} | {c.right_id for c in comparisons})
-            by_length: dict[int, list[tuple[int, Any]]] = {}
-            for sid, seg in zip(ids, self.db.get_segments(ids), strict=True):
-                by_length.setdefault(len(seg), []).append((sid, seg))
-            predicted = {}
-            for group in by_length.values():  # one batch per segment length
-                obs, act = stack_segments(segment_features([g for _, g in group], self._flag))
-                _, returns = ensemble.segment_scores(obs, act)
-                predicted.update(zip([sid for sid, _ in group], returns.tolist(), strict=True))
+        predicted = (None if ensemble is None
+                     else predicted_returns(self.db, comparisons, ensemble, self._flag))
         noise = ensemble.labeller_noise() if ensemble is not None else {}
         return labeller_stats(comparisons, predicted, noise or None)
 
@@ -721,11 +605,7 @@ class Workbench:
         """Whether RL must wait now: paused, or the labeller too far behind."""
         if self._paused.is_set():
             return True
-        behind = self.config.max_labels_behind
-        if behind is None or self.lockstep:
-            return False
-        asked = self._state.queries_made
-        return asked - self._state.labels > behind and asked < self.config.label_budget
+        return labeller_behind(self.config, self._state.queries_made, self._state.labels)
 
     def _on_teacher_error(self, text: str) -> None:
         self._state.fail("teacher", text)
@@ -736,13 +616,3 @@ class Workbench:
         if self._teacher is not None:
             self._teacher.stop()
             self._teacher = None
-
-    def _episode_rewards(self) -> np.ndarray:
-        ens = self._fitter.published
-        actor = self._actor
-        steps = actor.buffer.recent_episode() if actor is not None else None
-        if steps is None or ens is None:
-            return np.zeros((0, 2))
-        true = np.zeros(len(steps)) if steps.true_rewards is None else steps.true_rewards
-        pred = ens.predict(*step_features(steps, self._flag))
-        return np.stack([true, pred], axis=1)

@@ -190,6 +190,52 @@ def _cpu(labellers: list[tuple[subprocess.Popen[bytes], Path]]) -> tuple[float, 
     return own.user + own.system, children
 
 
+def _thread_cpu() -> dict[int, tuple[str, float]]:
+    """CPU seconds so far of each thread of the runner's own process: thread id → (name,
+    seconds). Python threads are named by their ``threading`` name, the others (torch's,
+    the C libraries') by the kernel's."""
+    import threading
+
+    tick = os.sysconf("SC_CLK_TCK")
+    names = {t.native_id: t.name for t in threading.enumerate() if t.native_id is not None}
+    out: dict[int, tuple[str, float]] = {}
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+        except OSError:
+            continue
+        tid = int(task.name)
+        comm = stat[stat.index("(") + 1:stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2:].split()
+        out[tid] = (names.get(tid, comm), (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def _thread_cpu_spent(before: dict[int, tuple[str, float]],
+                      after: dict[int, tuple[str, float]]) -> dict[str, float]:
+    """CPU seconds each thread (summed by name) spent between two :func:`_thread_cpu`."""
+    spent: dict[str, float] = {}
+    for tid, (name, cpu) in after.items():
+        d = cpu - before.get(tid, (name, 0.0))[1]
+        spent[name] = spent.get(name, 0.0) + d
+    return {k: round(v, 2) for k, v in sorted(spent.items(), key=lambda kv: -kv[1])
+            if v > 0}
+
+
+def _preempted(name: str) -> int:
+    """Involuntary context switches so far of the runner's thread called ``name``."""
+    import threading
+
+    for t in threading.enumerate():
+        if t.name == name and t.native_id is not None:
+            try:
+                status = Path(f"/proc/self/task/{t.native_id}/status").read_text()
+            except OSError:
+                return 0
+            return int(status.split("nonvoluntary_ctxt_switches:")[1].split()[0])
+    return 0
+
+
 def _server_pid(folder: Path) -> int | None:
     try:
         return int((folder / "data" / "postmaster.pid").read_text().split()[0])
@@ -246,6 +292,8 @@ def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
     # The window: from the last labeller's start to the first one's end.
     t0, steps0 = time.monotonic(), wb.status().timesteps
     cpu0 = _cpu(procs)
+    threads0 = _thread_cpu()
+    preempted0 = _preempted("prefrl-rl")
     memory: list[dict[str, Any]] = []
     window_end = t0 + max(1.0, seconds - (pace if pace else 1.0) - 5.0)
     next_sample = t0
@@ -259,6 +307,8 @@ def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
             break
     t1, steps1 = time.monotonic(), wb.status().timesteps
     cpu1 = _cpu(procs)
+    threads1 = _thread_cpu()
+    preempted1 = _preempted("prefrl-rl")
     for p, _ in procs:
         p.wait(timeout=seconds + 120)
     status = wb.status()
@@ -308,6 +358,13 @@ def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
         # whatever else the (shared, loaded) machine runs meanwhile.
         "runner_steps_per_cpu_s": round((steps1 - steps0) / max(1e-9, cpu1[0] - cpu0[0]), 1),
         "runner_children_cpu_s": round(cpu1[1] - cpu0[1], 1),
+        # Where the runner's own CPU went over the window, per thread (by name).
+        "runner_thread_cpu_s": _thread_cpu_spent(threads0, threads1),
+        # Times the agent's thread was taken off its core while it could run: how much
+        # the machine's other processes (the labellers, the server's backends) cut in.
+        "runner_rl_preempted": preempted1 - preempted0,
+        "runner_exited_threads_cpu_s": round(
+            cpu1[0] - cpu0[0] - sum(_thread_cpu_spent(threads0, threads1).values()), 2),
         "fits": fits, "labels": status.labels,
         "labeller_torch_imported": any(o.get("torch_imported") for o in outs),
         "labeller_mujoco_imported": any(o.get("mujoco_imported") for o in outs),

@@ -1116,6 +1116,13 @@ def _labellers(rows: Sequence[dict[str, Any]]) -> list[str]:
         values = [v for k, v in g.items() if k.startswith(who)]
         return max(values) if values else None
 
+    def not_agent(r: dict[str, Any]) -> Any:
+        threads = r.get("runner_thread_cpu_s")
+        if not threads:
+            return None
+        total = sum(threads.values())
+        return f"{1 - threads.get('prefrl-rl', 0.0) / total:.1%}" if total > 0 else None
+
     return _rows_table(rows, [
         *_WHEN, *_cols(("labellers", "labellers"), ("pace", "pace"),
                        ("seconds", "seconds")),
@@ -1127,6 +1134,7 @@ def _labellers(rows: Sequence[dict[str, Any]]) -> list[str]:
                ("runner steps per CPU s", "runner_steps_per_cpu_s"),
                ("÷ one labeller", "runner_cpu_vs_one_labeller"), ("fits", "fits"),
                ("load at end", "load_1min_end")),
+        ("runner CPU not the agent's thread", not_agent),
         ("labeller MiB, peak", _get("labeller_peak_rss_mib_max")),
         ("MiB growth, runner", lambda r: growth(r, "runner")),
         ("MiB growth, a labeller (most)", lambda r: growth(r, "labeller")),
@@ -1291,8 +1299,10 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
         "(a throwaway cluster on this machine), answering from the stored segments' true "
         "rewards at a person's pace (3 s) or as fast as they can; answer → next pair "
         "latency, every acknowledged answer checked against the database, the runner's "
-        "steps/s against the 1-labeller session of the same invocation and pace; soak "
-        "rows: memory growth from a third of the way in to the end.", _labellers),
+        "steps/s against the 1-labeller session of the same invocation and pace, and the "
+        "share of the runner process's CPU spent outside the agent's thread (rows that "
+        "record it per thread); soak rows: memory growth from a third of the way in to "
+        "the end.", _labellers),
     "small_data_fit": (
         "`bench.bench_small_data_fit`: correlation of a fresh fit's predicted segment "
         "returns with the true ones on held-out segments.", _small_data_fit),

@@ -9,7 +9,9 @@ score as reward) runs right after each session in this process, ``--repeats`` ti
 interleaved; both count the steps the agent really took (``model.num_timesteps``). Only the
 session's training phase is timed for the ratio. Peak memory is the peak resident set of
 the session's process plus those of its fit and clip children (read from ``/proc`` while
-they live).
+they live), and the peak of the three processes' summed proportional set size, with each
+one's own peak (``bench.memory.PeakMemory``); ``bench.bench_pixel_memory`` says what holds
+it. ``--reward-cnn`` chooses r̂'s CNN (``Config.reward_cnn``).
 
 Usage::
 
@@ -46,7 +48,8 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
 
     cfg = Config(env_id=args.env_id, algorithm=args.algorithm, total_timesteps=args.timesteps,
                  label_budget=args.labels, initial_label_fraction=args.initial_fraction,
-                 labels_done_at=1.0, seed=seed, lockstep=False, eval_every=10**9)
+                 labels_done_at=1.0, seed=seed, lockstep=False, eval_every=10**9,
+                 **({} if args.reward_cnn is None else {"reward_cnn": args.reward_cnn}))
     db = Path(tempfile.mkdtemp()) / "atari.sqlite"
     memory = PeakMemory(every=0.5)
     t_start = time.monotonic()
@@ -70,7 +73,7 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         out = {"fps": (status.timesteps - n0) / seconds,
                "whole_seconds": time.monotonic() - t_start,
                "labels": wb.num_labels(), "labels_in_training": wb.num_labels() - labels0,
-               "fits": len(wb.history().fits),
+               "fits": len(wb.history().fits), "cnn": wb.reward_model_kwargs()["cnn"],
                "fit_seconds_last": status.fit.seconds if status.fit else None,
                "queue_empty_share": empty_polls / max(polls, 1),
                "db_mib": db.stat().st_size / 2**20}
@@ -88,16 +91,14 @@ def plain_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     return dict(run(cfg, args.timesteps))
 
 
-def clip_pair_seconds(args: argparse.Namespace) -> dict[str, float]:
-    """Replay and encode one pair of 25-step clips from recorded steps (median of 5)."""
+def recorded_pair(env_id: str) -> tuple[Any, Any]:
+    """Two 25-step segments of random play recorded as a session records them."""
     from prefrl_nb import Config
     from prefrl_nb.data.segments import Segment
     from prefrl_nb.envs.info import INFO_PRE_STATE
     from prefrl_nb.envs.session_env import make_session_env
-    from prefrl_nb.media.pair import render_pair
-    from prefrl_nb.media.render import ClipRenderer
 
-    env = make_session_env(Config(env_id=args.env_id))
+    env = make_session_env(Config(env_id=env_id))
     obs, _ = env.reset(seed=0)
     rows = []
     for _ in range(100):
@@ -105,14 +106,23 @@ def clip_pair_seconds(args: argparse.Namespace) -> dict[str, float]:
         nxt, *_, info = env.step(action)
         rows.append((obs, action, nxt, info[INFO_PRE_STATE]))
         obs = nxt
+    env.close()
 
     def segment(start: int) -> Segment:
         part = rows[start:start + 25]
         return Segment(obs=np.stack([r[0] for r in part]), actions=np.array([r[1] for r in part]),
                        next_obs=np.stack([r[2] for r in part]),
-                       state=np.stack([r[3] for r in part]), env_id=args.env_id)
+                       state=np.stack([r[3] for r in part]), env_id=env_id)
 
-    left, right = segment(10), segment(60)
+    return segment(10), segment(60)
+
+
+def clip_pair_seconds(args: argparse.Namespace) -> dict[str, float]:
+    """Replay and encode one pair of 25-step clips from recorded steps (median of 5)."""
+    from prefrl_nb.media.pair import render_pair
+    from prefrl_nb.media.render import ClipRenderer
+
+    left, right = recorded_pair(args.env_id)
     times, sizes = [], []
     with ClipRenderer(args.env_id) as renderer:
         for _ in range(5):
@@ -138,6 +148,8 @@ def main() -> None:
     p.add_argument("--initial-fraction", type=float, default=0.25)
     p.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
     p.add_argument("--viewer", action="store_true", help="a viewer is open: clips rendered")
+    p.add_argument("--reward-cnn", choices=["paper", "small"], default=None,
+                   help="Config.reward_cnn (default: Config's)")
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--no-record", action="store_true", help="do not append to atari.jsonl")
     args = p.parse_args()
@@ -163,6 +175,7 @@ def main() -> None:
     summary = {
         "bench": "atari", "env": args.env_id, "algorithm": args.algorithm,
         "timesteps": args.timesteps, "labels": args.labels, "viewer": args.viewer,
+        "reward_cnn": sessions[0]["cnn"],
         "interval": args.interval, "repeats": args.repeats, "device": "cpu",
         "session_fps": [round(s["fps"], 1) for s in sessions],
         "plain_fps": [round(q["fps"], 1) for q in plains],
@@ -174,6 +187,9 @@ def main() -> None:
         "peak_rss_mib_total": max(round(s["peak_rss_mib_total"]) for s in sessions),
         # What the session holds at its peak, shared pages split between its processes.
         "peak_total_pss_mib": max(s["peak_total_pss_mib"] for s in sessions),
+        "pss_peak_mib": {k: max(s["pss_peak_mib"].get(k, 0) for s in sessions)
+                         for k in sessions[0]["pss_peak_mib"]},
+        "pss_at_peak_mib": max(sessions, key=lambda s: s["peak_total_pss_mib"])["pss_at_peak_mib"],
         "peak_rss_mib": {k: max(s[k] for s in sessions) for k in
                          ("peak_rss_mib", "fit_process_peak_rss_mib",
                           "clip_process_peak_rss_mib")},

@@ -899,10 +899,14 @@ Column = tuple[str, Callable[[dict[str, Any]], Any]]
 
 
 def _get(path: str) -> Callable[[dict[str, Any]], Any]:
-    """A getter of ``row["a"]["b"]`` for ``"a.b"`` (None where absent)."""
+    """A getter of ``row["a"]["b"]`` for ``"a.b"``, and of a list's item for a number
+    (``"runs.0.a"``); None where absent."""
     def get(row: dict[str, Any]) -> Any:
         value: Any = row
         for part in path.split("."):
+            if isinstance(value, list) and part.isdigit():
+                value = value[int(part)] if int(part) < len(value) else None
+                continue
             if not isinstance(value, dict):
                 return None
             value = value.get(part)
@@ -1191,6 +1195,7 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
         "`bench.bench_atari`: a pixel session ÷ plain SB3 on the same game.",
         _simple(*_cols(("game", "env"), ("algorithm", "algorithm"), ("steps", "timesteps"),
                        ("labels", "labels"), ("device", "device"),
+                       ("r̂'s CNN", "reward_cnn"), ("viewer", "viewer"),
                        ("session steps/s", "session_fps"), ("plain steps/s", "plain_fps"),
                        ("ratio", "ratio_mean"), ("fits", "fits"),
                        ("peak memory, summed MiB", "peak_rss_mib_total"),
@@ -1198,6 +1203,24 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
                        ("MiB per label", "db_mib_per_label"), ("KiB per step", "step_kib"),
                        ("clip pair, s", "clip_pair_seconds_median"),
                        ("ready queue empty", "queue_empty_share")))),
+    "pixel_memory": (
+        "`bench.bench_pixel_memory --record`: where a pixel session's memory is, MiB: each "
+        "process's peak Pss, the peak of their sum, the sum of their peak resident sets, "
+        "what the session process's arrays and tensors were at the end (their holders), "
+        "and what each kind of process holds before any work (fresh, set up).",
+        _simple(*_cols(("game", "env"), ("r̂'s CNN", "reward_cnn"), ("viewer", "viewer"),
+                       ("steps", "timesteps"), ("labels", "labels"), ("repeats", "repeats"),
+                       ("what", "note"),
+                       ("peak of the summed Pss", "peak_total_pss_mib"),
+                       ("its mean", "peak_total_pss_mib_mean"),
+                       ("session's peak Pss", "pss_peak_mib.session"),
+                       ("fit process's", "pss_peak_mib.prefrl-fit"),
+                       ("clip process's", "pss_peak_mib.prefrl-clips"),
+                       ("sum of the peak RSS", "peak_rss_mib_total"),
+                       ("arrays at the end", "runs.0.holders_mib.all arrays and tensors"),
+                       ("fit process set up", "floors_mib.the fit process, set up"),
+                       ("clip process, a pair rendered",
+                        "floors_mib.the clip process, a pair rendered")))),
     "pixel_fit": (
         "`bench.bench_pixel_fit --record`: CNN reward fits on an Atari game as the fit "
         "process makes them, a row per setting: its last fit (at the most labels), CPU "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -15,6 +16,7 @@ from prefrl_nb.data.segments import Segment
 from prefrl_nb.media.mp4 import decode_mp4
 from prefrl_nb.media.pair import render_pair
 from prefrl_nb.media.render import ClipRenderer, ClipsUnavailable
+from prefrl_nb.session.clip_process import _ClipMaker
 from tests.clips_for_tests import hopper_pair, in_thread, with_fields
 
 
@@ -85,3 +87,45 @@ def test_a_clip_process_that_dies_is_started_again_once(
             process.render_pair(left, right, fps=30)
     finally:
         process.close()
+
+
+class _ClipMakerTelling(_ClipMaker):
+    """The clip process's handler, which also answers ``"modules"``: what its process
+    has imported."""
+
+    def __call__(self, request: Any) -> tuple[str, Any]:
+        if request == "modules":
+            return "ok", sorted(sys.modules)
+        return super().__call__(request)
+
+
+def test_the_clip_process_replays_atari_without_torch_or_sb3() -> None:
+    from prefrl_nb.config import Config
+    from prefrl_nb.envs.info import INFO_PRE_STATE
+    from prefrl_nb.envs.session_env import make_session_env
+    from prefrl_nb.session.child import Child
+
+    env = make_session_env(Config(env_id="ALE/Pong-v5"))
+    obs, _ = env.reset(seed=0)
+    steps = []
+    for _ in range(12):
+        action = env.action_space.sample()
+        nxt, *_, info = env.step(action)
+        steps.append((obs, action, info[INFO_PRE_STATE]))
+        obs = nxt
+    env.close()
+    frames = np.stack([s[0] for s in steps])
+    seg = Segment(obs=frames, actions=np.array([s[1] for s in steps]), next_obs=frames,
+                  state=np.stack([s[2] for s in steps]), env_id="ALE/Pong-v5")
+    child = Child("prefrl-clips-test", "clip rendering", _ClipMakerTelling,
+                  ("ALE/Pong-v5", 160, 210, {}))
+    try:
+        ok, (kind, clips) = child.call((seg, seg, 15))
+        assert ok and kind == "ok"
+        assert decode_mp4(clips[0]).shape == (12, 420, 320, 3)  # the colour screen, 2×
+        ok, (_, modules) = child.call("modules")
+        # The emulator and the encoder, not a deep-learning library (~150 MiB of Pss).
+        assert "ale_py" in modules
+        assert "torch" not in modules and "stable_baselines3" not in modules
+    finally:
+        child.close()

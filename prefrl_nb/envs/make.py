@@ -33,6 +33,34 @@ def is_atari(env_id: str) -> bool:
     return env_id.startswith("ALE/")
 
 
+def make_ale_game(env_id: str, *, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
+    """An ALE game as the emulator plays it, frame by frame (``frameskip=1``), without
+    the paper's preprocessing: what :func:`make_atari_env` wraps, and what clips replay.
+
+    It imports ale-py and gymnasium only (not SB3, nor torch behind it), so that a process
+    that replays clips holds the emulator and not a deep-learning library.
+
+    Raises:
+        UnsupportedEnvError: ale-py is missing, or the id is unknown.
+    """
+    try:
+        import ale_py
+    except ImportError as err:
+        raise UnsupportedEnvError(
+            f"{env_id} needs ale-py and opencv ({err}); install them with {ATARI_EXTRA}"
+        ) from err
+    gym.register_envs(ale_py)
+    try:
+        # frameskip=1: SB3's wrapper skips frames itself (and max-pools the last two), and
+        # clips replay each frame.
+        return gym.make(env_id, frameskip=1, render_mode=render_mode, **kwargs)
+    except gym.error.Error as err:
+        raise UnsupportedEnvError(
+            f"cannot make env {env_id!r}: {err}. Atari ids look like 'ALE/Pong-v5' or "
+            "'ALE/Breakout-v5'."
+        ) from err
+
+
 def make_atari_env(env_id: str, *, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
     """An ALE game with the paper's preprocessing, through SB3's Atari wrappers.
 
@@ -54,21 +82,12 @@ def make_atari_env(env_id: str, *, render_mode: str | None = None, **kwargs: Any
     from gymnasium.wrappers import FrameStackObservation, ReshapeObservation
 
     try:
-        import ale_py
         from stable_baselines3.common.atari_wrappers import AtariWrapper
     except ImportError as err:
         raise UnsupportedEnvError(
             f"{env_id} needs ale-py and opencv ({err}); install them with {ATARI_EXTRA}"
         ) from err
-    gym.register_envs(ale_py)
-    try:
-        # frameskip=1: the wrapper skips frames itself (and max-pools the last two).
-        env = gym.make(env_id, frameskip=1, render_mode=render_mode, **kwargs)
-    except gym.error.Error as err:
-        raise UnsupportedEnvError(
-            f"cannot make env {env_id!r}: {err}. Atari ids look like 'ALE/Pong-v5' or "
-            "'ALE/Breakout-v5'."
-        ) from err
+    env = make_ale_game(env_id, render_mode=render_mode, **kwargs)
     env = AtariWrapper(env, frame_skip=ATARI_FRAME_SKIP, terminal_on_life_loss=False,
                        clip_reward=False)
     env = FrameStackObservation(env, ATARI_FRAME_STACK)  # (4, 84, 84, 1)

@@ -51,7 +51,7 @@ from gymnasium.envs.registration import load_env_creator
 
 from prefrl_nb.data.segments import Segment
 from prefrl_nb.envs.info import INFO_ABSORBING
-from prefrl_nb.envs.make import ATARI_FRAME_SKIP, ale_state_bytes, is_atari, make_atari_env
+from prefrl_nb.envs.make import ATARI_FRAME_SKIP, ale_state_bytes, is_atari, make_ale_game
 from prefrl_nb.media.frames import fit_frame, mark_failed, observation_frame
 
 ATARI_SCREEN = (160, 210)
@@ -134,8 +134,9 @@ class ClipRenderer:
         self.is_mujoco = False
         if self.is_atari:
             self.width, self.height = atari_clip_size(self.width, self.height)
-            # The raw game, frame by frame: the renderer plays each step's frames itself.
-            self.env = make_atari_env(env_id, render_mode="rgb_array", **kwargs).unwrapped
+            # The raw game, frame by frame: the renderer plays each step's frames itself
+            # (without SB3's wrappers, whose import is torch's: ~150 MiB in the clip process).
+            self.env = make_ale_game(env_id, render_mode="rgb_array", **kwargs).unwrapped
             self.env.reset(seed=0)
             return
         creator = _env_creator(env_id)

@@ -156,6 +156,106 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     return out
 
 
+class _Sampler:
+    """Each watched process's peak Pss since the last :meth:`take`, read every ``every`` s."""
+
+    def __init__(self, pids: dict[str, int | str], every: float = 0.02) -> None:
+        import threading
+
+        self.pids = pids
+        self.peaks = dict.fromkeys(pids, 0.0)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, args=(every,), daemon=True)
+        self._thread.start()
+
+    def _watch(self, every: float) -> None:
+        from bench.memory import _pss_mib
+
+        while not self._stop.wait(every):
+            for name, pid in self.pids.items():
+                self.peaks[name] = max(self.peaks[name], _pss_mib(pid))
+
+    def take(self) -> dict[str, int]:
+        out = {k: round(v) for k, v in self.peaks.items()}
+        self.peaks = dict.fromkeys(self.pids, 0.0)
+        return out
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def fits_run(args: argparse.Namespace, cnn: str) -> dict[str, Any]:
+    """The session's fits alone, as its fit thread makes them beside the agent: a first
+    fit in full and ``--fits`` − 1 refits, each sent to a fit process with the model and
+    ``IMAGE_NORMALIZATION_STEPS`` recent steps, taken back, normalized on those steps and
+    saved. ``--labels`` pairs of random play, all labelled before the first. Each process's
+    peak Pss per fit, read every 0.02 s: a steadier measure than a whole session's, whose
+    threads' transients meet at other moments each run."""
+    import threading
+
+    import torch
+
+    from bench.bench_pixel_fit import play_segments
+    from prefrl_nb import Config
+    from prefrl_nb.data.segments import Comparison
+    from prefrl_nb.data.store import PreferenceDB
+    from prefrl_nb.envs.make import make_env
+    from prefrl_nb.reward.ensemble import RewardEnsemble
+    from prefrl_nb.reward.settings import ensemble_kwargs
+    from prefrl_nb.session.child import end_spares
+    from prefrl_nb.session.fit_process import FitProcess
+    from prefrl_nb.session.fitting import IMAGE_NORMALIZATION_STEPS
+    from prefrl_nb.teachers import PerfectTeacher
+
+    cfg = Config(env_id=args.env_id, reward_cnn=cnn, seed=0)
+    env = make_env(cfg)
+    kwargs = ensemble_kwargs(cfg, env.observation_space, env.action_space, False)
+    env.close()
+    folder = Path(tempfile.mkdtemp())
+    teacher, recent = PerfectTeacher(), []
+    with PreferenceDB(str(folder / "fits.sqlite"), cache_bytes=0) as db:
+        for batch in play_segments(args.env_id, 2 * args.labels, 0):
+            recent += batch
+            for left, right in zip(batch[0::2], batch[1::2], strict=True):
+                ids = db.add_segments([left, right])
+                db.add_comparisons([Comparison(ids[0], ids[1], teacher.judge(left, right),
+                                               teacher.labeller, time.time())])
+    steps = IMAGE_NORMALIZATION_STEPS
+    norm = (np.concatenate([s.obs for s in recent])[-steps:],
+            np.concatenate([s.actions for s in recent])[-steps:])
+    del recent
+    ensemble = RewardEnsemble(**kwargs)
+    rng = np.random.default_rng(0)
+    end_spares()
+    process = FitProcess(str(folder / "fits.sqlite"), kwargs, False)
+    time.sleep(1.0)
+    sampler = _Sampler({"session": "self", "prefrl-fit": process._child.pid})
+    before = _settled_pss(process._child.pid)
+    sampler.take()
+    fits: list[dict[str, Any]] = []
+    for i in range(args.fits):
+        t0 = time.monotonic()
+        result = process.fit(ensemble.state_dict(), rng.bit_generator.state, norm,
+                             threading.Event(), None if i == 0 else 1)
+        assert result is not None
+        ensemble.load_state_dict(result.state)
+        rng.bit_generator.state = result.rng_state
+        ensemble.update_normalization(*norm)
+        torch.save(ensemble.state_dict(), folder / "reward.pt")
+        epochs = result.report.epochs
+        del result
+        fits.append({"epochs": epochs, "seconds": round(time.monotonic() - t0, 1),
+                     "pss_peak_mib": sampler.take()})
+        print(f"fit {i}: {fits[-1]}", flush=True)
+    sampler.stop()
+    process.close()
+    end_spares()
+    return {"fit_process_set_up_mib": before, "fits": fits,
+            "pss_peak_mib": {k: max(f["pss_peak_mib"][k] for f in fits)
+                             for k in ("session", "prefrl-fit")}}
+
+
 def main() -> None:
     import torch
 
@@ -171,6 +271,8 @@ def main() -> None:
     p.add_argument("--every", type=float, default=0.25, help="seconds between Pss reads")
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--no-floors", action="store_true", help="skip the per-process floors")
+    p.add_argument("--fits", type=int, default=0,
+                   help="no session: this many fits alone, as the session makes them")
     p.add_argument("--note", default="", help="what this run measures (kept in the row)")
     p.add_argument("--record", action="store_true", help="append to pixel_memory.jsonl")
     args = p.parse_args()
@@ -184,6 +286,16 @@ def main() -> None:
 
         cnn = Config(env_id=args.env_id).reward_cnn
     base = {} if args.no_floors else {"floors_mib": floors(args.env_id, cnn)}
+    if args.fits:
+        summary = {"bench": "pixel_memory", "mode": "fits", "env": args.env_id,
+                   "reward_cnn": cnn, "labels": args.labels, "note": args.note, **base,
+                   **fits_run(args, cnn), "machine": load,
+                   "load_1min_end": round(os.getloadavg()[0], 2), "versions": versions(),
+                   **commit(), "date": time.strftime("%Y-%m-%d")}
+        if args.record:
+            append_row(RESULTS, summary)
+        print(json.dumps(summary))
+        return
     runs = []
     for rep in range(args.repeats):
         runs.append(session_run(args, rep))

@@ -7,12 +7,15 @@ import fcntl
 import operator
 import os
 import signal
+import threading
 import time
+from multiprocessing import Pipe
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from prefrl_nb.session.child import Child, end_spares, running
+from prefrl_nb.session.child import Child, end_spares, recv, running, send
 
 
 def test_a_child_echoes_a_payload_larger_than_its_pipes_and_its_pipes_are_widened() -> None:
@@ -24,6 +27,36 @@ def test_a_child_echoes_a_payload_larger_than_its_pipes_and_its_pipes_are_widene
         payload = os.urandom(3_000_000)  # three times the widened pipe
         ok, out = child.call(payload)
         assert ok and out == payload
+    finally:
+        child.close()
+
+
+def test_arrays_cross_out_of_band_and_arrive_writable_on_memory_of_their_own() -> None:
+    reader, writer = Pipe(duplex=False)
+    frames = np.arange(3_000_000, dtype=np.int64).reshape(1000, 3000) % 251  # 24 MB
+    payload = {"frames": frames, "columns": np.asfortranarray(frames[:4]), "n": 3,
+               "tail": frames[:, ::2], "none": None}  # a strided view goes in the pickle
+    box: dict[str, object] = {}
+    t = threading.Thread(target=lambda: box.update(got=recv(reader)))
+    t.start()
+    send(writer, payload)  # a pipe holds far less: written while the other end reads
+    t.join(30)
+    got = box["got"]
+    assert isinstance(got, dict) and got["n"] == 3 and got["none"] is None
+    for key in ("frames", "columns", "tail"):
+        assert np.array_equal(got[key], payload[key]) and got[key].dtype == np.int64
+        assert got[key].flags.writeable
+    assert not np.shares_memory(got["frames"], frames)
+    got["frames"][0, 0] = 7  # it is its own
+    assert frames[0, 0] == 0
+
+
+def test_a_child_answers_an_array_request_with_its_own_array() -> None:
+    child = Child("prefrl-test", "echo", operator.itemgetter, (slice(None),))
+    try:
+        big = np.ones((3, 1_000_000), dtype=np.float32)
+        ok, out = child.call(big)
+        assert ok and np.array_equal(out, big) and out.flags.writeable
     finally:
         child.close()
 

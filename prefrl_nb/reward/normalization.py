@@ -126,4 +126,6 @@ class NormalizationWindow:
         if self.obs is None or self.act is None:
             return None, None, None
         order = torch.arange(self.pos - self.n, self.pos) % self.size
-        return self.obs[order].clone(), self.act[order].clone(), self.raw[:, order].clone()
+        # Indexing by a tensor copies already (a second copy of the window's frames, 54 MiB
+        # with the paper's Atari net, was in every state saved or sent).
+        return self.obs[order], self.act[order], self.raw[:, order]

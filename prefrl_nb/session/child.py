@@ -23,13 +23,22 @@ imported still imported. Nothing else carries over: the work's objects are made 
 the new arguments (a fit's random generators are its own, seeded by the session), and a
 spare is only taken where the interpreter, ``sys.path`` and environment are those it was
 started with.
+
+Messages cross the pipes pickled (protocol 5) with their large buffers out of band
+(:func:`send`, :func:`recv`): a NumPy array is written to the pipe from where it lies and
+read into memory of its own, so that neither process makes a copy of it on the way (a fit's
+request and reply carry the reward model and its normalization window, 54 MiB of frames
+with the paper's Atari net: through a plain ``Connection.send`` each crossing held three to
+four copies of them at once).
 """
 
 from __future__ import annotations
 
 import atexit
 import os
+import pickle
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -74,6 +83,47 @@ def _widen(fd: int, size: int = _PIPE_BYTES) -> None:
         fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), size)
     except (ImportError, OSError):
         pass
+
+
+def send(conn: Connection, obj: Any) -> None:
+    """Send ``obj`` through ``conn``: its pickle, then the bytes of each buffer it holds
+    out of band (:data:`pickle.PickleBuffer`: contiguous NumPy arrays), written from where
+    they lie."""
+    buffers: list[pickle.PickleBuffer] = []
+    data = pickle.dumps(obj, protocol=5, buffer_callback=buffers.append)
+    views = [b.raw() for b in buffers]
+    conn.send_bytes(struct.pack(f"!{len(views) + 1}Q", len(views), *(v.nbytes for v in views)))
+    conn.send_bytes(data)
+    fd = conn.fileno()
+    for view in views:
+        while view.nbytes:
+            view = view[os.write(fd, view):]
+
+
+def recv(conn: Connection) -> Any:
+    """What :func:`send` sent: each out-of-band buffer read straight into memory of its own,
+    on which the unpickled arrays then lie (writable, as they were).
+
+    Raises:
+        EOFError, OSError: the other end is gone.
+        Exception: the message cannot be unpickled here (every byte of it was read).
+    """
+    header = conn.recv_bytes()
+    count = struct.unpack_from("!Q", header)[0]
+    sizes = struct.unpack_from(f"!{count}Q", header, 8)
+    data = conn.recv_bytes()
+    fd = conn.fileno()
+    buffers = []
+    for size in sizes:
+        buf = bytearray(size)
+        view, got = memoryview(buf), 0
+        while got < size:
+            n = os.readv(fd, [view[got:]])
+            if n == 0:
+                raise EOFError("the pipe closed in the middle of a message")
+            got += n
+        buffers.append(buf)
+    return pickle.loads(data, buffers=buffers)
 
 
 def running() -> list[tuple[str, int]]:
@@ -186,7 +236,7 @@ class Child:
             self._proc, self._out, self._in = spare._proc, spare._out, spare._in
             self._answered = True  # it answered its earlier work
             try:
-                self._out.send(work)
+                send(self._out, work)
                 _LIVE.add(self)
                 return
             except (BrokenPipeError, OSError):
@@ -212,7 +262,7 @@ class Child:
         self._in = Connection(from_child_r, writable=False)
         _LIVE.add(self)
         try:
-            self._out.send(work)
+            send(self._out, work)
         except (BrokenPipeError, OSError) as err:
             raise self._died() from err
 
@@ -239,7 +289,7 @@ class Child:
         if self._busy and not self._drain(stop):
             return False, None  # still on a request given up on, and stopped meanwhile
         try:
-            self._out.send(request)
+            send(self._out, request)
         except (BrokenPipeError, OSError) as err:
             raise self._died() from err
         self._busy = True
@@ -249,7 +299,7 @@ class Child:
             if not self.alive():
                 raise self._died()
         try:
-            kind, payload = self._in.recv()
+            kind, payload = recv(self._in)
         except (EOFError, OSError) as err:
             raise self._died() from err
         self._busy = False
@@ -272,7 +322,7 @@ class Child:
             if not self.alive():
                 raise self._died()
         try:
-            self._in.recv()
+            recv(self._in)
         except (EOFError, OSError) as err:
             raise self._died() from err
         self._busy = False
@@ -300,8 +350,8 @@ class Child:
         _LIVE.discard(self)
         if self.alive() and not self._busy and self._answered and SPARE_IDLE_S > 0:
             try:
-                self._out.send(_Park())
-                if self._in.poll(timeout) and self._in.recv() == _PARKED:
+                send(self._out, _Park())
+                if self._in.poll(timeout) and recv(self._in) == _PARKED:
                     spare = Child.__new__(Child)
                     spare.__dict__.update(self.__dict__)
                     self._released = True
@@ -319,7 +369,7 @@ class Child:
         asked = False
         if self.alive() and not self._busy and self._answered:
             try:
-                self._out.send(None)
+                send(self._out, None)
                 asked = True
             except (BrokenPipeError, OSError):
                 pass
@@ -359,7 +409,7 @@ def _work(conn_in: Connection, conn_out: Connection) -> bool:
     handler: Callable[[Any], Any] | None = None
     failure = ""
     try:
-        work = conn_in.recv()
+        work = recv(conn_in)
     except (EOFError, OSError):
         raise
     except Exception:  # noqa: BLE001 - reported with the first request
@@ -378,7 +428,7 @@ def _work(conn_in: Connection, conn_out: Connection) -> bool:
     parked = False
     while True:
         try:
-            request = conn_in.recv()
+            request = recv(conn_in)
         except (EOFError, OSError):
             break  # the parent is gone
         except Exception:  # noqa: BLE001 - a request this child cannot unpickle
@@ -396,14 +446,17 @@ def _work(conn_in: Connection, conn_out: Connection) -> bool:
         except Exception:  # noqa: BLE001 - sent to the parent, which shows it
             reply = ("error", traceback.format_exc())
         try:
-            conn_out.send(reply)
+            send(conn_out, reply)
         except (BrokenPipeError, OSError):
             break
+        # Not kept while the next request is awaited: a fit's request and reply each hold
+        # a reward model with its normalization window.
+        del request, reply
     close = getattr(handler, "close", None)
     if callable(close):
         close()
     if parked:
-        conn_out.send(_PARKED)
+        send(conn_out, _PARKED)
     return parked
 
 

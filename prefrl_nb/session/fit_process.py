@@ -7,14 +7,14 @@ interpreter lock with SB3's loop (see :mod:`prefrl_nb.session.child`).
 The child reads the comparisons from the session's database itself (SQLite in WAL mode
 lets another process read while this one writes), so only the reward model crosses the
 pipe: the parent sends its current state with each request, the child fits it and sends
-the new state back, serialized with ``torch.save`` and loaded with ``weights_only=True``.
+the new state back, its tensors as NumPy arrays (:func:`state_to_arrays`), which cross
+without a copy in either process's pickle (:func:`prefrl_nb.session.child.send`).
 The parent stays the one owner of the model: it publishes, normalizes and checkpoints.
 """
 
 from __future__ import annotations
 
 import math
-import pickle
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -202,24 +202,24 @@ def fit_from_state(
     return FitResult(report, ensemble.state_dict(), labels, dict(rng.bit_generator.state))
 
 
-def state_to_bytes(state: dict[str, Any]) -> bytes:
-    """A reward model's state dict as bytes for the other process: its tensors as NumPy
-    arrays in a pickle, which both ends read in C (``torch.load`` with
-    ``weights_only=True`` unpickles in Python: ~1 ms a fit on Hopper, in the agent's
-    interpreter)."""
+def state_to_arrays(state: dict[str, Any]) -> dict[str, Any]:
+    """A reward model's state dict for the other process: its tensors as NumPy arrays
+    (views of them), which cross the pipe out of band and are read in C at the other end
+    (:func:`prefrl_nb.session.child.send`; ``torch.load`` with ``weights_only=True``
+    unpickles in Python: ~1 ms a fit on Hopper, in the agent's interpreter)."""
     import torch
 
-    return pickle.dumps(_map_leaves(state, lambda v: v.detach().cpu().numpy()
-                                    if isinstance(v, torch.Tensor) else v), protocol=5)
+    return _map_leaves(state, lambda v: v.detach().cpu().numpy()
+                       if isinstance(v, torch.Tensor) else v)
 
 
-def state_from_bytes(data: bytes) -> dict[str, Any]:
-    """What :func:`state_to_bytes` sent: only ever bytes from this session's own process."""
+def state_from_arrays(state: dict[str, Any]) -> dict[str, Any]:
+    """What :func:`state_to_arrays` gave, its arrays as tensors on the same memory."""
     import torch
 
-    state: dict[str, Any] = _map_leaves(pickle.loads(data), lambda v: torch.from_numpy(v)
-                                        if isinstance(v, np.ndarray) else v)
-    return state
+    out: dict[str, Any] = _map_leaves(state, lambda v: torch.from_numpy(v)
+                                      if isinstance(v, np.ndarray) else v)
+    return out
 
 
 def _map_leaves(value: Any, fn: Callable[[Any], Any]) -> Any:
@@ -259,12 +259,12 @@ class FitProcess:
         """
         with self._lock:
             done, payload = self._child.call(
-                ("fit", state_to_bytes(state), dict(rng_state), normalization, patience), stop
+                ("fit", state_to_arrays(state), dict(rng_state), normalization, patience), stop
             )
         if not done or payload is None:
             return None
         report, data, labels, new_rng_state = payload
-        return FitResult(report, state_from_bytes(data), labels, new_rng_state)
+        return FitResult(report, state_from_arrays(data), labels, new_rng_state)
 
     def evaluate(
         self, policy: bytes, config: dict[str, Any], episodes: int, seed: int,
@@ -301,11 +301,11 @@ class _Fitter:
         if request[0] == "evaluate":
             return self._evaluate(*request[1:])
         _, data, rng_state, normalization, patience = request
-        fitted = fit_from_state(self.ensemble, self.db, self.flag, state_from_bytes(data),
+        fitted = fit_from_state(self.ensemble, self.db, self.flag, state_from_arrays(data),
                                 rng_state, normalization, patience, cache=self.cache)
         if fitted is None:
             return None
-        return fitted.report, state_to_bytes(fitted.state), fitted.labels, fitted.rng_state
+        return fitted.report, state_to_arrays(fitted.state), fitted.labels, fitted.rng_state
 
     def _evaluate(self, policy: bytes, config: dict[str, Any], episodes: int, seed: int) -> float:
         # Imported at the first evaluation: a session that makes none starts no simulator.

@@ -190,13 +190,15 @@ def fits_run(args: argparse.Namespace, cnn: str) -> dict[str, Any]:
     fit in full and ``--fits`` − 1 refits, each sent to a fit process with the model and
     ``IMAGE_NORMALIZATION_STEPS`` recent steps, taken back, normalized on those steps and
     saved. ``--labels`` pairs of random play, all labelled before the first. Each process's
-    peak Pss per fit, read every 0.02 s: a steadier measure than a whole session's, whose
-    threads' transients meet at other moments each run."""
+    peak Pss per fit, read every 0.02 s (a steadier measure than a whole session's, whose
+    threads' transients meet at other moments each run), and the fit process's CPU seconds
+    (what a change to memory may cost it)."""
     import threading
 
     import torch
 
     from bench.bench_pixel_fit import play_segments
+    from bench.memory import cpu_seconds
     from prefrl_nb import Config
     from prefrl_nb.data.segments import Comparison
     from prefrl_nb.data.store import PreferenceDB
@@ -235,7 +237,7 @@ def fits_run(args: argparse.Namespace, cnn: str) -> dict[str, Any]:
     sampler.take()
     fits: list[dict[str, Any]] = []
     for i in range(args.fits):
-        t0 = time.monotonic()
+        t0, cpu0 = time.monotonic(), cpu_seconds(process._child.pid)
         result = process.fit(ensemble.state_dict(), rng.bit_generator.state, norm,
                              threading.Event(), None if i == 0 else 1)
         assert result is not None
@@ -246,12 +248,14 @@ def fits_run(args: argparse.Namespace, cnn: str) -> dict[str, Any]:
         epochs = result.report.epochs
         del result
         fits.append({"epochs": epochs, "seconds": round(time.monotonic() - t0, 1),
+                     "fit_process_cpu_s": round(cpu_seconds(process._child.pid) - cpu0, 1),
                      "pss_peak_mib": sampler.take()})
         print(f"fit {i}: {fits[-1]}", flush=True)
     sampler.stop()
     process.close()
     end_spares()
     return {"fit_process_set_up_mib": before, "fits": fits,
+            "fit_process_cpu_s": round(sum(f["fit_process_cpu_s"] for f in fits), 1),
             "pss_peak_mib": {k: max(f["pss_peak_mib"][k] for f in fits)
                              for k in ("session", "prefrl-fit")}}
 

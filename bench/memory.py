@@ -12,6 +12,7 @@ processes, sampled at one moment, is what the session really holds.
 from __future__ import annotations
 
 import gc
+import os
 import resource
 import threading
 import warnings
@@ -38,6 +39,15 @@ def _peak_mib(pid: int) -> float:
     return _status_mib(f"/proc/{pid}/status", "VmHWM:")
 
 
+def cpu_seconds(pid: int | str) -> float:
+    """User and system CPU seconds of a live process (``/proc/<pid>/stat``); 0 if gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _pss_mib(pid: int | str) -> float:
     """Proportional set size of a live process, MiB; 0 if it is gone."""
     return _status_mib(f"/proc/{pid}/smaps_rollup", "Pss:")
@@ -60,6 +70,9 @@ class PeakMemory:
         """Each process's own peak Pss (sampled)."""
         self.pss_at_peak_mib: dict[str, float] = {}
         """Each process's Pss at the sample where their sum peaked."""
+        self.cpu_s = {"session": cpu_seconds("self"), "prefrl-fit": 0.0, "prefrl-clips": 0.0}
+        """CPU seconds: this process's at the start (until :meth:`stop`), each child's
+        at its last sample (what it had used by then)."""
         self._pss = pss
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, args=(every,), daemon=True,
@@ -73,6 +86,7 @@ class PeakMemory:
                 if name in self.child_mib:
                     self.child_mib[name] = max(self.child_mib[name], _peak_mib(pid))
                     each[name] = _pss_mib(pid) if self._pss else 0.0
+                    self.cpu_s[name] = cpu_seconds(pid) or self.cpu_s[name]
             for name, mib in each.items():
                 self.pss_peak_mib[name] = max(self.pss_peak_mib.get(name, 0.0), mib)
             pss = sum(each.values())
@@ -82,7 +96,8 @@ class PeakMemory:
     def stop(self) -> dict[str, Any]:
         """The peaks, MiB: each process's peak resident set, the peak of the summed Pss,
         and with ``pss`` each process's own peak Pss (``pss_peak_mib``) and its Pss at
-        the sample where the sum peaked (``pss_at_peak_mib``)."""
+        the sample where the sum peaked (``pss_at_peak_mib``); and each process's CPU
+        seconds meanwhile (``cpu_s``; a child's until its last sample)."""
         self._stop.set()
         self._thread.join()
         own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -90,7 +105,9 @@ class PeakMemory:
             "peak_rss_mib": round(own),
             "fit_process_peak_rss_mib": round(self.child_mib["prefrl-fit"]),
             "clip_process_peak_rss_mib": round(self.child_mib["prefrl-clips"]),
-            "peak_total_pss_mib": round(self.total_pss_mib)}
+            "peak_total_pss_mib": round(self.total_pss_mib),
+            "cpu_s": {**{k: round(v, 1) for k, v in self.cpu_s.items()},
+                      "session": round(cpu_seconds("self") - self.cpu_s["session"], 1)}}
         if self._pss:
             out["pss_peak_mib"] = {k: round(v) for k, v in self.pss_peak_mib.items()}
             out["pss_at_peak_mib"] = {k: round(v) for k, v in self.pss_at_peak_mib.items()}

@@ -233,19 +233,35 @@ def standardization(x: Tensor) -> tuple[Tensor, Tensor]:
 
 @dataclass(frozen=True)
 class Pairs:
-    """Encoded comparisons for fitting: P pairs of k-step segments."""
+    """Encoded comparisons for fitting: P pairs of k-step segments, each of the S segments
+    they compare held once (a segment in two pairs, or an Atari segment's 25 × 4 frames in
+    a fit's training set and its list of segments, is not copied for each)."""
 
-    obs_l: Tensor
-    """Left observations, ``(P, k, obs_dim)`` float32 or ``(P, k, C, H, W)`` uint8."""
-    act_l: Tensor
-    """Left actions, ``(P, k, act_dim)``."""
-    obs_r: Tensor
-    act_r: Tensor
+    obs: Tensor
+    """Observations of the segments, ``(S, k, obs_dim)`` float32 or ``(S, k, C, H, W)``
+    uint8."""
+    act: Tensor
+    """Actions of the segments, ``(S, k, act_dim)``."""
+    left: Tensor
+    """The left segment of each pair, an index into ``obs`` and ``act``, ``(P,)`` int64."""
+    right: Tensor
+    """The right segment of each pair, ``(P,)`` int64."""
     mu: Tensor
     """μ per pair, ``(P,)``."""
     labeller: Tensor | None = None
     """Who answered each pair, an index into the ensemble's labellers, ``(P,)`` int64
     (None: not known, or not needed)."""
+
+    @property
+    def segment_length(self) -> int:
+        """k, the steps of each segment."""
+        return int(self.obs.shape[1])
+
+    def sides(self, idx: Tensor) -> tuple[Tensor, Tensor]:
+        """The segments of pairs ``idx`` ``(M, B)``, left ones first: observations
+        ``(M, 2B, k, ...)`` and actions ``(M, 2B, k, A)`` (copies)."""
+        which = torch.cat([self.left[idx], self.right[idx]], dim=1)  # (M, 2B)
+        return self.obs[which], self.act[which]
 
 
 @dataclass(frozen=True)
@@ -300,9 +316,10 @@ def encode_comparisons(
     k = lo.shape[1]
     obs_l, act_l, _ = layout.encode(lo, la)
     obs_r, act_r, _ = layout.encode(ro, ra)
+    # Segments 0..P-1 are the left ones, P..2P-1 the right ones.
     pairs = Pairs(
-        obs_l.reshape(n, k, *obs_l.shape[1:]), act_l.reshape(n, k, -1),
-        obs_r.reshape(n, k, *obs_r.shape[1:]), act_r.reshape(n, k, -1),
-        torch.as_tensor(mu_np, dtype=torch.float32),
+        torch.cat([obs_l, obs_r]).reshape(2 * n, k, *obs_l.shape[1:]),
+        torch.cat([act_l, act_r]).reshape(2 * n, k, -1),
+        torch.arange(n), torch.arange(n, 2 * n), torch.as_tensor(mu_np, dtype=torch.float32),
     )
     return pairs, pair_keys(lo, la, ro, ra)

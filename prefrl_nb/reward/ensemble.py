@@ -531,9 +531,10 @@ class RewardEnsemble:
                 pairs = dataclasses.replace(pairs, labeller=torch.from_numpy(who))
                 flip = noise.logits
             if net.input_norm and not bool(net.in_set):
-                net.set_input_norm(
-                    torch.cat([pairs.obs_l, pairs.obs_r]).reshape(-1, *pairs.obs_l.shape[2:]),
-                    torch.cat([pairs.act_l, pairs.act_r]).reshape(-1, pairs.act_l.shape[-1]))
+                # Every pair's left segment, then every pair's right one.
+                sides = torch.cat([pairs.left, pairs.right])
+                net.set_input_norm(pairs.obs[sides].reshape(-1, *pairs.obs.shape[2:]),
+                                   pairs.act[sides].reshape(-1, pairs.act.shape[-1]))
             trained = train_members(net, pairs, train, val, self._l2, self.fitting, epochs, rng,
                                     patience, device=self.device, chunk=self._chunk_steps,
                                     cancelled=cancelled, flip=flip)

@@ -212,7 +212,7 @@ def train_members(
             _check(cancelled)
             idx = torch.from_numpy(order[:, s:s + settings.batch_size])  # (M, B)
             crop = None if crop_gen is None else crop_masks(
-                idx.shape, pairs.obs_l.shape[1], settings.temporal_crop, crop_gen)
+                idx.shape, pairs.segment_length, settings.temporal_crop, crop_gen)
             r_left, r_right = pair_returns(net, pairs, idx, dropout_gen, crop)
             if theta is None:
                 data_loss = preference_loss(
@@ -285,10 +285,10 @@ def pair_returns(
     """Each member's predicted returns of its own pairs ``idx`` ``(M, B)``: two ``(M, B)``.
     With ``crop`` ``(M, 2B, k)``, only the steps it marks count (left segments first)."""
     m, b = idx.shape
-    k = pairs.obs_l.shape[1]
+    k = pairs.segment_length
     dev = net.out.weight.device
-    obs = torch.cat([pairs.obs_l[idx], pairs.obs_r[idx]], dim=1).to(dev)  # (M, 2B, k, ...)
-    act = torch.cat([pairs.act_l[idx], pairs.act_r[idx]], dim=1).to(dev)  # (M, 2B, k, A)
+    obs, act = pairs.sides(idx)  # (M, 2B, k, ...), (M, 2B, k, A)
+    obs, act = obs.to(dev), act.to(dev)
     raw = net(obs.flatten(1, 2), act.flatten(1, 2), shared=False, dropout_gen=dropout_gen)
     raw = raw.reshape(m, 2 * b, k)
     if crop is not None:
@@ -313,7 +313,7 @@ def evaluate(
     m, n = idx.shape
     if n == 0:
         return np.full(m, np.nan), np.full(m, np.nan)
-    chunk = max(1, chunk_steps // (2 * pairs.obs_l.shape[1]))
+    chunk = max(1, chunk_steps // (2 * pairs.segment_length))
     with torch.no_grad():
         parts = []
         for part in np.array_split(idx, range(chunk, n, chunk), axis=1):

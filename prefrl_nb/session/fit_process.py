@@ -159,19 +159,23 @@ class FrameCache:
         for i in [i for i in self._items if i not in keep]:
             del self._items[i]
         items = self._items
-        lo, ro = (torch.stack([items[i].obs for i in side.tolist()]) for side in (left, right))
-        la, ra = (torch.stack([items[i].act for i in side.tolist()]) for side in (left, right))
-        if lo.shape != ro.shape:
+        shapes = {(items[i].obs.shape, items[i].act.shape) for i in ids}
+        if len(shapes) > 1:
             raise ValueError("left and right segments differ in length or shape")
-        pairs = Pairs(lo, la, ro, ra, torch.as_tensor(mu, dtype=torch.float32))
+        # Each segment once: the pairs index the fit's segments, which are also its list
+        # of distinct segments (normalization window, return correlation).
+        row = {i: n for n, i in enumerate(ids)}
+        obs = torch.stack([items[i].obs for i in ids])
+        act = torch.stack([items[i].act for i in ids])
+        pairs = Pairs(obs, act, torch.tensor([row[i] for i in left.tolist()], dtype=torch.int64),
+                      torch.tensor([row[i] for i in right.tolist()], dtype=torch.int64),
+                      torch.as_tensor(mu, dtype=torch.float32))
         keys = pair_keys(*(np.stack([getattr(items[i], f) for i in side.tolist()])
                            for side, f in ((left, "key_obs"), (left, "key_act"),
                                            (right, "key_obs"), (right, "key_act"))))
         true = [items[i].true_return for i in ids]
         steps = EncodedSegments(
-            torch.stack([items[i].obs for i in ids]), torch.stack([items[i].act for i in ids]),
-            None if any(t is None for t in true) else np.asarray(true, dtype=np.float64))
-        del lo, ro, la, ra
+            obs, act, None if any(t is None for t in true) else np.asarray(true, dtype=np.float64))
         if patience is not None:  # beside the agent
             patience = min(patience, IMAGE_REFIT_PATIENCE)
         report = ensemble.fit_encoded(

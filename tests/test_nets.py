@@ -98,3 +98,39 @@ def test_absorbing_flag_needs_vector_observations_and_round_trips() -> None:
     assert np.array_equal(other.predict(obs, act), ens.predict(obs, act))
     with pytest.raises(ValueError, match="absorbing_flag"):
         RewardEnsemble(FLAGGED, gym.spaces.Discrete(2)).load_state_dict(ens.state_dict())
+
+
+@pytest.mark.parametrize("cnn", ["paper", "small"])
+def test_the_first_conv_keeps_its_frames_as_bytes_for_the_same_gradients(cnn: str) -> None:
+    from prefrl_nb.reward.encoding import InputLayout
+    from prefrl_nb.reward.nets import CNNS, EnsembleNet
+
+    space = gym.spaces.Box(0, 255, (4, 36, 36), np.uint8)
+    layout = InputLayout(space, gym.spaces.Discrete(3), image_pool=CNNS[cnn].pool)
+    net = EnsembleNet(3, layout, (8,), 0.0, torch.Generator().manual_seed(0), cnn=cnn)
+    net.requires_grad_(True)
+    c, h, w = layout.image or (0, 0, 0)
+    obs = torch.randint(0, 256, (3, 10, c, h, w), dtype=torch.uint8)  # each member's steps
+    act = torch.rand(3, 10, 3)
+    saved: list[tuple[torch.dtype, int]] = []
+    with torch.autograd.graph.saved_tensors_hooks(
+            lambda t: saved.append((t.dtype, t.numel())) or t, lambda t: t):
+        net(obs, act, shared=False).sum().backward()
+    frames = obs.numel()
+    assert (torch.uint8, frames) in saved and (torch.float32, frames) not in saved
+    grads = [p.grad.clone() for p in net.parameters()]  # type: ignore[union-attr]
+    # The same net as plain autograd runs it: the frames as floats into F.conv2d.
+    net.zero_grad(set_to_none=True)
+    x = (obs.transpose(0, 1).reshape(10, 3 * c, h, w).float() * (1.0 / 255.0)).contiguous(
+        memory_format=torch.channels_last)
+    first = net.convs[0]
+    hid = F.leaky_relu(F.conv2d(x, first.weight, first.bias, first.stride, first.padding,
+                                groups=3), 0.01)
+    for conv in net.convs[1:]:
+        hid = F.leaky_relu(conv(hid, shared=False), 0.01)
+    hid = torch.cat([hid.reshape(10, 3, -1).transpose(0, 1), act], -1)
+    for fc in net.fcs:
+        hid = F.leaky_relu(fc(hid), 0.01)
+    net.out(hid).sum().backward()
+    for got, want in zip(grads, [p.grad for p in net.parameters()], strict=True):
+        assert want is not None and torch.equal(got, want)

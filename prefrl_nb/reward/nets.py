@@ -117,9 +117,67 @@ class MemberConv(nn.Module):
         groups = 1 if shared else self.m
         return F.conv2d(x, self.weight, self.bias, self.stride, self.padding, groups=groups)
 
+    def on_frames(self, frames: Tensor, *, shared: bool) -> Tensor:
+        """:meth:`forward` on uint8 frames, read as floats in [0, 1] (see
+        :class:`_ConvOnFrames`)."""
+        groups = 1 if shared else self.m
+        if torch.is_grad_enabled() and self.weight.requires_grad:
+            out: Tensor = _ConvOnFrames.apply(frames, self.weight, self.bias, self.stride,
+                                              self.padding, groups)
+            return out
+        return F.conv2d(_floats(frames), self.weight, self.bias, self.stride, self.padding,
+                        groups=groups)
+
 
 def _conv_out(size: int, kernel: int, stride: int, padding: int) -> int:
     return (size + 2 * padding - kernel) // stride + 1
+
+
+def _frames_channels_last(obs: Tensor, shared: bool) -> Tensor:
+    """uint8 frames as the first conv reads them, channels last: ``(N, C, H, W)`` shared, or
+    ``(M, N, C, H, W)`` → ``(N, M·C, H, W)`` (members become conv groups), in one copy.
+
+    Channels last: oneDNN's grouped convolutions on a CPU took ~30 % less time and ~25 %
+    less memory at the peak of a fit's backward pass than in NCHW.
+    """
+    if shared:
+        return obs.contiguous(memory_format=torch.channels_last)
+    m, n, c, h, w = obs.shape  # memory order (N, H, W, M, C), seen as (N, M·C, H, W)
+    return obs.permute(1, 3, 4, 0, 2).contiguous().reshape(n, h, w, m * c).permute(0, 3, 1, 2)
+
+
+def _floats(frames: Tensor) -> Tensor:
+    """uint8 frames as floats in [0, 1], in their memory format, in one new tensor."""
+    return frames.to(torch.float32).mul_(1.0 / 255.0)
+
+
+class _ConvOnFrames(torch.autograd.Function):
+    """The first conv layer on uint8 frames, keeping the frames for its backward pass as
+    bytes and making their floats again there: the floats are the largest tensor of a
+    fit's gradient step (135 MB for a batch of 8 Atari pairs with the paper's net, four
+    times their bytes), and autograd would hold them from the forward pass to the end of
+    the backward one. The weight and bias gradients are those of ``F.conv2d``: the same
+    ``convolution_backward`` on the same floats."""
+
+    @staticmethod
+    def forward(
+        ctx: torch.autograd.function.FunctionCtx, frames: Tensor, weight: Tensor, bias: Tensor,
+        stride: int, padding: int, groups: int,
+    ) -> Tensor:
+        ctx.save_for_backward(frames, weight)
+        ctx.conv = (stride, padding, groups)  # type: ignore[attr-defined]
+        return F.conv2d(_floats(frames), weight, bias, stride, padding, groups=groups)
+
+    @staticmethod
+    def backward(
+        ctx: torch.autograd.function.FunctionCtx, grad: Tensor,
+    ) -> tuple[None, Tensor, Tensor, None, None, None]:
+        frames, weight = ctx.saved_tensors  # type: ignore[attr-defined]
+        stride, padding, groups = ctx.conv  # type: ignore[attr-defined]
+        _, grad_weight, grad_bias = torch.ops.aten.convolution_backward(
+            grad, _floats(frames), weight, [weight.shape[0]], [stride, stride],
+            [padding, padding], [1, 1], False, [0, 0], groups, [False, True, True])
+        return None, grad_weight, grad_bias, None, None, None
 
 
 class EnsembleNet(nn.Module):
@@ -206,15 +264,11 @@ class EnsembleNet(nn.Module):
         """
         m = self.m
         if len(self.convs):
-            if not shared:  # (M, N, C, H, W) → (N, M·C, H, W): members become conv groups
-                # Moved as bytes, before they become floats: a quarter of the memory traffic.
-                obs = obs.transpose(0, 1).reshape(obs.shape[1], -1, *obs.shape[3:])
-            # Channels last: oneDNN's grouped convolutions on a CPU took ~30 % less time and
-            # ~25 % less memory at the peak of a fit's backward pass than in NCHW.
-            x = (obs.to(torch.float32) * (1.0 / 255.0)).contiguous(
-                memory_format=torch.channels_last)
-            for i, conv in enumerate(self.convs):
-                x = self._act(conv(x, shared=shared and i == 0), dropout_gen)
+            first: MemberConv = self.convs[0]  # type: ignore[assignment]
+            x = self._act(first.on_frames(_frames_channels_last(obs, shared), shared=shared),
+                          dropout_gen)
+            for conv in self.convs[1:]:
+                x = self._act(conv(x, shared=False), dropout_gen)
             h = x.reshape(x.shape[0], m, -1).transpose(0, 1)  # (M, N, F)
             a = act.expand(m, *act.shape) if shared else act
             h = torch.cat([h, a], dim=-1)

@@ -196,6 +196,17 @@ def fit_from_state(
     """:func:`fit_from_db` from a given model and generator state, as the fit process
     fits: ``ensemble`` is loaded with ``state`` first (and left fitted)."""
     ensemble.load_state_dict(state)
+    return fit_loaded(ensemble, db, flag, rng_state, normalization, patience, cancelled,
+                      epochs, cache)
+
+
+def fit_loaded(
+    ensemble: RewardEnsemble, db: PreferenceDB, flag: bool, rng_state: Mapping[str, Any],
+    normalization: tuple[np.ndarray, np.ndarray] | None, patience: int | None = None,
+    cancelled: Callable[[], bool] | None = None, epochs: int | None = None,
+    cache: FrameCache | None = None,
+) -> FitResult | None:
+    """:func:`fit_from_state` of the state ``ensemble`` holds already."""
     rng = np.random.default_rng()
     rng.bit_generator.state = rng_state
     out = fit_from_db(ensemble, db, flag, rng, normalization, patience, cancelled, epochs,
@@ -305,8 +316,12 @@ class _Fitter:
         if request[0] == "evaluate":
             return self._evaluate(*request[1:])
         _, data, rng_state, normalization, patience = request
-        fitted = fit_from_state(self.ensemble, self.db, self.flag, state_from_arrays(data),
-                                rng_state, normalization, patience, cache=self.cache)
+        self.ensemble.load_state_dict(state_from_arrays(data))
+        # Loaded (copied): the model as sent, its window's frames with it, is not kept
+        # through the fit (the request is this process's own).
+        data.clear()
+        fitted = fit_loaded(self.ensemble, self.db, self.flag, rng_state, normalization,
+                            patience, cache=self.cache)
         if fitted is None:
             return None
         return fitted.report, state_to_arrays(fitted.state), fitted.labels, fitted.rng_state

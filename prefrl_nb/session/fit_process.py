@@ -7,7 +7,8 @@ interpreter lock with SB3's loop (see :mod:`prefrl_nb.session.child`).
 The child reads the comparisons from the session's database itself (SQLite in WAL mode
 lets another process read while this one writes), so only the reward model crosses the
 pipe: the parent sends its current state with each request, the child fits it and sends
-the new state back, serialized with ``torch.save`` and loaded with ``weights_only=True``.
+the new state back, its tensors as NumPy arrays (:func:`state_to_arrays`), which cross
+without a copy in either process's pickle (:func:`prefrl_nb.session.child.send`).
 The parent stays the one owner of the model: it publishes, normalizes and checkpoints.
 A fit that finds a shared session's database server away says so in its reply, and the
 parent raises the same :class:`~prefrl_nb.data.errors.ServerAwayError` a read of its own
@@ -17,7 +18,6 @@ would: it waits for the server and fits again (:mod:`prefrl_nb.session.outage`).
 from __future__ import annotations
 
 import math
-import pickle
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -162,19 +162,23 @@ class FrameCache:
         for i in [i for i in self._items if i not in keep]:
             del self._items[i]
         items = self._items
-        lo, ro = (torch.stack([items[i].obs for i in side.tolist()]) for side in (left, right))
-        la, ra = (torch.stack([items[i].act for i in side.tolist()]) for side in (left, right))
-        if lo.shape != ro.shape:
+        shapes = {(items[i].obs.shape, items[i].act.shape) for i in ids}
+        if len(shapes) > 1:
             raise ValueError("left and right segments differ in length or shape")
-        pairs = Pairs(lo, la, ro, ra, torch.as_tensor(mu, dtype=torch.float32))
+        # Each segment once: the pairs index the fit's segments, which are also its list
+        # of distinct segments (normalization window, return correlation).
+        row = {i: n for n, i in enumerate(ids)}
+        obs = torch.stack([items[i].obs for i in ids])
+        act = torch.stack([items[i].act for i in ids])
+        pairs = Pairs(obs, act, torch.tensor([row[i] for i in left.tolist()], dtype=torch.int64),
+                      torch.tensor([row[i] for i in right.tolist()], dtype=torch.int64),
+                      torch.as_tensor(mu, dtype=torch.float32))
         keys = pair_keys(*(np.stack([getattr(items[i], f) for i in side.tolist()])
                            for side, f in ((left, "key_obs"), (left, "key_act"),
                                            (right, "key_obs"), (right, "key_act"))))
         true = [items[i].true_return for i in ids]
         steps = EncodedSegments(
-            torch.stack([items[i].obs for i in ids]), torch.stack([items[i].act for i in ids]),
-            None if any(t is None for t in true) else np.asarray(true, dtype=np.float64))
-        del lo, ro, la, ra
+            obs, act, None if any(t is None for t in true) else np.asarray(true, dtype=np.float64))
         if patience is not None:  # beside the agent
             patience = min(patience, IMAGE_REFIT_PATIENCE)
         report = ensemble.fit_encoded(
@@ -195,6 +199,17 @@ def fit_from_state(
     """:func:`fit_from_db` from a given model and generator state, as the fit process
     fits: ``ensemble`` is loaded with ``state`` first (and left fitted)."""
     ensemble.load_state_dict(state)
+    return fit_loaded(ensemble, db, flag, rng_state, normalization, patience, cancelled,
+                      epochs, cache)
+
+
+def fit_loaded(
+    ensemble: RewardEnsemble, db: PreferenceDB, flag: bool, rng_state: Mapping[str, Any],
+    normalization: tuple[np.ndarray, np.ndarray] | None, patience: int | None = None,
+    cancelled: Callable[[], bool] | None = None, epochs: int | None = None,
+    cache: FrameCache | None = None,
+) -> FitResult | None:
+    """:func:`fit_from_state` of the state ``ensemble`` holds already."""
     rng = np.random.default_rng()
     rng.bit_generator.state = rng_state
     out = fit_from_db(ensemble, db, flag, rng, normalization, patience, cancelled, epochs,
@@ -205,24 +220,24 @@ def fit_from_state(
     return FitResult(report, ensemble.state_dict(), labels, dict(rng.bit_generator.state))
 
 
-def state_to_bytes(state: dict[str, Any]) -> bytes:
-    """A reward model's state dict as bytes for the other process: its tensors as NumPy
-    arrays in a pickle, which both ends read in C (``torch.load`` with
-    ``weights_only=True`` unpickles in Python: ~1 ms a fit on Hopper, in the agent's
-    interpreter)."""
+def state_to_arrays(state: dict[str, Any]) -> dict[str, Any]:
+    """A reward model's state dict for the other process: its tensors as NumPy arrays
+    (views of them), which cross the pipe out of band and are read in C at the other end
+    (:func:`prefrl_nb.session.child.send`; ``torch.load`` with ``weights_only=True``
+    unpickles in Python: ~1 ms a fit on Hopper, in the agent's interpreter)."""
     import torch
 
-    return pickle.dumps(_map_leaves(state, lambda v: v.detach().cpu().numpy()
-                                    if isinstance(v, torch.Tensor) else v), protocol=5)
+    return _map_leaves(state, lambda v: v.detach().cpu().numpy()
+                       if isinstance(v, torch.Tensor) else v)
 
 
-def state_from_bytes(data: bytes) -> dict[str, Any]:
-    """What :func:`state_to_bytes` sent: only ever bytes from this session's own process."""
+def state_from_arrays(state: dict[str, Any]) -> dict[str, Any]:
+    """What :func:`state_to_arrays` gave, its arrays as tensors on the same memory."""
     import torch
 
-    state: dict[str, Any] = _map_leaves(pickle.loads(data), lambda v: torch.from_numpy(v)
-                                        if isinstance(v, np.ndarray) else v)
-    return state
+    out: dict[str, Any] = _map_leaves(state, lambda v: torch.from_numpy(v)
+                                      if isinstance(v, np.ndarray) else v)
+    return out
 
 
 def _map_leaves(value: Any, fn: Callable[[Any], Any]) -> Any:
@@ -268,14 +283,14 @@ class FitProcess:
         """
         with self._lock:
             done, payload = self._child.call(
-                ("fit", state_to_bytes(state), dict(rng_state), normalization, patience), stop
+                ("fit", state_to_arrays(state), dict(rng_state), normalization, patience), stop
             )
         if not done or payload is None:
             return None
         if payload[0] == _SERVER_AWAY:
             raise ServerAwayError(payload[1])
         report, data, labels, new_rng_state = payload
-        return FitResult(report, state_from_bytes(data), labels, new_rng_state)
+        return FitResult(report, state_from_arrays(data), labels, new_rng_state)
 
     def evaluate(
         self, policy: bytes, config: dict[str, Any], episodes: int, seed: int,
@@ -317,15 +332,19 @@ class _Fitter:
             self._renew = False
             if isinstance(self.db._connections, PgConnections):
                 self.db._connections.renew()
+        self.ensemble.load_state_dict(state_from_arrays(data))
+        # Loaded (copied): the model as sent, its window's frames with it, is not kept
+        # through the fit (the request is this process's own).
+        data.clear()
         try:
-            fitted = fit_from_state(self.ensemble, self.db, self.flag, state_from_bytes(data),
-                                    rng_state, normalization, patience, cache=self.cache)
+            fitted = fit_loaded(self.ensemble, self.db, self.flag, rng_state, normalization,
+                                patience, cache=self.cache)
         except ServerAwayError as err:
             self._renew = True
             return _SERVER_AWAY, str(err)
         if fitted is None:
             return None
-        return fitted.report, state_to_bytes(fitted.state), fitted.labels, fitted.rng_state
+        return fitted.report, state_to_arrays(fitted.state), fitted.labels, fitted.rng_state
 
     def _evaluate(self, policy: bytes, config: dict[str, Any], episodes: int, seed: int) -> float:
         # Imported at the first evaluation: a session that makes none starts no simulator.

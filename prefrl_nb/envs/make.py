@@ -33,6 +33,12 @@ def is_atari(env_id: str) -> bool:
     return env_id.startswith("ALE/")
 
 
+def _needs_atari_extra(env_id: str, err: ImportError) -> UnsupportedEnvError:
+    return UnsupportedEnvError(
+        f"{env_id} needs ale-py and opencv ({err}); install them with {ATARI_EXTRA}"
+    )
+
+
 def make_ale_game(env_id: str, *, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
     """An ALE game as the emulator plays it, frame by frame (``frameskip=1``), without
     the paper's preprocessing: what :func:`make_atari_env` wraps, and what clips replay.
@@ -46,9 +52,7 @@ def make_ale_game(env_id: str, *, render_mode: str | None = None, **kwargs: Any)
     try:
         import ale_py
     except ImportError as err:
-        raise UnsupportedEnvError(
-            f"{env_id} needs ale-py and opencv ({err}); install them with {ATARI_EXTRA}"
-        ) from err
+        raise _needs_atari_extra(env_id, err) from err
     gym.register_envs(ale_py)
     try:
         # frameskip=1: SB3's wrapper skips frames itself (and max-pools the last two), and
@@ -84,9 +88,7 @@ def make_atari_env(env_id: str, *, render_mode: str | None = None, **kwargs: Any
     try:
         from stable_baselines3.common.atari_wrappers import AtariWrapper
     except ImportError as err:
-        raise UnsupportedEnvError(
-            f"{env_id} needs ale-py and opencv ({err}); install them with {ATARI_EXTRA}"
-        ) from err
+        raise _needs_atari_extra(env_id, err) from err
     env = make_ale_game(env_id, render_mode=render_mode, **kwargs)
     env = AtariWrapper(env, frame_skip=ATARI_FRAME_SKIP, terminal_on_life_loss=False,
                        clip_reward=False)

@@ -181,6 +181,9 @@ def test_a_server_away_too_long_stops_the_runner_and_the_session_goes_on_after(
     try:
         assert until(lambda: wb.status().phase == "training" and wb.status().labels >= 8
                      and wb.db.latest_checkpoint("policy") is not None, 120), wb.status()
+        # RL held meanwhile: on a quiet machine CartPole's steps would all be taken within
+        # the 2 s, and the reopened session would have nothing left to do.
+        wb.pause()
         before = wb.status()
         postgres.stop()
         stopped = time.monotonic()
@@ -213,7 +216,8 @@ def test_a_server_away_too_long_stops_the_runner_and_the_session_goes_on_after(
             assert until(lambda: again.status().timesteps != indexed, 60)
             assert again.status().timesteps >= saved_steps
             assert again.wait(finished=True, timeout=180, progress=False), again.status()
-            assert until(lambda: again.status().labels == cfg.label_budget, 60)
+            assert until(lambda: again.status().labels == cfg.label_budget, 60), (
+                f"{pending(again)}; ana's errors {acked.errors}")
             assert again.status().error is None
         finally:
             again.close()

@@ -134,3 +134,16 @@ def test_the_first_conv_keeps_its_frames_as_bytes_for_the_same_gradients(cnn: st
     net.out(hid).sum().backward()
     for got, want in zip(grads, [p.grad for p in net.parameters()], strict=True):
         assert want is not None and torch.equal(got, want)
+
+
+def test_image_rewards_do_not_depend_on_the_chunk_they_are_scored_in() -> None:
+    from prefrl_nb.reward.nets import chunk_steps, forward_in_chunks
+
+    ens = RewardEnsemble(gym.spaces.Box(0, 255, (4, 36, 36), np.uint8), gym.spaces.Discrete(3),
+                         n_members=2, hidden_sizes=(8,), seed=0)
+    net = ens._snapshot.net
+    obs = torch.randint(0, 256, (3 * chunk_steps(True) + 20, 4, 36, 36), dtype=torch.uint8)
+    act = torch.rand(len(obs), 3)
+    whole = forward_in_chunks(net, obs, act, torch.device("cpu"), len(obs))
+    chunked = forward_in_chunks(net, obs, act, torch.device("cpu"), chunk_steps(True))
+    torch.testing.assert_close(chunked, whole, rtol=0, atol=1e-6)

@@ -318,8 +318,12 @@ def chunk_steps(image: bool) -> int:
     # Bounds the activations' memory: each member's hidden layers hold chunk × width floats.
     # 65,536 vector steps took ~250 MiB at the peak of a fit on 700 labels
     # (bench/bench_session_memory.py); 8,192 ~30 MiB, still one call for an agent's
-    # 2,048-step rollout.
-    return 256 if image else 8_192
+    # 2,048-step rollout. 64 Atari steps: ~25 MiB of activations with the paper's CNN,
+    # where 256 took ~100 MiB, at every query's and every normalization's scoring, and
+    # half the CPU (blocks that size are reused, not mapped afresh; bench/
+    # bench_pixel_memory.py). The same rewards on the 2-core AMD EPYC from 16 steps a
+    # chunk up (a batch of one takes another kernel).
+    return 64 if image else 8_192
 
 
 def forward_in_chunks(

@@ -3,6 +3,11 @@ the env's clock, MuJoCo's warnings through Python."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import gymnasium as gym
 import pytest
 
@@ -47,3 +52,22 @@ def test_mujoco_warnings_go_through_python_and_gymnasiums_own_noise_is_dropped(
         handler("something else went wrong")
     assert "settotalmass" not in capfd.readouterr().out
     assert [str(w.message) for w in caught] == ["MuJoCo: something else went wrong"]
+
+
+def test_a_closed_workbench_is_freed_whatever_it_imported_first(tmp_path: Path) -> None:
+    # In a fresh interpreter, where the workbench imports MuJoCo (and PyOpenGL) first.
+    code = f"""
+import gc, sys
+from prefrl_nb import Config, Workbench
+assert "mujoco" not in sys.modules
+with Workbench(Config(env_id="CartPole-v1"), {str(tmp_path / "s.sqlite")!r}) as wb:
+    pass
+del wb
+gc.collect()
+assert "mujoco" in sys.modules
+print(sum(isinstance(o, Workbench) for o in gc.get_objects()))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == "0"  # nothing kept it alive

@@ -7,6 +7,9 @@ clip is re-rendered from (MuJoCo's ``qpos``/``qvel``, the Atari emulator's state
 
 from __future__ import annotations
 
+import importlib
+import sys
+import threading
 import warnings
 from typing import Any
 
@@ -106,11 +109,40 @@ def _mujoco_warning(message: str) -> None:
         warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
 
 
+def _import_mujoco() -> Any:
+    """``mujoco``, imported the first time in a thread of its own.
+
+    PyOpenGL, which mujoco imports, keeps the ImportError of its optional accelerator
+    (``OpenGL_accelerate``) with its traceback, and a traceback keeps every frame of the
+    stack that raised it: imported under ``Workbench(...)``, the first workbench of a
+    process, its agent, its recent steps and its reward model (~230 MiB on Atari) stayed
+    alive after it was closed, for as long as the process lived. A thread's stack starts
+    afresh.
+
+    Raises:
+        ImportError: mujoco is not installed.
+    """
+    if "mujoco" not in sys.modules:
+        thread = threading.Thread(target=_try_import, args=("mujoco",), name="prefrl-import")
+        thread.start()
+        thread.join()
+    import mujoco
+
+    return mujoco
+
+
+def _try_import(name: str) -> None:
+    try:
+        importlib.import_module(name)
+    except ImportError:
+        pass  # raised again, without a stack of ours, where it is needed
+
+
 def route_mujoco_warnings() -> None:
     """MuJoCo prints its warnings to the terminal itself; send them through Python's
     ``warnings`` instead (shown once, filterable), without gymnasium's upstream noise."""
     try:
-        import mujoco
+        mujoco = _import_mujoco()
     except ImportError:
         return
     if mujoco.get_mju_user_warning() is None:
@@ -119,7 +151,8 @@ def route_mujoco_warnings() -> None:
 
 def make_env(config: Config, *, render_mode: str | None = None, **kwargs: Any) -> gym.Env:
     """Build the task's env from ``config.env_factory``, or an Atari game, or ``gymnasium.make``."""
-    route_mujoco_warnings()
+    if config.env_factory is not None or not is_atari(config.env_id):
+        route_mujoco_warnings()  # (an Atari game needs no MuJoCo: 14 MiB not imported)
     if config.env_factory is not None:
         env = config.env_factory()
     elif is_atari(config.env_id):

@@ -48,6 +48,7 @@ from prefrl_nb.reward.features import (
 from prefrl_nb.reward.settings import ensemble_kwargs
 from prefrl_nb.rl.agent import check_agent_settings, make_rollout_buffer
 from prefrl_nb.session.acting import Actor
+from prefrl_nb.session.allocator import share_one_arena
 from prefrl_nb.session.asking import QueryMaker
 from prefrl_nb.session.blocking import WaitProgress, in_kernel, ui_polling
 from prefrl_nb.session.checkpoints import Checkpoints, NoPolicyError
@@ -268,6 +269,8 @@ class Workbench:
         self._state.set_phase("collecting")
         self._paused.clear()
         self._pairs.restart([q.id for q in self.db.pending_queries()])
+        if is_image_space(self.observation_space):
+            share_one_arena()  # before the threads: their freed frames kept in one place
         # Made here, before any thread, so every process cuts from this run's steps.
         buffer = make_rollout_buffer(cfg, self.segment_length, self._step_nbytes,
                                      image=is_image_space(self.observation_space))

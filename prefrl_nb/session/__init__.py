@@ -13,7 +13,10 @@
 - :mod:`~prefrl_nb.session.views`: the ``Status`` and ``History`` the workbench returns;
 - :mod:`~prefrl_nb.session.checkpoints`, :mod:`~prefrl_nb.session.runner_lock`,
   :mod:`~prefrl_nb.session.workers`, :mod:`~prefrl_nb.session.blocking`: saved models, one
-  runner per session, the threads' owner, and waiting without freezing the panel.
+  runner per session, the threads' owner, and waiting without freezing the panel;
+- :mod:`~prefrl_nb.session.child`, :mod:`~prefrl_nb.session.fit_process`,
+  :mod:`~prefrl_nb.session.clip_process`, :mod:`~prefrl_nb.session.allocator`: the fit and
+  clip processes, and one malloc arena for a pixel session's threads.
 
 :class:`prefrl_nb.workbench.Workbench` wires them together; nothing here imports the UI.
 """

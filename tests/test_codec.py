@@ -44,7 +44,9 @@ def test_picture_segments_are_stored_deflated_and_come_back_exactly(tmp_path: Pa
     assert len(blob) < raw / 4
     back = decode_segment(blob)
     assert_same_segment(seg, back)
-    assert not back.obs.flags.writeable
+    assert not back.obs.flags.writeable and not back.next_obs.flags.writeable
+    # One array for both: the next observations are the observations shifted by one.
+    assert np.shares_memory(back.obs[1:], back.next_obs[:-1])
     # Only the pictures are deflated (their header entries carry a stored size); vector
     # segments stay raw, read back as views into the stored bytes.
     def deflated(b: bytes) -> set[str]:

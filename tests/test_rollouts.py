@@ -57,6 +57,11 @@ def test_long_episodes_keep_every_step_as_recorded() -> None:
     (segment,) = buffer.sample(1, 703, np.random.default_rng(0))
     np.testing.assert_array_equal(segment.obs, episode.obs)
     assert segment.episode == 0 and segment.timestep == 700
+    # A segment's observations are copied once, shared with its next observations.
+    (short,) = buffer.sample(1, 50, np.random.default_rng(1))
+    np.testing.assert_array_equal(short.next_obs[:-1], short.obs[1:])
+    assert np.shares_memory(short.obs[1:], short.next_obs[:-1])
+    assert not np.shares_memory(short.obs, buffer._done[-1].frames)  # a copy of its own
 
 
 def test_an_info_entry_a_step_lacks_is_dropped_only_from_segments_over_that_step() -> None:

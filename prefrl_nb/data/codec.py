@@ -140,6 +140,7 @@ def decode_segment(
     base = _align8(_BLOB_PREFIX.size + header_len)
     fields: dict[str, Any] = {}
     infos: dict[str, np.ndarray] = {}
+    deflated_obs = False
     for name, is_info, dtype, shape, offset, count, deflated in entries:
         if count == 0:
             value = _readonly(np.empty(shape, dtype))
@@ -149,7 +150,11 @@ def decode_segment(
         else:
             value = np.frombuffer(blob, dtype, count, base + offset).reshape(shape)
         (infos if is_info else fields)[name] = value
-    if next_obs_tail:
+        deflated_obs = deflated_obs or (name == "obs" and not is_info and bool(deflated))
+    if next_obs_tail and deflated_obs:  # one array for both: k + 1 rows, not 2k
+        block = _readonly(np.concatenate([fields["obs"], fields["next_obs"]]))
+        fields["obs"], fields["next_obs"] = block[:-1], block[1:]
+    elif next_obs_tail:  # obs lies in the blob
         fields["next_obs"] = _readonly(np.concatenate([fields["obs"][1:], fields["next_obs"]]))
     return Segment(
         **fields, infos=infos, env_id=env_id, timestep=timestep, episode=episode, start=start

@@ -173,8 +173,10 @@ class _Piece:
 
     def segment(self, start: int, length: int, env_id: str, *, timestep: int,
                 episode: int) -> Segment:
-        """Steps ``start`` to ``start + length`` as a segment (copies). Past the last row it
-        is padded honestly: the final state repeats, flagged as failed, true reward 0."""
+        """Steps ``start`` to ``start + length`` as a segment (copies; its observations and
+        next observations share one, ``k + 1`` frames where an Atari segment's two copies
+        took ``2k``). Past the last row it is padded honestly: the final state repeats,
+        flagged as failed, true reward 0."""
         end = min(start + length, self.n)
         pad = start + length - end
 
@@ -187,6 +189,13 @@ class _Piece:
 
         frames = self.frames
         final = frames[end]
+        if pad:
+            obs = rows(frames, final)
+            next_obs = np.concatenate([frames[start + 1:end + 1],
+                                       np.broadcast_to(final, (pad, *frames.shape[1:]))])
+        else:  # each observation copied once: a step's next one is the following step's
+            block = frames[start:end + 1].copy()
+            obs, next_obs = block[:-1], block[1:]
         last = self.scalars[end - 1]
         if pad and INFO_ABSORBING in self.keys:
             last = last.copy()
@@ -199,9 +208,8 @@ class _Piece:
                 del infos[key]
         infos = {key: infos[key] for key in sorted(infos)}  # as Segment.from_steps orders them
         return Segment(
-            obs=rows(frames, final), actions=rows(self.actions, np.zeros((), self.actions.dtype)),
-            next_obs=np.concatenate([frames[start + 1:end + 1],
-                                     np.broadcast_to(final, (pad, *frames.shape[1:]))]),
+            obs=obs, actions=rows(self.actions, np.zeros((), self.actions.dtype)),
+            next_obs=next_obs,
             true_rewards=None if self.rewards is None else rows(self.rewards, np.zeros(())),
             infos=infos, failed=rows(self.failed, np.ones((), bool)),
             qpos=_rows_or_none(self.states.get("qpos"), rows),

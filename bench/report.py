@@ -1207,8 +1207,11 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
         "`bench.bench_pixel_memory --record`: where a pixel session's memory is, MiB: each "
         "process's peak Pss, the peak of their sum, the sum of their peak resident sets, "
         "what the session process's arrays and tensors were at the end (their holders), "
-        "and what each kind of process holds before any work (fresh, set up).",
-        _simple(*_cols(("game", "env"), ("r̂'s CNN", "reward_cnn"), ("viewer", "viewer"),
+        "and what each kind of process holds before any work (fresh, set up); with "
+        "`--fits`, the session's fits alone (the bench's own process in the session's "
+        "column).",
+        _simple(*_cols(("game", "env"), ("r̂'s CNN", "reward_cnn"),
+                       ("run (fits: the fits alone)", "mode"), ("viewer", "viewer"),
                        ("steps", "timesteps"), ("labels", "labels"), ("repeats", "repeats"),
                        ("what", "note"),
                        ("peak of the summed Pss", "peak_total_pss_mib"),

@@ -106,7 +106,7 @@ is ``bench/bench_sac_settings.py`` (method.md, "Off-policy agents")."""
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("prefrl", "prefrl", "learned reward, PerfectTeacher, the defaults"),
     Variant("sac", "prefrl", "an off-policy session: SAC (SAC_SETTINGS: a gradient step "
-            "per env step, 64×64 nets) on a replay buffer scored by the current r̂",
+            "every four env steps, 64×64 nets) on a replay buffer scored by the current r̂",
             overrides={"algorithm": "sac", "algorithm_kwargs": SAC_SETTINGS}),
     Variant("sac-true", "true-reward", "SAC on the true reward with the sac variant's "
             "settings (SAC_SETTINGS) and steps: what a SAC session is divided by",

@@ -157,6 +157,8 @@ def _session_run(args: argparse.Namespace, seed: int, *, matplotlib: bool) -> di
                "cpu_per_10k_steps": {k: round(v * 10_000 / steps, 2) for k, v in used.items()},
                "waits_per_10k_steps": {k: round(v * 10_000 / steps)
                                        for k, v in cpu.waits().items()},
+               "queued_per_10k_steps": {k: round(v * 10_000 / steps, 3)
+                                        for k, v in cpu.queued().items()},
                "labels": wb.num_labels() - labels0, "fits": len(wb.history().fits),
                "queue_empty_share": empty_polls / max(polls, 1)}
         if redraws is not None:
@@ -164,6 +166,18 @@ def _session_run(args: argparse.Namespace, seed: int, *, matplotlib: bool) -> di
             out["mpl_cpu_per_redraw"] = redraws.cpu / max(redraws.redraws, 1)
     out.update(memory.stop())
     return out
+
+
+AGENT = "prefrl-rl"
+"""The session's agent thread."""
+
+
+def _agent_time(fps: float, cpu: float, queued: float) -> dict[str, float]:
+    """An agent's seconds per 10,000 steps: all of them (``wall``), on a core, waiting for
+    one, and the rest blocked."""
+    wall = 10_000 / fps
+    return {"wall": round(wall, 3), "on_core": round(cpu, 3), "waiting_for_a_core":
+            round(queued, 3), "blocked": round(wall - cpu - queued, 3)}
 
 
 def plain_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
@@ -255,6 +269,16 @@ def main() -> None:
         # interpreter lock from it (bench.cpu); plain PPO's hardly ever does.
         "waits_per_10k_steps": _mean_by_key([s["waits_per_10k_steps"] for s in sessions]),
         "plain_waits_per_10k_steps": statistics.mean(q["waits_per_10k_steps"] for q in plains),
+        # Where the agent's wall time per 10,000 steps went: on a core, waiting for one
+        # (other processes and threads held both), or blocked (the interpreter lock while
+        # another thread held it, a lock, I/O): the session's agent thread against plain PPO.
+        "agent_seconds_per_10k_steps": {
+            "session": _mean_by_key([_agent_time(s["fps"], s["cpu_per_10k_steps"].get(AGENT, 0.0),
+                                                 s["queued_per_10k_steps"].get(AGENT, 0.0))
+                                     for s in sessions]),
+            "plain": _mean_by_key([_agent_time(q["fps"], q["cpu_per_10k_steps"],
+                                               q["queued_per_10k_steps"]) for q in plains]),
+        },
         "labels": [s["labels"] for s in sessions],
         "panel": args.panel,
         "child_nice": nice_first,
@@ -289,6 +313,9 @@ def main() -> None:
           f"{summary['plain_waits_per_10k_steps']:.0f}; session:")
     for name, value in summary["waits_per_10k_steps"].items():
         print(f"  {name:28s} {value:6.0f}")
+    print("The agent's seconds per 10,000 steps (mean over repeats):")
+    for who, parts in summary["agent_seconds_per_10k_steps"].items():
+        print(f"  {who:8s} " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()))
     print(json.dumps(summary))
 
 

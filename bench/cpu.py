@@ -1,5 +1,6 @@
-"""CPU time by thread of this process and by child process over a stretch of a run, and
-how often each thread of this process blocked (its voluntary context switches).
+"""CPU time by thread of this process and by child process over a stretch of a run, how
+often each thread of this process blocked (its voluntary context switches), and how long
+each waited for a core (its run-queue time).
 
 Where a session's CPU goes apart from the agent's own thread: the fit thread (which hands
 fits to its child and publishes each new ensemble), the query thread, the teacher, the
@@ -53,6 +54,20 @@ def waits(tid: int | None = None) -> int | None:
     return None
 
 
+def queued(tid: int | None = None) -> float | None:
+    """Seconds thread ``tid`` of this process (the calling thread by default) has spent
+    runnable but waiting for a core so far (``/proc/.../schedstat``'s run-queue time): the
+    time other processes, or other threads, held the cores it could have run on. Unlike a
+    wait for the interpreter lock, which is a block, not a queue. None if the thread is
+    gone or the kernel keeps no schedstat."""
+    tid = threading.get_native_id() if tid is None else tid
+    try:
+        fields = Path(f"/proc/{os.getpid()}/task/{tid}/schedstat").read_text().split()
+    except OSError:
+        return None
+    return int(fields[1]) / 1e9
+
+
 class CpuByThread:
     """Samples every thread of this process and every session child between
     :meth:`begin` and :meth:`end`; :meth:`end` returns CPU seconds by name, and then
@@ -64,27 +79,29 @@ class CpuByThread:
 
     def __init__(self, every: float = 2.0) -> None:
         self._every = every
-        self._start: dict[str, tuple[float, int]] = {}
-        self._last: dict[str, tuple[float, int]] = {}
+        self._start: dict[str, tuple[float, int, float]] = {}
+        self._last: dict[str, tuple[float, int, float]] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    def _sample(self) -> dict[str, tuple[float, int]]:
-        """(CPU seconds, voluntary switches) by thread name and by child (0 switches)."""
-        out: dict[str, tuple[float, int]] = {}
+    def _sample(self) -> dict[str, tuple[float, int, float]]:
+        """(CPU seconds, voluntary switches, run-queue seconds) by thread name and by child
+        (0 switches; the child's main thread's queue)."""
+        out: dict[str, tuple[float, int, float]] = {}
         pid = os.getpid()
         for t in threading.enumerate():
             if t.native_id is None:
                 continue
             cpu = _cpu_seconds(f"/proc/{pid}/task/{t.native_id}/stat")
             n = waits(t.native_id)
+            q = queued(t.native_id)
             if cpu is not None and n is not None:
-                had = out.get(t.name, (0.0, 0))
-                out[t.name] = (had[0] + cpu, had[1] + n)
+                had = out.get(t.name, (0.0, 0, 0.0))
+                out[t.name] = (had[0] + cpu, had[1] + n, had[2] + (q or 0.0))
         for name, child in running():
             cpu = _cpu_seconds(f"/proc/{child}/stat", waited_children=True)
             if cpu is not None:
-                out[f"process {name}"] = (cpu, 0)
+                out[f"process {name}"] = (cpu, 0, 0.0)
         return out
 
     def begin(self) -> None:
@@ -98,7 +115,7 @@ class CpuByThread:
             self._last.update(self._sample())
 
     def _used(self, i: int) -> dict[str, float]:
-        return {k: v[i] - self._start.get(k, (0.0, 0))[i] for k, v in self._last.items()
+        return {k: v[i] - self._start.get(k, (0.0, 0, 0.0))[i] for k, v in self._last.items()
                 if k != "bench-cpu"}
 
     def end(self) -> dict[str, float]:
@@ -114,6 +131,14 @@ class CpuByThread:
         """Voluntary context switches of each thread of this process between
         :meth:`begin` and :meth:`end`, most first."""
         return dict(sorted(((k, int(v)) for k, v in self._used(1).items()
+                            if v > 0 and not k.startswith("process ")),
+                           key=lambda kv: -kv[1]))
+
+
+    def queued(self) -> dict[str, float]:
+        """Seconds each thread of this process spent waiting for a core between
+        :meth:`begin` and :meth:`end` (:func:`queued`), most first."""
+        return dict(sorted(((k, round(v, 3)) for k, v in self._used(2).items()
                             if v > 0 and not k.startswith("process ")),
                            key=lambda kv: -kv[1]))
 

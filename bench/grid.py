@@ -103,6 +103,15 @@ with a gradient step every four env steps on 64×64 nets (SB3's defaults: every 
 256×256), what two shared cores afford for 100k-step Hopper rows; the cost scan behind it
 is ``bench/bench_sac_settings.py`` (method.md, "Off-policy agents")."""
 
+SAC_SB3_SETTINGS: dict[str, Any] = {
+    "train_freq": 1, "gradient_steps": 1, "batch_size": 256, "learning_starts": 100,
+    "policy_kwargs": {"net_arch": [256, 256]},
+}
+"""SB3's own SAC defaults, written out (variants ``sac-sb3`` and ``sac-sb3-true``): a
+gradient step per env step on 256×256 nets, ~2.5× SAC_SETTINGS' CPU per step. On Hopper at
+100k steps SAC_SETTINGS' true-reward agent reached 242 (seed 20) and these 828
+(``docs/results/sac_settings.jsonl``): what a 100k-step SAC row needs to learn at all."""
+
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("prefrl", "prefrl", "learned reward, PerfectTeacher, the defaults"),
     Variant("sac", "prefrl", "an off-policy session: SAC (SAC_SETTINGS: a gradient step "
@@ -114,6 +123,13 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("sac-true-1M", "true-reward", "sac-true for 1M steps: SAC's converged "
             "reference on these settings", steps=CONVERGED_STEPS,
             overrides={"algorithm": "sac", "algorithm_kwargs": SAC_SETTINGS}),
+    Variant("sac-sb3", "prefrl", "an off-policy session: SAC with SB3's own defaults "
+            "(SAC_SB3_SETTINGS: a gradient step per env step, 256×256 nets) on a replay "
+            "buffer scored by the current r̂",
+            overrides={"algorithm": "sac", "algorithm_kwargs": SAC_SB3_SETTINGS}),
+    Variant("sac-sb3-true", "true-reward", "SAC on the true reward with the sac-sb3 "
+            "variant's settings (SAC_SB3_SETTINGS) and steps: what a sac-sb3 session is "
+            "divided by", overrides={"algorithm": "sac", "algorithm_kwargs": SAC_SB3_SETTINGS}),
     Variant("random-queries", "prefrl", "queries chosen at random, not by disagreement",
             overrides={"query_selection": "random"}),
     Variant("ensemble-1", "prefrl", "one reward model instead of an ensemble of three",
@@ -565,6 +581,10 @@ GRIDS: dict[str, Grid] = {g.name: g for g in (
     Grid("sac-hopper", "Hopper, 100k steps, 700 and 100 labels, fresh seeds 20-22: the "
          "SAC session, the same SAC on the true reward, and the PPO session",
          (("Hopper-v5", 100_000, (700, 100)),), (20, 21, 22), ("sac", "sac-true", "prefrl")),
+    Grid("sac-hopper-sb3", "Hopper, 100k steps, 100 and 700 labels, fresh seeds 21-22: the "
+         "SAC session at SB3's own cadence and the same SAC on the true reward (seed 20 chose "
+         "the cadence)", (("Hopper-v5", 100_000, (100, 700)),), (21, 22),
+         ("sac-sb3-true", "sac-sb3")),
     Grid("ablations", "Hopper, 300k steps, 700 labels: one change to the method at a time",
          (("Hopper-v5", 300_000, (700,)),), _SEEDS,
          ("prefrl", "random-queries", "ensemble-1", "no-l2-adapt", "offline-labels",

@@ -71,6 +71,7 @@ BASELINES: dict[str, tuple[str, ...]] = {
     "ppo-tuned-1M": ("ppo-tuned-1M", "ppo-paper-1M"),
     "sac-true": ("sac-true",),
     "sac-true-1M": ("sac-true-1M",),
+    "sac-sb3-true": ("sac-sb3-true",),
 }
 """The ratio columns, in order, and the baseline variants each may be taken against: where
 a file has several for a task, the one with the higher mean final return over its seeds
@@ -79,7 +80,8 @@ CONVERGED = ("ppo-tuned-1M", "ppo-paper-1M")
 """Converged PPO references: they ran longer, so they are matched by env and seed alone."""
 LONGER = (*CONVERGED, "sac-true-1M")
 """Every converged reference (PPO's and SAC's): matched by env and seed alone."""
-OFF_POLICY_GOALS: dict[str, tuple[str, str]] = {"sac": ("sac-true", "prefrl")}
+OFF_POLICY_GOALS: dict[str, tuple[str, str]] = {"sac": ("sac-true", "prefrl"),
+                                                 "sac-sb3": ("sac-sb3-true", "prefrl")}
 """Per off-policy session variant: its own algorithm on the true reward at the same steps
 and settings, and the on-policy session it is to beat at the same labels and steps
 (:func:`off_policy_goals`)."""
@@ -92,12 +94,12 @@ them by mean final return (the harder denominator), named in each cell."""
 THROUGHPUT_TARGETS: dict[tuple[bool, float], float] = {(False, 1.0): 0.9, (True, 3.0): 0.8}
 """Session ÷ plain PPO that ``bench_throughput`` aims at, by (viewer open, seconds between
 answers): without a viewer, and with one and an answer every 3 s."""
-_ORDER = ("prefrl", "sac", "agent-zoo", "scale-reward", "unscaled", "normalize-labels",
+_ORDER = ("prefrl", "sac", "sac-sb3", "agent-zoo", "scale-reward", "unscaled", "normalize-labels",
           "normalize-labels-only", "explore-30k", "random-queries", "ensemble-1", "no-l2-adapt",
           "offline-labels", "segments-2", "env-termination", "no-early-termination",
           "imitation-basic", "imitation-ensemble", "imitation-basic-seals",
           "imitation-ensemble-seals", "ppo-default", "ppo-tuned", "ppo-paper", "ppo-tuned-1M",
-          "ppo-paper-1M", "sac-true", "sac-true-1M", "random-policy")
+          "ppo-paper-1M", "sac-true", "sac-true-1M", "sac-sb3-true", "random-policy")
 
 
 def machine_of(row: dict[str, Any]) -> str:

@@ -371,3 +371,31 @@ def test_closing_the_panel_gives_its_unanswered_pairs_back(
     panel.close()
     again = [panel.wb.next_query(timeout=5) for _ in range(2)]
     assert held in {q.id for q in again if q is not None}
+
+
+def test_the_panels_thread_sleeps_until_something_is_due(
+    session: Callable[..., Panel], monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Each wake-up of the panel's thread takes the interpreter lock from the agent: holding
+    # its two pairs, with nobody answering, it wakes for the status line (twice a second),
+    # not in a poll.
+    wakes: list[float] = []
+    step = Panel._teach_step
+
+    def counted(self: Panel) -> None:
+        wakes.append(time.monotonic())
+        step(self)
+
+    monkeypatch.setattr(Panel, "_teach_step", counted)
+    panel = session(line_config())
+    wait_for(lambda: len(panel.clips.pairs) == 2, what="the panel holding two pairs")
+    time.sleep(0.5)
+    start = len(wakes)
+    time.sleep(3.0)
+    woke = len(wakes) - start
+    assert 3 <= woke <= 10, f"{woke} wake-ups in 3 s"
+    # A teacher at a pace still answers on time.
+    panel.set_teacher(PerfectTeacher(), n=2, pace=1.0)
+    t0 = time.monotonic()
+    wait_for(lambda: len(stored(panel)) == 2, timeout=10, what="the teacher's two answers")
+    assert 0.9 <= time.monotonic() - t0 <= 2.5

@@ -69,6 +69,9 @@ TEACHER_PRESETS: dict[str, str] = {
 _HOLD = 2
 """Pairs the panel keeps: the one on screen and the next, already loaded in the browser."""
 
+STATUS_EVERY_S = 0.5
+"""Seconds between two updates of the status line (and looks at whether the plots are due)."""
+
 _DONE_PHASES = ("finished", "stopped", "error")
 @dataclass(frozen=True)
 class _Held:
@@ -437,23 +440,31 @@ class Panel(ipywidgets.VBox):
         while not self._closed.is_set():
             try:
                 self._teach_step()
-                with self._lock:
-                    need = len(self._held) < _HOLD
-                if need:
-                    self._fill(timeout=0.2)
-                else:
-                    self._closed.wait(0.05)
                 now = time.monotonic()
                 if now >= next_status:
                     plots = now >= next_plot
                     self.refresh(plots=plots)
-                    next_status = now + 0.5
+                    next_status = now + STATUS_EVERY_S
                     if plots:
                         next_plot = time.monotonic() + self.plot_every
                     status = self._status
                     if status is not None and not status.running and status.phase != "created":
                         self.refresh(plots=True)  # the final picture, then this thread ends
                         return
+                # Asleep until something is due: the next status, the teacher's next answer,
+                # or (holding fewer than two pairs) a pair coming ready. Each wake-up takes
+                # the interpreter lock from the agent; an answer from the browser refills
+                # the panel itself, in the kernel's thread.
+                with self._lock:
+                    need = len(self._held) < _HOLD
+                    due = next_status
+                    if self._teacher is not None and self._held:
+                        due = min(due, self._teacher_next)
+                wait = max(0.0, due - time.monotonic())
+                if need:
+                    self._fill(timeout=wait)
+                elif wait > 0:
+                    self._closed.wait(wait)
             except Exception:  # noqa: BLE001 - the person must see it
                 self.errors.report("the panel's refresh thread", traceback.format_exc())
                 if not self._workbench_alive():

@@ -113,6 +113,18 @@ def _session_run(args: argparse.Namespace, seed: int, *, matplotlib: bool) -> di
     memory = PeakMemory(every=2.0, pss=False)
     t_start = time.monotonic()
     with Workbench(cfg, db) as wb:
+        # When the agent's count last grew: the training phase's time also holds what comes
+        # after its last step (the final evaluation, the last checkpoint), which is not the
+        # agent's speed; both are reported.
+        last_step = [0.0, 0]
+        report = wb._state.report_timesteps
+
+        def timed_report(timesteps: int, fps: float | None = None) -> None:
+            if timesteps > last_step[1]:
+                last_step[:] = [time.monotonic(), int(timesteps)]
+            report(timesteps, fps)
+
+        wb._state.report_timesteps = timed_report
         wb.start()
         panel = redraws = None
         if args.panel != "none":
@@ -152,7 +164,10 @@ def _session_run(args: argparse.Namespace, seed: int, *, matplotlib: bool) -> di
             redraws.stop()
         if panel is not None:
             panel.close()
+        agent_seconds = last_step[0] - t0
         out = {"fps": steps / seconds, "whole_seconds": whole,
+               "agent_fps": (last_step[1] - n0) / agent_seconds if agent_seconds > 0 else None,
+               "tail_seconds": t0 + seconds - last_step[0],
                # CPU seconds per 10,000 agent steps of the training phase, by thread/process.
                "cpu_per_10k_steps": {k: round(v * 10_000 / steps, 2) for k, v in used.items()},
                "waits_per_10k_steps": {k: round(v * 10_000 / steps)
@@ -240,9 +255,13 @@ def main() -> None:
         mpl = f", with matplotlib plots {mpls[-1]['fps']:.0f}" if mpls else ""
         mpl += "".join(f", children at nice {n}: {runs[-1]['fps']:.0f}"
                        for n, runs in by_nice.items())
-        print(f"repeat {rep}: session {sessions[-1]['fps']:.0f} steps/s{mpl}, plain PPO "
-              f"{plains[-1]['fps']:.0f} steps/s", flush=True)
+        agent = sessions[-1].get("agent_fps")
+        agent_text = f" (its agent {agent:.0f} until its last step)" if agent else ""
+        print(f"repeat {rep}: session {sessions[-1]['fps']:.0f} steps/s{agent_text}{mpl}, "
+              f"plain PPO {plains[-1]['fps']:.0f} steps/s", flush=True)
     ratios = [s["fps"] / q["fps"] for s, q in zip(sessions, plains, strict=True)]
+    agent_ratios = [s["agent_fps"] / q["fps"] for s, q in zip(sessions, plains, strict=True)
+                    if s.get("agent_fps")]
     whole = [s["whole_seconds"] / q["whole_seconds"] for s, q in zip(sessions, plains,
                                                                       strict=True)]
     summary = {
@@ -255,6 +274,12 @@ def main() -> None:
         "ratio_mean": statistics.mean(ratios), "ratio_min": min(ratios),
         "ratio_sd": statistics.stdev(ratios) if len(ratios) > 1 else 0.0,
         "whole_session_time_ratio_mean": statistics.mean(whole),
+        # The agent's own rate: its steps from the training phase's start to its last step
+        # (the ratio above also counts the final evaluation and checkpoint, tail_seconds).
+        "agent_ratio_mean": statistics.mean(agent_ratios) if agent_ratios else None,
+        "agent_ratio_min": min(agent_ratios) if agent_ratios else None,
+        "agent_ratios": [round(r, 3) for r in agent_ratios],
+        "tail_seconds": [round(s["tail_seconds"], 2) for s in sessions],
         "queue_empty_share": [round(s["queue_empty_share"], 3) for s in sessions],
         "peak_rss_mib_total": max(s["peak_rss_mib"] + s["fit_process_peak_rss_mib"]
                                   + s["clip_process_peak_rss_mib"] for s in sessions),

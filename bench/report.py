@@ -91,9 +91,12 @@ session aims at, and the lowest seed's ratio it must not fall below (None: no fl
 SAME_STEPS = ("ppo-default", "ppo-tuned", "ppo-paper")
 """The baselines the summary's "÷ PPO, same steps" may be taken against: the strongest of
 them by mean final return (the harder denominator), named in each cell."""
-THROUGHPUT_TARGETS: dict[tuple[bool, float], float] = {(False, 1.0): 0.9, (True, 3.0): 0.8}
+THROUGHPUT_TARGETS: dict[tuple[bool, float], float] = {
+    (False, 1.0): 0.9, (True, 3.0): 0.95, (True, 1.0): 0.9}
 """Session ÷ plain PPO that ``bench_throughput`` aims at, by (viewer open, seconds between
-answers): without a viewer, and with one and an answer every 3 s."""
+answers): without a viewer; with one (a person) and an answer every 3 s, and every second.
+The viewer's targets were 0.8 at 3 s (none at 1 s) until 2026-12-24: older rows are
+counted against the new ones."""
 _ORDER = ("prefrl", "sac", "sac-sb3", "agent-zoo", "scale-reward", "unscaled", "normalize-labels",
           "normalize-labels-only", "explore-30k", "random-queries", "ensemble-1", "no-l2-adapt",
           "offline-labels", "segments-2", "env-termination", "no-early-termination",
@@ -996,9 +999,9 @@ def _throughput(rows: Sequence[dict[str, Any]]) -> list[str]:
                     _date(r)[:10] if by_day else "all")].append(r)
         head = ("| task | setting | machine | " + "day | " * by_day
                 + "runs | repeats | session ÷ plain PPO, per repeat | lowest "
-                "| repeats at the target | whole session ÷ plain PPO's time "
-                "| peak memory, summed | commits |")
-        out = [head, "|" + "---|" * (11 + by_day)]
+                "| repeats at the target | the agent until its last step ÷ plain PPO "
+                "| whole session ÷ plain PPO's time | peak memory, summed | commits |")
+        out = [head, "|" + "---|" * (12 + by_day)]
         for (env, steps, text, machine, day), group in sorted(
                 groups.items(), key=lambda kv: tuple(map(str, kv[0]))):
             ratios = [s / p for r in group for s, p in zip(
@@ -1011,11 +1014,16 @@ def _throughput(rows: Sequence[dict[str, Any]]) -> list[str]:
             whole = [float(x) for r in group
                      if (x := r.get("whole_session_time_ratio_mean")) is not None]
             memory = [float(x) for r in group if (x := r.get("peak_rss_mib_total")) is not None]
+            # Rows since 2026-12-24: the agent's steps over its own time, without the final
+            # evaluation and checkpoint that the session's training phase ends with.
+            agent = Stat.of([float(x) for r in group for x in r.get("agent_ratios") or []])
+            agent_text = "—" if agent is None else (
+                f"{_stat(agent, decimals=2)}, lowest {_num(agent.min, 2)}")
             commits = sorted({_commit(r) for r in group})
             out.append(
                 f"| {env}, {_fmt(steps)} steps | {text} | {machine} | " + f"{day} | " * by_day
                 + f"{len(group)} | {len(ratios)} | {_stat(stat, decimals=2)} "
-                f"| {'—' if stat is None else _num(stat.min, 2)} | {met} "
+                f"| {'—' if stat is None else _num(stat.min, 2)} | {met} | {agent_text} "
                 f"| {_stat(Stat.of(whole), decimals=2)} "
                 f"| {'—' if not memory else f'{max(memory):,.0f} MiB'} "
                 f"| {', '.join(commits) if len(commits) <= 3 else f'{len(commits)} commits'} |")
@@ -1150,8 +1158,9 @@ def _labellers(rows: Sequence[dict[str, Any]]) -> list[str]:
 BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list[str]]]] = {
     "throughput": (
         "`bench.bench_throughput --record`: steps per second of a whole session ÷ plain PPO "
-        "on the true reward, alternating in one process, per repeat; the target is 0.9 "
-        "without a viewer and 0.8 with one and an answer every 3 s.", _throughput),
+        "on the true reward, alternating in one process, per repeat; the targets are 0.9 "
+        "without a viewer, and with one (a person) 0.95 at an answer every 3 s and 0.9 at "
+        "one a second (older rows are counted against these too).", _throughput),
     "profile": (
         "`bench.bench_profile --record`: CPU milliseconds of the agent's thread per "
         "2,048-step rollout, session / plain PPO, by piece of the loop.", _profile),

@@ -15,8 +15,9 @@
   :mod:`~prefrl_nb.session.workers`, :mod:`~prefrl_nb.session.blocking`: saved models, one
   runner per session, the threads' owner, and waiting without freezing the panel;
 - :mod:`~prefrl_nb.session.child`, :mod:`~prefrl_nb.session.fit_process`,
-  :mod:`~prefrl_nb.session.clip_process`, :mod:`~prefrl_nb.session.allocator`: the fit and
-  clip processes, and one malloc arena for a pixel session's threads.
+  :mod:`~prefrl_nb.session.clip_process`, :mod:`~prefrl_nb.session.pipe`,
+  :mod:`~prefrl_nb.session.allocator`: the fit and clip processes, the messages over their
+  pipes, and one malloc arena for a pixel session's threads.
 
 :class:`prefrl_nb.workbench.Workbench` wires them together; nothing here imports the UI.
 """

@@ -8,7 +8,7 @@ The child reads the comparisons from the session's database itself (SQLite in WA
 lets another process read while this one writes), so only the reward model crosses the
 pipe: the parent sends its current state with each request, the child fits it and sends
 the new state back, its tensors as NumPy arrays (:func:`state_to_arrays`), which cross
-without a copy in either process's pickle (:func:`prefrl_nb.session.child.send`).
+without a copy in either process's pickle (:func:`prefrl_nb.session.pipe.send`).
 The parent stays the one owner of the model: it publishes, normalizes and checkpoints.
 A fit that finds a shared session's database server away says so in its reply, and the
 parent raises the same :class:`~prefrl_nb.data.errors.ServerAwayError` a read of its own
@@ -223,7 +223,7 @@ def fit_loaded(
 def state_to_arrays(state: dict[str, Any]) -> dict[str, Any]:
     """A reward model's state dict for the other process: its tensors as NumPy arrays
     (views of them), which cross the pipe out of band and are read in C at the other end
-    (:func:`prefrl_nb.session.child.send`; ``torch.load`` with ``weights_only=True``
+    (:func:`prefrl_nb.session.pipe.send`; ``torch.load`` with ``weights_only=True``
     unpickles in Python: ~1 ms a fit on Hopper, in the agent's interpreter)."""
     import torch
 

@@ -69,9 +69,8 @@ BASELINES: dict[str, tuple[str, ...]] = {
     "ppo-default": ("ppo-default",),
     "ppo-tuned": ("ppo-tuned", "ppo-paper"),
     "ppo-tuned-1M": ("ppo-tuned-1M", "ppo-paper-1M"),
-    "sac-true": ("sac-true",),
+    "sac-true": ("sac-true", "sac-sb3-true"),
     "sac-true-1M": ("sac-true-1M",),
-    "sac-sb3-true": ("sac-sb3-true",),
 }
 """The ratio columns, in order, and the baseline variants each may be taken against: where
 a file has several for a task, the one with the higher mean final return over its seeds

@@ -41,6 +41,7 @@ STALL_TIMEOUT = 300.0
 
 
 def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
+    from bench.cpu import AGENT, CpuByThread, time_split
     from bench.memory import PeakMemory
     from bench.session_wait import wait_for_phase, wait_until_finished
     from prefrl_nb import Config, Workbench
@@ -61,6 +62,8 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         # Both waits give up with the session's error, or after a bound (bench.session_wait).
         wait_for_phase(wb, {"training"}, timeout=START_TIMEOUT)
         t0, n0, labels0 = time.monotonic(), wb.status().timesteps, wb.num_labels()
+        cpu = CpuByThread()
+        cpu.begin()
         empty_polls = polls = 0
 
         def poll(s: Any) -> None:
@@ -70,7 +73,15 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
 
         status = wait_until_finished(wb, stall_timeout=STALL_TIMEOUT, poll=0.5, on_poll=poll)
         seconds = time.monotonic() - t0
+        steps = max(status.timesteps - n0, 1)
+        used, queued = cpu.end(), cpu.queued()
         out = {"fps": (status.timesteps - n0) / seconds,
+               # CPU seconds per 10,000 training steps by thread and child process, and the
+               # agent's wall time split (bench.cpu.time_split) as bench_throughput does.
+               "cpu_per_10k_steps": {k: round(v * 10_000 / steps, 2) for k, v in used.items()},
+               "agent_seconds_per_10k_steps": time_split(
+                   steps / seconds, used.get(AGENT, 0.0) * 10_000 / steps,
+                   queued.get(AGENT, 0.0) * 10_000 / steps),
                "whole_seconds": time.monotonic() - t_start,
                "labels": wb.num_labels(), "labels_in_training": wb.num_labels() - labels0,
                "fits": len(wb.history().fits), "cnn": wb.reward_model_kwargs()["cnn"],
@@ -154,6 +165,7 @@ def main() -> None:
     p.add_argument("--no-record", action="store_true", help="do not append to atari.jsonl")
     args = p.parse_args()
 
+    from bench.cpu import mean_by_key, time_split
     from bench.results import append_row, commit, machine, versions
     from prefrl_nb import Config
     from prefrl_nb.envs.make import make_env
@@ -183,6 +195,12 @@ def main() -> None:
         "whole_session_seconds": [round(s["whole_seconds"]) for s in sessions],
         "fits": [s["fits"] for s in sessions],
         "fit_seconds_last": [s["fit_seconds_last"] for s in sessions],
+        "cpu_per_10k_steps": mean_by_key([s["cpu_per_10k_steps"] for s in sessions]),
+        "agent_seconds_per_10k_steps": {
+            "session": mean_by_key([s["agent_seconds_per_10k_steps"] for s in sessions]),
+            "plain": mean_by_key([time_split(q["fps"], q["cpu_per_10k_steps"],
+                                              q["queued_per_10k_steps"]) for q in plains]),
+        },
         "queue_empty_share": [round(s["queue_empty_share"], 3) for s in sessions],
         "peak_rss_mib_total": max(round(s["peak_rss_mib_total"]) for s in sessions),
         # What the session holds at its peak, shared pages split between its processes.

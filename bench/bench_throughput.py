@@ -183,18 +183,6 @@ def _session_run(args: argparse.Namespace, seed: int, *, matplotlib: bool) -> di
     return out
 
 
-AGENT = "prefrl-rl"
-"""The session's agent thread."""
-
-
-def _agent_time(fps: float, cpu: float, queued: float) -> dict[str, float]:
-    """An agent's seconds per 10,000 steps: all of them (``wall``), on a core, waiting for
-    one, and the rest blocked."""
-    wall = 10_000 / fps
-    return {"wall": round(wall, 3), "on_core": round(cpu, 3), "waiting_for_a_core":
-            round(queued, 3), "blocked": round(wall - cpu - queued, 3)}
-
-
 def plain_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     from bench.plain import plain_run as run
     from prefrl_nb import Config
@@ -211,13 +199,10 @@ def plain_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         os.sched_setaffinity(0, cores)
 
 
-def _mean_by_key(dicts: list[dict[str, float]]) -> dict[str, float]:
-    keys = sorted({k for d in dicts for k in d}, key=lambda k: -sum(d.get(k, 0) for d in dicts))
-    return {k: round(statistics.mean(d.get(k, 0.0) for d in dicts), 2) for k in keys}
-
-
 def main() -> None:
     import torch
+
+    from bench.cpu import AGENT, mean_by_key, time_split
 
     torch.set_num_threads(1)
     p = argparse.ArgumentParser()
@@ -288,21 +273,21 @@ def main() -> None:
             for key in ("", "fit_process_", "clip_process_")
         },
         "fits": [s["fits"] for s in sessions],
-        "cpu_per_10k_steps": _mean_by_key([s["cpu_per_10k_steps"] for s in sessions]),
+        "cpu_per_10k_steps": mean_by_key([s["cpu_per_10k_steps"] for s in sessions]),
         "plain_cpu_per_10k_steps": statistics.mean(q["cpu_per_10k_steps"] for q in plains),
         # How often each thread blocked: the agent's thread blocks when another takes the
         # interpreter lock from it (bench.cpu); plain PPO's hardly ever does.
-        "waits_per_10k_steps": _mean_by_key([s["waits_per_10k_steps"] for s in sessions]),
+        "waits_per_10k_steps": mean_by_key([s["waits_per_10k_steps"] for s in sessions]),
         "plain_waits_per_10k_steps": statistics.mean(q["waits_per_10k_steps"] for q in plains),
         # Where the agent's wall time per 10,000 steps went: on a core, waiting for one
         # (other processes and threads held both), or blocked (the interpreter lock while
         # another thread held it, a lock, I/O): the session's agent thread against plain PPO.
         "agent_seconds_per_10k_steps": {
-            "session": _mean_by_key([_agent_time(s["fps"], s["cpu_per_10k_steps"].get(AGENT, 0.0),
-                                                 s["queued_per_10k_steps"].get(AGENT, 0.0))
+            "session": mean_by_key([time_split(s["fps"], s["cpu_per_10k_steps"].get(AGENT, 0.0),
+                                                s["queued_per_10k_steps"].get(AGENT, 0.0))
                                      for s in sessions]),
-            "plain": _mean_by_key([_agent_time(q["fps"], q["cpu_per_10k_steps"],
-                                               q["queued_per_10k_steps"]) for q in plains]),
+            "plain": mean_by_key([time_split(q["fps"], q["cpu_per_10k_steps"],
+                                              q["queued_per_10k_steps"]) for q in plains]),
         },
         "labels": [s["labels"] for s in sessions],
         "panel": args.panel,
@@ -314,7 +299,7 @@ def main() -> None:
             r = [s["fps"] / q["fps"] for s, q in zip(runs, plains, strict=True)]
             return {"child_nice": n, "session_fps": [round(s["fps"]) for s in runs],
                     "ratio_mean": statistics.mean(r), "ratio_min": min(r),
-                    "cpu_per_10k_steps": _mean_by_key([s["cpu_per_10k_steps"] for s in runs])}
+                    "cpu_per_10k_steps": mean_by_key([s["cpu_per_10k_steps"] for s in runs])}
 
         summary["arms"] = [arm(n, runs) for n, runs in by_nice.items()]
     if mpls:
@@ -324,7 +309,7 @@ def main() -> None:
             "ratio_mpl_mean": statistics.mean(mpl_ratios), "ratio_mpl_min": min(mpl_ratios),
             "mpl_redraws": [s["mpl_redraws"] for s in mpls],
             "mpl_cpu_per_redraw": statistics.mean(s["mpl_cpu_per_redraw"] for s in mpls),
-            "mpl_cpu_per_10k_steps": _mean_by_key([s["cpu_per_10k_steps"] for s in mpls]),
+            "mpl_cpu_per_10k_steps": mean_by_key([s["cpu_per_10k_steps"] for s in mpls]),
         })
     if args.record:
         from bench.results import record

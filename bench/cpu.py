@@ -17,6 +17,7 @@ alone, does not block at all; each of the agent's waits in a session is such a h
 from __future__ import annotations
 
 import os
+import statistics
 import threading
 from pathlib import Path
 
@@ -141,6 +142,24 @@ class CpuByThread:
         return dict(sorted(((k, round(v, 3)) for k, v in self._used(2).items()
                             if v > 0 and not k.startswith("process ")),
                            key=lambda kv: -kv[1]))
+
+
+AGENT = "prefrl-rl"
+"""The session's agent thread."""
+
+
+def time_split(fps: float, cpu: float, queued: float) -> dict[str, float]:
+    """An agent's seconds per 10,000 steps at ``fps``: all of them (``wall``), on a core
+    (``cpu`` per 10,000 steps), waiting for one (``queued``), and the rest blocked."""
+    wall = 10_000 / fps
+    return {"wall": round(wall, 3), "on_core": round(cpu, 3), "waiting_for_a_core":
+            round(queued, 3), "blocked": round(wall - cpu - queued, 3)}
+
+
+def mean_by_key(dicts: list[dict[str, float]]) -> dict[str, float]:
+    """The mean of each key over ``dicts`` (0 where one lacks it), largest total first."""
+    keys = sorted({k for d in dicts for k in d}, key=lambda k: -sum(d.get(k, 0) for d in dicts))
+    return {k: round(statistics.mean(d.get(k, 0.0) for d in dicts), 3) for k in keys}
 
 
 def pin_agent(agent_thread: str) -> set[int]:

@@ -49,3 +49,30 @@ def test_cpu_by_thread_tells_a_busy_thread_from_a_waiting_one() -> None:
     assert used.get("test-nap", 0.0) < used["test-spin"]
     assert blocked.get("test-nap", 0) >= 20
     assert "bench-cpu" not in used and "bench-cpu" not in blocked
+
+
+def test_queued_counts_the_time_a_thread_waited_for_a_core() -> None:
+    import os
+    import subprocess
+    import sys
+
+    from bench.cpu import queued, time_split
+
+    # More busy processes than cores: this spinning thread must wait for one in turn.
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+               for _ in range(len(os.sched_getaffinity(0)) + 1)]
+    try:
+        time.sleep(0.2)
+        before = queued()
+        end = time.thread_time() + 0.5
+        while time.thread_time() < end:
+            pass
+        after = queued()
+    finally:
+        for b in burners:
+            b.kill()
+            b.wait()
+    assert before is not None and after is not None
+    assert after - before > 0.1, after - before
+    split = time_split(2_000, 4.0, 0.5)  # 10,000 steps in 5 s: 4 on a core, 0.5 queued
+    assert split == {"wall": 5.0, "on_core": 4.0, "waiting_for_a_core": 0.5, "blocked": 0.5}

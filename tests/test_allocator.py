@@ -38,7 +38,10 @@ def _heaps(mode: str) -> int:
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/maps") or ctypes.util.find_library("c") is None,
-                    reason="glibc's malloc on Linux")
+                    reason="one malloc arena for all threads is a setting of glibc's malloc "
+                           "(mallopt M_ARENA_MAX), read from /proc/self/maps: Linux with "
+                           "glibc only; elsewhere share_one_arena returns False and changes "
+                           "nothing")
 def test_threads_that_allocate_after_share_one_arena_take_the_main_one() -> None:
     assert _heaps("own") > 1  # each thread an arena of its own, as glibc does by default
     assert _heaps("share") == 1

@@ -4,7 +4,7 @@ lost or duplicated answers, and the runner's steps/s beside them.
 Run from the repository root::
 
     MUJOCO_GL=egl .venv/bin/python -m bench.bench_labellers [--labellers 1 5 20 50]
-        [--paces person fast] [--seconds 60]
+        [--paces person fast] [--seconds 60] [--pin] [--warmup]
     MUJOCO_GL=egl .venv/bin/python -m bench.bench_labellers --soak-minutes 60 --labellers 20
 
 A throwaway PostgreSQL cluster is started (as the tests start theirs). For each count of
@@ -36,7 +36,11 @@ labellers, the server's backends) is sampled every ``--sample-seconds`` and reco
 
 Rows go to ``docs/results/labellers.jsonl`` (crashes too). The machine has two cores; the
 labeller processes, the runner, its fit process and the server share them: figures are
-those of that machine under its load, recorded with each row.
+those of that machine under its load, recorded with each row. With ``--pin``, the runner's
+process (its agent and its threads) keeps the first core to itself, and its fit process,
+the labellers and the server share the others, as in a class where each labeller has a
+machine of their own: the runner's steps/s then show in wall time what the labellers cost
+the agent through the runner's process, and the fit's pace what they cost the rest.
 """
 
 from __future__ import annotations
@@ -124,7 +128,7 @@ def _config(seconds: float) -> Any:
 
 
 def _spawn(url: str, n: int, pace: float, seconds: float, folder: Path,
-           tag: str) -> list[tuple[subprocess.Popen[bytes], Path]]:
+           tag: str, cpus: set[int] | None = None) -> list[tuple[subprocess.Popen[bytes], Path]]:
     procs = []
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     for i in range(n):
@@ -132,6 +136,8 @@ def _spawn(url: str, n: int, pace: float, seconds: float, folder: Path,
         p = subprocess.Popen(
             [sys.executable, "-m", "bench.bench_labellers", "--as-labeller", url,
              f"teacher:l{i:02d}", str(pace), str(seconds), str(out)], env=env)
+        if cpus is not None:
+            os.sched_setaffinity(p.pid, cpus)
         procs.append((p, out))
         # At a person's pace, labellers join spread over one pace, as a class does.
         time.sleep(pace / n if pace else 0.02)
@@ -236,6 +242,37 @@ def _preempted(name: str) -> int:
     return 0
 
 
+def _parents() -> dict[int, int]:
+    """Every process's parent, by process id."""
+    parents: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parents[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    return parents
+
+
+def _children(pid: int) -> list[int]:
+    return [p for p, parent in _parents().items() if parent == pid]
+
+
+def _pin_tree(pid: int, cpus: set[int]) -> None:
+    """Keep process ``pid`` and every process below it on ``cpus`` (those it starts later
+    inherit them)."""
+    parents = _parents()
+    tree, grew = {pid}, True
+    while grew:
+        below = {p for p, parent in parents.items() if parent in tree} - tree
+        tree |= below
+        grew = bool(below)
+    for p in tree:
+        try:
+            os.sched_setaffinity(p, cpus)
+        except OSError:  # ended meanwhile
+            pass
+
+
 def _server_pid(folder: Path) -> int | None:
     try:
         return int((folder / "data" / "postmaster.pid").read_text().split()[0])
@@ -270,7 +307,8 @@ def prefill(wb: Any, pairs: int, seed: int = 0) -> int:
 
 
 def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
-                sample_s: float | None = None) -> dict[str, Any]:
+                sample_s: float | None = None,
+                others: set[int] | None = None) -> dict[str, Any]:
     """One session with ``n`` labellers at ``pace`` for ``seconds``: its row's figures."""
     import prefrl_nb
     from prefrl_nb.data.store import PreferenceDB
@@ -287,8 +325,11 @@ def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
         if wb.status().error:  # RL running first: the window measures its steps
             raise RuntimeError(wb.status().error)
         time.sleep(0.5)
+    if others is not None:  # the runner's child processes (its fit) beside the labellers
+        for child in _children(os.getpid()):
+            _pin_tree(child, others)
     tag = f"{n}-{'fast' if pace == 0 else 'person'}-{int(time.time())}"
-    procs = _spawn(url, n, pace, seconds, folder, tag)
+    procs = _spawn(url, n, pace, seconds, folder, tag, others)
     # The window: from the last labeller's start to the first one's end.
     t0, steps0 = time.monotonic(), wb.status().timesteps
     cpu0 = _cpu(procs)
@@ -371,6 +412,7 @@ def run_session(server: Any, n: int, pace: float, seconds: float, folder: Path,
         "labeller_peak_rss_mib_max": max((o.get("peak_rss_mib") or 0 for o in outs),
                                          default=None),
         "load_1min_end": round(os.getloadavg()[0], 2),
+        "pinned": others is not None,
     }
     if memory:
         row["memory"] = memory
@@ -385,6 +427,13 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--soak-minutes", type=float, default=None)
     parser.add_argument("--sample-seconds", type=float, default=60.0)
+    parser.add_argument("--warmup", action="store_true",
+                        help="first a 1-labeller session at a person's pace, recorded as a "
+                             "warm-up and not taken as the baseline (a process's first "
+                             "session is its slowest)")
+    parser.add_argument("--pin", action="store_true",
+                        help="the runner's process on the first core alone; its fit process, "
+                             "the labellers and the server on the others")
     parser.add_argument("--as-labeller", nargs=5, metavar=("URL", "NAME", "PACE", "SECONDS",
                                                             "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -398,6 +447,17 @@ def main() -> None:
         server = start_local_server()
     except PostgresNotInstalledError as err:
         raise SystemExit(str(err)) from None
+    others: set[int] | None = None
+    if args.pin:
+        cores = sorted(os.sched_getaffinity(0))
+        if len(cores) < 2:
+            raise SystemExit(f"--pin needs two cores or more; this process may use {cores}")
+        others = set(cores[1:])
+        os.sched_setaffinity(0, {cores[0]})  # the runner's process and what it starts
+        server_pid = _server_pid(server.folder)
+        if server_pid is None:
+            raise SystemExit(f"--pin: no postmaster.pid under {server.folder}")
+        _pin_tree(server_pid, others)
     folder = Path(tempfile.mkdtemp(prefix="prefrl-labellers-"))
     os.chdir(folder)  # a server session's checkpoints are kept beside the runner (NAME.ckpt)
     rows: list[dict[str, Any]] = []
@@ -407,7 +467,7 @@ def main() -> None:
             start = time.time()
             try:
                 row = run_session(server, n, PERSON_S, 60 * args.soak_minutes, folder,
-                                  sample_s=args.sample_seconds)
+                                  sample_s=args.sample_seconds, others=others)
             except Exception:  # noqa: BLE001 - a crash is a row too
                 row = {"labellers": n, "pace": "person", "crash": traceback.format_exc()}
             row["soak"] = True
@@ -421,13 +481,17 @@ def main() -> None:
             record("labellers", row)
             rows.append(row)
         else:
+            if args.warmup:  # the process's first session runs slower: not a baseline
+                row = run_session(server, 1, PERSON_S, args.seconds, folder, others=others)
+                record("labellers", {**row, "warmup": True})
             for pace_name in args.paces:
                 pace = PERSON_S if pace_name == "person" else 0.0
                 base: float | None = None
                 base_cpu: float | None = None
                 for n in args.labellers:
                     try:
-                        row = run_session(server, n, pace, args.seconds, folder)
+                        row = run_session(server, n, pace, args.seconds, folder,
+                                          others=others)
                     except Exception:  # noqa: BLE001 - a crash is a row too
                         row = {"labellers": n, "pace": pace_name,
                                "crash": traceback.format_exc()}

@@ -1140,6 +1140,8 @@ def _labellers(rows: Sequence[dict[str, Any]]) -> list[str]:
         *_WHEN, *_cols(("labellers", "labellers"), ("pace", "pace"),
                        ("seconds", "seconds")),
         ("soak", lambda r: bool(r.get("soak"))),
+        ("runner on a core of its own", lambda r: bool(r.get("pinned"))),
+        ("warm-up", lambda r: bool(r.get("warmup"))),
         *_cols(("answers/s", "answers_per_s"), ("p50 ms", "latency_p50_ms"),
                ("p95 ms", "latency_p95_ms"), ("lost", "lost"), ("duplicated", "duplicated"),
                ("runner steps/s", "runner_steps_per_s"),
@@ -1338,7 +1340,9 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
         "steps/s against the 1-labeller session of the same invocation and pace, and the "
         "share of the runner process's CPU spent outside the agent's thread (rows that "
         "record it per thread); soak rows: memory growth from a third of the way in to "
-        "the end.", _labellers),
+        "the end. With `--pin` the runner's process had a core of its own (its fit process, "
+        "the labellers and the server shared the other); a warm-up row is a process's "
+        "first session, run before the baseline and not divided by.", _labellers),
     "small_data_fit": (
         "`bench.bench_small_data_fit`: correlation of a fresh fit's predicted segment "
         "returns with the true ones on held-out segments.", _small_data_fit),

@@ -458,6 +458,7 @@ def main() -> None:
         if server_pid is None:
             raise SystemExit(f"--pin: no postmaster.pid under {server.folder}")
         _pin_tree(server_pid, others)
+    invocation = time.strftime("%Y-%m-%d %H:%M:%S")  # the rows of one run, compared together
     folder = Path(tempfile.mkdtemp(prefix="prefrl-labellers-"))
     os.chdir(folder)  # a server session's checkpoints are kept beside the runner (NAME.ckpt)
     rows: list[dict[str, Any]] = []
@@ -483,7 +484,7 @@ def main() -> None:
         else:
             if args.warmup:  # the process's first session runs slower: not a baseline
                 row = run_session(server, 1, PERSON_S, args.seconds, folder, others=others)
-                record("labellers", {**row, "warmup": True})
+                record("labellers", {**row, "warmup": True, "invocation": invocation})
             for pace_name in args.paces:
                 pace = PERSON_S if pace_name == "person" else 0.0
                 base: float | None = None
@@ -504,6 +505,7 @@ def main() -> None:
                     row["runner_vs_one_labeller"] = (
                         round(row["runner_steps_per_s"] / base, 3)
                         if base and "runner_steps_per_s" in row else None)
+                    row["invocation"] = invocation
                     record("labellers", row)
                     rows.append(row)
                     print(json.dumps({k: v for k, v in row.items() if k != "memory"}),

@@ -1136,7 +1136,7 @@ def _labellers(rows: Sequence[dict[str, Any]]) -> list[str]:
         total = sum(threads.values())
         return f"{1 - threads.get('prefrl-rl', 0.0) / total:.1%}" if total > 0 else None
 
-    return _rows_table(rows, [
+    return [*_rows_table(rows, [
         *_WHEN, *_cols(("labellers", "labellers"), ("pace", "pace"),
                        ("seconds", "seconds")),
         ("soak", lambda r: bool(r.get("soak"))),
@@ -1153,7 +1153,48 @@ def _labellers(rows: Sequence[dict[str, Any]]) -> list[str]:
         ("labeller MiB, peak", _get("labeller_peak_rss_mib_max")),
         ("MiB growth, runner", lambda r: growth(r, "runner")),
         ("MiB growth, a labeller (most)", lambda r: growth(r, "labeller")),
-        ("crashed", lambda r: "crash" in r)])
+        ("crashed", lambda r: "crash" in r)]), *_runner_cost(rows)]
+
+
+def _runner_cost(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """Per run of ``bench_labellers --pin`` (the runner's process on a core of its own):
+    the runner's steps/s by labeller count and pace, ÷ the mean of the same run's
+    1-labeller sessions at that pace (warm-ups left out)."""
+    runs: dict[tuple[str, str], dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    first: dict[tuple[str, str], dict[str, Any]] = {}
+    run = ""  # rows from before runs were named: the pinned rows after a warm-up row
+    for r in rows:
+        if not r.get("pinned"):
+            run = ""
+            continue
+        if r.get("warmup"):
+            run = r.get("invocation") or _date(r)
+            continue
+        if (r.get("invocation") or run) and r.get("runner_steps_per_s") is not None:
+            key = (r.get("invocation") or run, r["pace"])
+            runs[key][r["labellers"]].append(r["runner_steps_per_s"])
+            first.setdefault(key, r)
+    lines: list[str] = []
+    for key, by_count in runs.items():
+        base = by_count.get(1)
+        if not base:
+            continue
+        one = statistics.fmean(base)
+        for n, fps in sorted(by_count.items()):
+            lines.append(
+                f"| {_WHEN[0][1](first[key])} | {machine_of(first[key])} | "
+                f"{_commit(first[key])} | {key[1]} | {n} | {len(fps)} | "
+                f"{_fmt(statistics.fmean(fps))} ± "
+                f"{_fmt(statistics.stdev(fps) if len(fps) > 1 else 0.0)} | "
+                f"{statistics.fmean(fps) / one:.3f} | {min(fps) / one:.3f} |")
+    if not lines:
+        return []
+    return ["", textwrap.fill(
+        "The runner's cost, from the runs with its process on a core of its own (`--pin`): "
+        "its steps/s by labeller count, ÷ the mean of the same run's 1-labeller sessions "
+        "(the goal: ≥ 0.95 at 50 labellers at a person's pace).", 92), "",
+            "| date | machine | commit | pace | labellers | sessions | runner steps/s | "
+            "÷ 1 labeller, mean | lowest |", "|---|---|---|---|---|---|---|---|---|", *lines]
 
 
 BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list[str]]]] = {

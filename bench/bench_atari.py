@@ -43,9 +43,8 @@ STALL_TIMEOUT = 300.0
 def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     from bench.cpu import AGENT, CpuByThread, time_split
     from bench.memory import PeakMemory
-    from bench.session_wait import wait_for_phase, wait_until_finished
+    from bench.session_wait import start_taught, wait_for_phase, wait_until_finished
     from prefrl_nb import Config, Workbench
-    from prefrl_nb.teachers import PerfectTeacher
 
     cfg = Config(env_id=args.env_id, algorithm=args.algorithm, total_timesteps=args.timesteps,
                  label_budget=args.labels, initial_label_fraction=args.initial_fraction,
@@ -55,10 +54,7 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     memory = PeakMemory(every=0.5)
     t_start = time.monotonic()
     with Workbench(cfg, db) as wb:
-        wb.start()
-        if args.viewer:
-            wb.add_viewer()
-        wb.teach(PerfectTeacher(), interval=args.interval)
+        start_taught(wb, viewer=args.viewer, interval=args.interval)
         # Both waits give up with the session's error, or after a bound (bench.session_wait).
         wait_for_phase(wb, {"training"}, timeout=START_TIMEOUT)
         t0, n0, labels0 = time.monotonic(), wb.status().timesteps, wb.num_labels()

@@ -118,9 +118,8 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     from stable_baselines3.common.base_class import BaseAlgorithm
 
     from bench.memory import PeakMemory, holders
-    from bench.session_wait import wait_for_phase, wait_until_finished
+    from bench.session_wait import start_taught, wait_for_phase, wait_until_finished
     from prefrl_nb import Config, Workbench
-    from prefrl_nb.teachers import PerfectTeacher
 
     cfg = Config(env_id=args.env_id, algorithm="a2c", total_timesteps=args.timesteps,
                  label_budget=args.labels, initial_label_fraction=0.25, labels_done_at=1.0,
@@ -130,10 +129,7 @@ def session_run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     memory = PeakMemory(every=args.every)
     t0 = time.monotonic()
     with Workbench(cfg, db) as wb:
-        wb.start()
-        if args.viewer:
-            wb.add_viewer()
-        wb.teach(PerfectTeacher(), interval=args.interval)
+        start_taught(wb, viewer=args.viewer, interval=args.interval)
         wait_for_phase(wb, {"training"}, timeout=900.0)
         status = wait_until_finished(wb, stall_timeout=300.0, poll=0.5)
         # Who holds the session process's arrays now (reached through the workbench's

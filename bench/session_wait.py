@@ -89,3 +89,14 @@ def add_session_arguments(parser: Any) -> None:
     parser.add_argument("--timesteps", type=int, default=30_000)
     parser.add_argument("--labels", type=int, default=200)
     parser.add_argument("--interval", type=float, default=1.0, help="seconds between answers")
+
+
+def start_taught(wb: Any, *, viewer: bool, interval: float) -> None:
+    """Start a session as a person's would run: a viewer open if ``viewer`` (clips
+    rendered) and a perfect teacher answering every ``interval`` seconds."""
+    from prefrl_nb.teachers import PerfectTeacher
+
+    wb.start()
+    if viewer:
+        wb.add_viewer()
+    wb.teach(PerfectTeacher(), interval=interval)

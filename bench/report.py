@@ -1253,12 +1253,14 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
                        ("one clip rendered", "render_median_s"),
                        ("CPU per pair", "cpu_per_pair_s"), ("load", "load")))),
     "atari": (
-        "`bench.bench_atari`: a pixel session ÷ plain SB3 on the same game.",
+        "`bench.bench_atari`: a pixel session ÷ plain SB3 on the same game, the repeats "
+        "interleaved (ratio: the mean over repeats of session ÷ plain).",
         _simple(*_cols(("game", "env"), ("algorithm", "algorithm"), ("steps", "timesteps"),
                        ("labels", "labels"), ("device", "device"),
                        ("r̂'s CNN", "reward_cnn"), ("viewer", "viewer"),
+                       ("an answer every, s", "interval"),
                        ("session steps/s", "session_fps"), ("plain steps/s", "plain_fps"),
-                       ("ratio", "ratio_mean"), ("fits", "fits"),
+                       ("ratio", "ratio_mean"), ("lowest", "ratio_min"), ("fits", "fits"),
                        ("peak memory, summed MiB", "peak_rss_mib_total"),
                        ("peak of the summed Pss, MiB", "peak_total_pss_mib"),
                        ("MiB per label", "db_mib_per_label"), ("KiB per step", "step_kib"),

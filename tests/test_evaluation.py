@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from prefrl_nb.config import Config
 from prefrl_nb.data.store import PreferenceDB
 from prefrl_nb.envs.make import make_env
-from prefrl_nb.rl.evaluation import PolicyEvaluator, evaluate_model, policy_bytes
+from prefrl_nb.rl.evaluation import EvalSchedule, PolicyEvaluator, evaluate_model, policy_bytes
 from prefrl_nb.session.acting import Evaluations
 from prefrl_nb.session.fit_process import FitProcess
 
@@ -121,3 +121,34 @@ def test_a_failing_evaluation_is_the_sessions_error_and_stops_the_agent() -> Non
     assert errors and errors[0][0] == "eval" and "the simulator broke" in errors[0][1]
     with pytest.raises(RuntimeError, match="evaluation of the policy failed"):
         evals.submit(200, model)
+
+
+def test_the_evaluation_schedule_takes_each_point_once_and_none_past_the_budget() -> None:
+    cfg = Config(env_id="CartPole-v1", total_timesteps=1_000)  # every 100 steps
+    schedule = EvalSchedule(cfg)
+    steps = [t for t in range(1, 1_300) if schedule.due(t)]  # PPO steps past its budget
+    assert steps == list(range(100, 1_001, 100))
+    # Eight envs step eight at a time: the first step at or past each point.
+    schedule = EvalSchedule(cfg)
+    assert [t for t in range(8, 1_300, 8) if schedule.due(t)] == [
+        104, 200, 304, 400, 504, 600, 704, 800, 904, 1_000]
+    # A jump past several points evaluates once, and resuming starts after the timestep.
+    schedule = EvalSchedule(cfg, timesteps=250)
+    assert [t for t in (260, 650, 700, 1_000) if schedule.due(t)] == [650, 700, 1_000]
+
+
+def test_a_session_whose_budget_is_shorter_than_a_rollout_finishes(tmp_path: Path) -> None:
+    from prefrl_nb import Workbench
+    from prefrl_nb.teachers import PerfectTeacher
+
+    # PPO takes a whole rollout of 2,048 steps for a budget of 10; evaluations were once
+    # due at each of them (one every step) and the session never finished.
+    cfg = Config(env_id="CartPole-v1", total_timesteps=10, label_budget=8, n_members=1,
+                 reward_hidden_sizes=(8,), render_clips=False, eval_episodes=1)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=120, progress=False), wb.status()
+        evaluated = [t for t, _ in wb.history().eval_returns]
+    assert wb.status().timesteps >= 2_048
+    assert 1 <= len(evaluated) <= 10 and max(evaluated) <= 10, evaluated

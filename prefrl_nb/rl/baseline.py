@@ -21,7 +21,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from prefrl_nb.config import Config
 from prefrl_nb.envs.make import make_env
 from prefrl_nb.rl.agent import build_agent
-from prefrl_nb.rl.evaluation import evaluate_model
+from prefrl_nb.rl.evaluation import EvalSchedule, evaluate_model
 
 
 @dataclass(frozen=True)
@@ -110,15 +110,13 @@ class EvalCurve(BaseCallback):
         super().__init__()
         self.config = config
         self.normalization = normalization
-        self.every = config.eval_every or max(1, config.total_timesteps // 10)
+        self.schedule = EvalSchedule(config)
         self.points: list[tuple[int, float]] = []
-        self._next = self.every
         self._env: Any = None
         self._frozen: VecNormalize | None = None
 
     def _on_step(self) -> bool:
-        if self.num_timesteps >= self._next:
-            self._next += self.every
+        if self.schedule.due(self.num_timesteps):
             self.points.append((self.num_timesteps, self._evaluate()))
             # Into SB3's log (written with its next dump, where one is configured).
             self.logger.record("eval/true_return", self.points[-1][1])

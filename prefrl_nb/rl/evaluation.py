@@ -23,6 +23,33 @@ from prefrl_nb.envs.make import make_env
 from prefrl_nb.rl.agent import load_agent
 
 
+class EvalSchedule:
+    """When a run evaluates its policy: every ``every`` steps of its budget, at the first
+    step at or past each whole multiple of ``every`` up to ``total_timesteps``.
+
+    An agent may step past its budget (PPO ends on a whole rollout) and past several
+    points at once (many envs, or a budget smaller than a rollout, where ``every`` is one
+    step): each point is evaluated once, none past the budget, and points already passed
+    are not caught up on (``Config(total_timesteps=10)`` once queued an evaluation for
+    each of PPO's 2,048 steps, and the session never finished).
+    """
+
+    def __init__(self, config: Config, timesteps: int = 0) -> None:
+        self.every = config.eval_every or max(1, config.total_timesteps // 10)
+        self.until = config.total_timesteps
+        self.next = self._after(timesteps)
+
+    def _after(self, timesteps: int) -> int:
+        return (timesteps // self.every + 1) * self.every
+
+    def due(self, timesteps: int) -> bool:
+        """Whether to evaluate now, at ``timesteps`` (then the next point is later)."""
+        if timesteps < self.next or self.next > self.until:
+            return False
+        self.next = self._after(timesteps)
+        return True
+
+
 def evaluate_model(
     model: Any, config: Config, *, episodes: int = 5, seed: int | None = None,
     normalization: VecNormalize | None = None,

@@ -34,6 +34,7 @@ from prefrl_nb.rl.agent import (
     observation_normalizers,
     update_observation_stats,
 )
+from prefrl_nb.rl.evaluation import EvalSchedule
 from prefrl_nb.rl.learned_reward import LearnedRewardVecEnv, Predictor
 from prefrl_nb.rl.rollouts import RolloutBuffer
 from prefrl_nb.session.checkpoints import Checkpoints, Saved
@@ -76,7 +77,8 @@ class TrainingHooks:
     """Called once, at the first rollout from ``explore_until`` on, if the agent explored:
     the initial labels are asked and r̂ takes over (``Config.explore_steps``)."""
     explore_until: int
-    eval_every: int
+    evaluations: Callable[[int], EvalSchedule]
+    """The evaluation schedule of a run whose agent starts at that timestep."""
     checkpoint_every: float
     """Seconds between checkpoints."""
 
@@ -91,7 +93,6 @@ class SessionCallback(BaseCallback):
         self.wrapper = wrapper
         self.stop = stop
         self.hooks = hooks
-        self._next_eval = hooks.eval_every
         self._last_ckpt = time.monotonic()
         self._t0 = time.monotonic()
         self._n0 = 0
@@ -106,8 +107,7 @@ class SessionCallback(BaseCallback):
         self._n0 = self.num_timesteps
         self._t0 = time.monotonic()
         self._exploring = self.num_timesteps < self.hooks.explore_until
-        every = self.hooks.eval_every
-        self._next_eval = (self.num_timesteps // every + 1) * every
+        self._evals = self.hooks.evaluations(self.num_timesteps)
 
     def _on_rollout_start(self) -> None:
         if self._trained_on is not None:
@@ -133,8 +133,7 @@ class SessionCallback(BaseCallback):
             self._report()
             while not self.stop.is_set() and self.hooks.hold():
                 self.stop.wait(0.05)
-        if self.num_timesteps >= self._next_eval:
-            self._next_eval += self.hooks.eval_every
+        if self._evals.due(self.num_timesteps):
             self.hooks.evaluate(self.num_timesteps, self.model)
         return not self.stop.is_set()
 
@@ -383,7 +382,7 @@ class Actor:
             hold=self.hold, report=self.state.report_timesteps,
             evaluate=evaluations.submit, checkpoint=self._checkpoint,
             explored=self._begin_learning, explore_until=cfg.experimental.explore_steps,
-            eval_every=cfg.eval_every or max(1, cfg.total_timesteps // 10),
+            evaluations=lambda timesteps: EvalSchedule(cfg, timesteps),
             checkpoint_every=cfg.checkpoint_every,
         )
 

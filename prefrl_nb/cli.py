@@ -173,28 +173,31 @@ def run_session(
         raise FileExistsError(f"{db_path} exists: choose a new --out folder (or --db) or "
                               "delete it")
     t0 = time.monotonic()
-    bar = tqdm(total=config.total_timesteps, unit="step", disable=not progress,
-               desc=f"{config.env_id} on r̂", dynamic_ncols=True)
-    with Workbench(config, db_path) as wb:
-        wb.start()
-        wb.teach(teacher)
-        last, since = None, time.monotonic()
-        while not wb.wait(finished=True, timeout=0.5, progress=False):  # raises a worker's error
-            s = wb.status()
-            if s.phase in ("stopped", "error"):
-                break
-            if (s.timesteps, s.labels) != last:
-                last, since = (s.timesteps, s.labels), time.monotonic()
-            elif stall_timeout is not None and time.monotonic() - since > stall_timeout:
-                raise WorkbenchError(
-                    f"the session made no progress for {stall_timeout:.0f} s (phase "
-                    f"{s.phase!r}, {s.timesteps} steps, {s.labels} labels; error: {s.error})")
-            bar.n = s.timesteps
-            bar.set_postfix(labels=f"{s.labels}/{s.label_budget}", fps=f"{s.fps:.0f}",
-                            ret=f"{s.last_true_return or 0:.0f}", refresh=False)
-            bar.refresh()
-        bar.n = wb.status().timesteps
-        bar.close()
+    with Workbench(config, db_path) as wb:  # a bad env or setting raises here, before the bar
+        bar = tqdm(total=config.total_timesteps, unit="step", disable=not progress,
+                   desc=f"{config.env_id} on r̂", dynamic_ncols=True)
+        try:
+            wb.start()
+            wb.teach(teacher)
+            last, since = None, time.monotonic()
+            while not wb.wait(finished=True, timeout=0.5, progress=False):  # a worker's error
+                s = wb.status()
+                if s.phase in ("stopped", "error"):
+                    break
+                if (s.timesteps, s.labels) != last:
+                    last, since = (s.timesteps, s.labels), time.monotonic()
+                elif stall_timeout is not None and time.monotonic() - since > stall_timeout:
+                    raise WorkbenchError(
+                        f"the session made no progress for {stall_timeout:.0f} s (phase "
+                        f"{s.phase!r}, {s.timesteps} steps, {s.labels} labels; error: "
+                        f"{s.error})")
+                bar.n = s.timesteps
+                bar.set_postfix(labels=f"{s.labels}/{s.label_budget}", fps=f"{s.fps:.0f}",
+                                ret=f"{s.last_true_return or 0:.0f}", refresh=False)
+                bar.refresh()
+            bar.n = wb.status().timesteps
+        finally:  # the bar's line ends before any error is printed below it
+            bar.close()
         wb.stop()
         seconds = time.monotonic() - t0
         history = wb.history()

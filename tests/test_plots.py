@@ -117,3 +117,39 @@ def test_without_a_true_reward_the_live_plots_show_what_exists() -> None:
     assert data["episode"] == {"pred": [0.1, 0.3], "true": None}
     assert data["returns"]["x"] == [0.0, 100.0] and data["returns"]["y"] == [[1.0, 4.0]]
     assert data["fits"]["labels"] == []
+
+
+def test_a_fitted_session_not_running_says_where_its_model_s_views_are() -> None:
+    from prefrl_nb.reward.training import FitReport
+
+    report = FitReport(train_loss=0.6, val_loss=0.7, val_accuracy=0.6, l2=(0.3,), epochs=5,
+                       seconds=0.1, n_train=8, n_val=2, return_correlation=None, timesteps=0)
+
+    def notes(fits: tuple[tuple[int, FitReport], ...]) -> list[str]:
+        history = History(
+            returns=((100, 1.0),), eval_returns=(), baseline_returns=(), labels=(),
+            fits=fits, segment_returns=np.zeros((0, 2)), episode_rewards=np.zeros((0, 2)),
+            has_true_reward=True)
+        return [t.get_text() for ax in plot_figure(history).axes[:2] for t in ax.texts]
+
+    # Opened again and not started: a model exists, but it has scored nothing in this run.
+    assert all("shows while the session runs" in n for n in notes(((8, report),)))
+    assert all("yet" in n for n in notes(()))  # before any fit
+
+
+def test_the_l2_axis_is_logarithmic_only_over_a_decade_or_more() -> None:
+    from prefrl_nb.reward.training import FitReport
+
+    def twin_scale(l2s: list[float]) -> str:
+        fits = tuple((4 * (i + 1), FitReport(
+            train_loss=0.5, val_loss=0.6, val_accuracy=0.7, l2=(x,), epochs=5, seconds=0.1,
+            n_train=8, n_val=2, return_correlation=None, timesteps=0))
+            for i, x in enumerate(l2s))
+        history = History(
+            returns=(), eval_returns=(), baseline_returns=(), labels=(), fits=fits,
+            segment_returns=np.zeros((0, 2)), episode_rewards=np.zeros((0, 2)),
+            has_true_reward=True)
+        return str(plot_figure(history).axes[-1].get_yscale())
+
+    assert twin_scale([0.41, 0.34, 0.34]) == "linear"  # its minor ticks' labels ran off
+    assert twin_scale([1e-4, 1e-2, 1e-3]) == "log"

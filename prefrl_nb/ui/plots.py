@@ -16,6 +16,12 @@ if TYPE_CHECKING:
     from prefrl_nb.session.views import History
 
 
+NOT_RUNNING_SEGMENTS = "the reward model's view of fresh segments\nshows while the session runs"
+"""The note where a fitted session (one opened again, not started) has scored no candidates."""
+NOT_RUNNING_EPISODE = "the agent's next episode, scored by r̂,\nshows while the session runs"
+"""The same for the episode plot."""
+
+
 def _smooth(y: np.ndarray, n: int = 10) -> np.ndarray:
     if len(y) < n:
         return y
@@ -119,7 +125,8 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
             ax_seg.set(xlabel="predicted segment return", ylabel="segments")
         ax_seg.set_title("no true reward: predicted segment returns only", fontsize=10)
     elif len(seg) == 0:
-        _note(ax_seg, "no reward model yet: nothing to compare")
+        _note(ax_seg, NOT_RUNNING_SEGMENTS if history.fits
+              else "no reward model yet: nothing to compare")
         ax_seg.set_title("predicted vs true segment return", fontsize=10)
     else:
         ax_seg.scatter(seg[:, 1], seg[:, 0], s=8, alpha=0.5, color="C0")
@@ -133,7 +140,8 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
     ep = np.asarray(history.episode_rewards, dtype=float).reshape(-1, 2)
     ax_ep.set_title("reward along a recent episode", fontsize=10)
     if len(ep) == 0:
-        _note(ax_ep, "no episode scored by a reward model yet")
+        _note(ax_ep, NOT_RUNNING_EPISODE if history.fits
+              else "no episode scored by a reward model yet")
     else:
         t = np.arange(len(ep))
         ax_ep.plot(t, ep[:, 1], color="C1", label="predicted r̂")
@@ -193,7 +201,9 @@ def plot_figure(history: History, *, dpi: int = 72) -> Figure:
         ax_fit.set(xlabel="labels", ylabel="Bradley–Terry loss")
         twin = ax_fit.twinx()
         twin.plot(n, l2, "s--", ms=3, color="0.45", label="L2 λ (mean of members)")
-        if np.all(np.isfinite(l2)) and np.all(l2 > 0):
+        # A log axis only over a decade or more: within one, its minor ticks' labels are
+        # long enough to run off the figure.
+        if np.all(np.isfinite(l2)) and np.all(l2 > 0) and l2.max() >= 10 * l2.min():
             twin.set_yscale("log")
         twin.set_ylabel("L2 λ")
         ax_fit.legend(handles=[*ax_fit.get_lines(), *twin.get_lines()], fontsize=8,

@@ -48,7 +48,9 @@ function segmentsPlot(d) {
       data: [centres, s.counts],
     };
   }
-  if (!s.n) return { note: "no reward model yet: nothing to compare",
+  if (!s.n) return { note: d.fits.labels.length
+                       ? "the reward model's view of fresh segments shows while the session runs"
+                       : "no reward model yet: nothing to compare",
                      title: "predicted vs true segment return" };
   return {
     title: `predicted vs true segment return (r = ${fmt(s.r)}, ${s.n} segments)`,
@@ -65,7 +67,9 @@ function episodePlot(d) {
   const e = d.episode;
   const title = d.truth ? "reward along a recent episode"
                         : "reward along a recent episode (no true reward: r̂ only)";
-  if (!e.pred.length) return { note: "no episode scored by a reward model yet", title };
+  if (!e.pred.length) return { note: d.fits.labels.length
+                                ? "the agent's next episode, scored by r̂, shows while the session runs"
+                                : "no episode scored by a reward model yet", title };
   const steps = e.pred.map((_, i) => i);
   const series = [{ label: "step" }, line("predicted r̂", C.orange)];
   const axes = [axis("step"), axis("predicted r̂", { stroke: C.orange })];

@@ -231,7 +231,9 @@ def run_session(
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
-    if a is None or b is None or b == 0:
+    """``a / b``, where it means "this share of the baseline": None unless the baseline's
+    return is positive (Pendulum's are negative: −1,351 ÷ −1,130 read as 1.2, better)."""
+    if a is None or b is None or b <= 0:
         return None
     return a / b
 
@@ -289,8 +291,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     print(f"final true return (deterministic eval): {metrics['final_eval_return']:.1f}")
     if "baseline" in metrics:
+        ratio = metrics["return_ratio"]
         print(f"baseline on the true reward: {metrics['baseline']['final_eval_return']:.1f}; "
-              f"ratio {metrics['return_ratio']}")
+              + (f"ratio {ratio:.3f}" if ratio is not None else
+                 "no ratio: the baseline's return is not positive (compare the returns)"))
     print(f"report: {args.out / 'metrics.json'}, {args.out / 'curves.png'}")
     return 0
 

@@ -118,3 +118,11 @@ def test_the_command_line_says_what_the_task_chose_and_can_turn_it_off() -> None
     assert not plain.normalize_observations and plain.algorithm_kwargs == {}
     assert cli.task_default_lines(plain) == []
     assert cli.task_default_lines(cli.config_from_args(parse_args(args()))) == []
+
+
+def test_the_ratio_to_the_baseline_is_given_only_where_it_means_a_share_of_it() -> None:
+    assert cli._ratio(900.0, 1_000.0) == pytest.approx(0.9)
+    # Pendulum's returns are negative: -1,351 / -1,130 would read 1.2, better than the
+    # baseline, for a session that did worse.
+    assert cli._ratio(-1_351.0, -1_130.0) is None
+    assert cli._ratio(5.0, 0.0) is None and cli._ratio(None, 3.0) is None

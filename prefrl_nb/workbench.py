@@ -217,6 +217,7 @@ class Workbench:
 
     def _start_workers(self) -> None:
         cfg = self.config
+        self._count_labels()
         self._state.set_phase("collecting")
         self._paused.clear()
         self._pairs.restart([q.id for q in self.db.pending_queries()])
@@ -459,8 +460,20 @@ class Workbench:
         self.close()
 
     def num_labels(self) -> int:
-        """Comparisons answered so far (can't tell included)."""
+        """Comparisons answered so far (can't tell included), those imported into
+        :attr:`db` too (``wb.db.import_parquet``)."""
+        if self._workers is None or not self._workers.alive():
+            self._count_labels()  # a running session's workers keep the count
         return self._state.labels
+
+    def _count_labels(self) -> None:
+        """Take up labels the database holds that the session has not counted (imported
+        with ``wb.db.import_parquet`` or ``import_from``, with the queries they answered):
+        the label budget counts them, as it counts a resumed session's."""
+        labels = self.db.num_comparisons()
+        if labels != self._state.labels:
+            self._state.labels_changed(labels)
+            self._state.queries_counted(self.db.num_queries())
 
     def status(self) -> Status:
         """A snapshot for progress displays."""

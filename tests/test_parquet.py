@@ -286,3 +286,29 @@ def test_labels_go_between_the_engines_as_parquet(
         for old, new in result.segment_ids.items():
             assert_same_segment(b.get_segment(new), segs[old])
         assert b.import_parquet(out).comparison_ids == {}  # the same labels: not again
+
+
+def test_labels_imported_into_a_workbench_count_against_its_budget(
+    session: Path, tmp_path: Path,
+) -> None:
+    from prefrl_nb import Config, Workbench
+    from prefrl_nb.teachers import PerfectTeacher
+
+    with PreferenceDB(session) as db:
+        db.export_parquet(tmp_path / "labels.parquet")
+        given = db.num_comparisons()
+    with Workbench(Config(env_id="CartPole-v1"), tmp_path / "probe.sqlite") as probe:
+        asked = len(probe.db.import_parquet(tmp_path / "labels.parquet").query_ids)
+    # The budget counts pairs asked: the imported ones, and four more.
+    cfg = Config(env_id="CartPole-v1", total_timesteps=768, label_budget=asked + 4, seed=1,
+                 render_clips=False, lockstep=False, eval_episodes=1,
+                 algorithm_kwargs={"n_steps": 256, "batch_size": 64, "n_epochs": 1})
+    with Workbench(cfg, tmp_path / "new.sqlite") as wb:
+        wb.db.import_parquet(tmp_path / "labels.parquet")
+        assert wb.num_labels() == given  # the session counted none of them before
+        wb.start()
+        wb.teach(PerfectTeacher())
+        assert wb.wait(finished=True, timeout=300), wb.status()
+        # It asked the rest of its budget only (it once asked all of it again).
+        assert wb.db.num_queries() == cfg.label_budget
+        assert wb.num_labels() == wb.db.num_comparisons() == given + 4

@@ -135,3 +135,21 @@ def test_the_config_names_keep_their_import_path() -> None:
     for name in ("ALGORITHMS", "OFF_POLICY", "AUTO_TEACHER_ENV", "QuerySelection",
                  "Termination", "EXPERIMENTAL_FIELDS", "flat", "migrated"):
         assert hasattr(config, name), name
+
+
+def test_a_number_of_the_wrong_kind_is_refused_by_name_and_whole_floats_are_taken() -> None:
+    import numpy as np
+
+    with pytest.raises(TypeError, match=r"total_timesteps must be a whole number, got '1000'"):
+        Config(env_id="CartPole-v1", total_timesteps="1000")
+    with pytest.raises(ValueError, match="label_budget must be a whole number, got 10.5"):
+        Config(env_id="CartPole-v1", label_budget=10.5)
+    with pytest.raises(TypeError, match="label_budget .* got True"):
+        Config(env_id="CartPole-v1", label_budget=True)
+    with pytest.raises(TypeError, match="overlap must be a number, got '0.1'"):
+        Config(env_id="CartPole-v1", overlap="0.1")
+    cfg = Config(env_id="CartPole-v1", total_timesteps=1e6,
+                 label_budget=np.int64(40), seed=2**60 + 1, eval_every=None)
+    assert (cfg.total_timesteps, cfg.label_budget, cfg.seed) == (1_000_000, 40, 2**60 + 1)
+    assert type(cfg.total_timesteps) is int and type(cfg.label_budget) is int
+    assert cfg.eval_every is None

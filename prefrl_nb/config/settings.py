@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 import gymnasium as gym
 
-from prefrl_nb.config.checks import optional_number
+from prefrl_nb.config.checks import numbers_checked, optional_number
 from prefrl_nb.config.experimental import EXPERIMENTAL_FIELDS, Experimental
 from prefrl_nb.config.migration import migrated
 
@@ -171,6 +171,7 @@ class Config:
     """Options not (yet) the default: :class:`Experimental`."""
 
     def __post_init__(self) -> None:
+        numbers_checked(self)
         if self.algorithm not in ALGORITHMS:
             raise ValueError(
                 f"unknown algorithm {self.algorithm!r}: use one of {', '.join(ALGORITHMS)}"

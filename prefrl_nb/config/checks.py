@@ -27,11 +27,11 @@ _WHOLE = {"int": False, "int | None": True}
 _REAL = {"float": False, "float | None": True}
 
 
-def numbers_checked(obj: Any) -> None:
+def numbers_checked(obj: Any, own_rules: tuple[str, ...] = ()) -> None:
     """Refuse a dataclass's number fields that hold something else, naming the field
     (``total_timesteps="1000"`` once failed later as "'<' not supported"), and store whole
     numbers written as floats as ints (``total_timesteps=1e6``); ``10.5`` labels are refused.
-    """
+    Fields in ``own_rules`` are left to the rule that says what they must be."""
     import dataclasses
     import numbers
     import operator
@@ -39,7 +39,8 @@ def numbers_checked(obj: Any) -> None:
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
         kind = "whole" if f.type in _WHOLE else "real" if f.type in _REAL else None
-        if kind is None or (value is None and {**_WHOLE, **_REAL}[str(f.type)]):
+        if (kind is None or f.name in own_rules
+                or (value is None and {**_WHOLE, **_REAL}[str(f.type)])):
             continue
         if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise TypeError(f"{f.name} must be a {'whole ' if kind == 'whole' else ''}number"

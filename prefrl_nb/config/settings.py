@@ -171,7 +171,7 @@ class Config:
     """Options not (yet) the default: :class:`Experimental`."""
 
     def __post_init__(self) -> None:
-        numbers_checked(self)
+        numbers_checked(self, own_rules=("agent_absorbing_floor",))
         if self.algorithm not in ALGORITHMS:
             raise ValueError(
                 f"unknown algorithm {self.algorithm!r}: use one of {', '.join(ALGORITHMS)}"

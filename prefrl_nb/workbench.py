@@ -462,8 +462,11 @@ class Workbench:
     def num_labels(self) -> int:
         """Comparisons answered so far (can't tell included), those imported into
         :attr:`db` too (``wb.db.import_parquet``)."""
-        if self._workers is None or not self._workers.alive():
-            self._count_labels()  # a running session's workers keep the count
+        if (self._workers is None or not self._workers.alive()) and not self.db.closed:
+            try:
+                self._count_labels()  # a running session's workers keep the count
+            except ServerAwayError as err:  # the count last read, until it is back
+                self._watch.lost(err)
         return self._state.labels
 
     def _count_labels(self) -> None:

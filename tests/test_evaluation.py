@@ -135,6 +135,15 @@ def test_the_evaluation_schedule_takes_each_point_once_and_none_past_the_budget(
     # A jump past several points evaluates once, and resuming starts after the timestep.
     schedule = EvalSchedule(cfg, timesteps=250)
     assert [t for t in (260, 650, 700, 1_000) if schedule.due(t)] == [650, 700, 1_000]
+    # Resumed at 1,268 after an evaluation at 900 whose next, at 1,200, was dropped by
+    # the stop: the first step evaluates, once; then the schedule goes on from there.
+    cfg = Config(env_id="CartPole-v1", total_timesteps=3_000, eval_every=300)
+    schedule = EvalSchedule(cfg, timesteps=1_268, evaluated=900)
+    assert [t for t in range(1_269, 3_100) if schedule.due(t)] == [
+        1_269, 1_500, 1_800, 2_100, 2_400, 2_700, 3_000]
+    # Nothing was dropped (the last evaluation at 1,200): as if started at 1,268.
+    schedule = EvalSchedule(cfg, timesteps=1_268, evaluated=1_200)
+    assert [t for t in range(1_269, 2_000) if schedule.due(t)] == [1_500, 1_800]
 
 
 def test_a_session_whose_budget_is_shorter_than_a_rollout_finishes(tmp_path: Path) -> None:

@@ -156,6 +156,12 @@ def test_a_lockstep_sac_session_repeats_to_the_last_digit_and_resumes_with_its_r
     assert a["timesteps"] == 800 and len(a["comparisons"]) == 6 and len(a["evals"]) == 2
     replay = tmp_path / "a.ckpt" / "replay_latest.pkl"
     assert replay.exists()
+    # The evaluation at 800 as if the stop had dropped it (a stop does not wait for
+    # queued evaluations): the resumed run evaluates at its first step instead.
+    with PreferenceDB(tmp_path / "a.sqlite") as db:
+        saved_evals = db.get_meta("eval_returns")
+        assert [t for t, _ in saved_evals] == [400, 800]
+        db.set_meta("eval_returns", saved_evals[:1])
     # Resumed with more steps: the agent goes on from its policy and its replay buffer.
     with Workbench.open(tmp_path / "a.sqlite", total_timesteps=1_000) as wb:
         wb.start()
@@ -164,6 +170,7 @@ def test_a_lockstep_sac_session_repeats_to_the_last_digit_and_resumes_with_its_r
         wb.stop()
         agent = wb.agent()
         assert agent.num_timesteps == 1_000
+        assert [t for t, _ in wb.history().eval_returns] == [400, 801]
     from stable_baselines3.common.save_util import load_from_pkl
 
     saved = load_from_pkl(replay)

@@ -32,12 +32,18 @@ class EvalSchedule:
     step): each point is evaluated once, none past the budget, and points already passed
     are not caught up on (``Config(total_timesteps=10)`` once queued an evaluation for
     each of PPO's 2,048 steps, and the session never finished).
+
+    A resumed run's schedule starts after ``evaluated``, its last evaluation, where that
+    is earlier than ``timesteps``: a point passed before the stop whose evaluation was
+    dropped (a stop does not wait for queued evaluations) is evaluated at the resumed
+    run's first step, once, however many points were passed.
     """
 
-    def __init__(self, config: Config, timesteps: int = 0) -> None:
+    def __init__(self, config: Config, timesteps: int = 0,
+                 evaluated: int | None = None) -> None:
         self.every = config.eval_every or max(1, config.total_timesteps // 10)
         self.until = config.total_timesteps
-        self.next = self._after(timesteps)
+        self.next = self._after(timesteps if evaluated is None else min(timesteps, evaluated))
 
     def _after(self, timesteps: int) -> int:
         return (timesteps // self.every + 1) * self.every

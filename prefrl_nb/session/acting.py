@@ -382,7 +382,8 @@ class Actor:
             hold=self.hold, report=self.state.report_timesteps,
             evaluate=evaluations.submit, checkpoint=self._checkpoint,
             explored=self._begin_learning, explore_until=cfg.experimental.explore_steps,
-            evaluations=lambda timesteps: EvalSchedule(cfg, timesteps),
+            evaluations=lambda timesteps: EvalSchedule(
+                cfg, timesteps, evaluated=self.state.last_evaluated()),
             checkpoint_every=cfg.checkpoint_every,
         )
 

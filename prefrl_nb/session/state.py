@@ -202,6 +202,11 @@ class SessionState:
         with self._lock:
             self._eval_returns.append((int(timesteps), float(mean_return)))
 
+    def last_evaluated(self) -> int:
+        """The timestep of the latest evaluation reported (0 before any)."""
+        with self._lock:
+            return max((t for t, _ in self._eval_returns), default=0)
+
     def add_fit(self, labels: int, report: FitReport) -> None:
         with self._lock:
             self._fits.append((int(labels), report))

@@ -87,6 +87,9 @@ and settings, and the on-policy session it is to beat at the same labels and ste
 GOAL_RATIO: dict[int, tuple[float, float | None]] = {100: (0.8, 0.5), 700: (0.9, None)}
 """Per label budget: the mean ratio to the same algorithm on the true reward an off-policy
 session aims at, and the lowest seed's ratio it must not fall below (None: no floor)."""
+SPEED_GOAL = 0.9
+"""An off-policy session's training steps/s ÷ the same agent's on the true reward, mean over
+seeds, that the session aims at (the issue's "≥ 0.9 of plain SAC, no panel")."""
 SAME_STEPS = ("ppo-default", "ppo-tuned", "ppo-paper")
 """The baselines the summary's "÷ PPO, same steps" may be taken against: the strongest of
 them by mean final return (the harder denominator), named in each cell."""
@@ -182,6 +185,9 @@ class Setting:
     """The seed of each of its runs that crashed (rows with an ``error``)."""
     cross: dict[str, bool] = field(default_factory=dict)
     """Per ratio column: some seed's baseline ran on another machine."""
+    speeds: tuple[float | None, ...] = ()
+    """Each finished seed's training steps per second (``timesteps`` ÷ ``train_seconds``;
+    None where the row has no such figures), in the order of ``seeds``."""
 
     @property
     def n(self) -> int:
@@ -271,7 +277,14 @@ def _setting(group: tuple[str, int, int, str, str], rows: list[dict[str, Any]],
         curve_on_training_env=any(r.get("curve_on") == "training env" for r in rows),
         machine=machine, finals=finals,
         failed=tuple(sorted(int(r["seed"]) for r in failures)),
+        speeds=tuple(_steps_per_second(r) for r in rows),
     )
+
+
+def _steps_per_second(row: dict[str, Any]) -> float | None:
+    """A row's training steps per second, where it has the figures."""
+    seconds, steps = row.get("train_seconds"), row.get("timesteps")
+    return None if not seconds or not steps else float(steps) / float(seconds)
 
 
 def _in_scope(s: Setting, baselines: Sequence[Setting], names: Sequence[str]) -> list[Setting]:
@@ -502,6 +515,9 @@ class Goal:
     """:data:`GOAL_RATIO` at this budget; None: the goals name none."""
     true_finals: Stat | None = None
     """The true-reward runs' final returns (every seed that finished)."""
+    speed_ratio: Stat | None = None
+    """Per seed: the session's training steps/s ÷ the true-reward run's, same seed and
+    machine (what the session costs the agent, :data:`SPEED_GOAL`)."""
 
     @property
     def denominator_learned(self) -> bool:
@@ -517,6 +533,10 @@ class Goal:
             return None
         mean, floor = self.target
         return self.ratio.mean >= mean and (floor is None or self.ratio.min >= floor)
+
+    @property
+    def speed_met(self) -> bool | None:
+        return None if self.speed_ratio is None else self.speed_ratio.mean >= SPEED_GOAL
 
     @property
     def beats_on_policy(self) -> bool | None:
@@ -535,7 +555,9 @@ class Goal:
                 "min": r(self.finals, "min"), f"ratio_{self.true_reward}": r(self.ratio, "mean"),
                 f"ratio_{self.true_reward}_min": r(self.ratio, "min"),
                 f"{self.on_policy}_mean": r(self.on_policy_finals, "mean"),
-                "ratio_goal_met": self.ratio_met, "beats_on_policy": self.beats_on_policy}
+                "ratio_goal_met": self.ratio_met, "beats_on_policy": self.beats_on_policy,
+                "speed_ratio": r(self.speed_ratio, "mean"),
+                "speed_ratio_min": r(self.speed_ratio, "min"), "speed_goal_met": self.speed_met}
 
 
 def off_policy_goals(rows: Sequence[dict[str, Any]]) -> list[Goal]:
@@ -553,6 +575,11 @@ def off_policy_goals(rows: Sequence[dict[str, Any]]) -> list[Goal]:
         candidates = [b for b in settings if b.variant == true_name and b.env == s.env
                       and b.steps == s.steps]
         _, values, _ = against_baseline(s, candidates, (true_name,))
+        speeds = {seed: v for b in candidates if b.machine == s.machine
+                  for seed, v in zip(b.seeds, b.speeds, strict=True) if v}
+        speed_ratio = Stat.of([v / speeds[seed] for seed, v in zip(s.seeds, s.speeds,
+                                                                   strict=True)
+                               if v and seed in speeds])
         peers = [p for p in _pool(s, [p for p in settings if p.variant == on_name
                                       and p.env == s.env and p.steps == s.steps
                                       and p.labels == s.labels])]
@@ -564,7 +591,8 @@ def off_policy_goals(rows: Sequence[dict[str, Any]]) -> list[Goal]:
             finals=s.final, true_reward=true_name, ratio=Stat.of(values), on_policy=on_name,
             on_policy_finals=Stat.of([theirs[x] for x in shared]),
             own_on_shared=Stat.of([mine[x] for x in shared]), target=GOAL_RATIO.get(s.labels),
-            true_finals=Stat.of([f for b in candidates for f in b.finals])))
+            true_finals=Stat.of([f for b in candidates for f in b.finals]),
+            speed_ratio=speed_ratio))
     return out
 
 
@@ -574,8 +602,9 @@ def goals_table(goals: Sequence[Goal]) -> str:
         return "—" if met is None else "met" if met else "**missed**"
 
     lines = ["| task | steps | labels | variant | n | final return | lowest | ÷ true reward, "
-             "same agent | goal | ratio goal | on-policy session, same seeds | above it |",
-             "|" + "---|" * 12]
+             "same agent | goal | ratio goal | on-policy session, same seeds | above it "
+             f"| steps/s ÷ true reward, same agent (goal ≥ {SPEED_GOAL}) | speed goal |",
+             "|" + "---|" * 14]
     for g in goals:
         goal = "—" if g.target is None else f"≥ {g.target[0]:.1f}" + (
             f", no seed < {g.target[1]:.1f}" if g.target[1] is not None else "")
@@ -590,7 +619,8 @@ def goals_table(goals: Sequence[Goal]) -> str:
             f"| {g.env} | {steps_text(g.steps)} | {g.labels} | {g.variant} | "
             f"{0 if g.finals is None else g.finals.n} | {_stat(g.finals)} | "
             f"{'—' if g.finals is None else _num(g.finals.min)} | {ratio} | {goal} | "
-            f"{judged} | {peer} | {verdict(g.beats_on_policy)} |")
+            f"{judged} | {peer} | {verdict(g.beats_on_policy)} | "
+            f"{_stat(g.speed_ratio, decimals=3, lowest=True)} | {verdict(g.speed_met)} |")
     return "\n".join(lines)
 
 
@@ -599,7 +629,10 @@ GOALS_INTRO = (
     "settings) on the true reward at the same steps, per seed, then mean ± sd and the "
     "lowest seed (goals: ≥ 0.8 at 100 labels with no seed below 0.5, ≥ 0.9 at 700); and the "
     "mean final return of the on-policy session (PPO, the default) at the same labels, "
-    "steps and seeds beside it (goal: above it). Met or missed as computed from the rows; "
+    "steps and seeds beside it (goal: above it). What the session costs the agent: its "
+    "training steps/s ÷ the true-reward run's of the same seed on the same machine (rows "
+    "run one at a time, each with the machine's load in its row; goal: ≥ 0.9 on the mean). "
+    "Met or missed as computed from the rows; "
     "the ratio goal is not judged where the true-reward agent learned less than the "
     "on-policy session (a ratio to an agent that did not learn says nothing).")
 

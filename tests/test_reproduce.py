@@ -898,8 +898,18 @@ def test_off_policy_sessions_are_held_to_their_goals_against_sac_true_and_the_pp
         synthetic("prefrl", 0, 500.0, labels=100), synthetic("prefrl", 1, 700.0, labels=100),
         synthetic("prefrl", 0, 990.0, labels=700), synthetic("prefrl", 1, 990.0, labels=700),
     ]
+    # What the 700-label sessions cost the agent: 50,000 steps in 125 s and 100 s against
+    # sac-true's 100 s (seed 2 has no session at 700 labels): 0.8 and 1.0, mean 0.9.
+    for row in rows:
+        if row["labels"] in (0, 700) and row["variant"].startswith("sac"):
+            seconds = 125.0 if row["labels"] == 700 and row["seed"] == 0 else 100.0
+            row.update(timesteps=50_000, train_seconds=seconds)
     goals = {g.labels: g for g in off_policy_goals(rows)}
     low, high = goals[100], goals[700]
+    assert low.speed_ratio is None and low.speed_met is None
+    assert high.speed_ratio is not None and high.speed_ratio.mean == pytest.approx(0.9)
+    assert high.speed_ratio.min == pytest.approx(0.8) and high.speed_met is True
+    assert high.figures()["speed_ratio_min"] == 0.8
     assert low.ratio is not None and low.ratio.mean == pytest.approx(0.75)
     assert low.ratio.min == pytest.approx(0.4) and low.ratio_met is False
     assert low.on_policy_finals is not None and low.on_policy_finals.mean == 600.0
@@ -917,7 +927,9 @@ def test_off_policy_sessions_are_held_to_their_goals_against_sac_true_and_the_pp
            "| ≥ 0.8, no seed < 0.5 | **missed** | prefrl 600 ± 141 (n=2; this one 650 ± 354) " \
            "| met |" in text
     assert "| 700 | sac | 2 | 935 ± 21 | 920 | 0.94 ± 0.02, lowest 0.92 vs sac-true | ≥ 0.9 " \
-           "| met |" in text and text.rstrip().endswith("| **missed** |")
+           "| met | prefrl 990 ± 0 (n=2; this one 935 ± 21) | **missed** | 0.900 ± 0.141, lowest " \
+           "0.800 | met |" in text
+    assert text.splitlines()[2].endswith("| met | — | — |")
     # A true-reward agent that learned less than the PPO session: a ratio to it is not a
     # verdict on the labels.
     weak = off_policy_goals([synthetic("sac", 0, 300.0, labels=700),

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import threading
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,7 +33,7 @@ from prefrl_nb.data.segments import Comparison, check_labeller, label_to_mu
 from prefrl_nb.envs.make import is_atari, is_image_space, make_env
 from prefrl_nb.reward.features import reward_observation_space
 from prefrl_nb.reward.settings import ensemble_kwargs
-from prefrl_nb.rl.agent import make_rollout_buffer
+from prefrl_nb.rl.agent import make_rollout_buffer, short_budget_warning
 from prefrl_nb.session.acting import Actor
 from prefrl_nb.session.allocator import share_one_arena
 from prefrl_nb.session.asking import QueryMaker
@@ -206,6 +207,8 @@ class Workbench:
             raise RuntimeError("this workbench is already running; call stop() first")
         if self._state.error is not None:
             raise WorkbenchError(f"this session stopped with an error:\n{self._state.error}")
+        if (short := short_budget_warning(self.config)) is not None:
+            warnings.warn(short, UserWarning, stacklevel=2)
         self._lock.acquire()
         self._watch.reset()
         try:

@@ -158,3 +158,32 @@ def test_a_workbench_refuses_bad_agent_settings_when_made_not_later_in_a_thread(
     with Workbench(Config(env_id="CartPole-v1", normalize_observations=True,
                           algorithm_kwargs={"n_steps": 64}), tmp_path / "d.sqlite") as wb:
         assert wb.config.normalize_observations
+
+
+def test_a_budget_below_one_rollout_is_warned_of_with_a_shorter_one_to_give(
+    tmp_path: Path,
+) -> None:
+    from prefrl_nb import Workbench
+    from prefrl_nb.rl.agent import short_budget_warning
+
+    # SB3's PPO takes rollouts of 2,048 steps: a budget of 500 would train 2,048.
+    text = short_budget_warning(Config(env_id="CartPole-v1", total_timesteps=500))
+    assert text is not None and "the agent will take 2,048 steps" in text
+    assert "algorithm_kwargs={'n_steps': 500} (and a batch_size that divides it)" in text
+    for fine in (Config(env_id="CartPole-v1", total_timesteps=2_048),
+                 Config(env_id="CartPole-v1", total_timesteps=500,
+                        algorithm_kwargs={"n_steps": 500, "batch_size": 50}),
+                 Config(env_id="CartPole-v1", total_timesteps=5, algorithm="a2c"),
+                 Config(env_id="Pendulum-v1", total_timesteps=100, algorithm="sac")):
+        assert short_budget_warning(fine) is None, fine
+    # A2C's rollouts are SB3's 5 steps.
+    assert "A2C (5 steps)" in (short_budget_warning(
+        Config(env_id="CartPole-v1", total_timesteps=4, algorithm="a2c")) or "")
+    # The person sees it where they start the session, not from the agent's thread.
+    cfg = Config(env_id="CartPole-v1", total_timesteps=500, label_budget=2, lockstep=True,
+                 render_clips=False, segment_length=10)
+    with Workbench(cfg, tmp_path / "s.sqlite") as wb:
+        with pytest.warns(UserWarning, match="less than one rollout of PPO") as caught:
+            wb.start()
+        wb.stop()
+    assert caught[0].filename == __file__

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import inspect
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
@@ -152,6 +153,27 @@ def build_agent(config: Config, env: Any, *, tensorboard: Path | None = None) ->
         kwargs["policy_kwargs"] = _normalizing(env.observation_space,
                                                kwargs.get("policy_kwargs"))
     return _attach(cls(policy_name(env.observation_space), env, **kwargs), env, tensorboard)
+
+
+def short_budget_warning(config: Config) -> str | None:
+    """What to tell a person whose budget is below one rollout of the on-policy agent
+    (a session's agent steps one env): SB3 trains a rollout whole, so the agent takes a
+    whole rollout whatever the budget. None where the budget holds a rollout, or the agent
+    steps one step at a time (off-policy)."""
+    if config.algorithm in OFF_POLICY:
+        return None
+    n_steps = agent_kwargs(config.algorithm_kwargs).get("n_steps")
+    if n_steps is None:
+        parameter = inspect.signature(algorithm_class(config.algorithm)).parameters.get("n_steps")
+        n_steps = None if parameter is None else parameter.default
+    if not isinstance(n_steps, int) or n_steps <= config.total_timesteps:
+        return None
+    return (f"Config(total_timesteps={config.total_timesteps:,}) is less than one rollout of "
+            f"{config.algorithm.upper()} ({n_steps:,} steps), and a rollout is trained whole: "
+            f"the agent will take {n_steps:,} steps. For a shorter run give it a shorter "
+            f"rollout, e.g. algorithm_kwargs={{'n_steps': {max(2, config.total_timesteps)}}}"
+            + (" (and a batch_size that divides it)" if config.algorithm == "ppo" else "")
+            + ".")
 
 
 class ObservationNormalizer(BaseFeaturesExtractor):

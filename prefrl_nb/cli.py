@@ -13,6 +13,7 @@ import csv
 import json
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, get_args
@@ -163,6 +164,7 @@ def run_session(
     from tqdm import tqdm
 
     from prefrl_nb.data.postgres import is_url
+    from prefrl_nb.rl.agent import rollout_steps
     from prefrl_nb.rl.baseline import train_on_true_reward
     from prefrl_nb.workbench import Workbench, WorkbenchError
 
@@ -174,10 +176,18 @@ def run_session(
                               "delete it")
     t0 = time.monotonic()
     with Workbench(config, db_path) as wb:  # a bad env or setting raises here, before the bar
-        bar = tqdm(total=config.total_timesteps, unit="step", disable=not progress,
+        # An on-policy agent trains whole rollouts: a shorter budget still takes one.
+        steps = max(config.total_timesteps, rollout_steps(config) or 0)
+        if steps > config.total_timesteps:
+            print(f"note: --timesteps {config.total_timesteps:,} is less than one rollout of "
+                  f"{config.algorithm.upper()} ({steps:,} steps), which is trained whole: the "
+                  f"agent will take {steps:,} steps", file=sys.stderr)
+        bar = tqdm(total=steps, unit="step", disable=not progress,
                    desc=f"{config.env_id} on r̂", dynamic_ncols=True)
         try:
-            wb.start()
+            with warnings.catch_warnings():  # said above, in the command line's words
+                warnings.filterwarnings("ignore", message=r"Config\(total_timesteps=")
+                wb.start()
             wb.teach(teacher)
             last, since = None, time.monotonic()
             while not wb.wait(finished=True, timeout=0.5, progress=False):  # a worker's error

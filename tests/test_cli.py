@@ -16,11 +16,22 @@ from tests.postgres_for_tests import Server
 from tests.test_workbench import line_config
 
 
-def test_a_session_with_no_labeller_is_given_up_after_the_stall_bound(tmp_path: Path) -> None:
+def test_a_session_with_no_labeller_is_given_up_after_the_stall_bound(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
     """No teacher answers, so RL never starts: with a bound the run ends, saying where."""
     with pytest.raises(WorkbenchError, match=r"no progress for 1 s .* 0 labels; error: None"):
         run_session(line_config(child_processes=False), None, tmp_path / "out",
                     progress=False, stall_timeout=1.0)
+    assert "less than one rollout" not in capsys.readouterr().err  # 6,000 steps of 256
+    # A budget below one rollout (256 steps here) is said in the command line's words.
+    with pytest.raises(WorkbenchError, match="no progress"):
+        run_session(line_config(child_processes=False, total_timesteps=100), None,
+                    tmp_path / "short", progress=False, stall_timeout=1.0)
+    err = capsys.readouterr().err
+    assert ("note: --timesteps 100 is less than one rollout of PPO (256 steps), which is "
+            "trained whole: the agent will take 256 steps") in err
+    assert "UserWarning" not in err
 
 
 def args(*teacher: str) -> list[str]:

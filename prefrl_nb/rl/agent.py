@@ -155,18 +155,23 @@ def build_agent(config: Config, env: Any, *, tensorboard: Path | None = None) ->
     return _attach(cls(policy_name(env.observation_space), env, **kwargs), env, tensorboard)
 
 
-def short_budget_warning(config: Config) -> str | None:
-    """What to tell a person whose budget is below one rollout of the on-policy agent
-    (a session's agent steps one env): SB3 trains a rollout whole, so the agent takes a
-    whole rollout whatever the budget. None where the budget holds a rollout, or the agent
-    steps one step at a time (off-policy)."""
+def rollout_steps(config: Config) -> int | None:
+    """Steps in one rollout of the config's on-policy agent (a session's agent steps one
+    env), which SB3 trains whole; None for an agent that learns step by step (off-policy)."""
     if config.algorithm in OFF_POLICY:
         return None
     n_steps = agent_kwargs(config.algorithm_kwargs).get("n_steps")
     if n_steps is None:
         parameter = inspect.signature(algorithm_class(config.algorithm)).parameters.get("n_steps")
         n_steps = None if parameter is None else parameter.default
-    if not isinstance(n_steps, int) or n_steps <= config.total_timesteps:
+    return n_steps if isinstance(n_steps, int) else None
+
+
+def short_budget_warning(config: Config) -> str | None:
+    """What to tell a person whose budget is below one rollout of the on-policy agent:
+    the agent takes a whole rollout whatever the budget. None where the budget holds one."""
+    n_steps = rollout_steps(config)
+    if n_steps is None or n_steps <= config.total_timesteps:
         return None
     return (f"Config(total_timesteps={config.total_timesteps:,}) is less than one rollout of "
             f"{config.algorithm.upper()} ({n_steps:,} steps), and a rollout is trained whole: "

@@ -99,6 +99,24 @@ def test_cartpole_clip_by_state_restore() -> None:
     assert _dark_centroid_x(frames[3]) > 0.6
 
 
+def test_a_pendulum_clip_by_state_restore_shows_its_angle() -> None:
+    # Pendulum has its state only after a reset: the renderer's env must restore it too.
+    seg = record("Pendulum-v1", 2, mujoco=False)
+    state = seg.state.copy()  # type: ignore[union-attr]
+    state[0, 0], state[1, 0] = 0.0, np.pi  # up, then down
+    seg = with_fields(seg, state=state)
+
+    def work() -> np.ndarray:
+        with ClipRenderer("Pendulum-v1", width=100, height=100) as r:
+            return r.render(seg)
+
+    frames = in_thread(work)
+    assert frames.shape == (2, 100, 100, 3)
+    # The rod is drawn red: above the centre when up, below it when down.
+    red = [(f[..., 0].astype(int) - f[..., 2] > 80).nonzero()[0] for f in frames]
+    assert red[0].mean() < 45 < 55 < red[1].mean()
+
+
 def test_renderer_used_from_another_thread_gives_clear_error() -> None:
     seg = record("CartPole-v1", 2, mujoco=False)
     renderer = in_thread(lambda: ClipRenderer("CartPole-v1", width=32, height=32))

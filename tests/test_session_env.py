@@ -85,6 +85,16 @@ def test_pre_step_state_is_recorded_for_mujoco_and_classic_control() -> None:
     obs, _ = cart.reset(seed=0)
     _, _, _, _, info = cart.step(0)
     np.testing.assert_allclose(info[INFO_PRE_STATE], obs)
+    # Pendulum and MountainCar make their state at the first reset, after the wrapper:
+    # their clips were once never rendered for a person ("no recorded simulator state").
+    for env_id in ("Pendulum-v1", "MountainCarContinuous-v0"):
+        made = gym.make(env_id)
+        assert not hasattr(made.unwrapped, "state")
+        env = SessionEnv(made)
+        env.reset(seed=0)
+        before = np.array(env.unwrapped.state)
+        _, _, _, _, info = env.step(env.action_space.sample())
+        np.testing.assert_array_equal(info[INFO_PRE_STATE], before)
 
 
 def test_a_vecenv_step_keeps_each_steps_own_state_without_deep_copies() -> None:

@@ -53,7 +53,10 @@ class SessionEnv(gym.Wrapper[Any, Any, Any, Any]):
         super().__init__(env)
         self._return = 0.0
         self._ale = _ale(env)
-        self._has_state = hasattr(env.unwrapped, "state") and _physics(env) is None
+        # Classic control's restorable state, where the env has one: read at each step,
+        # since some envs make the attribute only at their first reset (Pendulum,
+        # MountainCar), after this wrapper is made.
+        self._classic = _physics(env) is None and self._ale is None
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
@@ -67,8 +70,8 @@ class SessionEnv(gym.Wrapper[Any, Any, Any, Any]):
                     INFO_PRE_QVEL + suffix: data.qvel.copy()}
         if self._ale is not None:
             return {INFO_PRE_STATE + suffix: ale_state(self._ale)}
-        if self._has_state:
-            state = self.env.unwrapped.state  # type: ignore[attr-defined]
+        if self._classic:
+            state = getattr(self.env.unwrapped, "state", None)
             if state is not None:
                 return {INFO_PRE_STATE + suffix: np.array(state, dtype=np.float64)}
         return {}

@@ -14,6 +14,9 @@ are scored on the same starts.
 Usage::
 
     python -m bench.sac_learns --seeds 0 1 2 3 4
+    # notebooks/09_off_policy.ipynb's sessions: SAC with the fit in its child process, and
+    # PPO with the same labels and steps (its bars)
+    python -m bench.sac_learns --seeds 0 1 2 3 4 --session notebook notebook-ppo
 
 Each seed's session and its random-actions score are a row of
 ``docs/results/sac_learns.jsonl`` (crashes too); the last line printed is one JSON object:
@@ -40,6 +43,19 @@ EVAL_EPISODES = 5
 def spin(obs: Any, action: Any, next_obs: Any, info: Any) -> float:
     """The teacher's per-step reward: Pendulum's angular velocity after the step."""
     return float(next_obs[2])
+
+
+_NOTEBOOK = {"child_processes": True, "render_clips": None, "total_timesteps": 8000,
+             "label_budget": 60}
+SESSIONS: dict[str, dict[str, Any]] = {
+    "test": {},
+    # notebooks/09_off_policy.ipynb's: as a person runs it (the fit in a child process,
+    # clips rendered for a viewer), 8,000 steps and 60 labels.
+    "notebook": _NOTEBOOK,
+    # The same labels and steps for PPO, in rollouts of 1,024 steps.
+    "notebook-ppo": {**_NOTEBOOK, "algorithm": "ppo", "algorithm_kwargs": {"n_steps": 1024}},
+}
+"""The sessions measured (``--session``): overrides of :func:`spin_config`."""
 
 
 def spin_config(seed: int, **overrides: Any) -> Any:
@@ -113,22 +129,27 @@ def random_spin(seed: int) -> float:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--session", nargs="+", choices=sorted(SESSIONS), default=["test"],
+                        help="which sessions (the learning test's by default)")
     parser.add_argument("--no-record", action="store_true", help="print, append no row")
     args = parser.parse_args(argv)
 
     from bench.results import machine, record
 
-    sessions: list[float] = []
+    sessions: dict[str, list[float]] = {name: [] for name in args.session}
     randoms: list[float] = []
-    seconds: list[float] = []
-    for seed in args.seeds:
+    seconds: dict[str, list[float]] = {name: [] for name in args.session}
+    for seed, name in ((seed, name) for seed in args.seeds for name in args.session):
         load = machine()["load_1min"]
+        overrides = SESSIONS[name]
         row: dict[str, Any] = {"bench": "sac_learns", "seed": seed,
-                               "config": spin_config(seed).to_dict(),
+                               "config": spin_config(seed, **overrides).to_dict(),
                                "eval_episodes": EVAL_EPISODES, "load_1min_before": load}
+        if name != "test":
+            row["session"] = name
         try:
             with tempfile.TemporaryDirectory() as tmp:
-                row.update(session_spin(seed, Path(tmp)))
+                row.update(session_spin(seed, Path(tmp), **overrides))
         except Exception as err:  # a crash is a result too: its row says so
             row["error"] = f"{type(err).__name__}: {err}"
         row["random_spin"] = round(random_spin(seed), 3)
@@ -136,9 +157,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if not args.no_record:
             record("sac_learns", row)
         if "spin" in row:
-            sessions.append(row["spin"])
-            seconds.append(row["seconds"])
-        randoms.append(row["random_spin"])
+            sessions[name].append(row["spin"])
+            seconds[name].append(row["seconds"])
+        if name == args.session[0]:
+            randoms.append(row["random_spin"])
 
     def stats(values: list[float]) -> dict[str, Any]:
         return {"mean": round(statistics.mean(values), 3) if values else None,
@@ -146,9 +168,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 "min": min(values, default=None), "max": max(values, default=None),
                 "n": len(values)}
 
-    summary = {"bench": "sac_learns", "seeds": args.seeds, "session_spin": stats(sessions),
-               "random_spin": stats(randoms), "session_seconds": stats(seconds),
-               "crashed": len(args.seeds) - len(sessions)}
+    summary: dict[str, Any] = {"bench": "sac_learns", "seeds": args.seeds,
+                               "random_spin": stats(randoms)}
+    for name in args.session:
+        key = "session" if name == "test" else name.replace("-", "_")
+        summary[f"{key}_spin"] = stats(sessions[name])
+        summary[f"{key}_seconds"] = stats(seconds[name])
+        summary[f"{key}_crashed"] = len(args.seeds) - len(sessions[name])
     print(json.dumps(summary))
     return summary
 

@@ -28,6 +28,7 @@ _LONGEST_FIRST = (
     "test_browser_class.py",  # 120 at load 30, 223 at load 20-36 (2026-12-24)
     "test_notebook_runs_unattended[08_class_session]",  # 128 at load 25-75 (2026-12-24)
     "test_cartpole_learns_from_a_perfect_teacher",  # 59
+    "test_notebook_runs_unattended[09_off_policy]",  # 52 beside two benchmark rows (2026-12-24)
     "test_browser_run_all.py",  # 39 and 38
     "test_a_killed_session_resumes_with_every_acknowledged_label",  # 36
     "test_browser.py",  # 31 and 22

@@ -112,6 +112,13 @@ gradient step per env step on 256×256 nets, ~2.5× SAC_SETTINGS' CPU per step. 
 100k steps SAC_SETTINGS' true-reward agent reached 242 (seed 20) and these 828
 (``docs/results/sac_settings.jsonl``): what a 100k-step SAC row needs to learn at all."""
 
+SAC_ZOO_SETTINGS: dict[str, Any] = {**SAC_SB3_SETTINGS, "learning_starts": 10_000}
+"""rl-baselines3-zoo's SAC for the MuJoCo tasks (``hyperparameters/sac.yml``: SB3's defaults
+with ``learning_starts: 10000``, its published 1M-step scores; variants ``sac-zoo`` and
+``sac-zoo-true``): the first 10,000 steps are random actions, as PEBBLE's unsupervised phase
+is a time of exploring. SAC_SB3_SETTINGS' true-reward agent, learning from the 100th step,
+stayed near 300 on Hopper at 100k steps (seeds 21 and 22: 515 and 308)."""
+
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("prefrl", "prefrl", "learned reward, PerfectTeacher, the defaults"),
     Variant("sac", "prefrl", "an off-policy session: SAC (SAC_SETTINGS: a gradient step "
@@ -130,6 +137,13 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("sac-sb3-true", "true-reward", "SAC on the true reward with the sac-sb3 "
             "variant's settings (SAC_SB3_SETTINGS) and steps: what a sac-sb3 session is "
             "divided by", overrides={"algorithm": "sac", "algorithm_kwargs": SAC_SB3_SETTINGS}),
+    Variant("sac-zoo", "prefrl", "an off-policy session: rl-baselines3-zoo's SAC for MuJoCo "
+            "(SAC_ZOO_SETTINGS: SB3's defaults, random actions for the first 10,000 steps) "
+            "on a replay buffer scored by the current r̂",
+            overrides={"algorithm": "sac", "algorithm_kwargs": SAC_ZOO_SETTINGS}),
+    Variant("sac-zoo-true", "true-reward", "SAC on the true reward with the sac-zoo "
+            "variant's settings (SAC_ZOO_SETTINGS) and steps: what a sac-zoo session is "
+            "divided by", overrides={"algorithm": "sac", "algorithm_kwargs": SAC_ZOO_SETTINGS}),
     Variant("random-queries", "prefrl", "queries chosen at random, not by disagreement",
             overrides={"query_selection": "random"}),
     Variant("ensemble-1", "prefrl", "one reward model instead of an ensemble of three",
@@ -585,6 +599,10 @@ GRIDS: dict[str, Grid] = {g.name: g for g in (
          "SAC session at SB3's own cadence and the same SAC on the true reward (seed 20 chose "
          "the cadence)", (("Hopper-v5", 100_000, (100, 700)),), (21, 22),
          ("sac-sb3-true", "sac-sb3")),
+    Grid("sac-hopper-zoo", "Hopper, 100k steps, 100 and 700 labels, fresh seeds 21-23: the "
+         "SAC session with rl-baselines3-zoo's MuJoCo settings and the same SAC on the true "
+         "reward", (("Hopper-v5", 100_000, (100, 700)),), (21, 22, 23),
+         ("sac-zoo-true", "sac-zoo")),
     Grid("ablations", "Hopper, 300k steps, 700 labels: one change to the method at a time",
          (("Hopper-v5", 300_000, (700,)),), _SEEDS,
          ("prefrl", "random-queries", "ensemble-1", "no-l2-adapt", "offline-labels",

@@ -69,7 +69,7 @@ BASELINES: dict[str, tuple[str, ...]] = {
     "ppo-default": ("ppo-default",),
     "ppo-tuned": ("ppo-tuned", "ppo-paper"),
     "ppo-tuned-1M": ("ppo-tuned-1M", "ppo-paper-1M"),
-    "sac-true": ("sac-true", "sac-sb3-true"),
+    "sac-true": ("sac-true", "sac-sb3-true", "sac-zoo-true"),
     "sac-true-1M": ("sac-true-1M",),
 }
 """The ratio columns, in order, and the baseline variants each may be taken against: where
@@ -80,7 +80,8 @@ CONVERGED = ("ppo-tuned-1M", "ppo-paper-1M")
 LONGER = (*CONVERGED, "sac-true-1M")
 """Every converged reference (PPO's and SAC's): matched by env and seed alone."""
 OFF_POLICY_GOALS: dict[str, tuple[str, str]] = {"sac": ("sac-true", "prefrl"),
-                                                 "sac-sb3": ("sac-sb3-true", "prefrl")}
+                                                 "sac-sb3": ("sac-sb3-true", "prefrl"),
+                                                 "sac-zoo": ("sac-zoo-true", "prefrl")}
 """Per off-policy session variant: its own algorithm on the true reward at the same steps
 and settings, and the on-policy session it is to beat at the same labels and steps
 (:func:`off_policy_goals`)."""
@@ -99,12 +100,13 @@ THROUGHPUT_TARGETS: dict[tuple[bool, float], float] = {
 answers): without a viewer; with one (a person) and an answer every 3 s, and every second.
 The viewer's targets were 0.8 at 3 s (none at 1 s) until 2026-12-24: older rows are
 counted against the new ones."""
-_ORDER = ("prefrl", "sac", "sac-sb3", "agent-zoo", "scale-reward", "unscaled", "normalize-labels",
-          "normalize-labels-only", "explore-30k", "random-queries", "ensemble-1", "no-l2-adapt",
-          "offline-labels", "segments-2", "env-termination", "no-early-termination",
-          "imitation-basic", "imitation-ensemble", "imitation-basic-seals",
-          "imitation-ensemble-seals", "ppo-default", "ppo-tuned", "ppo-paper", "ppo-tuned-1M",
-          "ppo-paper-1M", "sac-true", "sac-true-1M", "sac-sb3-true", "random-policy")
+_ORDER = ("prefrl", "sac", "sac-sb3", "sac-zoo", "agent-zoo", "scale-reward", "unscaled",
+          "normalize-labels", "normalize-labels-only", "explore-30k", "random-queries",
+          "ensemble-1", "no-l2-adapt", "offline-labels", "segments-2", "env-termination",
+          "no-early-termination", "imitation-basic", "imitation-ensemble",
+          "imitation-basic-seals", "imitation-ensemble-seals", "ppo-default", "ppo-tuned",
+          "ppo-paper", "ppo-tuned-1M", "ppo-paper-1M", "sac-true", "sac-true-1M",
+          "sac-sb3-true", "sac-zoo-true", "random-policy")
 
 
 def machine_of(row: dict[str, Any]) -> str:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prefrl_nb.session.child import Child, end_spares, recv, running, send
+from prefrl_nb.session.child import Child, ChildError, end_spares, recv, running, send
 
 
 def test_a_child_echoes_a_payload_larger_than_its_pipes_and_its_pipes_are_widened() -> None:
@@ -73,6 +73,82 @@ class Journal:
     def close(self) -> None:
         with open(self.closed, "a") as f:
             f.write(self.tag + "\n")
+
+
+class Sleeper:
+    """A handler that sleeps for the request's seconds, then answers them."""
+
+    def __call__(self, seconds: float) -> float:
+        time.sleep(seconds)
+        return seconds
+
+
+def test_a_call_that_starts_while_the_child_is_parked_is_refused_not_torn(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A session that stops while a fit starts: the agent's thread closes (parks) the fit
+    process while the fit's own thread sends its request. The two once read the same pipe
+    and one took half of the other's reply ("struct.error: total struct size too long",
+    the session's error after a stop). Now the call waits for the close and is refused."""
+    import prefrl_nb.session.child as child_module
+
+    child = Child("prefrl-test-sleep", "sleeping", Sleeper, ())
+    assert child.call(0.0) == (True, 0.0)
+    outcome: list[BaseException | tuple[bool, object]] = []
+
+    def call_now() -> None:
+        try:
+            outcome.append(child.call(0.2))
+        except BaseException as err:  # noqa: BLE001 - what the other thread saw
+            outcome.append(err)
+
+    other = threading.Thread(target=call_now)
+    plain_send = child_module.send
+
+    def send_and_let_the_other_thread_in(conn: object, obj: object) -> None:
+        plain_send(conn, obj)  # type: ignore[arg-type]
+        if isinstance(obj, child_module._Park) and not other.is_alive():
+            other.start()  # its request goes out while the park's reply is awaited
+            time.sleep(0.3)
+
+    monkeypatch.setattr(child_module, "send", send_and_let_the_other_thread_in)
+    child.close()
+    other.join(5.0)
+    assert len(outcome) == 1 and isinstance(outcome[0], ChildError), outcome
+    assert "was closed" in str(outcome[0])
+    monkeypatch.setattr(child_module, "send", plain_send)
+    # The parked child is whole: the next child of its kind gets it and is answered.
+    again = Child("prefrl-test-sleep", "sleeping", Sleeper, ())
+    try:
+        assert again.call(0.0) == (True, 0.0)
+    finally:
+        again.close()
+        end_spares()
+
+
+def test_closing_a_child_while_another_thread_waits_on_it_ends_it_and_reads_nothing() -> None:
+    child = Child("prefrl-test-sleep", "sleeping", Sleeper, ())
+    assert child.call(0.0) == (True, 0.0)
+    pid = child.pid
+    outcome: list[BaseException | tuple[bool, object]] = []
+
+    def wait() -> None:
+        try:
+            outcome.append(child.call(3.0))  # no stop: it waits for the reply
+        except BaseException as err:  # noqa: BLE001 - what the waiting thread saw
+            outcome.append(err)
+
+    waiting = threading.Thread(target=wait)
+    waiting.start()
+    time.sleep(0.3)  # the request is in the child now
+    t0 = time.monotonic()
+    child.close()
+    assert time.monotonic() - t0 < 2.5, "close waited for the work instead of ending it"
+    waiting.join(5.0)
+    assert not waiting.is_alive()
+    assert len(outcome) == 1 and isinstance(outcome[0], ChildError), outcome
+    assert _gone(pid), "a child ended mid-work is no spare"
+    assert running() == []
 
 
 def _gone(pid: int, within: float = 5.0) -> bool:

@@ -170,6 +170,10 @@ class Child:
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(paths),
                "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         self._key = _fingerprint(paths, env)
+        # Held by call() from its request to its reply: close() from another thread then
+        # ends the child instead of reading the same pipe (two readers tore a reply apart:
+        # "struct.error: total struct size too long" when a session stopped mid-fit).
+        self._io = threading.Lock()
         self._busy = False
         self._answered = False  # a first reply shows that the child is set up
         self._released = False  # closed: its process ended, or is a spare now
@@ -227,26 +231,32 @@ class Child:
             ChildError: the handler raised (the message holds the child's traceback), or
                 the child died.
         """
-        if self._released:
-            raise ChildError(f"the {self.what} process was closed")
-        if self._busy and not self._drain(stop):
-            return False, None  # still on a request given up on, and stopped meanwhile
-        try:
-            send(self._out, request)
-        except (BrokenPipeError, OSError) as err:
-            raise self._died() from err
-        self._busy = True
-        while not self._in.poll(_POLL_S):
-            if stop is not None and stop.is_set():
-                return False, None
-            if not self.alive():
-                raise self._died()
-        try:
-            kind, payload = recv(self._in)
-        except (EOFError, OSError) as err:
-            raise self._died() from err
-        self._busy = False
-        self._answered = True
+        with self._io:
+            if self._released:
+                raise ChildError(f"the {self.what} process was closed")
+            if self._busy and not self._drain(stop):
+                return False, None  # still on a request given up on, and stopped meanwhile
+            self._busy = True  # before the request: close() must not talk to it now
+            try:
+                send(self._out, request)
+            except (BrokenPipeError, OSError) as err:
+                raise self._died() from err
+            while True:
+                try:
+                    if self._in.poll(_POLL_S):
+                        break
+                except (OSError, ValueError) as err:  # closed from another thread
+                    raise self._died() from err
+                if stop is not None and stop.is_set():
+                    return False, None
+                if not self.alive():
+                    raise self._died()
+            try:
+                kind, payload = recv(self._in)
+            except (EOFError, OSError) as err:
+                raise self._died() from err
+            self._busy = False
+            self._answered = True
         if kind == "error":
             raise ChildError(f"{self.what} failed (in its own process):\n{payload}")
         return True, payload
@@ -291,26 +301,34 @@ class Child:
         if self._released:
             return  # closed before: its process may be another child's now
         _LIVE.discard(self)
-        if self.alive() and not self._busy and self._answered and SPARE_IDLE_S > 0:
-            try:
-                send(self._out, _Park())
-                if self._in.poll(timeout) and recv(self._in) == _PARKED:
-                    spare = Child.__new__(Child)
-                    spare.__dict__.update(self.__dict__)
-                    self._released = True
-                    _put_spare(self.name, self._key, spare)
-                    return
-            except (EOFError, OSError):
-                pass
-        self._end(timeout)
+        if not self._io.acquire(blocking=False):
+            # Another thread waits in call() on this pipe (a fit given up on at a stop):
+            # nothing may be said to the child now; it is ended by signal.
+            self._end(timeout, ask=False)
+            return
+        try:
+            if self.alive() and not self._busy and self._answered and SPARE_IDLE_S > 0:
+                try:
+                    send(self._out, _Park())
+                    if self._in.poll(timeout) and recv(self._in) == _PARKED:
+                        spare = Child.__new__(Child)
+                        spare.__dict__.update(self.__dict__)
+                        self._released = True
+                        _put_spare(self.name, self._key, spare)
+                        return
+                except (EOFError, OSError):
+                    pass
+            self._end(timeout)
+        finally:
+            self._io.release()
 
-    def _end(self, timeout: float = 2.0) -> None:
-        """End the process: asked to where it is idle, by signal where it is busy, still
-        starting or does not go."""
+    def _end(self, timeout: float = 2.0, *, ask: bool = True) -> None:
+        """End the process: asked to where it is idle (and ``ask``), by signal where it is
+        busy, still starting or does not go."""
         _LIVE.discard(self)
         self._released = True
         asked = False
-        if self.alive() and not self._busy and self._answered:
+        if ask and self.alive() and not self._busy and self._answered:
             try:
                 send(self._out, None)
                 asked = True

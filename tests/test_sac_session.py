@@ -91,6 +91,59 @@ def test_replayed_rewards_are_the_current_models_and_change_when_a_new_one_is_pu
                               first(again["observations"], taken))  # the newest model
 
 
+def test_after_the_reward_model_flips_the_agent_follows_the_new_one_where_stored_rewards_would_not(
+) -> None:
+    """A constructed case where stale rewards mislead: r̂ pays for positive torque for
+    1,000 steps, then a new model pays for negative torque for 1,500. Scored when sampled,
+    every replayed step is worth the new model's reward and the agent turns its torque
+    negative; with rewards stored as each step was taken (SB3's buffer behind a reward that
+    flips at the same step) the older steps still pay for positive torque, and it does not.
+    Measured on seeds 0-2: -0.70, -1.12, -0.83 against +0.74, +0.65, +0.71 (mean
+    deterministic torque over 150 steps; a discount of 0.5 makes each step's reward count)."""
+    from stable_baselines3 import SAC
+
+    torch.set_num_threads(1)
+    settings = {**TINY_SAC, "batch_size": 64, "gamma": 0.5}
+    before, after = 1_000, 1_500
+
+    def mean_torque(model: Any) -> float:
+        env = gym.make("Pendulum-v1")
+        torques = []
+        for episode in range(3):
+            obs, _ = env.reset(seed=100 + episode)
+            for _ in range(50):
+                action = model.predict(obs, deterministic=True)[0]
+                torques.append(float(action[0]))
+                obs, *_ = env.step(action)
+        return float(np.mean(torques))
+
+    wrapper = wrapped(gym.make("Pendulum-v1"))
+    model: Any = build_agent(Config(env_id="Pendulum-v1", algorithm="sac",
+                                    algorithm_kwargs=settings), wrapper)
+    wrapper.set_predictor(lambda obs, act: act[:, 0].astype(np.float32))
+    wrapper.begin_rollout()
+    model.learn(before)
+    wrapper.set_predictor(lambda obs, act: (-act[:, 0]).astype(np.float32))  # published
+    wrapper.begin_rollout()
+    model.learn(after, reset_num_timesteps=False)
+    assert mean_torque(model) < -0.3
+
+    class StoredReward(gym.Wrapper):  # the reward each step was worth when it was taken
+        steps = 0
+
+        def step(self, action: Any) -> Any:
+            obs, _, terminated, truncated, info = self.env.step(action)
+            StoredReward.steps += 1
+            sign = 1.0 if StoredReward.steps <= before else -1.0
+            return obs, sign * float(action[0]), terminated, truncated, info
+
+    venv = DummyVecEnv([lambda: StoredReward(gym.make("Pendulum-v1"))])
+    venv.seed(0)
+    stale = SAC("MlpPolicy", venv, seed=0, verbose=0, **settings)
+    stale.learn(before + after)
+    assert mean_torque(stale) > 0.3
+
+
 def test_a_failure_is_worth_the_absorbing_state_in_the_target_and_a_time_limit_is_not() -> None:
     # InvertedPendulum fails within a few dozen random steps; a time limit of 6 steps
     # ends the episodes that have not failed by then.

@@ -63,11 +63,18 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "session": {"cache": True},
     "session-paper": {"cnn": "paper", "cache": True},
     "session-small": {"cnn": "small", "cache": True},
+    # The session's refits before they were capped: every epoch a pass over all of each
+    # member's pairs, the held-out loss on all its held-out ones.
+    "session-paper-all": {"cnn": "paper", "cache": True, "refit_pairs": (None, None)},
+    "session-small-all": {"cnn": "small", "cache": True, "refit_pairs": (None, None)},
+    # Other caps on the refits (training pairs an epoch, held-out pairs).
+    "session-paper-32": {"cnn": "paper", "cache": True, "refit_pairs": (32, 32)},
+    "session-paper-128": {"cnn": "paper", "cache": True, "refit_pairs": (128, 64)},
 }
 """Named settings: ``RewardEnsemble`` arguments, and the epochs of the first fit and of
 each refit (None: the session's :func:`~prefrl_nb.session.fit_process.fit_epochs`) and the
 refits' patience (the session's ``Config.fit_patience`` when not given)."""
-_FIT_KEYS = ("epochs", "refit_epochs", "patience", "cache")
+_FIT_KEYS = ("epochs", "refit_epochs", "patience", "cache", "refit_pairs")
 
 
 def play_segments(env_id: str, n: int, seed: int, steps_per_segment: int = 25) -> Any:
@@ -136,7 +143,12 @@ def run_variant(name: str, args: argparse.Namespace, segments_db: Path, labels: 
     from prefrl_nb.envs.make import make_env
     from prefrl_nb.reward.ensemble import RewardEnsemble
     from prefrl_nb.reward.settings import ensemble_kwargs
-    from prefrl_nb.session.fit_process import FrameCache, fit_from_state
+    from prefrl_nb.session.fit_process import (
+        IMAGE_REFIT_HELD_OUT,
+        IMAGE_REFIT_PAIRS,
+        FrameCache,
+        fit_from_state,
+    )
 
     settings = VARIANTS[name]
     cfg = Config(env_id=args.env_id, seed=args.seed, device="cpu")
@@ -151,7 +163,8 @@ def run_variant(name: str, args: argparse.Namespace, segments_db: Path, labels: 
     shutil.copy(segments_db, path)
     ensemble = RewardEnsemble(**kwargs)
     fitter = RewardEnsemble(**kwargs)  # the fit process's own
-    cache = FrameCache() if settings.get("cache") else None
+    cache = None if not settings.get("cache") else FrameCache(
+        *settings.get("refit_pairs", (IMAGE_REFIT_PAIRS, IMAGE_REFIT_HELD_OUT)))
     rng = np.random.default_rng(args.seed)
     fits = []
     done = 0
@@ -189,7 +202,9 @@ def run_variant(name: str, args: argparse.Namespace, segments_db: Path, labels: 
                 "evaluate_train": fitter.fitting.evaluate_train,
                 "image_fit_epochs": fit_process.IMAGE_FIT_EPOCHS,
                 "image_refit_epochs": fit_process.IMAGE_REFIT_EPOCHS,
-                "image_refit_patience": fit_process.IMAGE_REFIT_PATIENCE}
+                "image_refit_patience": fit_process.IMAGE_REFIT_PATIENCE,
+                "refit_pairs": None if cache is None else cache.refit_pairs,
+                "refit_held_out": None if cache is None else cache.refit_held_out}
     return {"variant": name, "settings": settings, "resolved": resolved, "fits": fits,
             "cpu_seconds_last": fits[-1]["cpu_seconds"],
             "test_accuracy_last": fits[-1]["test_accuracy"],

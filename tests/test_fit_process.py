@@ -94,3 +94,48 @@ def test_the_fit_process_lets_go_of_the_model_it_was_sent_before_it_fits(
         fitter.close()
     assert out is not None and out[2] == 2  # fitted on both labels
     assert during == [False]  # loaded, then let go of: not held through the fit
+
+
+def _pairs_read(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, labels: int,
+                patience: int | None, cache: FrameCache) -> int:
+    """How many pairs a fit of ``labels`` comparisons ran the net on (summed over epochs,
+    training and held-out, counted per member), two epochs at most."""
+    from prefrl_nb.reward import training
+
+    read = [0]
+    pair_returns = training.pair_returns
+
+    def spy(net: Any, pairs: Any, idx: Any, *args: Any) -> Any:
+        read[0] += int(idx.shape[1])
+        return pair_returns(net, pairs, idx, *args)
+
+    monkeypatch.setattr(training, "pair_returns", spy)
+    segs = _segments(2 * labels)
+    with PreferenceDB(tmp_path / f"s{len(list(tmp_path.iterdir()))}.sqlite") as db:
+        ids = db.add_segments(segs)
+        db.add_comparisons([Comparison(ids[2 * i], ids[2 * i + 1], "right", "teacher:perfect",
+                                       0.0) for i in range(labels)])
+        ens = RewardEnsemble(**KWARGS)
+        out = fit_from_db(ens, db, False, np.random.default_rng(1), None, patience=patience,
+                          epochs=2, cache=cache)
+    assert out is not None and out[0].epochs == 2 and out[1] == labels
+    return read[0]
+
+
+def test_an_image_refit_beside_the_agent_reads_as_many_pairs_at_60_labels_as_at_20(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    def reads(labels: int, patience: int | None) -> int:
+        return _pairs_read(tmp_path, monkeypatch, labels, patience,
+                           FrameCache(refit_pairs=8, refit_held_out=4))
+
+    # Beside the agent (patience given): 8 training and 4 held-out pairs an epoch, however
+    # many there are (with the training pairs evaluated as well, 8 more).
+    refit_20, refit_60 = reads(20, 3), reads(60, 3)
+    assert refit_20 == refit_60 <= 2 * (8 + 8 + 4)
+    # The first fit (and a lockstep fit, patience None) reads every pair: more with more.
+    first_20, first_60 = reads(20, None), reads(60, None)
+    assert refit_20 < first_20 < first_60
+    # Uncapped, a refit reads what the first fit reads.
+    uncapped = _pairs_read(tmp_path, monkeypatch, 60, 3, FrameCache(None, None))
+    assert uncapped == first_60

@@ -458,7 +458,8 @@ class RewardEnsemble:
         self, pairs: Pairs, keys: np.ndarray, steps: EncodedSegments, *, epochs: int = 10,
         rng: np.random.Generator | None = None, warm_start: bool = True,
         patience: int | None = None, cancelled: Callable[[], bool] | None = None,
-        labellers: Sequence[str] | None = None,
+        labellers: Sequence[str] | None = None, epoch_pairs: int | None = None,
+        held_out_pairs: int | None = None,
     ) -> FitReport:
         """:meth:`fit` on comparisons encoded already (images: a fit process keeps each
         segment's tensors from one fit to the next rather than decoding it again).
@@ -470,6 +471,10 @@ class RewardEnsemble:
             steps: The distinct segments of the pairs, encoded, for the normalization
                 window and the return correlation.
             epochs, rng, warm_start, patience, cancelled, labellers: As :meth:`fit`.
+            epoch_pairs, held_out_pairs: At most this many of each member's training
+                pairs an epoch (drawn anew each epoch) and held-out pairs a fit (None: all;
+                :func:`~prefrl_nb.reward.training.train_members`): a refit whose cost does
+                not grow with the labels.
         """
         start = time.perf_counter()
         _check_fit_args(epochs, patience)
@@ -493,7 +498,8 @@ class RewardEnsemble:
             pairs, keys, start, epochs=epochs, rng=rng, warm_start=warm_start,
             patience=patience, cancelled=cancelled,
             seed_window=lambda r: self._window.seed_encoded(obs, act, r),
-            correlation=correlation, labellers=who)
+            correlation=correlation, labellers=who, epoch_pairs=epoch_pairs,
+            held_out_pairs=held_out_pairs)
 
     def _labellers(self, n: int, labellers: Sequence[str] | None) -> list[str] | None:
         """The labeller of each of ``n`` answers, checked; None without reliability."""
@@ -512,6 +518,7 @@ class RewardEnsemble:
         rng: np.random.Generator | None, warm_start: bool, patience: int | None,
         cancelled: Callable[[], bool] | None, seed_window: Callable[[np.random.Generator], None],
         correlation: Callable[[], float | None], labellers: list[str] | None = None,
+        epoch_pairs: int | None = None, held_out_pairs: int | None = None,
     ) -> FitReport:
         rng = self._rng if rng is None else rng
         with self._fit_lock:
@@ -537,7 +544,8 @@ class RewardEnsemble:
                                    pairs.act[sides].reshape(-1, pairs.act.shape[-1]))
             trained = train_members(net, pairs, train, val, self._l2, self.fitting, epochs, rng,
                                     patience, device=self.device, chunk=self._chunk_steps,
-                                    cancelled=cancelled, flip=flip)
+                                    cancelled=cancelled, flip=flip, epoch_pairs=epoch_pairs,
+                                    held_out_pairs=held_out_pairs)
             with self._state_lock:
                 self._l2 = trained.l2
                 if trained.flip is not None:

@@ -151,7 +151,7 @@ def train_members(
     net: EnsembleNet, pairs: Pairs, train: np.ndarray, val: np.ndarray, l2: np.ndarray,
     settings: FitSettings, epochs: int, rng: np.random.Generator, patience: int | None = None,
     *, device: torch.device, chunk: int, cancelled: Callable[[], bool] | None = None,
-    flip: Tensor | None = None,
+    flip: Tensor | None = None, epoch_pairs: int | None = None, held_out_pairs: int | None = None,
 ) -> Training:
     """Train every member of ``net`` in place on its own pairs; adapt λ after every epoch.
 
@@ -174,6 +174,12 @@ def train_members(
             learn each labeller's flip rate with the net
             (:mod:`prefrl_nb.reward.reliability`; ``pairs.labeller`` says whose each
             answer is). None: every answer is taken as given.
+        epoch_pairs: Each epoch trains each member on at most this many of its bootstrap
+            pairs, a fresh random draw every epoch (None: all of them). A refit's cost then
+            stays the same however many labels there are, where a pass over them all grows
+            with every label.
+        held_out_pairs: The held-out loss (early stopping, λ) is measured on at most this
+            many of each member's held-out pairs, one draw for the whole fit (None: all).
 
     Returns:
         λ and the losses after the last epoch, as a :class:`Training`.
@@ -202,10 +208,18 @@ def train_members(
         groups.append({"params": [theta], "lr": FLIP_LR})
     optimizer = torch.optim.Adam(groups)
     l2 = l2.copy()
+    for name, cap in (("epoch_pairs", epoch_pairs), ("held_out_pairs", held_out_pairs)):
+        if cap is not None and cap < 1:
+            raise ValueError(f"{name} must be at least 1 or None (all pairs), got {cap}")
+    # Drawn only when capped, so that fits without caps take the same draws as before.
+    if held_out_pairs is not None and val.shape[1] > held_out_pairs:
+        val = val[:, np.sort(rng.choice(val.shape[1], held_out_pairs, replace=False))]
     best, since_best, ran = math.inf, 0, 0
     for epoch in range(epochs):
         ran = epoch + 1
         order = rng.permuted(train, axis=1)  # each member shuffles its own resample
+        if epoch_pairs is not None:
+            order = order[:, :epoch_pairs]
         l2_t = torch.as_tensor(l2, dtype=torch.float32, device=device)
         batch_losses = []
         for s in range(0, order.shape[1], settings.batch_size):
@@ -241,8 +255,9 @@ def train_members(
             if not settings.evaluate_train:
                 batch_losses.append(data_loss.detach().double().cpu() * idx.shape[1])
         flip_now = None if theta is None else theta.detach().cpu()
-        if settings.evaluate_train:
-            on_train = evaluate(net, pairs, train, settings.noise, chunk, cancelled, flip_now)
+        if settings.evaluate_train:  # on the pairs the epoch trained on, when capped
+            on_train = evaluate(net, pairs, train if epoch_pairs is None else order,
+                                settings.noise, chunk, cancelled, flip_now)
         else:  # the epoch's mean batch loss: a pass over the data less (images)
             mean = (torch.stack(batch_losses).sum(0) / order.shape[1]).numpy()
             on_train = (mean, np.full(len(mean), np.nan))

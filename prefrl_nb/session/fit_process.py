@@ -50,6 +50,13 @@ IMAGE_REFIT_EPOCHS = 8
 """Images: epochs of a refit beside the agent at most, warm from the previous fit ..."""
 IMAGE_REFIT_PATIENCE = 1
 """... and stopped at the first epoch that does not improve the held-out loss."""
+IMAGE_REFIT_PAIRS = 64
+"""... each epoch on at most this many of a member's training pairs (drawn anew each epoch)
+..."""
+IMAGE_REFIT_HELD_OUT = 32
+"""... its held-out loss on at most this many of its held-out pairs: a refit of the paper's
+CNN then costs the same at 200 labels as at 2,000, where a pass over all of them grew by
+~0.05 CPU-s an epoch with every label (bench/bench_pixel_fit.py)."""
 
 
 @dataclass(frozen=True)
@@ -123,10 +130,17 @@ class FrameCache:
     segment is its deflated frames inflated again, its emulator states and its next
     observations (~1.7 MiB, where the net reads 25 × 4 pooled frames, 0.17 MiB with the
     small CNN). Segments of comparisons no longer in the training set (undone) are dropped.
+
+    Args:
+        refit_pairs: A refit beside the agent (one with ``patience``) trains each member on
+            at most this many pairs an epoch and measures at most ``refit_held_out`` of
+            its held-out ones (None: all; first and lockstep fits always read all).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, refit_pairs: int | None = IMAGE_REFIT_PAIRS,
+                 refit_held_out: int | None = IMAGE_REFIT_HELD_OUT) -> None:
         self._items: dict[int, _Encoded] = {}
+        self.refit_pairs, self.refit_held_out = refit_pairs, refit_held_out
 
     def __len__(self) -> int:
         return len(self._items)
@@ -179,12 +193,14 @@ class FrameCache:
         true = [items[i].true_return for i in ids]
         steps = EncodedSegments(
             obs, act, None if any(t is None for t in true) else np.asarray(true, dtype=np.float64))
-        if patience is not None:  # beside the agent
+        refit = patience is not None  # beside the agent
+        if patience is not None:
             patience = min(patience, IMAGE_REFIT_PATIENCE)
         report = ensemble.fit_encoded(
             pairs, keys, steps, rng=rng, patience=patience, cancelled=cancelled,
             epochs=epochs or (IMAGE_FIT_EPOCHS if patience is None else IMAGE_REFIT_EPOCHS),
-            labellers=who)
+            labellers=who, epoch_pairs=self.refit_pairs if refit else None,
+            held_out_pairs=self.refit_held_out if refit else None)
         if normalization is not None:
             ensemble.update_normalization(*normalization)
         return report, len(mu)

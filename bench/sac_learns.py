@@ -54,14 +54,24 @@ SESSIONS: dict[str, dict[str, Any]] = {
     "notebook": _NOTEBOOK,
     # The same labels and steps for PPO, in rollouts of 1,024 steps.
     "notebook-ppo": {**_NOTEBOOK, "algorithm": "ppo", "algorithm_kwargs": {"n_steps": 1024}},
+    # PEBBLE's parts as switches on the test's session: exploring first (the agent trains
+    # on state novelty for its first 1,000 steps of 3,000; the first labels are asked on
+    # the explorer's clips), and SURF's temporal crop (each pair compared on crops of at
+    # least half the segment), the value the PPO grid measured.
+    "explore": {"experimental": {"explore_steps": 1000}},
+    "crop": {"experimental": {"reward_temporal_crop": 0.5}},
 }
-"""The sessions measured (``--session``): overrides of :func:`spin_config`."""
+"""The sessions measured (``--session``): overrides of :func:`spin_config`
+(``experimental``: the fields of :class:`~prefrl_nb.config.experimental.Experimental`)."""
 
 
 def spin_config(seed: int, **overrides: Any) -> Any:
     """The learning test's session: SAC on Pendulum, lockstep, 3,000 steps, 40 labels."""
     from prefrl_nb import Config
+    from prefrl_nb.config.experimental import Experimental
 
+    if isinstance(overrides.get("experimental"), dict):
+        overrides = {**overrides, "experimental": Experimental(**overrides["experimental"])}
     fields: dict[str, Any] = dict(
         env_id="Pendulum-v1", algorithm="sac", total_timesteps=3000, label_budget=40,
         segment_length=25, lockstep=True, lockstep_rounds=3, render_clips=False,

@@ -7,9 +7,11 @@ the fit process does (:func:`prefrl_nb.session.fit_process.fit_from_state`: read
 labels from the database, fit, state back): a first fit on the first ``--initial`` labels
 (the initial batch, in full, as the agent waits for it) and then warm refits as labels
 arrive, every ``--step`` labels up to ``--labels``, with early stopping as beside a running
-agent. Each variant (``--variant``) runs the same labels, in this process, one after the
-other; CPU seconds are this process's (one torch thread), which another process on the
-machine barely changes.
+agent; or, with ``--pace``, at a person's pace: each refit on the labels answered while the
+last one ran, so that a cheaper refit runs more often. Each variant (``--variant``) runs the
+same labels, in this process, one after the other; CPU seconds are this process's (one
+torch thread), which other work on the machine moves far less than wall time (though by up
+to a third on a loaded two-core machine: memory and caches are shared).
 
 Besides the fit's own held-out accuracy (each member on its 1/e of the labels), every fit
 is scored on ``--test-pairs`` fresh pairs of fresh segments from the same play: accuracy on
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import tempfile
@@ -168,13 +171,14 @@ def run_variant(name: str, args: argparse.Namespace, segments_db: Path, labels: 
     rng = np.random.default_rng(args.seed)
     fits = []
     done = 0
-    # As the session: the initial batch fitted in full, then a refit per --step labels.
-    for i, n in enumerate(range(args.initial, args.labels + 1, args.step)):
+    # As the session: the initial batch fitted in full, then a refit per --step labels, or
+    # with --pace a refit as soon as the last one ends, on the labels answered meanwhile.
+    n, first = args.initial, True
+    while True:
         with PreferenceDB(str(path), verify=False) as db:
             db.add_comparisons([Comparison(left, right, label, "teacher:perfect", time.time())
                                 for left, right, label in labels[done:n]])
         done = n
-        first = i == 0
         patience = None if first else settings.get("patience", cfg.fit_patience)
         epochs = settings.get("epochs" if first else "refit_epochs")
         with PreferenceDB(str(path), verify=False) as db:  # as the fit process reads it
@@ -196,6 +200,10 @@ def run_variant(name: str, args: argparse.Namespace, segments_db: Path, labels: 
             **test_scores(ensemble, test),
         })
         print(f"{name}: {fits[-1]}", flush=True)
+        if n >= args.labels:
+            break
+        step = args.step if args.pace is None else max(1, math.floor(cpu / args.pace))
+        n, first = min(args.labels, n + step), False
     from prefrl_nb.session import fit_process
 
     resolved = {"cnn": fitter.cnn, "batch_size": fitter.batch_size, "lr": fitter.lr,
@@ -221,6 +229,11 @@ def main() -> None:
     p.add_argument("--labels", type=int, default=200)
     p.add_argument("--initial", type=int, default=50)
     p.add_argument("--step", type=int, default=50)
+    p.add_argument("--pace", type=float, default=None, metavar="SECONDS",
+                   help="instead of --step: a label every SECONDS of the fit's CPU time (a "
+                        "person answering while the fit process refits on a core of its "
+                        "own); each refit starts when the last ends, on the labels "
+                        "answered meanwhile (at least one)")
     p.add_argument("--test-pairs", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variant", action="append", choices=sorted(VARIANTS))
@@ -253,7 +266,8 @@ def main() -> None:
     base = runs[0]["cpu_seconds_last"]
     summary = {
         "bench": "pixel_fit", "env": args.env_id, "labels": args.labels,
-        "initial": args.initial, "step": args.step, "test_pairs": args.test_pairs,
+        "initial": args.initial, "step": None if args.pace else args.step,
+        "pace_seconds": args.pace, "test_pairs": args.test_pairs,
         "seed": args.seed, "lr": args.lr, "play_seconds": round(play_seconds, 1), "runs": runs,
         "labels_tied": sum(label == "equal" for *_, label in labels),
         "speedup_last_vs_first": {r["variant"]: round(base / r["cpu_seconds_last"], 1)

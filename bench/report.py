@@ -1232,6 +1232,51 @@ def _runner_cost(rows: Sequence[dict[str, Any]]) -> list[str]:
             "÷ 1 labeller, mean | lowest |", "|---|---|---|---|---|---|---|---|---|", *lines]
 
 
+def _sac_learns(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """A line per session, then per session and budget the spin over its seeds (mean ± sd,
+    lowest) and, for the options, the difference from the learning test's session on the
+    same seeds and budget."""
+    def session(r: dict[str, Any]) -> str:
+        return str(r.get("session") or "test")
+
+    def budget(r: dict[str, Any]) -> tuple[int, int]:
+        config = r.get("config") or {}
+        return int(config.get("total_timesteps") or 0), int(config.get("label_budget") or 0)
+
+    columns: list[Column] = [
+        *_WHEN, ("session", session), ("algorithm", _get("config.algorithm")),
+        ("steps", _get("config.total_timesteps")), ("label budget", _get("config.label_budget")),
+        *_cols(("seed", "seed"), ("spin, rad/s", "spin"), ("labels", "labels"),
+               ("random torques", "random_spin"), ("seconds", "seconds"),
+               ("load before", "load_1min_before"), ("error", "error"))]
+    out = _rows_table(rows, columns)
+    ok = [r for r in rows if "spin" in r]
+    groups: dict[tuple[str, tuple[int, int]], dict[int, float]] = {}
+    for r in ok:  # the last row of a seed counts (a rerun replaces an earlier one)
+        groups.setdefault((session(r), budget(r)), {})[int(r["seed"])] = float(r["spin"])
+    lines = []
+    for (name, (steps, labels)), spins in sorted(groups.items(), key=lambda kv: (kv[0][1],
+                                                                                kv[0][0])):
+        cell = _stat(Stat.of(list(spins.values())), decimals=2, lowest=True)
+        versus = "—"
+        base = groups.get(("test", (steps, labels)))
+        common = sorted(set(spins) & set(base or {}))
+        if name != "test" and base and common:
+            diff = [spins[k] - base[k] for k in common]
+            versus = (f"{_stat(Stat.of(diff), decimals=2)}, higher on {sum(d > 0 for d in diff)}"
+                      f" of {len(diff)}")
+        lines.append(f"| {name} | {steps:,} | {labels} | {_seed_list(sorted(spins))} | {cell} "
+                     f"| {versus} |")
+    crashed = [r for r in rows if "error" in r]
+    return out + ["", textwrap.fill(
+        "Per session and budget, over its seeds (the last row of a seed): the spin, and an "
+        "option's difference from the learning test's session (`test`) on the seeds both "
+        "ran.", 92), "",
+                  "| session | steps | label budget | seeds | spin, rad/s (mean ± sd, lowest) "
+                  "| − test, same seeds |", "|---|---|---|---|---|---|", *lines] + (
+        ["", f"Crashed: {len(crashed)} runs (their rows above)."] if crashed else [])
+
+
 BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list[str]]]] = {
     "throughput": (
         "`bench.bench_throughput --record`: steps per second of a whole session ÷ plain PPO "
@@ -1322,14 +1367,25 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
                        ("fit process set up", "floors_mib.the fit process, set up"),
                        ("clip process, a pair rendered",
                         "floors_mib.the clip process, a pair rendered")))),
+    "sac_learns": (
+        "`bench.sac_learns`: does a SAC session learn to spin Pendulum counter-clockwise "
+        "from a `reward_fn` teacher? The final policy's mean angular velocity (rad/s, at "
+        "most 8) over 5 episodes from fixed starts; uniformly random torques on the same "
+        "starts beside it.", _sac_learns),
     "pixel_fit": (
         "`bench.bench_pixel_fit --record`: CNN reward fits on an Atari game as the fit "
         "process makes them, a row per setting: its last fit (at the most labels), CPU "
         "seconds of one thread, and accuracy on fresh pairs.",
         lambda rows: _rows_table(
-            [x for r in rows for x in _expand("runs", "env", "labels", "step")(r)],
-            [*_WHEN, *_cols(("game", "env"), ("labels", "labels"), ("refit every", "step"),
-                            ("setting", "variant")),
+            [x for r in rows for x in _expand("runs", "env", "labels", "step", "pace_seconds")(r)],
+            [*_WHEN, *_cols(("game", "env"), ("labels", "labels")),
+             ("refit", lambda r: f"a person's pace, {r['pace_seconds']:g} s a label"
+              if r.get("pace_seconds") else f"every {r.get('step')}"),
+             ("setting", _get("variant")),
+             ("pairs an epoch, held out", lambda r: "—" if "refit_pairs" not in (
+                 r.get("resolved") or {}) else "all" if r["resolved"]["refit_pairs"] is None
+              else f"{r['resolved']['refit_pairs']}, {r['resolved']['refit_held_out']}"),
+             ("refits", lambda r: len(r.get("fits") or []) - 1),
              # Rows before "resolved" was recorded name what they set in "settings".
              *[(header, lambda r, key=key: (r.get("resolved") or r.get("settings") or {})
                 .get(key)) for header, key in (("CNN", "cnn"), ("batch", "batch_size"))],

@@ -60,9 +60,13 @@ SESSIONS: dict[str, dict[str, Any]] = {
     # least half the segment), the value the PPO grid measured.
     "explore": {"experimental": {"explore_steps": 1000}},
     "crop": {"experimental": {"reward_temporal_crop": 0.5}},
+    # QPA's hybrid experience replay: half of each batch from the newest 1,000 steps (five
+    # episodes), the rest uniform.
+    "recent": {"replay_buffer_kwargs": {"recent_fraction": 0.5, "recent_steps": 1000}},
 }
 """The sessions measured (``--session``): overrides of :func:`spin_config`
-(``experimental``: the fields of :class:`~prefrl_nb.config.experimental.Experimental`)."""
+(``experimental``: the fields of :class:`~prefrl_nb.config.experimental.Experimental`;
+``replay_buffer_kwargs``: added to the agent's ``algorithm_kwargs``)."""
 
 
 def spin_config(seed: int, **overrides: Any) -> Any:
@@ -79,6 +83,10 @@ def spin_config(seed: int, **overrides: Any) -> Any:
         child_processes=False, seed=seed,
         algorithm_kwargs={"policy_kwargs": {"net_arch": [64, 64]}, "learning_starts": 200,
                           "batch_size": 128, "train_freq": 1, "gradient_steps": 1})
+    if "replay_buffer_kwargs" in overrides:
+        overrides = dict(overrides)
+        fields["algorithm_kwargs"] = {**fields["algorithm_kwargs"],
+                                      "replay_buffer_kwargs": overrides.pop("replay_buffer_kwargs")}
     fields.update(overrides)
     return Config(**fields)
 

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from prefrl_nb import Config, Workbench
@@ -348,3 +349,35 @@ def test_a_sac_session_learns_to_spin_the_pendulum_from_a_reward_fn_teacher(
         assert answers[-1].label == PerfectTeacher(reward_fn=spin).judge(left, right)
     assert result["spin"] > SPIN_BAR
     assert random_spin(0) < SPIN_BAR
+
+
+def test_with_a_recent_fraction_that_share_of_a_batch_comes_from_the_newest_steps() -> None:
+    def filled(**kw: Any) -> ScoredReplayBuffer:
+        space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        buffer = ScoredReplayBuffer(1000, space, space, **kw)
+        buffer.scorer = lambda obs, act, nxt, failed: obs[:, 0]  # the step's number, below
+        for t in range(1500):  # wraps: the newest steps sit just before pos, 500
+            step = np.array([[float(t)]], np.float32)
+            buffer.add(step, step, step, np.zeros(1), np.zeros(1), [{}])
+        return buffer
+
+    np.random.seed(0)  # noqa: NPY002 (SB3 draws from the global generator)
+    rewards = filled(recent_fraction=0.5, recent_steps=100).sample(256).rewards.numpy()[:, 0]
+    newest = rewards >= 1400
+    # Half drawn from the newest 100 steps, and uniform draws fall there about a tenth of
+    # the time: 128 + ~13 of 256.
+    assert 128 <= newest.sum() <= 128 + 40
+    assert rewards[128:].min() >= 1400 and rewards.min() >= 500  # only steps still held
+    # Without it, SB3's own uniform draws: the same indices as a plain ReplayBuffer's.
+    np.random.seed(1)  # noqa: NPY002
+    ours = filled().sample(64).observations.numpy()
+    np.random.seed(1)  # noqa: NPY002
+    space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    plain = ReplayBuffer(1000, space, space)
+    for t in range(1500):
+        step = np.array([[float(t)]], np.float32)
+        plain.add(step, step, step, np.zeros(1), np.zeros(1), [{}])
+    np.testing.assert_array_equal(ours, plain.sample(64).observations.numpy())
+    for bad in ({"recent_fraction": 1.5}, {"recent_fraction": True}, {"recent_steps": 0}):
+        with pytest.raises(ValueError, match="replay_buffer_kwargs recent_"):
+            filled(**bad)

@@ -41,19 +41,53 @@ class ScoredReplayBuffer(ReplayBuffer):
     reward model learned on the env's.
 
     Pickled (``save_replay_buffer``) it keeps only the steps filled so far, and no scorer.
+
+    Args:
+        recent_fraction: The share of each sampled batch drawn from the newest
+            ``recent_steps`` steps, the rest uniformly from the whole buffer as SB3 draws
+            it: QPA's hybrid experience replay, which trains the critic more on what the
+            current policy does (0, the default: SB3's uniform draws, the same ones).
+            Given as ``algorithm_kwargs={"replay_buffer_kwargs": {"recent_fraction": 0.5,
+            "recent_steps": 10_000}}``.
+        recent_steps: How many of the newest steps count as recent.
     """
 
     failed: np.ndarray
     """Whether each stored step was a failure, shape (buffer_size, n_envs), bool."""
     scorer: TransitionScorer | None = None
+    recent_fraction: float = 0.0
+    recent_steps: int = 10_000
 
     def __init__(self, buffer_size: int, observation_space: spaces.Space,
-                 action_space: spaces.Space, *args: Any, **kwargs: Any) -> None:
+                 action_space: spaces.Space, *args: Any, recent_fraction: float = 0.0,
+                 recent_steps: int = 10_000, **kwargs: Any) -> None:
         super().__init__(buffer_size, observation_space, action_space, *args, **kwargs)
         if self.optimize_memory_usage:
             raise ValueError("ScoredReplayBuffer keeps each step's next observation: "
                              "leave optimize_memory_usage=False")
+        if isinstance(recent_fraction, bool) or not 0.0 <= recent_fraction <= 1.0:
+            raise ValueError("replay_buffer_kwargs recent_fraction must be the share of a "
+                             f"batch drawn from the newest steps, in [0, 1], got "
+                             f"{recent_fraction!r}")
+        if isinstance(recent_steps, bool) or not isinstance(recent_steps, int | np.integer) \
+                or recent_steps < 1:
+            raise ValueError("replay_buffer_kwargs recent_steps must be a whole number of "
+                             f"steps, at least 1, got {recent_steps!r}")
+        self.recent_fraction, self.recent_steps = float(recent_fraction), int(recent_steps)
         self.failed = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """SB3's uniform draw, or with :attr:`recent_fraction` that share of the batch from
+        the newest :attr:`recent_steps` steps (from SB3's global generator either way, so
+        that a seeded run repeats)."""
+        recent = int(round(batch_size * self.recent_fraction))
+        if recent == 0:
+            return super().sample(batch_size, env=env)
+        filled = self.buffer_size if self.full else self.pos
+        uniform = np.random.randint(0, filled, size=batch_size - recent)  # noqa: NPY002
+        back = np.random.randint(0, min(self.recent_steps, filled), size=recent)  # noqa: NPY002
+        newest = (self.pos - 1 - back) % self.buffer_size
+        return self._get_samples(np.concatenate([uniform, newest]), env=env)
 
     def add(self, obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray,
             reward: np.ndarray, done: np.ndarray, infos: list[dict[str, Any]]) -> None:

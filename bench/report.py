@@ -1232,6 +1232,13 @@ def _runner_cost(rows: Sequence[dict[str, Any]]) -> list[str]:
             "÷ 1 labeller, mean | lowest |", "|---|---|---|---|---|---|---|---|---|", *lines]
 
 
+def _median_max(values: Sequence[float]) -> str:
+    """``median / highest`` of ``values`` ("—" for none)."""
+    if not values:
+        return "—"
+    return f"{_num(float(np.median(values)), 1)} / {_num(max(values), 1)}"
+
+
 def _sac_learns(rows: Sequence[dict[str, Any]]) -> list[str]:
     """A line per session, then per session and budget the spin over its seeds (mean ± sd,
     lowest) and, for the options, the difference from the learning test's session on the
@@ -1392,7 +1399,10 @@ BENCHMARK_TABLES: dict[str, tuple[str, Callable[[Sequence[dict[str, Any]]], list
              ("epochs", lambda r: (r.get("fits") or [{}])[-1].get("epochs")),
              ("CPU s an epoch",
               lambda r: (r.get("fits") or [{}])[-1].get("cpu_seconds_per_epoch")),
-             *_cols(("CPU s", "cpu_seconds_last"), ("test accuracy", "test_accuracy_last"),
+             *_cols(("CPU s", "cpu_seconds_last")),
+             ("refits' CPU s, median / highest", lambda r: _median_max(
+                 [f["cpu_seconds"] for f in (r.get("fits") or [])[1:]])),
+             *_cols(("test accuracy", "test_accuracy_last"),
                     ("r̂ ~ true return", "test_correlation_last"),
                     ("CPU s over all fits", "cpu_seconds_total"))])),
     "label_efficiency": (

@@ -403,6 +403,103 @@ def crash_list(files: Sequence[tuple[str, Sequence[dict[str, Any]]]]) -> list[st
     return sorted(out)
 
 
+@dataclass(frozen=True)
+class FreshGoal:
+    """What the default must reach on fresh seeds at one task and label budget."""
+
+    steps: int
+    """The grid's budget of agent steps for the task."""
+    share: float | None
+    """Mean final return ÷ the session's own agent on the true reward at the same steps
+    (Reacher: its normalized score); None: the task's maximum on every seed instead."""
+    floor: float | None = None
+    """No seed below this share."""
+    converged: float | None = None
+    """Mean ÷ our own converged PPO (1M steps) of the same seeds."""
+    maximum: float | None = None
+    """The task's highest return, reached on every seed."""
+
+
+FRESH_GOALS: dict[tuple[str, int], FreshGoal] = {
+    ("CartPole-v1", 50): FreshGoal(50_000, None, maximum=500.0),
+    ("InvertedPendulum-v5", 50): FreshGoal(50_000, None, maximum=1000.0),
+    **{(env, 700): FreshGoal(300_000, 0.9, floor=0.7, converged=0.8)
+       for env in ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")},
+    **{(env, 100): FreshGoal(300_000, 0.7, floor=0.5)
+       for env in ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")},
+    ("Reacher-v5", 700): FreshGoal(300_000, 0.8),
+}
+"""The defaults' goals (issue 34), judged on fresh seeds with at least
+:data:`FRESH_GOAL_SEEDS` finished."""
+FRESH_GOAL_SEEDS = 5
+
+
+def fresh_goals(runs: dict[tuple[Any, ...], list[Run]],
+                tables: dict[tuple[str, int, str], Table]) -> list[str]:
+    """A table line per goal of :data:`FRESH_GOALS`: the default's runs on fresh seeds at
+    that task and budget (the grid's steps), each ÷ its own agent on the true reward of the
+    same seed and ÷ our converged PPO, and met or missed as computed (a crashed run reaches
+    no share: it counts as below every floor)."""
+    def verdict(ok: bool | None) -> str:
+        return "—" if ok is None else "met" if ok else "**missed**"
+
+    out = []
+    for (env, labels), goal in FRESH_GOALS.items():
+        found = [(k, [r for r in group if seed_kind(r.seed) == "fresh"])
+                 for k, group in runs.items()
+                 if k[0] == env and k[1] == goal.steps and k[2] == labels]
+        found = [(k, g) for k, g in found if g]
+        if not found:
+            out.append(f"| {env} | {steps_text(goal.steps)} | {labels} | 0 | — | — | — | — "
+                       "| not run on fresh seeds |")
+            continue
+        for (_, steps, _, variant), group in sorted(found, key=lambda kv: kv[0][1]):
+            done = [r for r in group if r.final is not None]
+            crashes = len(group) - len(done)
+            finals = [float(r.final) for r in done if r.final is not None]
+            stat = Stat.of(finals)
+            enough = len(done) >= FRESH_GOAL_SEEDS
+            cells = [env, steps_text(steps), str(labels), f"{len(done)}"
+                     + (f" (+{crashes} crashed)" if crashes else ""), _stat(stat),
+                     "—" if stat is None else _num(stat.min)]
+            if goal.maximum is not None:
+                ok = None if not enough else crashes == 0 and all(
+                    f >= goal.maximum for f in finals)
+                cells += [f"the maximum ({_num(goal.maximum)}) on every seed", "—",
+                          verdict(ok)]
+                out.append("| " + " | ".join(cells) + " |")
+                continue
+            floor = strongest(tables, env, None, RANDOM)
+            agent = same_agent(variant, env)
+            own = tables.get((env, steps, agent))
+            same = strongest(tables, env, steps, SAME_STEPS)
+            negative = same is not None and np.mean(list(same[1].values())) <= 0
+            ratios, share_cell = divided(done, (agent, own) if own else None,
+                                         floor if negative else None)
+            target = f"≥ {goal.share:g}" + (f", no seed < {goal.floor:g}" if goal.floor else "")
+            judged = enough and len(ratios) == len(done)
+            ok_share = None if not judged else (
+                float(np.mean(ratios)) >= (goal.share or 0) and crashes == 0
+                and (goal.floor is None or min(ratios) >= goal.floor))
+            conv_cell, ok_conv = "—", None
+            if goal.converged is not None:
+                ref = strongest(tables, env, None, CONVERGED)
+                conv, conv_cell = divided(done, ref, None)
+                ok_conv = None if not (enough and conv) else float(np.mean(conv)) >= goal.converged
+                conv_cell += f" (goal ≥ {goal.converged:g})"
+            verdicts = [f"same steps: {verdict(ok_share)}"] + (
+                [f"converged: {verdict(ok_conv)}"] if goal.converged else [])
+            if not enough:
+                verdicts = [f"not judged: {len(done)} of {FRESH_GOAL_SEEDS} seeds"]
+            elif not judged:
+                verdicts = [f"not judged: {len(ratios)} of {len(done)} runs have a "
+                            "same-seed baseline"] + verdicts[1:]
+            cells += [f"{share_cell} ({target})", conv_cell, "; ".join(verdicts)]
+            out.append("| " + " | ".join(cells) + " |")
+    return ["| task | steps | labels | fresh runs | final return | lowest | ÷ own agent, same "
+            "steps (goal) | ÷ own PPO 1M (goal) | goals |", "|" + "---|" * 9, *out]
+
+
 INTRO = (
     "Today's default method (`prefrl`), every run of it in any grid file pooled by task, "
     "steps and label budget, each run once (a lockstep run recorded in two files counts "
@@ -454,6 +551,13 @@ def section(files: Sequence[tuple[str, Sequence[dict[str, Any]]]], results_dir: 
                       f"`docs/results/{ZOO_FILE}`. {zoo.get('version_note', '')}"), ""]
     if left_out:
         out += ["Left out of the default's runs:", "", *[f"- {x}" for x in left_out], ""]
+    out += ["#### The default on fresh seeds, against its goals", "", _fill(
+        "The default's runs on fresh seeds (20–29) only, at each task and budget that has a "
+        f"goal, judged with at least {FRESH_GOAL_SEEDS} finished: the mean of each run ÷ "
+        "its own agent on the true reward of the same seed at the same steps (Reacher: the "
+        "normalized score against random actions), the lowest run against the floor, and "
+        "the mean ÷ our own PPO of 1M steps of the same seeds; met or missed as computed "
+        "from the rows (a crashed run misses)."), "", *fresh_goals(default, tables), ""]
     out += ["#### Named options, every run", "", _fill(
         "Each option (`python -m bench.reproduce grids` lists them) pooled as the default is "
         "above, with the same columns; read a line against the default's of the same task, "

@@ -435,7 +435,8 @@ FRESH_GOAL_SEEDS = 5
 
 
 def fresh_goals(runs: dict[tuple[Any, ...], list[Run]],
-                tables: dict[tuple[str, int, str], Table]) -> list[str]:
+                tables: dict[tuple[str, int, str], Table], with_variant: bool = False
+                ) -> list[str]:
     """A table line per goal of :data:`FRESH_GOALS`: the default's runs on fresh seeds at
     that task and budget (the grid's steps), each ÷ its own agent on the true reward of the
     same seed and ÷ our converged PPO, and met or missed as computed (a crashed run reaches
@@ -450,16 +451,18 @@ def fresh_goals(runs: dict[tuple[Any, ...], list[Run]],
                  if k[0] == env and k[1] == goal.steps and k[2] == labels]
         found = [(k, g) for k, g in found if g]
         if not found:
-            out.append(f"| {env} | {steps_text(goal.steps)} | {labels} | 0 | — | — | — | — "
-                       "| not run on fresh seeds |")
+            if not with_variant:
+                out.append(f"| {env} | {steps_text(goal.steps)} | {labels} | 0 | — | — | — "
+                           "| — | not run on fresh seeds |")
             continue
-        for (_, steps, _, variant), group in sorted(found, key=lambda kv: kv[0][1]):
+        for (_, steps, _, variant), group in sorted(found, key=lambda kv: kv[0][1:]):
             done = [r for r in group if r.final is not None]
             crashes = len(group) - len(done)
             finals = [float(r.final) for r in done if r.final is not None]
             stat = Stat.of(finals)
             enough = len(done) >= FRESH_GOAL_SEEDS
-            cells = [env, steps_text(steps), str(labels), f"{len(done)}"
+            cells = [env, steps_text(steps), str(labels), *[variant] * with_variant,
+                     f"{len(done)}"
                      + (f" (+{crashes} crashed)" if crashes else ""), _stat(stat),
                      "—" if stat is None else _num(stat.min)]
             if goal.maximum is not None:
@@ -496,8 +499,9 @@ def fresh_goals(runs: dict[tuple[Any, ...], list[Run]],
                             "same-seed baseline"] + verdicts[1:]
             cells += [f"{share_cell} ({target})", conv_cell, "; ".join(verdicts)]
             out.append("| " + " | ".join(cells) + " |")
-    return ["| task | steps | labels | fresh runs | final return | lowest | ÷ own agent, same "
-            "steps (goal) | ÷ own PPO 1M (goal) | goals |", "|" + "---|" * 9, *out]
+    return ["| task | steps | labels | " + "variant | " * with_variant + "fresh runs | final "
+            "return | lowest | ÷ own agent, same steps (goal) | ÷ own PPO 1M (goal) | goals |",
+            "|" + "---|" * (9 + with_variant), *(out or ["| (none) |" + " |" * 9])]
 
 
 INTRO = (
@@ -557,7 +561,10 @@ def section(files: Sequence[tuple[str, Sequence[dict[str, Any]]]], results_dir: 
         "its own agent on the true reward of the same seed at the same steps (Reacher: the "
         "normalized score against random actions), the lowest run against the floor, and "
         "the mean ÷ our own PPO of 1M steps of the same seeds; met or missed as computed "
-        "from the rows (a crashed run misses)."), "", *fresh_goals(default, tables), ""]
+        "from the rows (a crashed run misses)."), "", *fresh_goals(default, tables), "",
+        _fill("The named options run on fresh seeds, against the same goals (an option that "
+              "meets one where the default misses is a candidate for its task's default):"),
+        "", *fresh_goals(options, tables, with_variant=True), ""]
     out += ["#### Named options, every run", "", _fill(
         "Each option (`python -m bench.reproduce grids` lists them) pooled as the default is "
         "above, with the same columns; read a line against the default's of the same task, "

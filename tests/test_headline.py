@@ -140,3 +140,28 @@ def test_a_setting_whose_every_run_crashed_reaches_no_share(tmp_path: Path) -> N
     assert ("| Hopper-v5 | 300k | 100 | 0 | 2 (seeds 20, 21) | 20, 21 fresh | X ×2 | — | — "
             "| — | 0 of 2 | 0 of 2 | 0 of 2 | — |") in text
     assert "Finished runs of the default on fresh seeds: 0, so no figure" in text
+
+
+def test_the_fresh_seed_goals_are_judged_from_the_rows_with_five_seeds_and_a_floor(
+    tmp_path: Path,
+) -> None:
+    def goals(finals: list[float | None]) -> str:
+        rows = [run("ppo-default", 20 + i, 1000.0, labels=700) for i in range(5)]
+        rows += [run("prefrl", 20 + i, f, labels=700) for i, f in enumerate(finals)]
+        rows += [run("ppo-paper-1M", 20 + i, 2000.0, steps=1_000_000) for i in range(5)]
+        rows.append(run("prefrl", 10, 50.0, labels=700))  # a tuning seed: not counted
+        text = "\n".join(section([("a", rows)], tmp_path, {}))
+        table = text.split("#### The default on fresh seeds, against its goals")[1]
+        return next(line for line in table.splitlines()
+                    if line.startswith("| Hopper-v5 | 300k | 700 |"))
+
+    # Each ÷ its seed's ppo-default: 1.0 on four, 0.8 on one → 0.96 ≥ 0.9, lowest 0.8 ≥ 0.7;
+    # ÷ ppo-paper-1M 0.48 < 0.8.
+    line = goals([1000.0, 1000.0, 1000.0, 1000.0, 800.0])
+    assert "0.96 ± 0.09, lowest 0.80 vs ppo-default (≥ 0.9, no seed < 0.7)" in line
+    assert line.endswith("| same steps: met; converged: **missed** |")
+    # A seed at 0.6 is below the floor though the mean is 0.92.
+    assert "same steps: **missed**" in goals([1000.0, 1000.0, 1000.0, 1000.0, 600.0])
+    # A crash misses; four finished are too few to judge.
+    assert "same steps: **missed**" in goals([1000.0] * 5 + [None])
+    assert line != (few := goals([1000.0] * 4)) and "not judged: 4 of 5 seeds" in few

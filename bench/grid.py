@@ -499,10 +499,12 @@ def build_row_config(row: Row, overrides: dict[str, Any]) -> tuple[Any, Any]:
         fields.update(label_budget=row.labels, lockstep=True)
     # Variants and --set name experimental options flat, as they were written before the
     # group existed; they go into Config.experimental.
-    experimental = Experimental(**{k: fields.pop(k) for k in sorted(set(fields)
-                                                                     & EXPERIMENTAL_FIELDS)})
-    train = Config(env_id=row.env, total_timesteps=row.steps, seed=row.seed,
-                   experimental=experimental, **fields)
+    # Only when one is set: a rule of the task's (prefrl_nb.task_defaults) may set the
+    # group when the variant does not.
+    experimental = {k: fields.pop(k) for k in sorted(set(fields) & EXPERIMENTAL_FIELDS)}
+    if experimental:
+        fields["experimental"] = Experimental(**experimental)
+    train = Config(env_id=row.env, total_timesteps=row.steps, seed=row.seed, **fields)
     task = dataclasses.replace(train, env_kwargs=base_kwargs)
     return train, task
 

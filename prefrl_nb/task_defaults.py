@@ -63,8 +63,29 @@ TASK_DEFAULTS: tuple[TaskDefault, ...] = (
                  "the true reward at the same steps (variant agent-zoo-norm in "
                  "docs/results/halfcheetah*.jsonl)",
     ),
+    TaskDefault(
+        name="reward-input-norm",
+        families=("Reacher",),
+        algorithms=("ppo",),
+        fields=("experimental",),
+        settings=lambda env_id: {"experimental": _input_norm()},
+        what="the reward model's observations and Box actions standardized by the first "
+             "fit's labelled steps (`Experimental(reward_input_norm=True)`)",
+        evidence="Reacher-v5, 300k steps, 700 labels, normalized against SB3's PPO on the "
+                 "true reward and random actions: fresh seeds 20–24 0.82 ± 0.10 (lowest "
+                 "0.67) against 0.73 ± 0.15 without, higher on 4 of 5; tuning seeds 10–14 "
+                 "higher on every seed of five (variant input-norm in "
+                 "docs/results/fresh-reacher.jsonl and reacher-amd.jsonl); on CartPole and "
+                 "Hopper it lost seeds, so it is Reacher's only",
+    ),
 )
 """The rules, applied in order (no two set the same field)."""
+
+
+def _input_norm() -> Any:
+    from prefrl_nb.config.experimental import Experimental
+
+    return Experimental(reward_input_norm=True)
 
 
 def task_settings(env_id: str, algorithm: str, given: Collection[str]) -> dict[str, Any]:

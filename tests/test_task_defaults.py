@@ -37,10 +37,37 @@ def test_halfcheetahs_agent_is_the_zoos_on_standardized_observations_unless_one_
         **plain(env_id="HalfCheetah-v5")}
     assert Config(env_id="HalfCheetah-v5", algorithm="sac").algorithm_kwargs == {}
     # A task the rules do not name has every default as it is.
-    for env_id in ("Hopper-v5", "Walker2d-v5", "CartPole-v1", "Reacher-v5"):
+    for env_id in ("Hopper-v5", "Walker2d-v5", "CartPole-v1", "Pendulum-v1"):
         assert Config(env_id=env_id).to_dict() == {**plain(env_id=env_id),
                                                    "task_defaults": True}
     assert family("ALE/Pong-v5") == "Pong" and family("HalfCheetah-v5") == "HalfCheetah"
+
+
+def test_reachers_reward_model_standardizes_its_inputs_unless_the_group_is_set() -> None:
+    from prefrl_nb.config import Experimental
+
+    config = Config(env_id="Reacher-v5")
+    assert config.experimental == Experimental(reward_input_norm=True)
+    assert [r.name for r in rules_taken(config)] == ["reward-input-norm"]
+    # The person's own experimental options are taken as given, the rule stays out.
+    mine = Config(env_id="Reacher-v5", experimental=Experimental(explore_steps=100))
+    assert not mine.experimental.reward_input_norm and rules_taken(mine) == []
+    # Measured with PPO only; off with task_defaults=False; other tasks never take it.
+    assert not Config(env_id="Reacher-v5", algorithm="sac").experimental.reward_input_norm
+    assert Config(env_id="Reacher-v5", task_defaults=False).experimental == Experimental()
+    assert Config(env_id="Hopper-v5").experimental == Experimental()
+    # The grid's default row on Reacher is the input-norm variant's method, and a row of
+    # the default from before the rule is an older method, named by what differed.
+    prefrl, _ = build_row_config(Row("Reacher-v5", 300_000, 700, 20, "prefrl"), {})
+    option, _ = build_row_config(Row("Reacher-v5", 300_000, 700, 20, "input-norm"), {})
+    assert prefrl == option
+    before = {"env": "Reacher-v5", "steps": 300_000, "labels": 700, "seed": 20,
+              "variant": "prefrl", "config": Config(env_id="Reacher-v5", seed=20,
+                                                    total_timesteps=300_000,
+                                                    task_defaults=False).to_dict()}
+    assert method_differences(before).get("reward_input_norm") is False
+    row = {**before, "variant": "input-norm", "config": option.to_dict()}
+    assert method_differences(row) == {} and runs_default(row)
 
 
 def test_a_saved_config_keeps_what_it_ran_with() -> None:

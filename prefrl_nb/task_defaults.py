@@ -37,9 +37,13 @@ class TaskDefault:
     """What it does, in a phrase (the method doc's table, a session's summary)."""
     evidence: str
     """The measurement it rests on."""
+    min_steps: int = 0
+    """The shortest session it applies to (``Config.total_timesteps``): a rule measured at
+    300k steps is not taken by a 30k-step test or a notebook's short run."""
 
-    def applies_to(self, env_id: str, algorithm: str) -> bool:
-        return family(env_id) in self.families and algorithm in self.algorithms
+    def applies_to(self, env_id: str, algorithm: str, total_timesteps: int) -> bool:
+        return (family(env_id) in self.families and algorithm in self.algorithms
+                and total_timesteps >= self.min_steps)
 
 
 def family(env_id: str) -> str:
@@ -78,8 +82,30 @@ TASK_DEFAULTS: tuple[TaskDefault, ...] = (
                  "docs/results/fresh-reacher.jsonl and reacher-amd.jsonl); on CartPole and "
                  "Hopper it lost seeds, so it is Reacher's only",
     ),
+    TaskDefault(
+        name="explore-first",
+        families=("Hopper",),
+        algorithms=("ppo",),
+        fields=("experimental",),
+        settings=lambda env_id: {"experimental": _explore_first()},
+        what="the agent first trains 30,000 steps on novelty before the first labels are "
+             "asked on its clips, and in lockstep each fit after the first is taken up three "
+             "rollouts after its round, as beside a running agent "
+             "(`Experimental(explore_steps=30_000, lockstep_fit_lag=3)`); sessions of 300k "
+             "steps or more",
+        evidence="Hopper-v5, 300k steps: on tuning seeds 10–14 at 100 labels 3,126 ± 141 "
+                 "(lowest 2,904) against the default's 1,881 ± 1,452 (lowest 401), at 350 "
+                 "labels 2,780 ± 851 (lowest 1,275) against 1,958 ± 784 (lowest 1,100); then "
+                 "on fresh seeds 20–24 at 700 labels 3,111 ± 414 (lowest 2,571) against "
+                 "2,643 ± 973 (lowest 1,216), 1.65 (lowest 0.90) of SB3's PPO on the true "
+                 "reward at the same steps against 1.46 (lowest 0.39) (variant "
+                 "explore-30k-lag-3 in docs/results/hopper-small-amd.jsonl and "
+                 "fresh-hopper.jsonl); on Walker2d's fresh seeds it was lower than the "
+                 "default (1,038 against 1,467), so it is Hopper's only",
+        min_steps=300_000,
+    ),
 )
-"""The rules, applied in order (no two set the same field)."""
+"""The rules, applied in order (no two of one task set the same field)."""
 
 
 def _input_norm() -> Any:
@@ -88,13 +114,21 @@ def _input_norm() -> Any:
     return Experimental(reward_input_norm=True)
 
 
-def task_settings(env_id: str, algorithm: str, given: Collection[str]) -> dict[str, Any]:
-    """The fields the rules set for a config of ``env_id`` and ``algorithm`` in which the
-    person set the fields ``given``: each rule that applies and of whose fields none is
-    given."""
+def _explore_first() -> Any:
+    from prefrl_nb.config.experimental import Experimental
+
+    return Experimental(explore_steps=30_000, lockstep_fit_lag=3)
+
+
+def task_settings(env_id: str, algorithm: str, total_timesteps: int,
+                  given: Collection[str]) -> dict[str, Any]:
+    """The fields the rules set for a config of ``env_id``, ``algorithm`` and
+    ``total_timesteps`` in which the person set the fields ``given``: each rule that
+    applies and of whose fields none is given."""
     out: dict[str, Any] = {}
     for rule in TASK_DEFAULTS:
-        if rule.applies_to(env_id, algorithm) and not set(rule.fields) & set(given):
+        if (rule.applies_to(env_id, algorithm, total_timesteps)
+                and not set(rule.fields) & set(given)):
             out.update(rule.settings(env_id))
     return out
 
@@ -103,5 +137,6 @@ def rules_taken(config: Any) -> list[TaskDefault]:
     """The rules whose settings ``config`` holds: what its task changed from the defaults
     every task has (whether the rule set them or the person set the same values)."""
     return [rule for rule in TASK_DEFAULTS
-            if config.task_defaults and rule.applies_to(config.env_id, config.algorithm)
+            if config.task_defaults
+            and rule.applies_to(config.env_id, config.algorithm, config.total_timesteps)
             and all(getattr(config, f) == v for f, v in rule.settings(config.env_id).items())]

@@ -55,7 +55,7 @@ def test_reachers_reward_model_standardizes_its_inputs_unless_the_group_is_set()
     # Measured with PPO only; off with task_defaults=False; other tasks never take it.
     assert not Config(env_id="Reacher-v5", algorithm="sac").experimental.reward_input_norm
     assert Config(env_id="Reacher-v5", task_defaults=False).experimental == Experimental()
-    assert Config(env_id="Hopper-v5").experimental == Experimental()
+    assert Config(env_id="Walker2d-v5").experimental == Experimental()
     # The grid's default row on Reacher is the input-norm variant's method, and a row of
     # the default from before the rule is an older method, named by what differed.
     prefrl, _ = build_row_config(Row("Reacher-v5", 300_000, 700, 20, "prefrl"), {})
@@ -70,6 +70,42 @@ def test_reachers_reward_model_standardizes_its_inputs_unless_the_group_is_set()
     assert method_differences(row) == {} and runs_default(row)
 
 
+def test_hoppers_agent_explores_first_in_sessions_as_long_as_those_measured() -> None:
+    from prefrl_nb.config import Experimental
+
+    config = Config(env_id="Hopper-v5", total_timesteps=300_000)
+    assert config.experimental == Experimental(explore_steps=30_000, lockstep_fit_lag=3)
+    assert [r.name for r in rules_taken(config)] == ["explore-first"]
+    # Shorter sessions (tests, notebooks, the lockstep fingerprint) keep every task's
+    # defaults: the rule was measured at 300k steps, where 30k is a tenth of the run.
+    assert Config(env_id="Hopper-v5", total_timesteps=299_999).experimental == Experimental()
+    assert Config(env_id="Hopper-v5", total_timesteps=1_000_000).experimental.explore_steps
+    # The person's own group, another agent, the rule off, another task: not taken.
+    mine = Config(env_id="Hopper-v5", total_timesteps=300_000,
+                  experimental=Experimental(reward_input_norm=True))
+    assert mine.experimental.explore_steps == 0 and rules_taken(mine) == []
+    for other in (dict(algorithm="sac"), dict(task_defaults=False),
+                  dict(env_id="Walker2d-v5")):
+        fields = {"env_id": "Hopper-v5", **other}
+        assert Config(total_timesteps=300_000, **fields).experimental == Experimental()
+    # The grid's default Hopper row is the explore-30k-lag-3 variant's method; its
+    # baselines on the true reward explore nothing; a default row from before the rule is
+    # an older method, named by what differed.
+    prefrl, _ = build_row_config(Row("Hopper-v5", 300_000, 700, 25, "prefrl"), {})
+    option, _ = build_row_config(Row("Hopper-v5", 300_000, 700, 25, "explore-30k-lag-3"), {})
+    assert prefrl == option
+    base, _ = build_row_config(Row("Hopper-v5", 300_000, 0, 25, "ppo-default"), {})
+    assert base.experimental == Experimental()
+    before = {"env": "Hopper-v5", "steps": 300_000, "labels": 700, "seed": 25,
+              "variant": "prefrl", "config": Config(env_id="Hopper-v5", seed=25,
+                                                    total_timesteps=300_000,
+                                                    task_defaults=False).to_dict()}
+    differences = method_differences(before)
+    assert (differences["explore_steps"], differences["lockstep_fit_lag"]) == (0, 0)
+    assert not runs_default(before)
+    assert runs_default({**before, "variant": "explore-30k-lag-3", "config": option.to_dict()})
+
+
 def test_a_saved_config_keeps_what_it_ran_with() -> None:
     config = Config(env_id="HalfCheetah-v5", seed=3)
     assert Config.from_dict(config.to_dict()) == config
@@ -81,14 +117,19 @@ def test_a_saved_config_keeps_what_it_ran_with() -> None:
     assert rules_taken(resumed) == []
 
 
-def test_no_two_rules_set_one_field_and_each_names_its_evidence() -> None:
-    fields = [f for rule in TASK_DEFAULTS for f in rule.fields]
-    assert len(fields) == len(set(fields))
+def test_no_two_rules_of_one_task_set_one_field_and_each_names_its_evidence() -> None:
+    for fam in {f for rule in TASK_DEFAULTS for f in rule.families}:
+        fields = [f for rule in TASK_DEFAULTS if fam in rule.families for f in rule.fields]
+        assert len(fields) == len(set(fields)), fam
     names = {f.name for f in dataclasses.fields(Config)}
     for rule in TASK_DEFAULTS:
         assert set(rule.fields) <= names and rule.evidence and rule.what
         for fam in rule.families:
             assert set(rule.settings(f"{fam}-v5")) == set(rule.fields)
+            # A config of the rule's own task and shortest session takes it and is valid.
+            config = Config(env_id=f"{fam}-v5", algorithm=rule.algorithms[0],
+                            total_timesteps=max(rule.min_steps, 50_000))
+            assert rule in rules_taken(config)
 
 
 def test_the_agent_a_halfcheetah_session_builds_has_the_zoos_settings() -> None:

@@ -359,7 +359,7 @@ def _task_settings(args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, A
     if not given.get("task_defaults", True) or given.get("env_factory") is not None:
         return {}
     return task_settings(given.get("env_id", Config.env_id), given.get("algorithm", "ppo"),
-                         given)
+                         given.get("total_timesteps", Config.total_timesteps), given)
 
 
 Config.__init__ = _init_with_moved_fields(Config.__init__)  # type: ignore[method-assign]

@@ -217,6 +217,10 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             "the reward model's observations and Box actions standardized by the first fit's "
             "labelled steps (actions too since 2026-12-19)",
             overrides={"reward_input_norm": True}),
+    Variant("no-input-norm", "prefrl",
+            "the reward model's inputs as the env gives them (reward_input_norm=False): on "
+            "Reacher, whose default standardizes them, the method before that rule",
+            overrides={"reward_input_norm": False}),
     Variant("input-norm-val15", "prefrl",
             "input-norm, with each reward-model member holding out 15 % of the labels for "
             "its L2 controller instead of the paper's 1/e (more labels to fit)",

@@ -463,7 +463,8 @@ def fresh_goals(runs: dict[tuple[Any, ...], list[Run]],
             enough = len(done) >= FRESH_GOAL_SEEDS
             cells = [env, steps_text(steps), str(labels), *[variant] * with_variant,
                      f"{len(done)}"
-                     + (f" (+{crashes} crashed)" if crashes else ""), _stat(stat),
+                     + (f" (+{crashes} crashed)" if crashes else "")
+                     + f", seeds {_seed_list(sorted({r.seed for r in group}))}", _stat(stat),
                      "—" if stat is None else _num(stat.min)]
             if goal.maximum is not None:
                 ok = None if not enough else crashes == 0 and all(

@@ -158,6 +158,7 @@ def test_the_fresh_seed_goals_are_judged_from_the_rows_with_five_seeds_and_a_flo
     # Each ÷ its seed's ppo-default: 1.0 on four, 0.8 on one → 0.96 ≥ 0.9, lowest 0.8 ≥ 0.7;
     # ÷ ppo-paper-1M 0.48 < 0.8.
     line = goals([1000.0, 1000.0, 1000.0, 1000.0, 800.0])
+    assert "| Hopper-v5 | 300k | 700 | 5, seeds 20–24 | " in line
     assert "0.96 ± 0.09, lowest 0.80 vs ppo-default (≥ 0.9, no seed < 0.7)" in line
     assert line.endswith("| same steps: met; converged: **missed** |")
     # A seed at 0.6 is below the floor though the mean is 0.92.

@@ -333,6 +333,7 @@ class Labeller:
             true_pred_correlation=None, human_agreement=None, last_true_return=None,
             error=self._error, clips_unavailable=self.clips_unavailable,
             lockstep=self.config.uses_lockstep, own_labels=self.my_answers(),
+            explore_steps=self.config.experimental.explore_steps,
         )
 
     def history(self) -> History:

@@ -498,6 +498,7 @@ class Workbench:
             last_true_return=p.last_true_return if self.config.true_reward else None,
             error=p.error, clips_unavailable=self.clips_unavailable, lockstep=self.lockstep,
             server_away=self._watch.notice(),
+            explore_steps=self.config.experimental.explore_steps,
         )
 
     def history(self) -> History:

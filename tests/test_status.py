@@ -29,6 +29,9 @@ def test_the_waiting_text_says_why_no_pair_is_open() -> None:
     assert "error" in waiting_text(status(phase="error"))
     assert waiting_text(status(phase="stopped")) == "Training stopped: no more pairs to judge."
     assert "explores" in waiting_text(status(phase="exploring"))
+    # How far it has to go, where the session says (a task's default may set it).
+    assert "until step 30,000 (now 1,234)" in waiting_text(
+        status(phase="exploring", explore_steps=30_000))
     assert waiting_text(status(clips_unavailable="Line cannot render images")) == (
         "Line cannot render images (the teacher controls are below)")
     assert "Label budget reached (10 / 10)" in waiting_text(status(labels=10))

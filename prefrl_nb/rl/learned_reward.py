@@ -193,7 +193,7 @@ class LearnedRewardVecEnv(StepInputsWrapper):
         if exploring and (shape is None or len(shape) != 1):
             raise ValueError(
                 f"explore_steps needs vector observations; this env's are {shape}: "
-                "set Config(explore_steps=0)")
+                "set Config(experimental=Experimental(explore_steps=0))")
         self._exploring = exploring
 
     def begin_rollout(self) -> None:

@@ -54,6 +54,9 @@ class Status:
     server_away: str | None = None
     """While a shared session's database server cannot be reached: since when, and what
     the runner does meanwhile; None while it can."""
+    explore_steps: int = 0
+    """Steps the agent trains on novelty before the first labels are asked
+    (``Config.experimental.explore_steps``, a task's default on some); 0: none."""
 
 
 @dataclass(frozen=True)

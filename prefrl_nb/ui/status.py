@@ -34,8 +34,11 @@ def waiting_text(status: Status) -> str:
         return ("The session's runner is not running: pairs asked already can still be "
                 "judged here; new ones come once it starts again.")
     if status.phase == "exploring":
-        return ("The agent explores on its own first (Config.explore_steps): the first pairs "
-                "come when it has, from its clips.")
+        until = (f" until step {status.explore_steps:,} (now {status.timesteps:,})"
+                 if status.explore_steps else "")
+        return (f"The agent explores on its own first{until}, trained on novelty "
+                "(Config.experimental.explore_steps): the first pairs come then, from its "
+                "clips.")
     if status.clips_unavailable:
         return f"{status.clips_unavailable} (the teacher controls are below)"
     if status.labels >= status.label_budget:

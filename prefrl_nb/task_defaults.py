@@ -80,7 +80,9 @@ TASK_DEFAULTS: tuple[TaskDefault, ...] = (
                  "0.67) against 0.73 ± 0.15 without, higher on 4 of 5; tuning seeds 10–14 "
                  "higher on every seed of five (variant input-norm in "
                  "docs/results/fresh-reacher.jsonl and reacher-amd.jsonl); on CartPole and "
-                 "Hopper it lost seeds, so it is Reacher's only",
+                 "Hopper it lost seeds, so it is Reacher's only. Reported on seeds 25–29 "
+                 "beside runs without it (variant no-input-norm): 0.73 ± 0.11 against "
+                 "0.69 ± 0.12, higher on 3 of 5",
     ),
     TaskDefault(
         name="explore-first",
@@ -101,7 +103,9 @@ TASK_DEFAULTS: tuple[TaskDefault, ...] = (
                  "reward at the same steps against 1.46 (lowest 0.39) (variant "
                  "explore-30k-lag-3 in docs/results/hopper-small-amd.jsonl and "
                  "fresh-hopper.jsonl); on Walker2d's fresh seeds it was lower than the "
-                 "default (1,038 against 1,467), so it is Hopper's only",
+                 "default (1,038 against 1,467), so it is Hopper's only. Reported on seeds "
+                 "25–29: 3,129 ± 186 at 100 labels (lowest 2,848), 2,666 ± 928 at 700 "
+                 "(lowest 1,227, a run that fell at the end of training)",
         min_steps=300_000,
     ),
 )

@@ -15,7 +15,8 @@ NormalizeOn = Literal["recent", "recent+labels", "labels"]
 
 @dataclass(frozen=True)
 class Experimental:
-    """Options under measurement: each changes the method, none is the default yet.
+    """Options under measurement: each changes the method, none is the default on every
+    task (a task's rule sets some where they were measured to pay: ``prefrl_nb.task_defaults``).
 
     Set them as ``Config(experimental=Experimental(explore_steps=30_000))``. Every field's
     default is the method as the benchmarks report it; ``docs/method.md`` says what each

@@ -326,9 +326,11 @@ def make_row(env: str, steps: int, labels: int, seed: int, variant: str) -> Row:
 
 # --------------------------------------------------------------------------- the method a row ran
 ABSENT_MEANS: dict[str, Any] = {"scale_agent_reward": False, "agent_absorbing_floor": None,
-                                "normalize_observations": False}
+                                "normalize_observations": False, "explore_steps": 0,
+                                "lockstep_fit_lag": 0, "reward_input_norm": False}
 """What a saved config without one of these fields ran with: the fields whose default
-changed after they were added (``normalize_observations``: on some tasks, by
+changed after they were added (``normalize_observations``, ``explore_steps``,
+``lockstep_fit_lag``, ``reward_input_norm``: on some tasks, by
 ``prefrl_nb.task_defaults``). A field missing from an older row otherwise ran with
 today's default (a new field's default keeps the behaviour from before it)."""
 

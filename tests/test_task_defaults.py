@@ -104,6 +104,12 @@ def test_hoppers_agent_explores_first_in_sessions_as_long_as_those_measured() ->
     assert (differences["explore_steps"], differences["lockstep_fit_lag"]) == (0, 0)
     assert not runs_default(before)
     assert runs_default({**before, "variant": "explore-30k-lag-3", "config": option.to_dict()})
+    # A row saved before these options existed ran without them, not with today's rule:
+    # the default's row is an older method, and fit-lag-3's (lag, no exploring) no default.
+    older = {k: v for k, v in before["config"].items() if k != "experimental"}
+    assert method_differences({**before, "config": older}) == differences
+    lagged = {**older, "lockstep_fit_lag": 3}
+    assert not runs_default({**before, "variant": "fit-lag-3", "config": lagged})
 
 
 def test_a_saved_config_keeps_what_it_ran_with() -> None:

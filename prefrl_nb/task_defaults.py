@@ -52,6 +52,18 @@ def family(env_id: str) -> str:
     return env_id.split("/")[-1].split("-v")[0]
 
 
+def _experimental(**options: Any) -> Callable[[str], dict[str, Any]]:
+    """A rule's settings that are ``Config.experimental``: these options, the rest as
+    ``Experimental`` has them (imported when a config is made: ``prefrl_nb.config``
+    imports this module)."""
+    def settings(env_id: str) -> dict[str, Any]:
+        from prefrl_nb.config.experimental import Experimental
+
+        return {"experimental": Experimental(**options)}
+
+    return settings
+
+
 TASK_DEFAULTS: tuple[TaskDefault, ...] = (
     TaskDefault(
         name="zoo-agent",
@@ -72,7 +84,7 @@ TASK_DEFAULTS: tuple[TaskDefault, ...] = (
         families=("Reacher",),
         algorithms=("ppo",),
         fields=("experimental",),
-        settings=lambda env_id: {"experimental": _input_norm()},
+        settings=_experimental(reward_input_norm=True),
         what="the reward model's observations and Box actions standardized by the first "
              "fit's labelled steps (`Experimental(reward_input_norm=True)`)",
         evidence="Reacher-v5, 300k steps, 700 labels, normalized against SB3's PPO on the "
@@ -89,7 +101,7 @@ TASK_DEFAULTS: tuple[TaskDefault, ...] = (
         families=("Hopper",),
         algorithms=("ppo",),
         fields=("experimental",),
-        settings=lambda env_id: {"experimental": _explore_first()},
+        settings=_experimental(explore_steps=30_000, lockstep_fit_lag=3),
         what="the agent first trains 30,000 steps on novelty before the first labels are "
              "asked on its clips, and in lockstep each fit after the first is taken up three "
              "rollouts after its round, as beside a running agent "
@@ -110,18 +122,6 @@ TASK_DEFAULTS: tuple[TaskDefault, ...] = (
     ),
 )
 """The rules, applied in order (no two of one task set the same field)."""
-
-
-def _input_norm() -> Any:
-    from prefrl_nb.config.experimental import Experimental
-
-    return Experimental(reward_input_norm=True)
-
-
-def _explore_first() -> Any:
-    from prefrl_nb.config.experimental import Experimental
-
-    return Experimental(explore_steps=30_000, lockstep_fit_lag=3)
 
 
 def task_settings(env_id: str, algorithm: str, total_timesteps: int,
